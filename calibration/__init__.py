@@ -1,0 +1,1 @@
+"""Physically consistent inertial identification (proxsuite), payload / arm calibration, calibrated URDFs."""

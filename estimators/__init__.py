@@ -1,0 +1,1 @@
+"""Online contact estimation (CAN decode, stream assembly, EKF). Not built yet: see the issue tracker."""

@@ -1,0 +1,211 @@
+"""The "true robot": the CAD model perturbed within bounds, a payload, armature and joint friction.
+
+Simulators produce data from a :class:`TrueRobot`; identification and learning start from its ``cad``
+model and are scored against its ``robot``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import pinocchio as pin
+
+from ..conventions import mass_com_inertia_from_parameters, parameters_from_mass_com_inertia
+from ..errors import RobotModelError
+from .robot_model import RobotModel
+
+__all__ = ["Payload", "PerturbationBounds", "TrueRobot", "make_true_robot", "add_payload", "friction_torque",
+           "COULOMB_VELOCITY_SCALE"]
+
+COULOMB_VELOCITY_SCALE = 1e-2
+"""rad/s. Coulomb friction is ``f_c · tanh(q̇ / COULOMB_VELOCITY_SCALE)``: smooth, so simulators and the
+identification regressor share one exact model."""
+
+
+def friction_torque(v: np.ndarray, coulomb: np.ndarray, viscous: np.ndarray) -> np.ndarray:
+    """Joint friction torque ``f_c·tanh(q̇/v_s) + f_v·q̇`` (N·m), opposing motion when subtracted.
+
+    Parameters
+    ----------
+    v : (..., n_actuated) joint velocities, rad/s
+    coulomb, viscous : (n_actuated,) N·m and N·m·s/rad
+    """
+    v = np.asarray(v, dtype=float)
+    return coulomb * np.tanh(v / COULOMB_VELOCITY_SCALE) + viscous * v
+
+
+@dataclass(frozen=True)
+class Payload:
+    """A rigid payload fixed to a frame.
+
+    Attributes
+    ----------
+    frame : str
+        Frame it is attached to (e.g. ``panda_link8``, ``gripperStator``, ``base``'s trunk frame).
+    mass : float, kg
+    com : (3,) m, in the frame
+    inertia : (3, 3) kg·m², about the payload's CoM, frame axes
+    """
+
+    frame: str
+    mass: float
+    com: tuple[float, float, float]
+    inertia: tuple[tuple[float, ...], ...] = ((1e-3, 0, 0), (0, 1e-3, 0), (0, 0, 1e-3))
+
+    def __post_init__(self):
+        inertia = np.asarray(self.inertia, dtype=float)
+        if not self.mass > 0:
+            raise RobotModelError(f"payload mass must be positive, got {self.mass}")
+        if inertia.shape != (3, 3) or not np.allclose(inertia, inertia.T):
+            raise RobotModelError("payload inertia must be a symmetric (3, 3) matrix")
+        eig = np.linalg.eigvalsh(inertia)
+        if eig.min() <= 0 or 2 * eig.max() > eig.sum() + 1e-12:
+            raise RobotModelError(f"payload inertia {eig} is not physically realisable (triangle inequality)")
+
+    def parameters(self) -> np.ndarray:
+        """(10,) parameters in the frame."""
+        return parameters_from_mass_com_inertia(self.mass, np.asarray(self.com), np.asarray(self.inertia))
+
+
+@dataclass(frozen=True)
+class PerturbationBounds:
+    """Relative bounds of the CAD perturbation (uniform draws).
+
+    Attributes
+    ----------
+    mass : float
+        Each body mass scaled by ``1 + U(-mass, mass)``.
+    com : float, m
+        Each centre of mass shifted by ``U(-com, com)`` per axis.
+    inertia : float
+        Second moments about the CoM transformed by ``T = 1 + U(-inertia, inertia)^{3×3}`` (``TΣTᵀ``, which
+        keeps every body physically consistent).
+    """
+
+    mass: float = 0.1
+    com: float = 0.01
+    inertia: float = 0.1
+
+
+@dataclass(frozen=True)
+class TrueRobot:
+    """A simulated robot that differs from its CAD model, with the truth kept for comparison.
+
+    Attributes
+    ----------
+    robot : RobotModel
+        The true rigid-body model (perturbed bodies, payload merged into its parent body, armature).
+    cad : RobotModel
+        The nominal model the user has.
+    coulomb, viscous : (n_actuated,) joint friction (see :func:`friction_torque`).
+    payload : Payload or None
+    seed : int
+    """
+
+    robot: RobotModel
+    cad: RobotModel
+    coulomb: np.ndarray
+    viscous: np.ndarray
+    payload: Payload | None = None
+    seed: int = 0
+    bounds: PerturbationBounds = field(default_factory=PerturbationBounds)
+
+    def friction(self, v: np.ndarray) -> np.ndarray:
+        """(…, n_actuated) friction torque at generalised velocities ``v`` (…, nv)."""
+        v = np.asarray(v, dtype=float)
+        return friction_torque(v[..., self.robot.actuated_v_slice], self.coulomb, self.viscous)
+
+    def generalized_forces(self, q: np.ndarray, v: np.ndarray, a: np.ndarray) -> np.ndarray:
+        """``rnea(q, v, a)`` of the true robot plus joint friction on the actuated part, (…, nv)."""
+        tau = self.robot.rnea(q, v, a)
+        tau[..., self.robot.actuated_v_slice] += self.friction(v)
+        return tau
+
+    def true_parameters(self) -> np.ndarray:
+        """(n_bodies, 10) parameters of the true robot (payload merged)."""
+        return self.robot.inertial_parameters()
+
+
+def _perturb_body(pi: np.ndarray, rng: np.random.Generator, bounds: PerturbationBounds) -> np.ndarray:
+    mass, com, inertia_c = mass_com_inertia_from_parameters(pi)
+    sigma = 0.5 * np.trace(inertia_c) * np.eye(3) - inertia_c
+    w, u = np.linalg.eigh(sigma)
+    sigma = (u * np.maximum(w, 1e-9 * max(w.max(), 1e-9))) @ u.T
+    new_mass = mass * (1.0 + rng.uniform(-bounds.mass, bounds.mass))
+    new_com = com + rng.uniform(-bounds.com, bounds.com, 3)
+    t = np.eye(3) + rng.uniform(-bounds.inertia, bounds.inertia, (3, 3))
+    new_sigma = (new_mass / mass) * t @ sigma @ t.T
+    new_inertia_c = np.trace(new_sigma) * np.eye(3) - new_sigma
+    return parameters_from_mass_com_inertia(new_mass, new_com, new_inertia_c)
+
+
+def add_payload(robot: RobotModel, payload: Payload, *, name: str | None = None) -> RobotModel:
+    """A new robot with the payload's inertia merged into the body that carries ``payload.frame``.
+
+    A frame named ``"payload"`` is added at the payload's CoM.
+    """
+    fid = robot.frame_id(payload.frame)
+    model = robot.model.copy()
+    frame = model.frames[fid]
+    joint = frame.parentJoint
+    inertia_in_frame = pin.Inertia.FromDynamicParameters(payload.parameters())
+    model.inertias[joint] = model.inertias[joint] + frame.placement.act(inertia_in_frame)
+    at_com = frame.placement * pin.SE3(np.eye(3), np.asarray(payload.com, dtype=float))
+    model.addFrame(pin.Frame("payload", joint, fid, at_com, pin.FrameType.OP_FRAME))
+    return robot._derived(model, name or robot.name)
+
+
+def make_true_robot(
+    cad: RobotModel,
+    *,
+    seed: int,
+    bounds: PerturbationBounds | None = None,
+    payload: Payload | None = None,
+    armature: float | np.ndarray = 0.0,
+    coulomb: float | np.ndarray = 0.0,
+    viscous: float | np.ndarray = 0.0,
+    perturb_bodies: tuple[str, ...] | None = None,
+) -> TrueRobot:
+    """Make a physically consistent "true robot" from a CAD model (deterministic for a seed).
+
+    Parameters
+    ----------
+    cad : RobotModel
+    seed : int
+    bounds : PerturbationBounds, optional
+        Zero bounds keep the CAD bodies.
+    payload : Payload, optional
+    armature, coulomb, viscous : float or (n_actuated,)
+        Rotor armature (kg·m²), Coulomb (N·m) and viscous (N·m·s/rad) friction per actuated joint.
+    perturb_bodies : tuple of str, optional
+        Joint names whose bodies are perturbed (default: all).
+    """
+    bounds = bounds or PerturbationBounds()
+    rng = np.random.default_rng(seed)
+    params = cad.inertial_parameters()
+    names = cad.body_names
+    if perturb_bodies is not None:
+        unknown = set(perturb_bodies) - set(names)
+        if unknown:
+            raise RobotModelError(f"unknown bodies to perturb {sorted(unknown)}; valid: {', '.join(names)}")
+    for k, name in enumerate(names):
+        draw = _perturb_body(params[k], rng, bounds) if params[k, 0] > 0 else params[k]
+        if perturb_bodies is None or name in perturb_bodies:
+            params[k] = draw
+    robot = cad.with_inertial_parameters(params, name=cad.name)
+    if payload is not None:
+        robot = add_payload(robot, payload)
+    n = cad.n_actuated
+
+    def per_joint(value, what):
+        arr = np.broadcast_to(np.asarray(value, dtype=float), (n,)).copy()
+        if np.any(arr < 0) or not np.all(np.isfinite(arr)):
+            raise RobotModelError(f"{what} must be finite and >= 0")
+        return arr
+
+    robot = robot.with_armature(per_joint(armature, "armature"))
+    return TrueRobot(
+        robot=robot, cad=cad, coulomb=per_joint(coulomb, "coulomb"), viscous=per_joint(viscous, "viscous"),
+        payload=payload, seed=seed, bounds=bounds,
+    )

@@ -1,0 +1,1 @@
+"""Command line (``hybrid-felan``) and scripts."""

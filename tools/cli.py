@@ -1,0 +1,44 @@
+"""The ``hybrid-felan`` command line.
+
+Subcommands are modules of ``tools.commands`` registered by name below; each defines ``HELP``,
+``add_arguments(parser)`` and ``run(args) -> int``. Only the command line reads files and the environment.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from hybrid_felan.errors import HybridFelanError
+
+__all__ = ["COMMANDS", "main", "build_parser"]
+
+COMMANDS = {
+    "info": "tools.commands.info",
+    "simulate": "tools.commands.simulate",
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="hybrid-felan", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name, module_name in COMMANDS.items():
+        module = importlib.import_module(module_name)
+        p = sub.add_parser(name, help=module.HELP, description=module.HELP)
+        module.add_arguments(p)
+        p.set_defaults(_run=module.run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args._run(args) or 0)
+    except HybridFelanError as err:
+        print(f"hybrid-felan {args.command}: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
