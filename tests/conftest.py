@@ -1,0 +1,38 @@
+"""Shared fixtures: catalogue robots (loaded once per session), seeded generators, the shared data folder."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hybrid_felan.robots import RobotModel
+
+ROBOT_NAMES = ("panda", "z1", "b1", "b1_z1", "go2", "anymal", "anymal_kinova", "solo12")
+
+
+@pytest.fixture(scope="session")
+def robots() -> dict[str, RobotModel]:
+    return {name: RobotModel.from_name(name) for name in ROBOT_NAMES}
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+    return np.random.default_rng(12345)
+
+
+def shared_data_dir() -> Path | None:
+    """``../shared/data`` beside the repository (or $HYBRID_FELAN_SHARED_DATA), None when absent."""
+    env = os.environ.get("HYBRID_FELAN_SHARED_DATA")
+    path = Path(env) if env else Path(__file__).resolve().parents[1].parent / "shared" / "data"
+    return path if path.is_dir() else None
+
+
+@pytest.fixture(scope="session")
+def shared_data() -> Path:
+    path = shared_data_dir()
+    if path is None:
+        pytest.skip("../shared/data is absent (a fresh clone has no reference data sets)")
+    return path
