@@ -1,0 +1,529 @@
+"""Mini-batch training of torch modules: seeded, checkpointed, resumable, with validation early stopping.
+
+Every learned model of the toolkit (DeLaN, FeLaN, modular FeLaN, the hybrid) calls :func:`train` from its
+``fit``. The loop is deliberately plain: Adam(W), an optional learning-rate schedule, gradient clipping,
+validation-based early stopping that restores the best weights, atomic checkpoints (``tmp`` + ``os.replace``)
+and a resume that continues bit-exactly as if the run had not been interrupted (on CPU, for a given seed).
+
+``loss_fn(module, batch) -> (loss, logs)`` receives a dict of tensors (the rows of one mini-batch) and returns
+the scalar loss tensor and a dict of floats to log; the logs are averaged over each epoch (weighted by the
+batch size) and shown on the progress bar.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+import numpy as np
+import torch
+
+from ..errors import ConfigError, DatasetError
+
+__all__ = [
+    "TrainingConfig",
+    "TrainingHistory",
+    "LossFn",
+    "train",
+    "dataset_tensors",
+    "split_tensors_by_trajectory",
+    "parameter_count",
+    "torch_dtype",
+    "LR_SCHEDULES",
+    "OPTIMIZERS",
+]
+
+LossFn = Callable[[torch.nn.Module, dict], "tuple[torch.Tensor, dict[str, float]]"]
+
+LR_SCHEDULES = ("constant", "step", "exponential", "cosine")
+OPTIMIZERS = ("adam", "adamw")
+_DTYPES = {"float64": torch.float64, "float32": torch.float32}
+#: settings that may differ between a checkpointed run and its resumption
+_RESUMABLE_CHANGES = frozenset({"epochs", "max_seconds", "progress", "checkpoint_every", "checkpoint_path", "resume"})
+_CHECKPOINT_VERSION = 1
+
+
+def torch_dtype(name: str) -> torch.dtype:
+    """``"float64"`` / ``"float32"`` -> the torch dtype; ConfigError otherwise."""
+    try:
+        return _DTYPES[name]
+    except KeyError:
+        raise ConfigError(f"unknown dtype {name!r}; valid dtypes: {', '.join(_DTYPES)}") from None
+
+
+@dataclass(frozen=True)
+class TrainingConfig:
+    """Settings of :func:`train` (every one explicit; :meth:`from_dict` rejects unknown keys).
+
+    Attributes
+    ----------
+    epochs : int
+        Maximum number of passes over the training data.
+    batch_size : int
+        Mini-batch size (the last batch of an epoch may be smaller).
+    lr : float
+        Initial learning rate.
+    weight_decay : float
+        L2 penalty (``adam``) or decoupled weight decay (``adamw``).
+    optimizer : {"adam", "adamw"}
+    lr_schedule : {"constant", "step", "exponential", "cosine"}
+        ``step``: multiply by ``lr_gamma`` every ``lr_step`` epochs; ``exponential``: by ``lr_gamma`` each
+        epoch; ``cosine``: cosine annealing from ``lr`` to ``lr_min`` over ``epochs``.
+    lr_gamma, lr_step, lr_min : float, int, float
+        Parameters of the schedule.
+    patience : int or None
+        Stop after this many epochs without a validation-loss improvement (None: never stop early).
+    min_delta : float
+        An improvement must lower the best validation loss by more than this.
+    val_fraction : float
+        Fraction of the training trajectories held out for validation when no validation data are passed
+        (0: no validation). The split is by whole trajectories (needs a ``"trajectory"`` tensor), drawn with
+        ``seed``.
+    seed : int
+        Seeds the shuffling generator and torch's global generator: the same seed repeats a CPU run exactly.
+    checkpoint_path : str or None
+        File of the atomic checkpoint (module, optimizer, schedule, epoch, RNG states, config, history).
+    checkpoint_every : int
+        Write a checkpoint every this many epochs (0: only at the end) when ``checkpoint_path`` is set.
+    resume : bool
+        Continue from ``checkpoint_path`` when it exists (bit-exact continuation on CPU).
+    progress : bool
+        Show a tqdm bar with the losses.
+    max_seconds : float or None
+        Wall-time budget; checked after each epoch.
+    grad_clip : float or None
+        Clip the global gradient norm to this value.
+    dtype : {"float64", "float32"}
+        Floating dtype of the module and the data during training.
+    shuffle : bool
+        Reshuffle the training rows each epoch.
+    """
+
+    epochs: int = 100
+    batch_size: int = 512
+    lr: float = 1e-3
+    weight_decay: float = 0.0
+    optimizer: str = "adam"
+    lr_schedule: str = "constant"
+    lr_gamma: float = 0.5
+    lr_step: int = 100
+    lr_min: float = 0.0
+    patience: int | None = None
+    min_delta: float = 0.0
+    val_fraction: float = 0.0
+    seed: int = 0
+    checkpoint_path: str | None = None
+    checkpoint_every: int = 0
+    resume: bool = False
+    progress: bool = False
+    max_seconds: float | None = None
+    grad_clip: float | None = None
+    dtype: str = "float64"
+    shuffle: bool = True
+
+    def __post_init__(self):
+        def need(cond: bool, name: str, what: str):
+            if not cond:
+                raise ConfigError(f"training config field {name!r} must be {what}, got {getattr(self, name)!r}")
+
+        def is_int(x):
+            return isinstance(x, (int, np.integer)) and not isinstance(x, bool)
+
+        def is_num(x):
+            return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, bool)
+
+        need(is_int(self.epochs) and self.epochs >= 0, "epochs", "an integer >= 0")
+        need(is_int(self.batch_size) and self.batch_size >= 1, "batch_size", "an integer >= 1")
+        need(is_num(self.lr) and self.lr > 0, "lr", "a number > 0")
+        need(is_num(self.weight_decay) and self.weight_decay >= 0, "weight_decay", "a number >= 0")
+        need(self.optimizer in OPTIMIZERS, "optimizer", f"one of {', '.join(OPTIMIZERS)}")
+        need(self.lr_schedule in LR_SCHEDULES, "lr_schedule", f"one of {', '.join(LR_SCHEDULES)}")
+        need(is_num(self.lr_gamma) and 0 < self.lr_gamma <= 1, "lr_gamma", "a number in (0, 1]")
+        need(is_int(self.lr_step) and self.lr_step >= 1, "lr_step", "an integer >= 1")
+        need(is_num(self.lr_min) and 0 <= self.lr_min <= self.lr, "lr_min", "a number in [0, lr]")
+        need(self.patience is None or (is_int(self.patience) and self.patience >= 1), "patience",
+             "None or an integer >= 1")
+        need(is_num(self.min_delta) and self.min_delta >= 0, "min_delta", "a number >= 0")
+        need(is_num(self.val_fraction) and 0 <= self.val_fraction < 1, "val_fraction", "a number in [0, 1)")
+        need(is_int(self.seed), "seed", "an integer")
+        need(self.checkpoint_path is None or isinstance(self.checkpoint_path, (str, os.PathLike)),
+             "checkpoint_path", "None or a path")
+        need(is_int(self.checkpoint_every) and self.checkpoint_every >= 0, "checkpoint_every", "an integer >= 0")
+        need(isinstance(self.resume, bool), "resume", "a bool")
+        need(not self.resume or self.checkpoint_path is not None, "resume", "False when checkpoint_path is None")
+        need(isinstance(self.progress, bool), "progress", "a bool")
+        need(self.max_seconds is None or (is_num(self.max_seconds) and self.max_seconds > 0), "max_seconds",
+             "None or a number > 0")
+        need(self.grad_clip is None or (is_num(self.grad_clip) and self.grad_clip > 0), "grad_clip",
+             "None or a number > 0")
+        need(self.dtype in _DTYPES, "dtype", f"one of {', '.join(_DTYPES)}")
+        need(isinstance(self.shuffle, bool), "shuffle", "a bool")
+        if self.checkpoint_path is not None:
+            object.__setattr__(self, "checkpoint_path", str(self.checkpoint_path))
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "TrainingConfig":
+        """Build from a mapping; unknown keys raise a ConfigError that lists the valid ones."""
+        if not isinstance(d, Mapping):
+            raise ConfigError(f"training config must be a mapping, got {type(d).__name__}")
+        valid = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - valid)
+        if unknown:
+            raise ConfigError(f"unknown training config keys {unknown}; valid keys: {', '.join(sorted(valid))}")
+        return cls(**dict(d))
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+@dataclass(frozen=True)
+class TrainingHistory:
+    """What :func:`train` did.
+
+    Attributes
+    ----------
+    train_loss : tuple of float
+        Mean training loss of each epoch (weighted by batch size, measured during the epoch).
+    val_loss : tuple of float, or None
+        Validation loss after each epoch (None without validation data).
+    logs : tuple of dict
+        Per epoch, the mean of every log value of ``loss_fn`` (``"val/<name>"`` for validation).
+    lr : tuple of float
+        Learning rate used in each epoch.
+    best_epoch : int
+        0-based epoch whose weights the module holds at the end (lowest validation loss; the last epoch
+        without validation data); -1 when no epoch ran.
+    best_val_loss : float or None
+    epochs_run : int
+    wall_time : float
+        Seconds spent in training epochs, summed over resumed runs.
+    stopped_reason : {"epochs", "patience", "max_seconds", "nothing_to_do"}
+    resumed_from_epoch : int or None
+        Number of epochs already done in the checkpoint this run resumed from.
+    """
+
+    train_loss: tuple
+    val_loss: tuple | None
+    logs: tuple
+    lr: tuple
+    best_epoch: int
+    best_val_loss: float | None
+    epochs_run: int
+    wall_time: float
+    stopped_reason: str
+    resumed_from_epoch: int | None = None
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["train_loss"] = list(self.train_loss)
+        d["val_loss"] = None if self.val_loss is None else list(self.val_loss)
+        d["logs"] = [dict(x) for x in self.logs]
+        d["lr"] = list(self.lr)
+        return d
+
+
+# ---------------------------------------------------------------------------------------------- data helpers
+def dataset_tensors(dataset, *, dtype: str = "float64", extras: tuple = (), with_trajectory: bool = True) -> dict:
+    """Tensors of a TrajectoryDataset for :func:`train`.
+
+    Returns
+    -------
+    dict
+        ``q`` (N, nq), ``v``, ``a``, ``tau`` (N, nv) in ``dtype``; ``trajectory`` (N,) int64 when
+        ``with_trajectory``; every named extra (float extras in ``dtype``).
+    """
+    dt = torch_dtype(dtype)
+    out = {k: torch.as_tensor(np.asarray(getattr(dataset, k)), dtype=dt) for k in ("q", "v", "a", "tau")}
+    if with_trajectory:
+        out["trajectory"] = torch.as_tensor(np.asarray(dataset.trajectory), dtype=torch.int64)
+    for name in extras:
+        if name not in dataset.extras:
+            raise DatasetError(f"data set has no extra {name!r}; it has: {', '.join(sorted(dataset.extras)) or 'none'}")
+        x = np.asarray(dataset.extras[name])
+        out[name] = torch.as_tensor(x, dtype=dt if x.dtype.kind == "f" else None)
+    return out
+
+
+def _n_rows(data: Mapping[str, torch.Tensor], what: str) -> int:
+    if not data:
+        raise DatasetError(f"{what} data are empty (no tensors)")
+    sizes = {}
+    for k, x in data.items():
+        if not isinstance(x, torch.Tensor) or x.ndim == 0:
+            raise DatasetError(f"{what} data field {k!r} must be a tensor with a leading sample axis")
+        sizes[k] = x.shape[0]
+    if len(set(sizes.values())) != 1:
+        raise DatasetError(f"{what} data fields have different numbers of rows: {sizes}")
+    n = next(iter(sizes.values()))
+    if n == 0:
+        raise DatasetError(f"{what} data have no rows")
+    return n
+
+
+def split_tensors_by_trajectory(data: Mapping[str, torch.Tensor], fraction: float, *, seed: int) -> tuple[dict, dict]:
+    """Split tensor data into (train, validation) by whole trajectories (the ``"trajectory"`` tensor).
+
+    The validation trajectories are drawn as in ``TrajectoryDataset.split_by_trajectory`` (same rule, same
+    seed -> same trajectories).
+    """
+    if "trajectory" not in data:
+        raise DatasetError("val_fraction > 0 needs a 'trajectory' tensor in the training data (or pass val_data)")
+    traj = data["trajectory"].cpu().numpy()
+    trajs = np.unique(traj)
+    if len(trajs) < 2:
+        raise DatasetError("val_fraction > 0 needs at least two trajectories in the training data (or pass val_data)")
+    k = min(max(1, int(round(fraction * len(trajs)))), len(trajs) - 1)
+    chosen = np.random.default_rng(seed).choice(trajs, size=k, replace=False)
+    is_val = torch.as_tensor(np.isin(traj, chosen))
+    return ({key: x[~is_val] for key, x in data.items()}, {key: x[is_val] for key, x in data.items()})
+
+
+def parameter_count(module: torch.nn.Module, *, trainable_only: bool = True) -> int:
+    """Number of scalar parameters of a module (trainable only by default)."""
+    return int(sum(p.numel() for p in module.parameters() if p.requires_grad or not trainable_only))
+
+
+def _cast(data: Mapping[str, torch.Tensor], dt: torch.dtype) -> dict:
+    return {k: (x.to(dt) if x.is_floating_point() else x) for k, x in data.items()}
+
+
+# ---------------------------------------------------------------------------------------------- the loop
+def _lr_at(config: TrainingConfig, epoch: int) -> float:
+    """Learning rate of 0-based ``epoch`` (closed form, so a resumed run needs no scheduler state)."""
+    c = config
+    if c.lr_schedule == "constant":
+        return c.lr
+    if c.lr_schedule == "step":
+        return c.lr * c.lr_gamma ** (epoch // c.lr_step)
+    if c.lr_schedule == "exponential":
+        return c.lr * c.lr_gamma ** epoch
+    span = max(c.epochs - 1, 1)  # cosine
+    return c.lr_min + 0.5 * (c.lr - c.lr_min) * (1.0 + math.cos(math.pi * min(epoch, span) / span))
+
+
+def _make_optimizer(module: torch.nn.Module, config: TrainingConfig) -> torch.optim.Optimizer:
+    params = [p for p in module.parameters() if p.requires_grad]
+    if not params:
+        raise ConfigError("the module has no trainable parameters")
+    cls = torch.optim.Adam if config.optimizer == "adam" else torch.optim.AdamW
+    # foreach=False: one kernel per parameter, identical results across runs and resumes
+    return cls(params, lr=config.lr, weight_decay=config.weight_decay, foreach=False)
+
+
+@contextlib.contextmanager
+def _deterministic():
+    """Deterministic torch algorithms for the duration of training, then the caller's setting again."""
+    before = torch.are_deterministic_algorithms_enabled()
+    warn_only = torch.is_deterministic_algorithms_warn_only_enabled()
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    try:
+        yield
+    finally:
+        torch.use_deterministic_algorithms(before, warn_only=warn_only)
+
+
+def _evaluate(module, loss_fn, data: dict, n: int, batch_size: int) -> tuple[float, dict]:
+    """Mean loss and logs over ``data`` in order, weights unchanged (gradients enabled: Lagrangian losses
+    differentiate through the network)."""
+    was_training = module.training
+    module.eval()
+    total, logs = 0.0, {}
+    try:
+        with torch.enable_grad():
+            for start in range(0, n, batch_size):
+                idx = slice(start, min(start + batch_size, n))
+                batch = {k: x[idx] for k, x in data.items()}
+                loss, batch_logs = loss_fn(module, batch)
+                w = idx.stop - idx.start
+                total += float(loss.detach()) * w
+                for k, v in batch_logs.items():
+                    logs[k] = logs.get(k, 0.0) + float(v) * w
+    finally:
+        module.train(was_training)
+    module.zero_grad(set_to_none=True)
+    return total / n, {k: v / n for k, v in logs.items()}
+
+
+def _atomic_save(obj, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def _check_resumable(saved: dict, config: TrainingConfig, path: Path) -> None:
+    now = config.to_dict()
+    diff = sorted(k for k in now if k not in _RESUMABLE_CHANGES and saved.get(k) != now[k])
+    if config.lr_schedule == "cosine" and saved.get("epochs") != config.epochs:
+        diff.append("epochs (the cosine schedule spans the epochs)")
+    if diff:
+        raise ConfigError(f"checkpoint {path} was written with different training settings: {', '.join(diff)}")
+
+
+def train(
+    module: torch.nn.Module,
+    loss_fn: LossFn,
+    train_data: Mapping[str, torch.Tensor],
+    val_data: Mapping[str, torch.Tensor] | None,
+    config: TrainingConfig,
+) -> TrainingHistory:
+    """Train ``module`` in place by mini-batch Adam(W) on ``loss_fn``; return what happened.
+
+    Parameters
+    ----------
+    module : torch.nn.Module
+        Converted to ``config.dtype``; holds the best-validation weights on return.
+    loss_fn : callable ``(module, batch: dict[str, Tensor]) -> (loss: Tensor, logs: dict[str, float])``
+    train_data, val_data : dict name -> Tensor (N, ...)
+        Equal row counts within each dict. Without ``val_data`` and with ``config.val_fraction > 0`` the
+        validation trajectories are split off ``train_data`` (:func:`split_tensors_by_trajectory`).
+    config : TrainingConfig
+
+    Returns
+    -------
+    TrainingHistory
+
+    Raises
+    ------
+    ConfigError
+        Bad settings, a module without parameters, a checkpoint written with other settings.
+    DatasetError
+        Empty or ragged data, a requested validation split that is impossible.
+    """
+    if not isinstance(config, TrainingConfig):
+        raise ConfigError(f"config must be a TrainingConfig, got {type(config).__name__}")
+    dt = torch_dtype(config.dtype)
+    module.to(dt)
+    train_data = _cast(train_data, dt)
+    if val_data is None and config.val_fraction > 0:
+        train_data, val_data = split_tensors_by_trajectory(train_data, config.val_fraction, seed=config.seed)
+    n_train = _n_rows(train_data, "training")
+    val_data = None if val_data is None else _cast(val_data, dt)
+    n_val = None if val_data is None else _n_rows(val_data, "validation")
+
+    torch.manual_seed(config.seed)
+    gen = torch.Generator().manual_seed(config.seed)
+    optimizer = _make_optimizer(module, config)
+    state = {"epoch": 0, "train_loss": [], "val_loss": [], "logs": [], "lr": [], "best_val": math.inf,
+             "best_epoch": -1, "best_state": None, "bad_epochs": 0, "wall_time": 0.0}
+    resumed_from = None
+    ckpt_path = None if config.checkpoint_path is None else Path(config.checkpoint_path)
+    if config.resume and ckpt_path is not None and ckpt_path.exists():
+        try:
+            ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+        except Exception as err:  # noqa: BLE001 - any unreadable file is the user's problem to see
+            raise ConfigError(f"cannot read checkpoint {ckpt_path}: {err}") from err
+        if ckpt.get("version") != _CHECKPOINT_VERSION:
+            raise ConfigError(f"checkpoint {ckpt_path} has version {ckpt.get('version')!r}, "
+                              f"expected {_CHECKPOINT_VERSION}")
+        _check_resumable(ckpt["config"], config, ckpt_path)
+        module.load_state_dict(ckpt["module"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        torch.set_rng_state(ckpt["torch_rng"])
+        gen.set_state(ckpt["shuffle_rng"])
+        state = ckpt["state"]
+        resumed_from = state["epoch"]
+
+    def checkpoint():
+        if ckpt_path is None:
+            return
+        _atomic_save({
+            "version": _CHECKPOINT_VERSION, "config": config.to_dict(), "module": module.state_dict(),
+            "optimizer": optimizer.state_dict(), "torch_rng": torch.get_rng_state(),
+            "shuffle_rng": gen.get_state(), "state": state,
+        }, ckpt_path)
+
+    stopped = "epochs"
+    if state["epoch"] >= config.epochs:
+        stopped = "nothing_to_do" if resumed_from is None else "epochs"
+    if config.patience is not None and val_data is not None and state["bad_epochs"] >= config.patience:
+        stopped = "patience"
+    bar = None
+    if config.progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=config.epochs, initial=state["epoch"], desc="train", unit="epoch", leave=False)
+    run_start = time.perf_counter()
+    module.train()
+    try:
+        with _deterministic():
+            while state["epoch"] < config.epochs and stopped in ("epochs", "nothing_to_do"):
+                t0 = time.perf_counter()
+                epoch = state["epoch"]
+                lr = _lr_at(config, epoch)
+                for group in optimizer.param_groups:
+                    group["lr"] = lr
+                order = torch.randperm(n_train, generator=gen) if config.shuffle else torch.arange(n_train)
+                total, logs = 0.0, {}
+                for start in range(0, n_train, config.batch_size):
+                    idx = order[start:start + config.batch_size]
+                    batch = {k: x[idx] for k, x in train_data.items()}
+                    optimizer.zero_grad(set_to_none=True)
+                    loss, batch_logs = loss_fn(module, batch)
+                    if not torch.isfinite(loss):
+                        raise FloatingPointError(f"training loss became {float(loss)} in epoch {epoch}")
+                    loss.backward()
+                    if config.grad_clip is not None:
+                        torch.nn.utils.clip_grad_norm_(module.parameters(), config.grad_clip, foreach=False)
+                    optimizer.step()
+                    w = int(idx.numel())
+                    total += float(loss.detach()) * w
+                    for k, v in batch_logs.items():
+                        logs[k] = logs.get(k, 0.0) + float(v) * w
+                logs = {k: v / n_train for k, v in logs.items()}
+                state["train_loss"].append(total / n_train)
+                state["lr"].append(lr)
+                if val_data is not None:
+                    val_loss, val_logs = _evaluate(module, loss_fn, val_data, n_val, config.batch_size)
+                    logs.update({f"val/{k}": v for k, v in val_logs.items()})
+                    state["val_loss"].append(val_loss)
+                    if val_loss < state["best_val"] - config.min_delta:
+                        state["best_val"], state["best_epoch"], state["bad_epochs"] = val_loss, epoch, 0
+                        state["best_state"] = {k: v.detach().clone() for k, v in module.state_dict().items()}
+                    else:
+                        state["bad_epochs"] += 1
+                else:
+                    state["best_epoch"] = epoch
+                state["logs"].append(logs)
+                state["epoch"] = epoch + 1
+                state["wall_time"] += time.perf_counter() - t0
+                stopped = "epochs"
+                if config.patience is not None and val_data is not None and state["bad_epochs"] >= config.patience:
+                    stopped = "patience"
+                elif config.max_seconds is not None and time.perf_counter() - run_start >= config.max_seconds:
+                    stopped = "max_seconds"
+                if config.checkpoint_every and state["epoch"] % config.checkpoint_every == 0:
+                    checkpoint()
+                if bar is not None:
+                    post = {"loss": f"{state['train_loss'][-1]:.3e}"}
+                    if val_data is not None:
+                        post["val"] = f"{state['val_loss'][-1]:.3e}"
+                        post["best"] = f"{state['best_val']:.3e}"
+                    bar.set_postfix(post, refresh=False)
+                    bar.update(1)
+                if stopped != "epochs":
+                    break
+    finally:
+        if bar is not None:
+            bar.close()
+    checkpoint()  # the un-restored state: a resume continues the run, not the best epoch
+    if val_data is not None and state["best_state"] is not None:
+        module.load_state_dict(state["best_state"])
+    return TrainingHistory(
+        train_loss=tuple(state["train_loss"]),
+        val_loss=None if val_data is None else tuple(state["val_loss"]),
+        logs=tuple(dict(x) for x in state["logs"]),
+        lr=tuple(state["lr"]),
+        best_epoch=int(state["best_epoch"]),
+        best_val_loss=None if val_data is None or state["best_epoch"] < 0 else float(state["best_val"]),
+        epochs_run=int(state["epoch"]),
+        wall_time=float(state["wall_time"]),
+        stopped_reason="nothing_to_do" if state["epoch"] == 0 else stopped,
+        resumed_from_epoch=resumed_from,
+    )
