@@ -1,0 +1,310 @@
+"""Scores of inverse-dynamics models: nMSE, torque MSE, decomposition errors, chain-mass errors.
+
+nMSE follows the seeds' definition, per generalised-force row ``j``:
+``nMSE_j = mean_n((τ_nj − τ̂_nj)²) / var_n(τ_nj)`` (population variance over the test samples).
+On a floating base in contact, the target is the full generalised force ``Sᵀτ + Σ_c J_cᵀ f_c`` (what the
+models predict), see :func:`generalized_force_target`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+import numpy as np
+
+from ..errors import DatasetError
+
+__all__ = [
+    "nmse_per_joint",
+    "torque_mse",
+    "generalized_force_target",
+    "truth_decomposition",
+    "decomposition_errors",
+    "chain_groups",
+    "ChainMassErrors",
+    "chain_mass_errors",
+    "model_parameter_count",
+    "EvaluationReport",
+    "evaluate_model",
+    "DECOMPOSITION_TERMS",
+    "TRUTH_KEY_PATTERNS",
+]
+
+DECOMPOSITION_TERMS = ("inertial", "coriolis", "gravity", "friction")
+#: extras names searched (in order) for the true torque of a term
+TRUTH_KEY_PATTERNS = ("{term}", "tau_{term}", "true_{term}", "{term}_torque", "tau_{term}_true")
+
+
+def _pair(tau, tau_hat) -> tuple[np.ndarray, np.ndarray]:
+    tau = np.asarray(tau, dtype=float)
+    tau_hat = np.asarray(tau_hat, dtype=float)
+    if tau.ndim == 1 and tau_hat.ndim == 1:
+        tau, tau_hat = tau[:, None], tau_hat[:, None]
+    if tau.shape != tau_hat.shape or tau.ndim != 2 or tau.shape[0] == 0:
+        raise DatasetError(f"target and prediction must have the same shape (N, n), got {tau.shape} and {tau_hat.shape}")
+    return tau, tau_hat
+
+
+def nmse_per_joint(tau: np.ndarray, tau_hat: np.ndarray, *, min_variance: float = 1e-12) -> np.ndarray:
+    """Per-row nMSE ``mean((τ − τ̂)²) / var(τ)``, (n,).
+
+    Parameters
+    ----------
+    tau, tau_hat : (N, n) target and prediction (N·m / N)
+    min_variance : float
+        Rows whose target variance is at most this (e.g. the unactuated base rows without contact) get NaN.
+    """
+    tau, tau_hat = _pair(tau, tau_hat)
+    mse = np.mean((tau - tau_hat) ** 2, axis=0)
+    var = np.var(tau, axis=0)
+    out = np.full(mse.shape, np.nan)
+    ok = var > min_variance
+    out[ok] = mse[ok] / var[ok]
+    return out
+
+
+def torque_mse(tau: np.ndarray, tau_hat: np.ndarray, *, per_joint: bool = False):
+    """Mean squared torque error over samples and rows (float), or per row ((n,) with ``per_joint``)."""
+    tau, tau_hat = _pair(tau, tau_hat)
+    sq = (tau - tau_hat) ** 2
+    return sq.mean(axis=0) if per_joint else float(sq.mean())
+
+
+def generalized_force_target(dataset, robot=None) -> np.ndarray:
+    """``Sᵀτ + Σ_c J_c(q)ᵀ f_c``, (N, nv): the generalised force the inverse-dynamics models predict.
+
+    Without contact forces this is ``dataset.tau``. Forces are world-frame at the contact frames' origins
+    ((N, 3) forces use the linear rows of the world-aligned frame Jacobian, (N, 6) wrenches ``[f, m]`` all six).
+
+    Raises
+    ------
+    DatasetError
+        Contact forces present but no robot given.
+    """
+    tau = np.array(dataset.tau, dtype=float)
+    if not dataset.contact_forces:
+        return tau
+    if robot is None:
+        raise DatasetError("the data set has contact forces: pass its robot to form Sᵀτ + Σ J_cᵀ f_c")
+    for frame, f in dataset.contact_forces.items():
+        jac = robot.frame_jacobian(dataset.q, frame, "local_world_aligned")  # (N, 6, nv)
+        jac = jac[:, :3] if f.shape[1] == 3 else jac
+        tau += np.einsum("nkv,nk->nv", jac, f)
+    return tau
+
+
+def truth_decomposition(dataset, keys: Mapping[str, str] | None = None) -> dict[str, np.ndarray]:
+    """The true per-term torques stored in ``dataset.extras`` (only the terms present).
+
+    Parameters
+    ----------
+    keys : mapping term -> extras name, optional
+        Explicit names; otherwise each term of :data:`DECOMPOSITION_TERMS` is looked up with the patterns of
+        :data:`TRUTH_KEY_PATTERNS` (``"gravity"``, ``"tau_gravity"``, ...).
+    """
+    out = {}
+    for term in DECOMPOSITION_TERMS:
+        names = [keys[term]] if keys is not None and term in keys else (
+            [] if keys is not None else [p.format(term=term) for p in TRUTH_KEY_PATTERNS])
+        for name in names:
+            if name in dataset.extras:
+                x = np.asarray(dataset.extras[name], dtype=float)
+                if x.shape != dataset.tau.shape:
+                    raise DatasetError(f"extras[{name!r}] has shape {x.shape}, expected {dataset.tau.shape}")
+                out[term] = x
+                break
+    return out
+
+
+def decomposition_errors(decomposition, truth: Mapping[str, np.ndarray]) -> dict[str, dict]:
+    """Errors of a model's TorqueDecomposition against true terms.
+
+    Returns
+    -------
+    dict term -> {"mse": float, "nmse_per_joint": list (NaN where the true term does not vary),
+    "relative_rms": ‖τ̂ − τ‖ / ‖τ‖ over all samples and rows}
+    """
+    out = {}
+    for term, true in truth.items():
+        est = getattr(decomposition, term)
+        err = np.asarray(est) - true
+        norm = float(np.linalg.norm(true))
+        out[term] = {
+            "mse": torque_mse(true, est),
+            "nmse_per_joint": nmse_per_joint(true, est).tolist(),
+            "relative_rms": float(np.linalg.norm(err) / norm) if norm > 0 else float("nan"),
+        }
+    return out
+
+
+def chain_groups(robot) -> dict[str, tuple[str, ...]]:
+    """Chain names grouped as Table I's columns: ``base``, ``legs`` (chains carrying a contact frame),
+    ``arm`` (the other chains)."""
+    model = robot.model
+    contact_joints = {model.frames[robot.frame_id(f)].parentJoint for f in robot.contact_frames}
+    legs, arm = [], []
+    for chain in robot.chains:
+        (legs if contact_joints & set(chain.joint_ids) else arm).append(chain.name)
+    return {"base": ("base",) if robot.base is not None else (), "legs": tuple(legs), "arm": tuple(arm)}
+
+
+@dataclass(frozen=True)
+class ChainMassErrors:
+    """Mass estimates against the true robot, kg.
+
+    Attributes
+    ----------
+    estimated, true : dict chain name -> kg (the base included on a floating base)
+    total : float
+        ``|Σ m̂ − Σ m|``.
+    base, arm, legs : float or None
+        ``|Δm|`` of the base, summed ``|Δm_k|`` over arm chains and over leg chains (None when absent).
+    """
+
+    estimated: Mapping[str, float]
+    true: Mapping[str, float]
+    total: float
+    base: float | None
+    arm: float | None
+    legs: float | None
+
+    @property
+    def per_chain(self) -> dict[str, float]:
+        return {k: abs(self.estimated[k] - self.true[k]) for k in self.true}
+
+    def to_dict(self) -> dict:
+        return {"estimated": dict(self.estimated), "true": dict(self.true), "per_chain": self.per_chain,
+                "total": self.total, "base": self.base, "arm": self.arm, "legs": self.legs}
+
+
+def chain_mass_errors(estimated: Mapping[str, float], true_robot) -> ChainMassErrors:
+    """Per-chain mass errors of estimated chain masses against a true robot.
+
+    Parameters
+    ----------
+    estimated : mapping chain name -> kg
+        E.g. ``{k: float(ci.mass) for k, ci in model.chain_inertia(q).items()}`` (masses do not depend on q).
+    true_robot : TrueRobot or RobotModel
+
+    Raises
+    ------
+    DatasetError
+        The estimate misses a chain of the true robot or names an unknown one.
+    """
+    robot = getattr(true_robot, "robot", true_robot)
+    truth = {k: float(np.ravel(ci.mass)[0]) for k, ci in robot.chain_inertia(robot.neutral()).items()}
+    est = {k: float(np.ravel(v)[0]) for k, v in estimated.items()}
+    if set(est) != set(truth):
+        raise DatasetError(f"estimated chains {sorted(est)} differ from the true robot's {sorted(truth)}")
+    groups = chain_groups(robot)
+
+    def group_error(names):
+        return float(sum(abs(est[k] - truth[k]) for k in names)) if names else None
+
+    return ChainMassErrors(
+        estimated=est, true=truth, total=abs(sum(est.values()) - sum(truth.values())),
+        base=group_error(groups["base"]), arm=group_error(groups["arm"]), legs=group_error(groups["legs"]),
+    )
+
+
+def model_parameter_count(model) -> int | None:
+    """Trainable parameters of a model: its ``parameter_count()`` if it has one, else the sum over the torch
+    modules among its learned attributes (names ending in ``_``); None for a model without any."""
+    counter = getattr(model, "parameter_count", None)
+    if callable(counter):
+        return int(counter())
+    try:
+        import torch
+    except ImportError:  # pragma: no cover - torch is a dependency
+        return None
+    total, found = 0, False
+    for name, value in vars(model).items():
+        if name.endswith("_") and isinstance(value, torch.nn.Module):
+            found = True
+            total += sum(p.numel() for p in value.parameters() if p.requires_grad)
+    return total if found else None
+
+
+@dataclass(frozen=True)
+class EvaluationReport:
+    """Scores of one model on one test set (see :func:`evaluate_model`); ``to_dict`` gives JSON."""
+
+    robot: str
+    n_samples: int
+    row_names: tuple[str, ...]
+    nmse_per_joint: tuple[float, ...]
+    nmse_mean: float
+    torque_mse: float
+    torque_mse_per_joint: tuple[float, ...]
+    decomposition: Mapping[str, Any] = field(default_factory=dict)
+    chain_mass: ChainMassErrors | None = None
+    parameter_count: int | None = None
+
+    def to_dict(self) -> dict:
+        def clean(x):
+            return None if isinstance(x, float) and not np.isfinite(x) else x
+
+        return {
+            "robot": self.robot, "n_samples": self.n_samples, "row_names": list(self.row_names),
+            "nmse_per_joint": [clean(x) for x in self.nmse_per_joint], "nmse_mean": clean(self.nmse_mean),
+            "torque_mse": self.torque_mse, "torque_mse_per_joint": list(self.torque_mse_per_joint),
+            "decomposition": {k: {kk: ([clean(x) for x in vv] if isinstance(vv, list) else clean(vv))
+                                  for kk, vv in v.items()} for k, v in self.decomposition.items()},
+            "chain_mass": None if self.chain_mass is None else self.chain_mass.to_dict(),
+            "parameter_count": self.parameter_count,
+        }
+
+
+def _row_names(robot, nv: int) -> tuple[str, ...]:
+    if robot is None:
+        return tuple(f"row{i}" for i in range(nv))
+    base = ("base_vx", "base_vy", "base_vz", "base_wx", "base_wy", "base_wz") if robot.floating_base else ()
+    names = base + tuple(robot.joint_names)
+    return names if len(names) == nv else tuple(f"row{i}" for i in range(nv))
+
+
+def evaluate_model(model, dataset, *, robot=None, true_robot=None, truth_keys=None,
+                   actuated_only: bool = True) -> EvaluationReport:
+    """Score a fitted model on a test data set.
+
+    Parameters
+    ----------
+    model : InverseDynamicsModel
+    dataset : TrajectoryDataset
+    robot : RobotModel, optional
+        Needed when the data carry contact forces (the target includes ``Σ J_cᵀ f_c``); defaults to
+        ``model.robot`` when the model has one.
+    true_robot : TrueRobot or RobotModel, optional
+        Chain-mass errors are computed when given and the model answers ``chain_inertia``.
+    truth_keys : mapping term -> extras name, optional (see :func:`truth_decomposition`)
+    actuated_only : bool
+        ``nmse_mean`` averages the actuated joints only (the base rows are reported per row either way).
+    """
+    robot = robot if robot is not None else getattr(model, "robot", None)
+    target = generalized_force_target(dataset, robot)
+    dec = model.decompose(dataset.q, dataset.v, dataset.a)
+    pred = dec.total
+    nmse = nmse_per_joint(target, pred)
+    rows = slice(None)
+    if actuated_only and robot is not None:
+        rows = robot.actuated_v_slice
+    mean_rows = nmse[rows]
+    nmse_mean = float(np.nanmean(mean_rows)) if np.isfinite(mean_rows).any() else float("nan")
+    truth = truth_decomposition(dataset, truth_keys)
+    chain_mass = None
+    if true_robot is not None:
+        try:
+            ci = model.chain_inertia(robot.neutral() if robot is not None else dataset.q[0])
+        except NotImplementedError:
+            ci = None
+        if ci is not None:
+            chain_mass = chain_mass_errors({k: float(np.ravel(v.mass)[0]) for k, v in ci.items()}, true_robot)
+    return EvaluationReport(
+        robot=dataset.robot, n_samples=len(dataset), row_names=_row_names(robot, dataset.nv),
+        nmse_per_joint=tuple(float(x) for x in nmse), nmse_mean=nmse_mean,
+        torque_mse=torque_mse(target[:, rows], pred[:, rows]),
+        torque_mse_per_joint=tuple(float(x) for x in torque_mse(target, pred, per_joint=True)),
+        decomposition=decomposition_errors(dec, truth), chain_mass=chain_mass,
+        parameter_count=model_parameter_count(model),
+    )
