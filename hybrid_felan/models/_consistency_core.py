@@ -1,0 +1,445 @@
+"""NumPy core of the chain-consistency projection (no torch import; usable by the exported evaluator).
+
+The projection of one sample is the strictly convex QP
+
+.. math::
+
+    \\min_x \\tfrac12 (x - \\hat x)^T W (x - \\hat x)
+    \\quad\\text{s.t.}\\quad
+    \\mathbf 1^T m = M - m_{base} \\;(\\text{if } M \\text{ given}),\\qquad
+    G x \\ge b
+
+with ``x = [m_1..m_K, h_1x, h_1y, h_1z, ..., h_Kz]`` (n = 4K), ``W`` diagonal and positive, and the
+inequality rows (all of the form ``G_i x ≥ b_i``)
+
+* mass rows ``m_k ≥ m_min_k`` (K rows),
+* lower CoM rows ``h_kj − lo_kj·m_k ≥ 0`` (3K rows, present when ``lo`` is given),
+* upper CoM rows ``hi_kj·m_k − h_kj ≥ 0`` (3K rows, present when ``hi`` is given).
+
+A row whose bound is infinite is kept with zero coefficients and ``b = −∞`` (never active), so every
+sample of a batch has the same row layout.
+
+Solution strategy: proxsuite (``proxqp.dense``) solves each infeasible sample to ``eps``; its active set
+is then *polished*: the equality-constrained KKT system at that active set is solved exactly (batched
+``numpy.linalg.solve``) and the active set corrected by primal-dual active-set steps until the KKT
+conditions hold to rounding (primal slack ≥ −tol, multipliers ≥ −tol). The polished point satisfies
+the active constraints to machine precision and is the point at which the exact derivative (implicit
+differentiation of the same KKT system) is taken. Samples that are already feasible are returned
+unchanged. ``method="active_set"`` starts the active-set steps from the rows violated by the raw
+input and calls proxsuite only for the samples on which they do not converge.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import ConfigError, HybridFelanError
+
+__all__ = [
+    "ConsistencyError",
+    "ProjectionSpec",
+    "ConstraintRows",
+    "ProjectionSolution",
+    "METHODS",
+    "build_rows",
+    "solve_projection",
+    "projection_vjp",
+]
+
+METHODS = ("proxsuite", "active_set")
+_INF = 1e20  # proxsuite's "no bound"
+
+
+class ConsistencyError(HybridFelanError, ValueError):
+    """An input of the consistency projection is malformed, or the solver failed on a sample."""
+
+
+@dataclass(frozen=True)
+class ProjectionSpec:
+    """Fixed part of the projection (validated).
+
+    Attributes
+    ----------
+    chain_names : tuple of str, length K
+    m_min : (K,) kg, positive lower mass bounds
+    total_mass : float or None, kg (robot total, base included)
+    base_mass : float, kg (subtracted from ``total_mass``; not a variable)
+    weights : (K, 4) positive, ``[w_m, w_hx, w_hy, w_hz]`` per chain (1/kg², 1/(kg·m)²)
+    eps : float, proxsuite absolute tolerance
+    max_iter : int, proxsuite outer iterations
+    max_iter_in : int, proxsuite inner iterations
+    max_refine : int, active-set polishing steps
+    method : str, one of ``METHODS``
+    """
+
+    chain_names: tuple
+    m_min: np.ndarray
+    total_mass: float | None
+    base_mass: float
+    weights: np.ndarray
+    eps: float
+    max_iter: int
+    max_iter_in: int
+    max_refine: int
+    method: str
+
+    @property
+    def n_chains(self) -> int:
+        return len(self.chain_names)
+
+    @property
+    def n_vars(self) -> int:
+        return 4 * self.n_chains
+
+    @property
+    def n_eq(self) -> int:
+        return 0 if self.total_mass is None else 1
+
+    @property
+    def w_diag(self) -> np.ndarray:
+        """(n,) diagonal of W in the variable order ``[m (K), h (K·3)]``."""
+        return np.concatenate([self.weights[:, 0], self.weights[:, 1:].reshape(-1)])
+
+    @classmethod
+    def create(cls, chain_names, m_min, *, total_mass, base_mass, weights, eps, max_iter, max_iter_in,
+               max_refine, method) -> "ProjectionSpec":
+        names = tuple(str(c) for c in chain_names)
+        if not names:
+            raise ConfigError("chain_names is empty: the projection needs at least one chain")
+        if len(set(names)) != len(names):
+            raise ConfigError(f"chain_names has duplicates: {names}")
+        k = len(names)
+        m_min = _per_chain(m_min, names, "m_min", (k,))
+        for name, value in zip(names, m_min):
+            if not (np.isfinite(value) and value > 0.0):
+                raise ConfigError(f"m_min of chain {name!r} is {value}: it must be a positive finite mass (kg)")
+        base_mass = float(base_mass)
+        if not (np.isfinite(base_mass) and base_mass >= 0.0):
+            raise ConfigError(f"base_mass is {base_mass}: it must be a finite non-negative mass (kg)")
+        if total_mass is not None:
+            total_mass = float(total_mass)
+            if not np.isfinite(total_mass):
+                raise ConfigError(f"total_mass is {total_mass}: it must be finite")
+            need = float(m_min.sum()) + base_mass
+            if need > total_mass:
+                raise ConfigError(
+                    f"infeasible mass specification: sum of m_min ({m_min.sum():.6g} kg) + base_mass "
+                    f"({base_mass:.6g} kg) = {need:.6g} kg exceeds total_mass ({total_mass:.6g} kg)"
+                )
+        if weights is None:
+            weights = np.ones((k, 4))
+        else:
+            weights = _per_chain(weights, names, "weights", (k, 4))
+        if not (np.all(np.isfinite(weights)) and np.all(weights > 0.0)):
+            bad = [names[i] for i in range(k) if not np.all(np.isfinite(weights[i]) & (weights[i] > 0))]
+            raise ConfigError(f"weights must be positive and finite; bad chain(s): {bad}")
+        if not (np.isfinite(eps) and 0.0 < eps < 1e-3):
+            raise ConfigError(f"eps is {eps}: it must be in (0, 1e-3)")
+        for key, value in (("max_iter", max_iter), ("max_iter_in", max_iter_in), ("max_refine", max_refine)):
+            if int(value) != value or value < 1:
+                raise ConfigError(f"{key} is {value}: it must be a positive integer")
+        if method not in METHODS:
+            raise ConfigError(f"unknown method {method!r}; valid methods: {', '.join(METHODS)}")
+        return cls(names, m_min, total_mass, base_mass, weights, float(eps), int(max_iter), int(max_iter_in),
+                   int(max_refine), method)
+
+
+def _per_chain(value, names, field, shape) -> np.ndarray:
+    """A scalar, a sequence / array broadcastable to ``shape``, or a dict chain -> value."""
+    if isinstance(value, dict):
+        unknown = set(value) - set(names)
+        if unknown:
+            raise ConfigError(f"{field} names unknown chain(s) {sorted(unknown)}; chains: {', '.join(names)}")
+        missing = [n for n in names if n not in value]
+        if missing:
+            raise ConfigError(f"{field} has no value for chain(s) {missing}")
+        value = [np.broadcast_to(np.asarray(value[n], dtype=float), shape[1:]) for n in names]
+    try:
+        return np.array(np.broadcast_to(np.asarray(value, dtype=float), shape))
+    except ValueError as err:
+        raise ConfigError(f"{field} must broadcast to shape {shape}, got shape {np.shape(value)}") from err
+
+
+@dataclass(frozen=True)
+class ConstraintRows:
+    """Inequality rows ``G x ≥ b`` of a batch and what each row is.
+
+    Attributes
+    ----------
+    G : (B, r, n)
+    b : (B, r), ``-inf`` for absent bounds
+    kind : (r,) int, 0 mass, 1 lower CoM, 2 upper CoM
+    chain : (r,) int
+    axis : (r,) int (−1 for mass rows)
+    """
+
+    G: np.ndarray
+    b: np.ndarray
+    kind: np.ndarray
+    chain: np.ndarray
+    axis: np.ndarray
+
+
+def build_rows(spec: ProjectionSpec, batch: int, lo: np.ndarray | None, hi: np.ndarray | None) -> ConstraintRows:
+    """Inequality rows for a batch; ``lo`` / ``hi`` are (B, K, 3) m (±inf allowed) or None."""
+    k, n = spec.n_chains, spec.n_vars
+    kinds, chains, axes = [], [], []
+    blocks_g, blocks_b = [], []
+    # mass rows
+    g_mass = np.zeros((k, n))
+    g_mass[np.arange(k), np.arange(k)] = 1.0
+    blocks_g.append(np.broadcast_to(g_mass, (batch, k, n)))
+    blocks_b.append(np.broadcast_to(spec.m_min, (batch, k)))
+    kinds += [0] * k
+    chains += list(range(k))
+    axes += [-1] * k
+    h_index = k + 3 * np.arange(k)[:, None] + np.arange(3)[None, :]  # (K, 3)
+    m_index = np.repeat(np.arange(k)[:, None], 3, axis=1)
+    rows = np.arange(3 * k)
+    for kind, bound, sign in ((1, lo, 1.0), (2, hi, -1.0)):
+        if bound is None:
+            continue
+        finite = np.isfinite(bound).reshape(batch, 3 * k)
+        g = np.zeros((batch, 3 * k, n))
+        # lower: h − lo·m ≥ 0 ; upper: hi·m − h ≥ 0  →  sign·h − sign·bound·m ≥ 0
+        g[:, rows, h_index.reshape(-1)] = sign
+        g[:, rows, m_index.reshape(-1)] = -sign * np.where(np.isfinite(bound), bound, 0.0).reshape(batch, 3 * k)
+        g *= finite[..., None]
+        blocks_g.append(g)
+        blocks_b.append(np.where(finite, 0.0, -np.inf))
+        kinds += [kind] * (3 * k)
+        chains += list(np.repeat(np.arange(k), 3))
+        axes += list(np.tile(np.arange(3), k))
+    return ConstraintRows(
+        G=np.concatenate(blocks_g, axis=1),
+        b=np.concatenate(blocks_b, axis=1),
+        kind=np.asarray(kinds),
+        chain=np.asarray(chains),
+        axis=np.asarray(axes),
+    )
+
+
+@dataclass(frozen=True)
+class ProjectionSolution:
+    """Result of :func:`solve_projection` for a batch.
+
+    Attributes
+    ----------
+    x : (B, n) projected variables
+    nu : (B, r) inequality multipliers (≥ 0; zero on inactive rows)
+    mu : (B, n_eq) equality multiplier
+    active : (B, r) bool, strictly active rows (ν > tol), used by the derivative
+    feasible_input : (B,) bool, samples returned unchanged
+    n_qp : int, samples sent to proxsuite
+    n_refine : int, active-set polishing steps taken
+    """
+
+    x: np.ndarray
+    nu: np.ndarray
+    mu: np.ndarray
+    active: np.ndarray
+    feasible_input: np.ndarray
+    n_qp: int
+    n_refine: int
+
+
+def _tolerances(spec: ProjectionSpec, xhat: np.ndarray):
+    scale = np.maximum(1.0, np.abs(xhat).max(axis=1))
+    if spec.total_mass is not None:
+        scale = np.maximum(scale, abs(spec.total_mass))
+    tol_p = 1e-11 * scale
+    tol_d = 1e-11 * scale * spec.w_diag.max()
+    return tol_p, tol_d
+
+
+def _kkt_matrix(spec: ProjectionSpec, G: np.ndarray, act: np.ndarray) -> np.ndarray:
+    """(B, N, N) KKT matrix at an active set; inactive rows get a unit diagonal (multiplier 0)."""
+    batch, r, n = G.shape
+    neq = spec.n_eq
+    size = n + neq + r
+    kkt = np.zeros((batch, size, size))
+    kkt[:, np.arange(n), np.arange(n)] = spec.w_diag
+    if neq:
+        kkt[:, :spec.n_chains, n] = 1.0
+        kkt[:, n, :spec.n_chains] = 1.0
+    ga = G * act[..., None]
+    kkt[:, n + neq:, :n] = ga
+    kkt[:, :n, n + neq:] = np.swapaxes(ga, 1, 2)
+    idx = n + neq + np.arange(r)
+    kkt[:, idx, idx] = (~act).astype(float)
+    return kkt
+
+
+def _solve_kkt(kkt: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """Batched solve; rank-deficient systems (dependent active rows) by least squares (minimum norm)."""
+    try:
+        sol = np.linalg.solve(kkt, rhs[..., None])[..., 0]
+        resid = np.abs(np.einsum("bij,bj->bi", kkt, sol) - rhs).max(axis=1)
+        bad = ~np.isfinite(sol).all(axis=1) | (resid > 1e-9 * (1.0 + np.abs(rhs).max(axis=1)))
+    except np.linalg.LinAlgError:
+        sol = np.zeros_like(rhs)
+        bad = np.ones(rhs.shape[0], dtype=bool)
+    if bad.any():
+        sol[bad] = np.einsum("bij,bj->bi", np.linalg.pinv(kkt[bad], rcond=1e-12, hermitian=True), rhs[bad])
+    return sol
+
+
+def _polish(spec, xhat, G, b, act, tol_p, tol_d):
+    """Primal-dual active-set steps from ``act``; returns x, nu, mu, act, converged, steps."""
+    n, neq = spec.n_vars, spec.n_eq
+    batch, r, _ = G.shape
+    wx = spec.w_diag * xhat
+    b_eq = None if spec.total_mass is None else spec.total_mass - spec.base_mass
+    act = act.copy()
+    converged = np.zeros(batch, dtype=bool)
+    x = np.empty_like(xhat)
+    nu = np.zeros((batch, r))
+    mu = np.zeros((batch, neq))
+    todo = np.arange(batch)
+    steps = 0
+    for _ in range(spec.max_refine):
+        steps += 1
+        a = act[todo]
+        rhs = np.concatenate(
+            [wx[todo], np.full((len(todo), neq), b_eq if neq else 0.0), np.where(a, b[todo], 0.0)], axis=1
+        )
+        sol = _solve_kkt(_kkt_matrix(spec, G[todo], a), rhs)
+        xs, ys, yi = sol[:, :n], sol[:, n:n + neq], sol[:, n + neq:]
+        nus = np.where(a, -yi, 0.0)
+        slack = np.einsum("brn,bn->br", G[todo], xs) - b[todo]
+        new = np.where(a, nus > -tol_d[todo, None], slack < -tol_p[todo, None])
+        # an inconsistent active set (e.g. contradicting CoM rows) leaves active rows unsatisfied: give up
+        consistent = (np.abs(np.where(a, slack, 0.0)) <= tol_p[todo, None]).all(axis=1)
+        done = (new == a).all(axis=1) & consistent
+        x[todo], nu[todo], mu[todo] = xs, nus, -ys
+        act[todo] = new
+        converged[todo[done]] = True
+        todo = todo[~done & consistent]
+        if todo.size == 0:
+            break
+    return x, nu, mu, act, converged, steps
+
+
+def _proxsuite_solve(spec, xhat_b, G_b, b_b):
+    """One sample with proxsuite's dense ProxQP; returns (x, z) or raises ConsistencyError."""
+    import proxsuite
+
+    n, neq, r = spec.n_vars, spec.n_eq, G_b.shape[0]
+    w = spec.w_diag
+    qp = proxsuite.proxqp.dense.QP(n, neq, r)
+    s = qp.settings
+    s.eps_abs = spec.eps
+    s.eps_rel = 0.0
+    s.max_iter = spec.max_iter
+    s.max_iter_in = spec.max_iter_in
+    s.eps_primal_inf = 1e-9
+    s.eps_dual_inf = 1e-9
+    s.verbose = False
+    eq = {}
+    if neq:
+        a = np.zeros((1, n))
+        a[0, :spec.n_chains] = 1.0
+        eq = dict(A=a, b=np.array([spec.total_mass - spec.base_mass]))
+    qp.init(H=np.diag(w), g=-w * xhat_b, **eq, C=G_b, l=np.maximum(b_b, -_INF), u=np.full(r, _INF))
+    qp.solve()
+    status = qp.results.info.status
+    if status != proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED:
+        raise ConsistencyError(f"proxsuite did not solve the consistency QP ({status}) for raw input {xhat_b}")
+    return np.array(qp.results.x), np.array(qp.results.z)
+
+
+def _heuristic_active_set(spec, xhat, G, b):
+    """Rows active at a cheap feasible-ish guess: masses clipped to ``m_min``, then ``h`` clipped to its box.
+
+    The total-mass equality is ignored here (the active-set steps add it); the lower and upper CoM rows of
+    one coordinate are never both chosen unless ``lo = hi``.
+    """
+    k = spec.n_chains
+    guess = xhat.copy()
+    guess[:, :k] = np.maximum(xhat[:, :k], spec.m_min)
+    slack = np.einsum("brn,bn->br", G, guess) - b
+    act = slack < 0.0
+    act[:, :k] = xhat[:, :k] < spec.m_min
+    return act
+
+
+def solve_projection(spec: ProjectionSpec, xhat: np.ndarray, rows: ConstraintRows) -> ProjectionSolution:
+    """Project a batch ``xhat`` (B, n) float64 onto the consistent set (see the module docstring)."""
+    batch, n = xhat.shape
+    G, b = rows.G, rows.b
+    r = G.shape[1]
+    tol_p, tol_d = _tolerances(spec, xhat)
+    x = xhat.copy()
+    nu = np.zeros((batch, r))
+    mu = np.zeros((batch, spec.n_eq))
+    slack0 = np.einsum("brn,bn->br", G, xhat) - b
+    feasible = (slack0 >= 0.0).all(axis=1)
+    if spec.n_eq:
+        feasible &= np.abs(xhat[:, :spec.n_chains].sum(axis=1) + spec.base_mass - spec.total_mass) <= tol_p
+    idx = np.flatnonzero(~feasible)
+    n_qp, n_refine = 0, 0
+    if idx.size:
+        if spec.method == "active_set":
+            start = _heuristic_active_set(spec, xhat[idx], G[idx], b[idx])
+            xs, nus, mus, act, conv, steps = _polish(spec, xhat[idx], G[idx], b[idx], start, tol_p[idx], tol_d[idx])
+            n_refine += steps
+            redo = ~conv
+        else:
+            xs = np.empty((idx.size, n))
+            nus = np.zeros((idx.size, r))
+            mus = np.zeros((idx.size, spec.n_eq))
+            redo = np.ones(idx.size, dtype=bool)
+        if redo.any():
+            sub = idx[redo]
+            starts, x_qp = [], []
+            for i in sub:
+                xq, zq = _proxsuite_solve(spec, xhat[i], G[i], b[i])
+                slack = G[i] @ xq - b[i]
+                starts.append((zq[:r] < -tol_d[i]) | (slack <= 1e3 * spec.eps * max(1.0, abs(xq).max())))
+                x_qp.append(xq)
+            n_qp += sub.size
+            x2, nu2, mu2, _, conv2, steps = _polish(spec, xhat[sub], G[sub], b[sub], np.array(starts),
+                                                    tol_p[sub], tol_d[sub])
+            n_refine += steps
+            if not conv2.all():
+                warnings.warn(
+                    f"consistency projection: active-set polishing did not converge on {int((~conv2).sum())} "
+                    f"sample(s); using proxsuite's solution (tolerance eps={spec.eps}) there",
+                    RuntimeWarning, stacklevel=3,
+                )
+                x_qp = np.array(x_qp)
+                x2[~conv2] = x_qp[~conv2]
+            xs[redo], nus[redo], mus[redo] = x2, nu2, mu2
+        x[idx], nu[idx], mu[idx] = xs, nus, mus
+    active = nu > tol_d[:, None]
+    return ProjectionSolution(x=x, nu=nu, mu=mu, active=active, feasible_input=feasible, n_qp=n_qp, n_refine=n_refine)
+
+
+def projection_vjp(spec: ProjectionSpec, rows: ConstraintRows, sol: ProjectionSolution, grad_x: np.ndarray,
+                   want_rows: bool) -> tuple[np.ndarray, np.ndarray | None]:
+    """Exact vector-Jacobian product of the projection at its strict active set.
+
+    With ``z = [x; y_eq; y_in] = K⁻¹ [W x̂; b_eq; b_act]`` (``K`` symmetric, see ``_kkt_matrix``) and
+    ``w = K⁻¹ [ḡ; 0; 0]``: ``∂L/∂x̂ = W w_x`` and ``∂L/∂G_i = −(w_i x + y_i w_x)`` on active rows.
+
+    Returns
+    -------
+    grad_xhat : (B, n)
+    grad_G : (B, r, n) or None
+    """
+    n, neq = spec.n_vars, spec.n_eq
+    batch, r, _ = rows.G.shape
+    kkt = _kkt_matrix(spec, rows.G, sol.active)
+    rhs = np.concatenate([grad_x, np.zeros((batch, neq + r))], axis=1)
+    w = _solve_kkt(kkt, rhs)
+    wx, wi = w[:, :n], w[:, n + neq:]
+    grad_xhat = spec.w_diag * wx
+    grad_g = None
+    if want_rows:
+        y_in = np.where(sol.active, -sol.nu, 0.0)
+        wi = np.where(sol.active, wi, 0.0)
+        grad_g = -(wi[..., None] * sol.x[:, None, :] + y_in[..., None] * wx[:, None, :])
+    return grad_xhat, grad_g
