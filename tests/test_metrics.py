@@ -114,3 +114,19 @@ def test_evaluate_true_model_scores_zero_and_cad_model_does_not(robots, rng):
     assert cad_report.decomposition["friction"]["relative_rms"] == pytest.approx(1.0)
     d = cad_report.to_dict()
     assert d["row_names"] == list(cad.joint_names) and d["parameter_count"] is None
+
+
+def test_contact_target_closes_the_mujoco_equation_of_motion(robots):
+    """On MuJoCo contact data of a true robot: rnea_true(q, v, a) + friction = the generalised-force target."""
+    from hybrid_felan.sim.contact import ContactSimConfig, simulate_contact
+
+    true = make_true_robot(robots["b1"], seed=1, coulomb=0.2, viscous=0.05, armature=0.01)
+    ds = simulate_contact(true, ContactSimConfig(duration=0.3, settle=0.2, decimation=10, push_rate=5.0, seed=0))
+    target = generalized_force_target(ds, robots["b1"])
+    lhs = true.robot.rnea(ds.q, ds.v, ds.a) + ds.extras["friction"]
+    np.testing.assert_allclose(target, lhs, atol=1e-8 * np.abs(lhs).max())
+    # the point-force part alone does not close it (the foot spheres' moments matter)
+    no_moment = generalized_force_target(
+        TrajectoryDataset(t=ds.t, q=ds.q, v=ds.v, a=ds.a, tau=ds.tau, robot=ds.robot,
+                          contact_forces=ds.contact_forces, extras={"push": ds.extras["push"]}), robots["b1"])
+    assert np.abs(no_moment - lhs).max() > 1e-6

@@ -72,25 +72,44 @@ def torque_mse(tau: np.ndarray, tau_hat: np.ndarray, *, per_joint: bool = False)
 
 
 def generalized_force_target(dataset, robot=None) -> np.ndarray:
-    """``Sᵀτ + Σ_c J_c(q)ᵀ f_c``, (N, nv): the generalised force the inverse-dynamics models predict.
+    """The generalised force the inverse-dynamics models predict, (N, nv).
 
-    Without contact forces this is ``dataset.tau``. Forces are world-frame at the contact frames' origins
-    ((N, 3) forces use the linear rows of the world-aligned frame Jacobian, (N, 6) wrenches ``[f, m]`` all six).
+    ``Sᵀτ + push + Σ_c (J_c,linᵀ f_c + J_c,angᵀ m_c)``: the actuator forces, the generalised force of a
+    base push (extras ``push``, (N, nv), when present) and the contact forces ``f_c`` (world frame, at the
+    contact frames' origins) with their moments ``m_c`` about those origins (extras ``contact_moment``,
+    (N, n_contacts, 3) in the order of ``contact_forces``, when present; (N, 6) wrenches ``[f, m]`` carry
+    their own). ``J_c`` is the world-aligned frame Jacobian. The true robot's equation of motion is then
+    ``rnea(q, v, a) + friction(v) = target``. Without contacts and pushes this is ``dataset.tau``.
 
     Raises
     ------
     DatasetError
-        Contact forces present but no robot given.
+        Contact forces present but no robot given, or a ``contact_moment`` of the wrong shape.
     """
     tau = np.array(dataset.tau, dtype=float)
+    if "push" in dataset.extras:
+        push = np.asarray(dataset.extras["push"], dtype=float)
+        if push.shape != tau.shape:
+            raise DatasetError(f"extras['push'] has shape {push.shape}, expected {tau.shape}")
+        tau += push
     if not dataset.contact_forces:
         return tau
     if robot is None:
         raise DatasetError("the data set has contact forces: pass its robot to form Sᵀτ + Σ J_cᵀ f_c")
-    for frame, f in dataset.contact_forces.items():
+    frames = list(dataset.contact_forces)
+    moments = dataset.extras.get("contact_moment")
+    if moments is not None and moments.shape != (len(tau), len(frames), 3):
+        raise DatasetError(f"extras['contact_moment'] has shape {moments.shape}, "
+                           f"expected {(len(tau), len(frames), 3)}")
+    for k, frame in enumerate(frames):
+        f = dataset.contact_forces[frame]
         jac = robot.frame_jacobian(dataset.q, frame, "local_world_aligned")  # (N, 6, nv)
-        jac = jac[:, :3] if f.shape[1] == 3 else jac
-        tau += np.einsum("nkv,nk->nv", jac, f)
+        if f.shape[1] == 6:
+            tau += np.einsum("nkv,nk->nv", jac, f)
+            continue
+        tau += np.einsum("nkv,nk->nv", jac[:, :3], f)
+        if moments is not None:
+            tau += np.einsum("nkv,nk->nv", jac[:, 3:], moments[:, k])
     return tau
 
 
