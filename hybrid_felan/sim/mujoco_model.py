@@ -1,0 +1,539 @@
+"""A MuJoCo model of a :class:`~hybrid_felan.robots.RobotModel`: the same rigid bodies, an independent engine.
+
+The MJCF is generated from the *Pinocchio* model tree, not from the URDF, so that both engines simulate
+exactly the same bodies: one MuJoCo body per Pinocchio joint (fixed links already fused, locked joints
+removed), with that joint's frame as the body frame, the Pinocchio inertia (mass, centre of mass, rotational
+inertia about the CoM) as its ``inertial`` and the Pinocchio armature on its joint. A perturbed or
+payload-carrying :class:`~hybrid_felan.robots.TrueRobot` is therefore simulated with its true parameters.
+Visuals and meshes are not used at all. The only collision geometry is one sphere per contact frame (the
+URDF's foot sphere when the foot link has one) and a floor plane; robot geoms collide with the floor only,
+never with each other. Joints have no limits, damping or friction loss in MuJoCo: the joint-space balance
+then holds with contact forces only (friction is applied by the caller, see :mod:`hybrid_felan.sim.contact`).
+
+Conventions (Pinocchio ↔ MuJoCo) for a floating base, handled by :class:`MujocoRobot`:
+
+=====================  =================================  ==================================
+quantity               Pinocchio                          MuJoCo free joint
+=====================  =================================  ==================================
+orientation            quaternion ``xyzw`` (q[3:7])       quaternion ``wxyz`` (qpos[3:7])
+linear velocity        base frame ``v_l``                 world frame ``R v_l``
+angular velocity       base frame ``ω``                   base frame ``ω``
+linear acceleration    ``d v_l / dt``                     ``d(R v_l)/dt = R (v̇_l + ω × v_l)``
+generalised force      ``[Rᵀ f, τ]`` (dual of ``ν``)      ``[f (world), τ (base frame)]``
+=====================  =================================  ==================================
+
+Joints are matched by name (MuJoCo's order is not assumed to be Pinocchio's).
+"""
+
+from __future__ import annotations
+
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import mujoco
+import numpy as np
+import pinocchio as pin
+
+from ..errors import RobotModelError, SimulationError
+from ..robots.robot_model import RobotModel
+
+__all__ = [
+    "FootGeometry",
+    "MujocoRobot",
+    "build_mujoco_model",
+    "mjcf_from_robot",
+    "foot_geometries",
+    "DEFAULT_FOOT_RADIUS",
+    "quat_xyzw_to_matrix",
+]
+
+DEFAULT_FOOT_RADIUS = 0.025
+"""m. Radius of a contact sphere when the URDF's foot link has no sphere collision."""
+
+_ROBOT_CONTYPE, _ROBOT_CONAFFINITY = 2, 1  # robot geoms: collide with the floor, never with each other
+_FLOOR_CONTYPE, _FLOOR_CONAFFINITY = 1, 2
+
+_REVOLUTE_AXES = {"JointModelRX": (1, 0, 0), "JointModelRY": (0, 1, 0), "JointModelRZ": (0, 0, 1)}
+_PRISMATIC_AXES = {"JointModelPX": (1, 0, 0), "JointModelPY": (0, 1, 0), "JointModelPZ": (0, 0, 1)}
+
+
+@dataclass(frozen=True)
+class FootGeometry:
+    """The contact sphere of one contact frame.
+
+    Attributes
+    ----------
+    frame : str
+        Pinocchio contact frame name.
+    joint_id : int
+        Pinocchio joint (= MuJoCo body) that carries the sphere.
+    center : (3,) m
+        Sphere centre in that joint's frame.
+    radius : float, m
+    """
+
+    frame: str
+    joint_id: int
+    center: tuple[float, float, float]
+    radius: float
+
+
+def quat_xyzw_to_matrix(quat: np.ndarray) -> np.ndarray:
+    """Rotation matrices from unit quaternions ``[x, y, z, w]``, (..., 4) -> (..., 3, 3)."""
+    quat = np.asarray(quat, dtype=float)
+    x, y, z, w = (quat[..., k] for k in range(4))
+    out = np.empty(quat.shape[:-1] + (3, 3))
+    out[..., 0, 0] = 1 - 2 * (y * y + z * z)
+    out[..., 0, 1] = 2 * (x * y - z * w)
+    out[..., 0, 2] = 2 * (x * z + y * w)
+    out[..., 1, 0] = 2 * (x * y + z * w)
+    out[..., 1, 1] = 1 - 2 * (x * x + z * z)
+    out[..., 1, 2] = 2 * (y * z - x * w)
+    out[..., 2, 0] = 2 * (x * z - y * w)
+    out[..., 2, 1] = 2 * (y * z + x * w)
+    out[..., 2, 2] = 1 - 2 * (x * x + y * y)
+    return out
+
+
+def _fmt(values) -> str:
+    return " ".join(repr(float(x)) for x in np.ravel(values))
+
+
+def _urdf_sphere(urdf_path: Path | None, link: str) -> tuple[np.ndarray, float] | None:
+    """(origin xyz, radius) of the first sphere collision of ``link`` in the URDF, if any."""
+    if urdf_path is None or not Path(urdf_path).is_file():
+        return None
+    root = ET.parse(urdf_path).getroot()
+    for node in root.iter("link"):
+        if node.get("name") != link:
+            continue
+        for collision in node.findall("collision"):
+            sphere = collision.find("geometry/sphere")
+            if sphere is None:
+                continue
+            origin = collision.find("origin")
+            # a sphere does not change under the origin's rotation: only its xyz matters
+            xyz = np.zeros(3) if origin is None else np.array(origin.get("xyz", "0 0 0").split(), dtype=float)
+            return xyz, float(sphere.get("radius"))
+    return None
+
+
+def foot_geometries(robot: RobotModel, *, foot_radius: float | None = None) -> tuple[FootGeometry, ...]:
+    """The contact sphere of each of ``robot.contact_frames``.
+
+    Parameters
+    ----------
+    robot : RobotModel
+    foot_radius : float, optional, m
+        ``None``: the sphere collision of the URDF link named like the frame (centre and radius), or a sphere
+        of :data:`DEFAULT_FOOT_RADIUS` at the frame origin when there is none. A value: a sphere of that
+        radius centred at the frame origin.
+    """
+    model = robot.model
+    feet = []
+    for name in robot.contact_frames:
+        frame = model.frames[robot.frame_id(name)]
+        found = None if foot_radius is not None else _urdf_sphere(robot.urdf_path, name)
+        if found is None:
+            offset, radius = np.zeros(3), DEFAULT_FOOT_RADIUS if foot_radius is None else float(foot_radius)
+        else:
+            offset, radius = found
+        if not radius > 0:
+            raise RobotModelError(f"{robot.name}: contact sphere of frame {name!r} must have a positive radius")
+        center = frame.placement.act(np.asarray(offset, dtype=float))
+        feet.append(FootGeometry(name, int(frame.parentJoint), tuple(float(c) for c in center), radius))
+    return tuple(feet)
+
+
+def _joint_xml(model: pin.Model, j: int) -> str:
+    joint = model.joints[j]
+    kind = joint.shortname()
+    name = model.names[j]
+    armature = float(model.armature[joint.idx_v])
+    if kind in _REVOLUTE_AXES or kind == "JointModelRevoluteUnaligned":
+        axis = _REVOLUTE_AXES.get(kind) or np.asarray(joint.extract().axis)
+        mj_type = "hinge"
+    elif kind in _PRISMATIC_AXES or kind == "JointModelPrismaticUnaligned":
+        axis = _PRISMATIC_AXES.get(kind) or np.asarray(joint.extract().axis)
+        mj_type = "slide"
+    else:
+        raise RobotModelError(
+            f"joint {name!r} has Pinocchio type {kind}: only revolute and prismatic joints (and a free-flyer "
+            "root) can be converted to MuJoCo"
+        )
+    return (f'<joint name="{name}" type="{mj_type}" axis="{_fmt(axis)}" armature="{armature!r}" '
+            'damping="0" frictionloss="0" limited="false"/>')
+
+
+def _inertial_xml(inertia: pin.Inertia, body: str) -> str:
+    mass = float(inertia.mass)
+    if not mass > 0:
+        raise RobotModelError(f"body of joint {body!r} has mass {mass}: MuJoCo needs positive masses")
+    c = np.asarray(inertia.inertia)
+    full = [c[0, 0], c[1, 1], c[2, 2], c[0, 1], c[0, 2], c[1, 2]]
+    return f'<inertial pos="{_fmt(inertia.lever)}" mass="{mass!r}" fullinertia="{_fmt(full)}"/>'
+
+
+def mjcf_from_robot(
+    robot: RobotModel,
+    *,
+    timestep: float = 1e-3,
+    floor: bool | None = None,
+    friction: float = 1.0,
+    foot_radius: float | None = None,
+    solver_tolerance: float = 1e-10,
+    solver_iterations: int = 100,
+) -> str:
+    """The MJCF text of ``robot`` (see the module docstring for what is and is not modelled).
+
+    Parameters
+    ----------
+    robot : RobotModel
+        Its Pinocchio model (inertias, armature, joint placements) is converted body by body.
+    timestep : float, s
+        Physics time step (semi-implicit Euler integrator).
+    floor : bool, optional
+        Add the floor plane ``z = 0`` (default: when the robot has a floating base and contact frames).
+    friction : float
+        Floor / foot Coulomb friction coefficient.
+    foot_radius : float, optional, m
+        See :func:`foot_geometries`.
+    solver_tolerance, solver_iterations
+        MuJoCo's constraint solver (Newton) settings; a tight tolerance keeps the recorded accelerations
+        consistent with the recorded contact forces.
+    """
+    model = robot.model
+    floor = bool(robot.floating_base and robot.contact_frames) if floor is None else floor
+    feet = foot_geometries(robot, foot_radius=foot_radius) if floor else ()
+    geoms: dict[int, list[str]] = {}
+    for foot in feet:
+        geoms.setdefault(foot.joint_id, []).append(
+            f'<geom name="{foot.frame}" type="sphere" size="{foot.radius!r}" pos="{_fmt(foot.center)}" '
+            f'contype="{_ROBOT_CONTYPE}" conaffinity="{_ROBOT_CONAFFINITY}" condim="3" '
+            f'friction="{friction!r} 0 0"/>'
+        )
+    children: dict[int, list[int]] = {}
+    for j in range(1, model.njoints):
+        children.setdefault(int(model.parents[j]), []).append(j)
+
+    def body(j: int, depth: int) -> list[str]:
+        pad = "  " * depth
+        placement = model.jointPlacements[j]
+        quat = pin.Quaternion(placement.rotation).coeffs()  # xyzw
+        name = model.names[j]
+        lines = [f'{pad}<body name="{name}" pos="{_fmt(placement.translation)}" '
+                 f'quat="{_fmt([quat[3], quat[0], quat[1], quat[2]])}">']
+        if model.joints[j].shortname() == "JointModelFreeFlyer":
+            if j != 1 or model.parents[j] != 0:
+                raise RobotModelError(f"free-flyer joint {name!r} must be the root joint")
+            lines.append(f'{pad}  <freejoint name="{name}"/>')
+        else:
+            lines.append(f"{pad}  " + _joint_xml(model, j))
+        lines.append(f"{pad}  " + _inertial_xml(model.inertias[j], name))
+        lines.extend(f"{pad}  {g}" for g in geoms.get(j, []))
+        for child in children.get(j, []):
+            lines.extend(body(child, depth + 1))
+        lines.append(f"{pad}</body>")
+        return lines
+
+    gravity = np.asarray(model.gravity.linear)
+    world = []
+    if floor:
+        world.append(f'<geom name="floor" type="plane" size="0 0 1" contype="{_FLOOR_CONTYPE}" '
+                     f'conaffinity="{_FLOOR_CONAFFINITY}" condim="3" friction="{friction!r} 0 0"/>')
+    for root in children.get(0, []):
+        world.extend(body(root, 2))
+    actuated = [j for j in range(1, model.njoints) if model.joints[j].shortname() != "JointModelFreeFlyer"]
+    motors = [f'<motor name="{model.names[j]}" joint="{model.names[j]}" gear="1"/>' for j in actuated]
+    return "\n".join([
+        f'<mujoco model="{robot.name}">',
+        '  <compiler angle="radian" inertiafromgeom="false" balanceinertia="false" boundmass="0" '
+        'boundinertia="0" autolimits="true"/>',
+        f'  <option timestep="{timestep!r}" gravity="{_fmt(gravity)}" integrator="Euler" solver="Newton" '
+        f'tolerance="{solver_tolerance!r}" iterations="{int(solver_iterations)}" cone="pyramidal"/>',
+        "  <worldbody>",
+        *("    " + line if line.startswith("<geom") else line for line in world),
+        "  </worldbody>",
+        "  <actuator>",
+        *(f"    {m}" for m in motors),
+        "  </actuator>",
+        "</mujoco>",
+    ])
+
+
+class MujocoRobot:
+    """A compiled MuJoCo model of a :class:`RobotModel` with index maps and state conversions.
+
+    Build one with :func:`build_mujoco_model`. All conversion methods take one sample or a batch
+    (leading dimension N) and return the matching shape.
+
+    Attributes
+    ----------
+    robot : RobotModel
+        The robot whose Pinocchio model was converted (for a TrueRobot: its true ``robot``).
+    model : mujoco.MjModel
+    xml : str
+        The MJCF it was compiled from.
+    feet : tuple of FootGeometry
+        Contact spheres, in the order of ``robot.contact_frames`` (empty without a floor).
+    foot_geom_ids : (n_feet,) int
+        MuJoCo geom id of each foot sphere.
+    floor_geom_id : int or None
+    base_body_id : int or None
+        MuJoCo body of the floating base.
+    body_ids : (n_bodies,) int
+        MuJoCo body id of each Pinocchio joint 1..njoints-1.
+    joint_qpos : (n_actuated,) int
+        ``qpos`` address of each actuated joint, in Pinocchio's order.
+    joint_qvel : (n_actuated,) int
+        ``qvel`` / ``qacc`` / ``qfrc_*`` address of each actuated joint, in Pinocchio's order.
+    actuator_ids : (n_actuated,) int
+        ``ctrl`` index of each actuated joint's motor (gear 1, torque in N·m), in Pinocchio's order.
+    """
+
+    def __init__(self, robot: RobotModel, model: mujoco.MjModel, xml: str, feet: Sequence[FootGeometry]):
+        self.robot = robot
+        self.model = model
+        self.xml = xml
+        self.feet = tuple(feet)
+        pm = robot.model
+        self._floating = robot.floating_base
+        names = robot.joint_names
+        self.joint_qpos = np.array([model.jnt_qposadr[self._jid(n)] for n in names], dtype=np.int64)
+        self.joint_qvel = np.array([model.jnt_dofadr[self._jid(n)] for n in names], dtype=np.int64)
+        self.actuator_ids = np.array(
+            [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, n) for n in names], dtype=np.int64
+        )
+        self.body_ids = np.array(
+            [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, pm.names[j]) for j in range(1, pm.njoints)],
+            dtype=np.int64,
+        )
+        self.foot_geom_ids = np.array(
+            [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, f.frame) for f in self.feet], dtype=np.int64
+        )
+        floor = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "floor")
+        self.floor_geom_id = None if floor < 0 else int(floor)
+        self.base_body_id = int(self.body_ids[0]) if self._floating else None
+        if self._floating:
+            free = self._jid(pm.names[1])
+            self._free_qpos, self._free_qvel = int(model.jnt_qposadr[free]), int(model.jnt_dofadr[free])
+        if model.nq != robot.nq or model.nv != robot.nv or model.nu != robot.n_actuated:
+            raise SimulationError(
+                f"{robot.name}: MuJoCo model has nq={model.nq}, nv={model.nv}, nu={model.nu}; Pinocchio has "
+                f"nq={robot.nq}, nv={robot.nv}, n_actuated={robot.n_actuated}"
+            )
+
+    def _jid(self, name: str) -> int:
+        jid = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, name)
+        if jid < 0:
+            raise SimulationError(f"{self.robot.name}: joint {name!r} is missing from the MuJoCo model")
+        return int(jid)
+
+    def new_data(self) -> mujoco.MjData:
+        """A fresh ``MjData`` (each caller its own, as with ``pin.Data``)."""
+        return mujoco.MjData(self.model)
+
+    @property
+    def total_mass(self) -> float:
+        """kg, sum of MuJoCo's body masses."""
+        return float(np.sum(self.model.body_mass))
+
+    # ------------------------------------------------------------------ helpers
+    @staticmethod
+    def _rows(x: np.ndarray, width: int, what: str) -> tuple[np.ndarray, bool]:
+        arr = np.asarray(x, dtype=float)
+        single = arr.ndim == 1
+        arr = np.atleast_2d(arr)
+        if arr.ndim != 2 or arr.shape[1] != width:
+            raise SimulationError(f"{what} must have shape ({width},) or (N, {width}), got {np.shape(x)}")
+        return arr, single
+
+    def _rotation(self, q: np.ndarray) -> np.ndarray:
+        return quat_xyzw_to_matrix(q[:, 3:7])
+
+    # ------------------------------------------------------------------ configuration
+    def qpos_from_q(self, q: np.ndarray) -> np.ndarray:
+        """MuJoCo ``qpos`` from Pinocchio ``q`` (quaternion xyzw -> wxyz, joints by name)."""
+        q, single = self._rows(q, self.robot.nq, "q")
+        out = np.zeros((q.shape[0], self.model.nq))
+        first = 7 if self._floating else 0
+        if self._floating:
+            a = self._free_qpos
+            out[:, a:a + 3] = q[:, :3]
+            out[:, a + 3] = q[:, 6]
+            out[:, a + 4:a + 7] = q[:, 3:6]
+        out[:, self.joint_qpos] = q[:, first:]
+        return out[0] if single else out
+
+    def q_from_qpos(self, qpos: np.ndarray) -> np.ndarray:
+        """Pinocchio ``q`` from MuJoCo ``qpos``."""
+        qpos, single = self._rows(qpos, self.model.nq, "qpos")
+        out = np.zeros((qpos.shape[0], self.robot.nq))
+        first = 7 if self._floating else 0
+        if self._floating:
+            a = self._free_qpos
+            out[:, :3] = qpos[:, a:a + 3]
+            out[:, 3:6] = qpos[:, a + 4:a + 7]
+            out[:, 6] = qpos[:, a + 3]
+        out[:, first:] = qpos[:, self.joint_qpos]
+        return out[0] if single else out
+
+    # ------------------------------------------------------------------ velocity, acceleration, force
+    def qvel_from_v(self, q: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """MuJoCo ``qvel`` from Pinocchio ``(q, ν)``: base linear velocity rotated to the world frame."""
+        q, single = self._rows(q, self.robot.nq, "q")
+        v, _ = self._rows(v, self.robot.nv, "v")
+        out = np.zeros((v.shape[0], self.model.nv))
+        if self._floating:
+            a = self._free_qvel
+            out[:, a:a + 3] = np.einsum("nij,nj->ni", self._rotation(q), v[:, :3])
+            out[:, a + 3:a + 6] = v[:, 3:6]
+        out[:, self.joint_qvel] = v[:, self.robot.actuated_v_slice]
+        return out[0] if single else out
+
+    def v_from_qvel(self, q: np.ndarray, qvel: np.ndarray) -> np.ndarray:
+        """Pinocchio ``ν`` from ``q`` and MuJoCo ``qvel``: base linear velocity in the base frame."""
+        q, single = self._rows(q, self.robot.nq, "q")
+        qvel, _ = self._rows(qvel, self.model.nv, "qvel")
+        out = np.zeros((qvel.shape[0], self.robot.nv))
+        if self._floating:
+            a = self._free_qvel
+            out[:, :3] = np.einsum("nji,nj->ni", self._rotation(q), qvel[:, a:a + 3])
+            out[:, 3:6] = qvel[:, a + 3:a + 6]
+        out[:, self.robot.actuated_v_slice] = qvel[:, self.joint_qvel]
+        return out[0] if single else out
+
+    def qacc_from_a(self, q: np.ndarray, v: np.ndarray, a: np.ndarray) -> np.ndarray:
+        """MuJoCo ``qacc`` from Pinocchio ``(q, ν, ν̇)``: base part ``R (v̇_l + ω × v_l)``."""
+        q, single = self._rows(q, self.robot.nq, "q")
+        v, _ = self._rows(v, self.robot.nv, "v")
+        a, _ = self._rows(a, self.robot.nv, "a")
+        out = np.zeros((a.shape[0], self.model.nv))
+        if self._floating:
+            k = self._free_qvel
+            lin = a[:, :3] + np.cross(v[:, 3:6], v[:, :3])
+            out[:, k:k + 3] = np.einsum("nij,nj->ni", self._rotation(q), lin)
+            out[:, k + 3:k + 6] = a[:, 3:6]
+        out[:, self.joint_qvel] = a[:, self.robot.actuated_v_slice]
+        return out[0] if single else out
+
+    def a_from_qacc(self, q: np.ndarray, v: np.ndarray, qacc: np.ndarray) -> np.ndarray:
+        """Pinocchio ``ν̇`` from ``(q, ν)`` and MuJoCo ``qacc``: base part ``Rᵀ p̈ − ω × v_l``."""
+        q, single = self._rows(q, self.robot.nq, "q")
+        v, _ = self._rows(v, self.robot.nv, "v")
+        qacc, _ = self._rows(qacc, self.model.nv, "qacc")
+        out = np.zeros((qacc.shape[0], self.robot.nv))
+        if self._floating:
+            k = self._free_qvel
+            out[:, :3] = np.einsum("nji,nj->ni", self._rotation(q), qacc[:, k:k + 3]) - np.cross(v[:, 3:6], v[:, :3])
+            out[:, 3:6] = qacc[:, k + 3:k + 6]
+        out[:, self.robot.actuated_v_slice] = qacc[:, self.joint_qvel]
+        return out[0] if single else out
+
+    def force_from_qfrc(self, q: np.ndarray, qfrc: np.ndarray) -> np.ndarray:
+        """Pinocchio generalised force from a MuJoCo one (``qfrc_*``): base force rotated to the base frame.
+
+        The map is the transpose of the velocity map, so power ``fᵀν`` is the same in both conventions.
+        """
+        q, single = self._rows(q, self.robot.nq, "q")
+        qfrc, _ = self._rows(qfrc, self.model.nv, "qfrc")
+        out = np.zeros((qfrc.shape[0], self.robot.nv))
+        if self._floating:
+            k = self._free_qvel
+            out[:, :3] = np.einsum("nji,nj->ni", self._rotation(q), qfrc[:, k:k + 3])
+            out[:, 3:6] = qfrc[:, k + 3:k + 6]
+        out[:, self.robot.actuated_v_slice] = qfrc[:, self.joint_qvel]
+        return out[0] if single else out
+
+    def qfrc_from_force(self, q: np.ndarray, force: np.ndarray) -> np.ndarray:
+        """MuJoCo generalised force from a Pinocchio one (inverse of :meth:`force_from_qfrc`)."""
+        q, single = self._rows(q, self.robot.nq, "q")
+        force, _ = self._rows(force, self.robot.nv, "force")
+        out = np.zeros((force.shape[0], self.model.nv))
+        if self._floating:
+            k = self._free_qvel
+            out[:, k:k + 3] = np.einsum("nij,nj->ni", self._rotation(q), force[:, :3])
+            out[:, k + 3:k + 6] = force[:, 3:6]
+        out[:, self.joint_qvel] = force[:, self.robot.actuated_v_slice]
+        return out[0] if single else out
+
+    def set_state(self, data: mujoco.MjData, q: np.ndarray, v: np.ndarray | None = None) -> None:
+        """Write one Pinocchio state ``(q, ν)`` into ``data`` (``ν`` default zero); no forward call."""
+        data.qpos[:] = self.qpos_from_q(q)
+        data.qvel[:] = 0.0 if v is None else self.qvel_from_v(q, v)
+
+    def inverse_dynamics(self, q: np.ndarray, v: np.ndarray, a: np.ndarray) -> dict[str, np.ndarray]:
+        """MuJoCo's inverse dynamics (``mj_inverse``) at Pinocchio states, in Pinocchio's force convention.
+
+        Returns
+        -------
+        dict with (N, nv) or (nv,) arrays
+            ``"inverse"``: ``qfrc_inverse``, the applied forces that produce ``a`` given the contacts;
+            ``"constraint"``: ``qfrc_constraint`` (contact forces of MuJoCo's soft contact model at ``a``);
+            ``"rigid_body"``: ``qfrc_inverse + qfrc_passive + qfrc_constraint = M a + bias`` (armature
+            included), the quantity Pinocchio's ``rnea`` computes.
+        """
+        q2, single = self._rows(q, self.robot.nq, "q")
+        v2, _ = self._rows(v, self.robot.nv, "v")
+        a2, _ = self._rows(a, self.robot.nv, "a")
+        qpos, qvel, qacc = self.qpos_from_q(q2), self.qvel_from_v(q2, v2), self.qacc_from_a(q2, v2, a2)
+        data = self.new_data()
+        inv = np.empty_like(qacc)
+        con = np.empty_like(qacc)
+        passive = np.empty_like(qacc)
+        for i in range(qpos.shape[0]):
+            data.qpos[:], data.qvel[:], data.qacc[:] = qpos[i], qvel[i], qacc[i]
+            mujoco.mj_inverse(self.model, data)
+            inv[i], con[i], passive[i] = data.qfrc_inverse, data.qfrc_constraint, data.qfrc_passive
+        out = {
+            "inverse": self.force_from_qfrc(q2, inv),
+            "constraint": self.force_from_qfrc(q2, con),
+            "rigid_body": self.force_from_qfrc(q2, inv + passive + con),
+        }
+        return {k: x[0] for k, x in out.items()} if single else out
+
+
+def build_mujoco_model(
+    robot,
+    *,
+    timestep: float = 1e-3,
+    floor: bool | None = None,
+    friction: float = 1.0,
+    foot_radius: float | None = None,
+    solver_tolerance: float = 1e-10,
+    solver_iterations: int = 100,
+) -> MujocoRobot:
+    """Compile the MuJoCo model of a robot.
+
+    Parameters
+    ----------
+    robot : RobotModel or TrueRobot
+        A TrueRobot is simulated with its true bodies and armature (``true_robot.robot``).
+    timestep, floor, friction, foot_radius, solver_tolerance, solver_iterations
+        See :func:`mjcf_from_robot`.
+
+    Raises
+    ------
+    RobotModelError
+        A joint type MuJoCo cannot take or a massless body.
+    SimulationError
+        MuJoCo rejected the generated model (the message names MuJoCo's reason).
+    """
+    robot = getattr(robot, "robot", robot)
+    if not isinstance(robot, RobotModel):
+        raise RobotModelError(f"expected a RobotModel or TrueRobot, got {type(robot).__name__}")
+    if not timestep > 0:
+        raise SimulationError(f"timestep must be positive, got {timestep}")
+    xml = mjcf_from_robot(
+        robot, timestep=timestep, floor=floor, friction=friction, foot_radius=foot_radius,
+        solver_tolerance=solver_tolerance, solver_iterations=solver_iterations,
+    )
+    try:
+        model = mujoco.MjModel.from_xml_string(xml)
+    except ValueError as err:
+        raise SimulationError(f"MuJoCo rejected the model generated for {robot.name!r}: {err}") from err
+    floor = bool(robot.floating_base and robot.contact_frames) if floor is None else floor
+    feet = foot_geometries(robot, foot_radius=foot_radius) if floor else ()
+    return MujocoRobot(robot, model, xml, feet)
