@@ -245,14 +245,14 @@ def _strict_cases(proj, m, h, lo, hi, margin=1e-3):
     return np.flatnonzero(clear.all(axis=1))
 
 
-@pytest.mark.parametrize("total", [None, 12.0])
+@pytest.mark.parametrize("total", [None, 6.0])
 def test_gradcheck_active_constraints(total):
     rng = np.random.default_rng(7)
     m, h, lo, hi = random_case(rng, 60, 3, per_sample_box=True)
     proj = ChainConsistencyProjection(NAMES3, [0.5, 0.7, 0.9], total_mass=total, base_mass=2.0,
                                       weights=rng.uniform(0.5, 3.0, (3, 4)))
-    keep = _strict_cases(proj, m, h, lo, hi)[:6]
-    assert keep.size == 6
+    keep = _strict_cases(proj, m, h, lo, hi)[:8]
+    assert keep.size == 8
     sol = proj.last_solution
     act = sol.active[keep]
     assert act[:, :3].any() and act[:, 3:12].any() and act[:, 12:].any(), "mass, lower and upper CoM rows active"
