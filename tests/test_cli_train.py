@@ -1,0 +1,223 @@
+"""``hybrid-felan train`` / ``evaluate``: configs, a stand-in learned family, metrics JSON next to the model."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import hybrid_felan.models as models
+from hybrid_felan.data import TrajectoryDataset
+from hybrid_felan.models import InverseDynamicsModel, NominalModel, TorqueDecomposition
+from hybrid_felan.models.base import as_batch
+from hybrid_felan.models.training import TrainingConfig, dataset_tensors, train
+from hybrid_felan.robots import RobotModel
+from hybrid_felan.robots.true_robot import COULOMB_VELOCITY_SCALE, PerturbationBounds, make_true_robot
+from tools.cli import main
+
+ROBOT = "panda"
+
+
+class LearnedFriction(InverseDynamicsModel):
+    """Stand-in learned family: the nominal rigid body plus per-joint Coulomb + viscous friction fitted by
+    :func:`train` (a convex problem with a known answer)."""
+
+    family = "test_friction"
+
+    def __init__(self, robot: RobotModel, *, init: float = 0.0, training: TrainingConfig):
+        self.robot, self.init, self.training = robot, init, training
+
+    def fit(self, data, val_data=None):
+        self.nominal_ = NominalModel(self.robot)
+        n = self.robot.n_actuated
+        self.params_ = torch.nn.ParameterDict({"coulomb": torch.nn.Parameter(torch.full((n,), self.init)),
+                                               "viscous": torch.nn.Parameter(torch.full((n,), self.init))})
+
+        def tensors(ds):
+            t = dataset_tensors(ds, dtype=self.training.dtype)
+            t["residual"] = torch.as_tensor(ds.tau - self.nominal_.predict(ds.q, ds.v, ds.a))
+            return t
+
+        def loss_fn(module, batch):
+            v = batch["v"]
+            pred = module["coulomb"] * torch.tanh(v / COULOMB_VELOCITY_SCALE) + module["viscous"] * v
+            loss = ((pred - batch["residual"]) ** 2).mean()
+            return loss, {"mse": float(loss.detach())}
+
+        self.history_ = train(self.params_, loss_fn, tensors(data), None if val_data is None else tensors(val_data),
+                              self.training)
+        self.fitted_ = True
+        return self
+
+    def _fit(self, data):  # pragma: no cover - fit is overridden
+        raise NotImplementedError
+
+    def _decompose(self, q, v, a):
+        dec = self.nominal_.decompose(q, v, a)
+        v = as_batch(v, self.robot.nv, "v")
+        with torch.no_grad():
+            c, b = (self.params_[k].double().numpy() for k in ("coulomb", "viscous"))
+        friction = c * np.tanh(v / COULOMB_VELOCITY_SCALE) + b * v
+        return TorqueDecomposition(dec.inertial, dec.coriolis, dec.gravity, friction)
+
+    def _mass_matrix(self, q):
+        return self.nominal_.mass_matrix(q)
+
+    def chain_inertia(self, q):
+        return self.nominal_.chain_inertia(q)
+
+    def parameter_count(self) -> int:
+        return 2 * self.robot.n_actuated
+
+    def save(self, folder: Path) -> Path:
+        folder.mkdir(parents=True, exist_ok=True)
+        torch.save(self.params_.state_dict(), folder / "weights.pt")
+        (folder / "settings.json").write_text(json.dumps({"init": self.init, "training": self.training.to_dict()}))
+        return folder
+
+    @classmethod
+    def load(cls, folder: Path, robot: RobotModel) -> "LearnedFriction":
+        s = json.loads((folder / "settings.json").read_text())
+        m = cls(robot, init=s["init"], training=TrainingConfig.from_dict(s["training"]))
+        m.nominal_ = NominalModel(robot)
+        state = torch.load(folder / "weights.pt")
+        m.params_ = torch.nn.ParameterDict({k: torch.nn.Parameter(v) for k, v in state.items()})
+        m.fitted_ = True
+        return m
+
+
+@pytest.fixture(autouse=True)
+def only_our_commands(monkeypatch):
+    """The real ``hybrid-felan`` entry point with just these two subcommands (independent of the others')."""
+    import tools.cli
+
+    monkeypatch.setattr(tools.cli, "COMMANDS", {k: tools.cli.COMMANDS[k] for k in ("train", "evaluate")})
+
+
+@pytest.fixture
+def registry(monkeypatch):
+    reg = dict(getattr(models, "MODELS", {}) or {})
+    reg["test_friction"] = LearnedFriction
+    monkeypatch.setattr(models, "MODELS", reg, raising=False)
+    return reg
+
+
+@pytest.fixture(scope="module")
+def true_panda():
+    # CAD bodies (zero perturbation): the only unknown is the friction, which the stand-in can recover
+    return make_true_robot(RobotModel.from_name(ROBOT), seed=0, bounds=PerturbationBounds(0.0, 0.0, 0.0), coulomb=[0.5, 0.4, 0.3, 0.3, 0.2, 0.2, 0.1],
+                           viscous=[0.2, 0.2, 0.1, 0.1, 0.05, 0.05, 0.02])
+
+
+def write_data(path: Path, robot, n_traj: int, seed: int, n: int = 60) -> Path:
+    """Random states; torques of the robot (a RobotModel or a TrueRobot with friction)."""
+    rng = np.random.default_rng(seed)
+    rm = getattr(robot, "robot", robot)
+    q = rm.random_configurations(n * n_traj, rng)
+    v = rng.uniform(-1, 1, (n * n_traj, rm.nv))
+    a = rng.standard_normal((n * n_traj, rm.nv))
+    tau = robot.generalized_forces(q, v, a) if hasattr(robot, "generalized_forces") else rm.rnea(q, v, a)
+    t = np.tile(np.arange(n) * 0.01, n_traj)
+    return TrajectoryDataset(t=t, q=q, v=v, a=a, tau=tau, robot=rm.name,
+                             trajectory=np.repeat(np.arange(n_traj), n)).save(path)
+
+
+def training_dict(**over):
+    d = TrainingConfig(epochs=150, batch_size=64, lr=0.05, seed=0).to_dict()
+    d.update(over)
+    return d
+
+
+def write_config(tmp_path: Path, cfg: dict) -> Path:
+    p = tmp_path / "cfg.json"
+    p.write_text(json.dumps(cfg))
+    return p
+
+
+def test_nominal_family_train_and_evaluate(tmp_path, true_panda):
+    write_data(tmp_path / "train.npz", true_panda, 2, seed=1)
+    test_file = write_data(tmp_path / "test.npz", true_panda, 1, seed=2)
+    cfg = {"model": {"family": "nominal", "settings": {}}, "robot": ROBOT,
+           "data": {"train": ["train.npz"], "val": None}, "training": None, "output": "out"}
+    assert main(["train", "--config", str(write_config(tmp_path, cfg))]) == 0
+    assert json.loads((tmp_path / "out" / "config.json").read_text())["output"] == str(tmp_path / "out")
+    assert main(["evaluate", "--model", str(tmp_path / "out"), "--data", str(test_file)]) == 0
+    metrics = json.loads((tmp_path / "out" / "metrics_test.json").read_text())
+    ds = TrajectoryDataset.load(test_file)
+    pred = NominalModel(RobotModel.from_name(ROBOT)).predict(ds.q, ds.v, ds.a)
+    manual = np.mean((ds.tau - pred) ** 2, axis=0) / np.var(ds.tau, axis=0)
+    np.testing.assert_allclose(metrics["nmse_per_joint"], manual, rtol=1e-12)
+    assert metrics["decomposition"] == {} and metrics["chain_mass"] is None
+
+
+def test_learned_family_recovers_friction_and_repeats_exactly(tmp_path, true_panda, registry):
+    write_data(tmp_path / "train.npz", true_panda, 4, seed=1)
+    write_data(tmp_path / "val.npz", true_panda, 1, seed=3)
+    test_file = write_data(tmp_path / "test.npz", true_panda, 1, seed=2)
+    base = {"model": {"family": "test_friction", "settings": {"init": 0.0}}, "robot": ROBOT,
+            "data": {"train": ["train.npz"], "val": ["val.npz"]}}
+    for out in ("run_a", "run_b"):
+        cfg = dict(base, training=training_dict(checkpoint_path=f"{out}/ckpt.pt", progress=True), output=out)
+        assert main(["train", "--config", str(write_config(tmp_path, cfg))]) == 0
+    wa = torch.load(tmp_path / "run_a" / "model" / "weights.pt")
+    wb = torch.load(tmp_path / "run_b" / "model" / "weights.pt")
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)  # same seed, same weights
+    np.testing.assert_allclose(wa["coulomb"].numpy(), true_panda.coulomb, rtol=0.02, atol=2e-3)
+    np.testing.assert_allclose(wa["viscous"].numpy(), true_panda.viscous, rtol=0.02, atol=2e-3)
+    history = json.loads((tmp_path / "run_a" / "history.json").read_text())
+    assert len(history["val_loss"]) == history["epochs_run"] and (tmp_path / "run_a" / "ckpt.pt").exists()
+    spec = {"robot": ROBOT, "seed": 0, "bounds": {"mass": 0.1, "com": 0.01, "inertia": 0.1}, "armature": 0.0,
+            "coulomb": true_panda.coulomb.tolist(), "viscous": true_panda.viscous.tolist(), "payload": None}
+    (tmp_path / "true.json").write_text(json.dumps(spec))
+    assert main(["evaluate", "--model", str(tmp_path / "run_a"), "--data", str(test_file),
+                 "--true-robot", str(tmp_path / "true.json"), "--output", str(tmp_path / "m.json")]) == 0
+    m = json.loads((tmp_path / "m.json").read_text())
+    assert m["parameter_count"] == 14 and m["family"] == "test_friction"
+    test = TrajectoryDataset.load(test_file)
+    cad_mse = np.mean((test.tau - NominalModel(true_panda.cad).predict(test.q, test.v, test.a)) ** 2, axis=0)
+    assert np.all(np.array(m["torque_mse_per_joint"]) < 1e-3 * cad_mse)
+    # chain masses against the (perturbed, seed 0) true robot of the spec: the model's are the CAD masses
+    perturbed = make_true_robot(RobotModel.from_name(ROBOT), seed=0)
+    assert m["chain_mass"]["per_chain"]["arm"] == pytest.approx(
+        abs(perturbed.cad.total_mass - perturbed.robot.total_mass), rel=1e-9)
+
+
+@pytest.mark.parametrize("mutate, message", [
+    (lambda c: c.update(extra=1), r"unknown keys \['extra'\]"),
+    (lambda c: c.pop("output"), r"missing keys \['output'\]"),
+    (lambda c: c["training"].update(epoch=3), r"unknown keys \['epoch'\] in 'training'"),
+    (lambda c: c["training"].pop("seed"), r"missing keys \['seed'\] in 'training'"),
+    (lambda c: c["model"]["settings"].update(width=3), r"unknown settings \['width'\]"),
+    (lambda c: c["model"].update(family="felan_x"), r"unknown model family 'felan_x'; valid model families: .*nominal"),
+    (lambda c: c.update(robot="spot"), r"unknown robot 'spot'"),
+    (lambda c: c["data"].update(train=["missing.npz"]), r"missing.npz does not exist"),
+    (lambda c: c["training"].update(batch_size=0), r"batch_size"),
+])
+def test_bad_configs_are_rejected(tmp_path, true_panda, registry, capsys, mutate, message):
+    write_data(tmp_path / "train.npz", true_panda, 2, seed=1)
+    cfg = {"model": {"family": "test_friction", "settings": {"init": 0.0}}, "robot": ROBOT,
+           "data": {"train": ["train.npz"], "val": None}, "training": training_dict(epochs=1), "output": "out"}
+    mutate(cfg)
+    assert main(["train", "--config", str(write_config(tmp_path, cfg))]) == 2
+    err = capsys.readouterr().err
+    assert "hybrid-felan train: error:" in err
+    import re
+    assert re.search(message, err), err
+
+
+def test_nominal_rejects_a_training_section(tmp_path, true_panda, capsys):
+    write_data(tmp_path / "train.npz", true_panda, 2, seed=1)
+    cfg = {"model": {"family": "nominal", "settings": {}}, "robot": ROBOT,
+           "data": {"train": ["train.npz"], "val": None}, "training": training_dict(), "output": "out"}
+    assert main(["train", "--config", str(write_config(tmp_path, cfg))]) == 2
+    assert "learns nothing" in capsys.readouterr().err
+
+
+def test_template_is_a_complete_config(tmp_path, registry, capsys):
+    assert main(["train", "--template", "test_friction"]) == 0
+    cfg = json.loads(capsys.readouterr().out)
+    assert cfg["model"] == {"family": "test_friction", "settings": {"init": 0.0}}
+    assert cfg["training"] == TrainingConfig().to_dict()
