@@ -17,6 +17,8 @@ __all__ = ["COMMANDS", "main", "build_parser"]
 COMMANDS = {
     "info": "tools.commands.info",
     "simulate": "tools.commands.simulate",
+    "train": "tools.commands.train",
+    "evaluate": "tools.commands.evaluate",
 }
 
 
