@@ -255,41 +255,73 @@ def _tolerances(spec: ProjectionSpec, xhat: np.ndarray):
     return tol_p, tol_d
 
 
-def _kkt_matrix(spec: ProjectionSpec, G: np.ndarray, act: np.ndarray) -> np.ndarray:
-    """(B, N, N) KKT matrix at an active set; inactive rows get a unit diagonal (multiplier 0)."""
+def _kkt_solve(spec: ProjectionSpec, G: np.ndarray, act: np.ndarray, r_top: np.ndarray, r_eq: float,
+               b: np.ndarray | None):
+    """Solve the KKT system at an active set, batched, by the Schur complement of the diagonal ``W``.
+
+    ``W x + Aᵀ y_eq + G_aᵀ y_a = r_top``, ``A x = r_eq``, ``G_a x = b_a`` (``b = None``: zero), and
+    ``y = 0`` on inactive rows. Only the active rows enter (padded to the largest active count of the
+    batch), so the dense systems are ``(n_eq + max_active)²``. Rank-deficient systems (dependent active
+    rows, e.g. ``lo = hi``) are solved by least squares (minimum-norm multipliers; ``x`` is unique).
+
+    Returns
+    -------
+    x : (B, n), y_eq : (B, n_eq), y_in : (B, r) (zero on inactive rows)
+    """
     batch, r, n = G.shape
-    neq = spec.n_eq
-    size = n + neq + r
-    kkt = np.zeros((batch, size, size))
-    kkt[:, np.arange(n), np.arange(n)] = spec.w_diag
+    neq, k = spec.n_eq, spec.n_chains
+    winv = 1.0 / spec.w_diag
+    n_act = act.sum(axis=1)
+    p_a = int(n_act.max()) if batch else 0
+    order = np.argsort(~act, axis=1, kind="stable")[:, :p_a]
+    valid = np.take_along_axis(act, order, axis=1)
+    ga = np.take_along_axis(G, order[..., None], axis=1) * valid[..., None]
+    blocks = [ga]
     if neq:
-        kkt[:, :spec.n_chains, n] = 1.0
-        kkt[:, n, :spec.n_chains] = 1.0
-    ga = G * act[..., None]
-    kkt[:, n + neq:, :n] = ga
-    kkt[:, :n, n + neq:] = np.swapaxes(ga, 1, 2)
-    idx = n + neq + np.arange(r)
-    kkt[:, idx, idx] = (~act).astype(float)
-    return kkt
+        a = np.zeros((batch, 1, n))
+        a[:, 0, :k] = 1.0
+        blocks.insert(0, a)
+    C = np.concatenate(blocks, axis=1)  # (B, p, n)
+    rhs2 = np.zeros((batch, neq + p_a))
+    if neq:
+        rhs2[:, 0] = r_eq
+    if b is not None and p_a:
+        rhs2[:, neq:] = np.where(valid, np.take_along_axis(b, order, axis=1), 0.0)
+    cw = C * winv
+    S = cw @ np.swapaxes(C, 1, 2)
+    pad = np.concatenate([np.zeros((batch, neq), dtype=bool), ~valid], axis=1)
+    idx = np.arange(neq + p_a)
+    S[:, idx, idx] += pad
+    rhs = np.einsum("bpn,bn->bp", cw, r_top) - rhs2
+    y = _solve_sym(S, rhs)
+    x = winv * (r_top - np.einsum("bpn,bp->bn", C, y))
+    y_in = np.zeros((batch, r))
+    if p_a:
+        np.put_along_axis(y_in, order, np.where(valid, y[:, neq:], 0.0), axis=1)
+    return x, y[:, :neq], y_in
 
 
-def _solve_kkt(kkt: np.ndarray, rhs: np.ndarray) -> np.ndarray:
-    """Batched solve; rank-deficient systems (dependent active rows) by least squares (minimum norm)."""
+def _solve_sym(S: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """Batched ``S y = rhs`` for PSD ``S``; singular systems by least squares (minimum norm)."""
+    if S.shape[1] == 0:
+        return np.zeros_like(rhs)
     try:
-        sol = np.linalg.solve(kkt, rhs[..., None])[..., 0]
-        resid = np.abs(np.einsum("bij,bj->bi", kkt, sol) - rhs).max(axis=1)
-        bad = ~np.isfinite(sol).all(axis=1) | (resid > 1e-9 * (1.0 + np.abs(rhs).max(axis=1)))
+        y = np.linalg.solve(S, rhs[..., None])[..., 0]
+        resid = np.abs(np.einsum("bij,bj->bi", S, y) - rhs).max(axis=1)
+        bad = ~np.isfinite(y).all(axis=1) | (resid > 1e-10 * (1.0 + np.abs(rhs).max(axis=1)))
+        # near-singular: huge multipliers from dependent rows
+        bad |= np.abs(y).max(axis=1) > 1e12 * (1.0 + np.abs(rhs).max(axis=1))
     except np.linalg.LinAlgError:
-        sol = np.zeros_like(rhs)
+        y = np.zeros_like(rhs)
         bad = np.ones(rhs.shape[0], dtype=bool)
     if bad.any():
-        sol[bad] = np.einsum("bij,bj->bi", np.linalg.pinv(kkt[bad], rcond=1e-12, hermitian=True), rhs[bad])
-    return sol
+        y[bad] = np.einsum("bij,bj->bi", np.linalg.pinv(S[bad], rcond=1e-12, hermitian=True), rhs[bad])
+    return y
 
 
 def _polish(spec, xhat, G, b, act, tol_p, tol_d):
     """Primal-dual active-set steps from ``act``; returns x, nu, mu, act, converged, steps."""
-    n, neq = spec.n_vars, spec.n_eq
+    neq = spec.n_eq
     batch, r, _ = G.shape
     wx = spec.w_diag * xhat
     b_eq = None if spec.total_mass is None else spec.total_mass - spec.base_mass
@@ -303,11 +335,7 @@ def _polish(spec, xhat, G, b, act, tol_p, tol_d):
     for _ in range(spec.max_refine):
         steps += 1
         a = act[todo]
-        rhs = np.concatenate(
-            [wx[todo], np.full((len(todo), neq), b_eq if neq else 0.0), np.where(a, b[todo], 0.0)], axis=1
-        )
-        sol = _solve_kkt(_kkt_matrix(spec, G[todo], a), rhs)
-        xs, ys, yi = sol[:, :n], sol[:, n:n + neq], sol[:, n + neq:]
+        xs, ys, yi = _kkt_solve(spec, G[todo], a, wx[todo], b_eq, b[todo])
         nus = np.where(a, -yi, 0.0)
         slack = np.einsum("brn,bn->br", G[todo], xs) - b[todo]
         new = np.where(a, nus > -tol_d[todo, None], slack < -tol_p[todo, None])
@@ -422,24 +450,19 @@ def projection_vjp(spec: ProjectionSpec, rows: ConstraintRows, sol: ProjectionSo
                    want_rows: bool) -> tuple[np.ndarray, np.ndarray | None]:
     """Exact vector-Jacobian product of the projection at its strict active set.
 
-    With ``z = [x; y_eq; y_in] = K⁻¹ [W x̂; b_eq; b_act]`` (``K`` symmetric, see ``_kkt_matrix``) and
-    ``w = K⁻¹ [ḡ; 0; 0]``: ``∂L/∂x̂ = W w_x`` and ``∂L/∂G_i = −(w_i x + y_i w_x)`` on active rows.
+    With ``z = [x; y_eq; y_in] = K⁻¹ [W x̂; b_eq; b_act]`` (``K`` the symmetric KKT matrix at the active
+    set) and ``w = K⁻¹ [ḡ; 0; 0]``: ``∂L/∂x̂ = W w_x`` and ``∂L/∂G_i = −(w_i x + y_i w_x)`` on active rows
+    (``y_i = −ν_i``); inactive rows get nothing.
 
     Returns
     -------
     grad_xhat : (B, n)
     grad_G : (B, r, n) or None
     """
-    n, neq = spec.n_vars, spec.n_eq
-    batch, r, _ = rows.G.shape
-    kkt = _kkt_matrix(spec, rows.G, sol.active)
-    rhs = np.concatenate([grad_x, np.zeros((batch, neq + r))], axis=1)
-    w = _solve_kkt(kkt, rhs)
-    wx, wi = w[:, :n], w[:, n + neq:]
+    wx, _, wi = _kkt_solve(spec, rows.G, sol.active, grad_x, 0.0, None)
     grad_xhat = spec.w_diag * wx
     grad_g = None
     if want_rows:
         y_in = np.where(sol.active, -sol.nu, 0.0)
-        wi = np.where(sol.active, wi, 0.0)
         grad_g = -(wi[..., None] * sol.x[:, None, :] + y_in[..., None] * wx[:, None, :])
     return grad_xhat, grad_g
