@@ -1,0 +1,464 @@
+"""Fixed-base excitation: the second seed's sum-of-sinusoids protocol (its eq. 12).
+
+Each active joint ``i`` follows, around its rest position ``q̄_i``::
+
+    q_i(t) = q̄_i + Σ_{l=1}^{L} a_il/(ω_f l) · sin(ω_f l t) − b_il/(ω_f l) · cos(ω_f l t)
+    q̇_i(t) =        Σ_l a_il · cos(ω_f l t) + b_il · sin(ω_f l t)
+    q̈_i(t) =        Σ_l ω_f l · (−a_il · sin(ω_f l t) + b_il · cos(ω_f l t))
+
+(``L = 50``, ``ω_f = 0.02 rad/s`` in the seed), so positions, velocities and accelerations are analytic: no
+numerical differentiation anywhere. Only the first ``k`` actuated joints move (the seed's Panda 3..7-DOF
+study); the others stay at their rest position. Torques are the true robot's ``rnea + friction``
+(:meth:`TrueRobot.generalized_forces`) plus Gaussian measurement noise (0.01 N·m in the seed).
+
+How the coefficient bound ``c`` is chosen (the seed only says "to respect the robot limits")
+-----------------------------------------------------------------------------------------------
+Since ``|a sin x − b cos x| ≤ √(a² + b²)``, for every ``t``::
+
+    |q_i − q̄_i| ≤ Σ_l √(a_il² + b_il²) / (ω_f l),   |q̇_i| ≤ Σ_l √(a_il² + b_il²),
+    |q̈_i| ≤ Σ_l √(a_il² + b_il²) · ω_f l.
+
+``coefficient_bound = "worst_case"`` (default): ``c_i`` is fixed before drawing, from the worst case
+``a_il = b_il = ±c`` of these sums, ``c_i = s · min(P_i / (√2 Σ_l 1/(ω_f l)), V_i / (√2 L), A_i / (√2 Σ_l ω_f l))``
+(``P_i`` the position half-range about ``q̄_i``, ``V_i``, ``A_i`` velocity and acceleration limits, ``s`` the
+``limit_scale``); the coefficients are then exactly uniform in ``[−c_i, c_i]`` and the limits hold for every
+draw. ``"per_draw"``: coefficients are drawn in ``[−1, 1]`` and each joint's are scaled after drawing by the
+largest factor for which the three sums above meet the scaled limits (the limits still hold for all ``t``,
+and the trajectory uses more of the range). Either way the bound is analytic, over all ``t``, not only at the
+samples.
+
+Floating-base robots
+--------------------
+Only the joint part is excited; the base is held at the identity pose by a fixture. Its wrench (the base
+rows of ``rnea``, which at the identity pose are the world-frame force and moment at the root joint's origin)
+is recorded as ``contact_forces[<root joint frame>]`` (N, 6), so ``rnea = Sᵀτ + Jᵀ w`` holds and ``tau`` stays
+zero on the base rows.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+import numpy as np
+
+from ..data.dataset import TrajectoryDataset
+from ..errors import ConfigError, SimulationError, unknown_name_error
+from ..robots.robot_model import RobotModel
+from ..robots.true_robot import PerturbationBounds, TrueRobot, make_true_robot
+
+__all__ = [
+    "ExcitationConfig",
+    "MultisineTrajectory",
+    "simulate_excitation",
+    "draw_multisine",
+    "joint_limits",
+    "decomposition_truth",
+    "ACCELERATION_LIMITS",
+    "DEFAULT_VELOCITY_LIMIT",
+    "DEFAULT_ACCELERATION_LIMIT",
+]
+
+ACCELERATION_LIMITS: dict[str, tuple[float, ...]] = {
+    # Franka Emika's datasheet (frankaemika.github.io/docs/control_parameters.html), rad/s²
+    "panda": (15.0, 7.5, 10.0, 12.5, 15.0, 20.0, 20.0),
+}
+"""Joint acceleration limits of catalogue robots whose URDF has none (URDFs carry no acceleration limits)."""
+
+DEFAULT_VELOCITY_LIMIT = 5.0
+"""rad/s, used for joints whose URDF velocity limit is missing, zero or not finite."""
+
+DEFAULT_ACCELERATION_LIMIT = 10.0
+"""rad/s², used for robots absent from :data:`ACCELERATION_LIMITS`."""
+
+_UNBOUNDED_HALF_RANGE = np.pi  # rad, position half-range of joints without finite limits
+
+
+def config_from_dict(cls, values: Mapping[str, Any]):
+    """Build a config dataclass from a mapping; unknown keys raise a ConfigError listing the valid ones.
+
+    Lists become tuples (JSON has no tuples).
+    """
+    names = [f.name for f in dataclasses.fields(cls)]
+    if not isinstance(values, Mapping):
+        raise ConfigError(f"{cls.__name__} expects a mapping, got {type(values).__name__}")
+    for key in values:
+        if key not in names:
+            raise unknown_name_error(f"{cls.__name__} key", key, names, cls=ConfigError)
+    clean = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
+    try:
+        return cls(**clean)
+    except TypeError as err:
+        raise ConfigError(f"{cls.__name__}: {err}") from err
+
+
+def _check(cls_name: str, checks: Mapping[str, bool], obj) -> None:
+    for name, ok in checks.items():
+        if not ok:
+            raise ConfigError(f"{cls_name}.{name} has an invalid value {getattr(obj, name)!r}")
+
+
+def _is_int(x) -> bool:
+    return isinstance(x, (int, np.integer)) and not isinstance(x, bool)
+
+
+@dataclass(frozen=True)
+class ExcitationConfig:
+    """Settings of :func:`simulate_excitation` (SI units).
+
+    Attributes
+    ----------
+    n_samples : int
+        Samples per trajectory (500 in the seed).
+    dt : float, s
+        Sampling period. The seed does not give it; 0.1 s makes 500 samples span 50 s, close to the seed's
+        real-robot sets (2,900 samples at 48 Hz downsampled to 500, about 0.12 s apart).
+    n_sinusoids : int
+        Sinusoids per joint, ``L`` (50 in the seed).
+    omega_f : float, rad/s
+        Fundamental angular frequency ``ω_f`` (0.02 rad/s in the seed).
+    active_joints : int or None
+        Only the first ``k`` actuated joints move (Pinocchio order); ``None``: all.
+    rest_position : tuple of float or None, rad
+        ``q̄`` of every actuated joint (the inactive ones are held there); ``None``: the middle of each
+        joint's range (0 for joints without finite limits).
+    limit_scale : float in (0, 1]
+        Fraction of the position half-range (about ``q̄``), velocity and acceleration limits the trajectory
+        may use.
+    velocity_limits, acceleration_limits : tuple of float or None, rad/s and rad/s²
+        Per actuated joint; ``None``: the URDF's velocity limits (or :data:`DEFAULT_VELOCITY_LIMIT`) and
+        :data:`ACCELERATION_LIMITS` (or :data:`DEFAULT_ACCELERATION_LIMIT`).
+    coefficient_bound : {"worst_case", "per_draw"}
+        How ``c`` is chosen (see the module docstring).
+    noise_std : float, N·m
+        Standard deviation of the Gaussian noise added to the actuated torques (0.01 in the seed).
+    seed : int
+    n_trajectories : int
+        Independent trajectories (fresh coefficients each), numbered 0.. in ``trajectory``.
+    """
+
+    n_samples: int = 500
+    dt: float = 0.1
+    n_sinusoids: int = 50
+    omega_f: float = 0.02
+    active_joints: int | None = None
+    rest_position: tuple[float, ...] | None = None
+    limit_scale: float = 0.9
+    velocity_limits: tuple[float, ...] | None = None
+    acceleration_limits: tuple[float, ...] | None = None
+    coefficient_bound: str = "worst_case"
+    noise_std: float = 0.01
+    seed: int = 0
+    n_trajectories: int = 1
+
+    def __post_init__(self):
+        for name in ("rest_position", "velocity_limits", "acceleration_limits"):
+            value = getattr(self, name)
+            if value is not None:
+                object.__setattr__(self, name, tuple(float(x) for x in np.atleast_1d(value)))
+        _check("ExcitationConfig", {
+            "n_samples": _is_int(self.n_samples) and self.n_samples >= 2,
+            "dt": self.dt > 0,
+            "n_sinusoids": _is_int(self.n_sinusoids) and self.n_sinusoids >= 1,
+            "omega_f": self.omega_f > 0,
+            "active_joints": self.active_joints is None or (_is_int(self.active_joints) and self.active_joints >= 1),
+            "limit_scale": 0 < self.limit_scale <= 1,
+            "velocity_limits": self.velocity_limits is None or min(self.velocity_limits) > 0,
+            "acceleration_limits": self.acceleration_limits is None or min(self.acceleration_limits) > 0,
+            "coefficient_bound": self.coefficient_bound in ("worst_case", "per_draw"),
+            "noise_std": self.noise_std >= 0,
+            "seed": _is_int(self.seed),
+            "n_trajectories": _is_int(self.n_trajectories) and self.n_trajectories >= 1,
+        }, self)
+
+    @classmethod
+    def from_dict(cls, values: Mapping[str, Any]) -> "ExcitationConfig":
+        """Build from a mapping; unknown keys raise a :class:`ConfigError` that lists the valid ones."""
+        return config_from_dict(cls, values)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-serialisable dict (``from_dict`` inverts it)."""
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+
+
+@dataclass(frozen=True)
+class MultisineTrajectory:
+    """Sum-of-sinusoids joint trajectories of the seed's eq. 12.
+
+    Attributes
+    ----------
+    offset : (n,) rad
+        ``q̄``.
+    a, b : (n, L) rad/s
+        Coefficients (velocity amplitudes of each harmonic).
+    omega_f : float, rad/s
+    """
+
+    offset: np.ndarray
+    a: np.ndarray
+    b: np.ndarray
+    omega_f: float
+
+    @property
+    def omegas(self) -> np.ndarray:
+        """(L,) rad/s, ``ω_f · l`` for ``l = 1..L``."""
+        return self.omega_f * np.arange(1, self.a.shape[1] + 1)
+
+    def evaluate(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Positions, velocities and accelerations at times ``t``.
+
+        Parameters
+        ----------
+        t : (N,) s
+
+        Returns
+        -------
+        q, qd, qdd : (N, n) rad, rad/s, rad/s²
+        """
+        w = self.omegas
+        phase = np.asarray(t, dtype=float)[:, None] * w[None, :]
+        s, c = np.sin(phase), np.cos(phase)
+        q = self.offset + s @ (self.a / w).T - c @ (self.b / w).T
+        qd = c @ self.a.T + s @ self.b.T
+        qdd = -s @ (self.a * w).T + c @ (self.b * w).T
+        return q, qd, qdd
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Analytic bounds over all ``t`` of ``|q − q̄|``, ``|q̇|``, ``|q̈|``, each (n,)."""
+        amp = np.hypot(self.a, self.b)
+        w = self.omegas
+        return amp @ (1.0 / w), amp.sum(axis=1), amp @ w
+
+
+def draw_multisine(
+    rng: np.random.Generator,
+    offset: np.ndarray,
+    position_bound: np.ndarray,
+    velocity_bound: np.ndarray,
+    acceleration_bound: np.ndarray,
+    *,
+    n_sinusoids: int,
+    omega_f: float,
+    mode: str = "worst_case",
+) -> tuple[MultisineTrajectory, np.ndarray]:
+    """Draw eq.-12 coefficients whose trajectory keeps ``|q − offset|``, ``|q̇|``, ``|q̈|`` within the bounds.
+
+    Parameters
+    ----------
+    rng : numpy Generator
+    offset, position_bound, velocity_bound, acceleration_bound : (n,)
+        rad, rad, rad/s, rad/s² (``np.inf`` for no bound on that quantity).
+    n_sinusoids : int
+    omega_f : float, rad/s
+    mode : {"worst_case", "per_draw"}
+        See the module docstring.
+
+    Returns
+    -------
+    trajectory : MultisineTrajectory
+    c : (n,) the coefficient bound of each joint (``"per_draw"``: the scale applied to the [-1, 1] draw).
+    """
+    offset = np.asarray(offset, dtype=float)
+    n = offset.shape[0]
+    w = omega_f * np.arange(1, n_sinusoids + 1)
+    limits = np.stack([position_bound, velocity_bound, acceleration_bound]).astype(float)  # (3, n)
+    unit = rng.uniform(-1.0, 1.0, (2, n, n_sinusoids))
+    if mode == "worst_case":
+        weights = np.array([np.sum(1.0 / w), float(n_sinusoids), np.sum(w)])  # Σ ω^k, k = -1, 0, 1
+        c = np.min(limits / (np.sqrt(2.0) * weights[:, None]), axis=0)
+    elif mode == "per_draw":
+        amp = np.hypot(unit[0], unit[1])
+        sums = np.stack([amp @ (1.0 / w), amp.sum(axis=1), amp @ w])
+        c = np.min(limits / sums, axis=0)
+    else:
+        raise unknown_name_error("coefficient bound", mode, ("worst_case", "per_draw"), cls=ConfigError)
+    if not np.all(np.isfinite(c)):
+        raise SimulationError("every joint needs at least one finite position, velocity or acceleration bound")
+    traj = MultisineTrajectory(offset=offset, a=c[:, None] * unit[0], b=c[:, None] * unit[1], omega_f=omega_f)
+    return traj, c
+
+
+def joint_limits(robot: RobotModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Position limits and velocity limits of the actuated joints (URDF), with defaults for missing ones.
+
+    Returns
+    -------
+    lower, upper : (n_actuated,) rad (±inf where the URDF has no finite limit)
+    velocity : (n_actuated,) rad/s
+    """
+    _require_one_dof_joints(robot)
+    qs = slice(robot.nq - robot.n_actuated, robot.nq)
+    lo = np.array(robot.model.lowerPositionLimit, dtype=float)[qs]
+    hi = np.array(robot.model.upperPositionLimit, dtype=float)[qs]
+    unbounded = ~(np.isfinite(lo) & np.isfinite(hi)) | (np.abs(lo) > 1e3) | (np.abs(hi) > 1e3) | (hi <= lo)
+    lo[unbounded], hi[unbounded] = -np.inf, np.inf
+    vel = np.array(robot.model.velocityLimit, dtype=float)[robot.actuated_v_slice]
+    vel[~np.isfinite(vel) | (vel <= 0) | (vel > 1e3)] = DEFAULT_VELOCITY_LIMIT
+    return lo, hi, vel
+
+
+def _require_one_dof_joints(robot: RobotModel) -> None:
+    if robot.nq - robot.n_actuated != (7 if robot.floating_base else 0):
+        raise SimulationError(
+            f"{robot.name}: excitation needs one position coordinate per actuated joint "
+            f"(nq={robot.nq}, n_actuated={robot.n_actuated}); continuous or multi-DOF joints are not supported"
+        )
+
+
+def _per_joint(value, n: int, name: str) -> np.ndarray:
+    arr = np.asarray(value, dtype=float)
+    if arr.ndim == 0:
+        arr = np.full(n, float(arr))
+    if arr.shape != (n,):
+        raise ConfigError(f"{name} needs {n} values (one per actuated joint), got {arr.shape[0]}")
+    return arr
+
+
+def _as_true_robot(robot) -> TrueRobot:
+    if isinstance(robot, TrueRobot):
+        return robot
+    if isinstance(robot, RobotModel):
+        return make_true_robot(robot, seed=0, bounds=PerturbationBounds(0.0, 0.0, 0.0))
+    raise SimulationError(f"expected a TrueRobot or RobotModel, got {type(robot).__name__}")
+
+
+def decomposition_truth(true_robot: TrueRobot, q: np.ndarray, v: np.ndarray, a: np.ndarray) -> dict[str, np.ndarray]:
+    """Ground-truth split of the true robot's generalised forces, each (N, nv).
+
+    ``inertial = H(q) a`` (armature included), ``coriolis = C(q, ν) ν``, ``gravity = g(q)``, ``friction`` the
+    joint friction on the actuated rows (zero on the base); their sum is
+    :meth:`TrueRobot.generalized_forces`.
+    """
+    robot = true_robot.robot
+    friction = np.zeros_like(np.asarray(v, dtype=float))
+    friction[:, robot.actuated_v_slice] = true_robot.friction(v)
+    return {
+        "inertial": np.einsum("nij,nj->ni", robot.mass_matrix(q), a),
+        "coriolis": np.einsum("nij,nj->ni", robot.coriolis_matrix(q, v), v),
+        "gravity": robot.gravity(q),
+        "friction": friction,
+    }
+
+
+def _acceleration_limits(robot: RobotModel, config: ExcitationConfig) -> np.ndarray:
+    n = robot.n_actuated
+    if config.acceleration_limits is not None:
+        return _per_joint(config.acceleration_limits, n, "ExcitationConfig.acceleration_limits")
+    known = ACCELERATION_LIMITS.get(robot.name)
+    if known is not None and len(known) == n:
+        return np.array(known, dtype=float)
+    return np.full(n, DEFAULT_ACCELERATION_LIMIT)
+
+
+def simulate_excitation(true_robot, config: ExcitationConfig | None = None, *,
+                        progress: bool = False) -> TrajectoryDataset:
+    """Sample the seed's excitation protocol on the true robot.
+
+    Parameters
+    ----------
+    true_robot : TrueRobot or RobotModel
+        A RobotModel is its own true robot (CAD bodies, no friction).
+    config : ExcitationConfig, optional
+    progress : bool
+        Show a tqdm progress bar over the trajectories.
+
+    Returns
+    -------
+    TrajectoryDataset
+        ``q, v, a`` analytic; ``tau`` the noisy actuated generalised forces (zero on a floating base's rows);
+        extras ``tau_noiseless`` (N, nv) and the truth ``inertial``, ``coriolis``, ``gravity``, ``friction``
+        (N, nv) (see :func:`decomposition_truth`); a floating base's fixture wrench in ``contact_forces``.
+
+    Raises
+    ------
+    ConfigError
+        Per-joint settings of the wrong length, ``active_joints`` above the number of actuated joints.
+    SimulationError
+        Robots with continuous or multi-DOF joints.
+    """
+    config = config or ExcitationConfig()
+    true = _as_true_robot(true_robot)
+    robot = true.robot
+    n = robot.n_actuated
+    k = n if config.active_joints is None else config.active_joints
+    if k > n:
+        raise ConfigError(f"ExcitationConfig.active_joints = {k} but {robot.name} has {n} actuated joints")
+    lo, hi, vel_urdf = joint_limits(robot)
+    if config.rest_position is None:
+        rest = np.where(np.isfinite(lo), 0.5 * (lo + hi), 0.0)
+    else:
+        rest = _per_joint(config.rest_position, n, "ExcitationConfig.rest_position")
+        outside = (rest < lo) | (rest > hi)
+        if outside.any():
+            j = int(np.flatnonzero(outside)[0])
+            raise ConfigError(
+                f"ExcitationConfig.rest_position of joint {robot.joint_names[j]!r} = {rest[j]} is outside "
+                f"its limits [{lo[j]}, {hi[j]}]"
+            )
+    half_range = np.where(np.isfinite(lo), np.minimum(hi - rest, rest - lo), _UNBOUNDED_HALF_RANGE)
+    vel = vel_urdf if config.velocity_limits is None else _per_joint(
+        config.velocity_limits, n, "ExcitationConfig.velocity_limits")
+    acc = _acceleration_limits(robot, config)
+    scale = config.limit_scale
+    bounds = (scale * half_range[:k], scale * vel[:k], scale * acc[:k])
+
+    rng = np.random.default_rng(config.seed)
+    t_one = np.arange(config.n_samples) * config.dt
+    qs, vs, as_, cs, trajs = [], [], [], [], []
+    iterator = range(config.n_trajectories)
+    if progress:
+        from tqdm.auto import tqdm
+        iterator = tqdm(iterator, desc=f"excitation {robot.name}", unit="traj")
+    for index in iterator:
+        traj, c = draw_multisine(
+            rng, rest[:k], *bounds, n_sinusoids=config.n_sinusoids, omega_f=config.omega_f,
+            mode=config.coefficient_bound,
+        )
+        qj, vj, aj = traj.evaluate(t_one)
+        q = np.tile(robot.neutral(), (config.n_samples, 1))
+        v = np.zeros((config.n_samples, robot.nv))
+        a = np.zeros((config.n_samples, robot.nv))
+        qa, va = slice(robot.nq - n, robot.nq), robot.actuated_v_slice
+        q[:, qa] = rest
+        q[:, qa.start:qa.start + k] = qj
+        v[:, va.start:va.start + k] = vj
+        a[:, va.start:va.start + k] = aj
+        qs.append(q), vs.append(v), as_.append(a), cs.append(c.tolist())
+        trajs.append(np.full(config.n_samples, index, dtype=np.int64))
+    q, v, a = np.concatenate(qs), np.concatenate(vs), np.concatenate(as_)
+    t = np.tile(t_one, config.n_trajectories)
+
+    truth = decomposition_truth(true, q, v, a)
+    generalized = true.generalized_forces(q, v, a)
+    tau_clean = np.zeros_like(generalized)
+    tau_clean[:, robot.actuated_v_slice] = generalized[:, robot.actuated_v_slice]
+    tau = tau_clean.copy()
+    tau[:, robot.actuated_v_slice] += rng.normal(0.0, config.noise_std, (tau.shape[0], n)) if config.noise_std else 0.0
+    contact = {}
+    if robot.floating_base:
+        contact[robot.model.names[1]] = generalized[:, :6].copy()
+
+    metadata = {
+        "simulator": "excitation",
+        "protocol": "second seed eq. 12: sum of sinusoids per joint, analytic q, v, a",
+        "config": config.to_dict(),
+        "seed": int(config.seed),
+        "robot": robot.name,
+        "active_joint_names": list(robot.joint_names[:k]),
+        "rest_position": rest.tolist(),
+        "position_bound": bounds[0].tolist(),
+        "velocity_bound": bounds[1].tolist(),
+        "acceleration_bound": bounds[2].tolist(),
+        "coefficient_bound_c": cs,
+        "true_robot_seed": int(true.seed),
+        "base_fixture": (
+            f"base held at the identity pose; its wrench [f, m] (world frame, at {robot.model.names[1]!r}) "
+            "is contact_forces[that frame]" if robot.floating_base else None
+        ),
+        "noise": f"Gaussian, std {config.noise_std} N·m on the actuated rows of tau; extras['tau_noiseless'] without",
+    }
+    return TrajectoryDataset(
+        t=t, q=q, v=v, a=a, tau=tau, robot=robot.name, contact_forces=contact,
+        trajectory=np.concatenate(trajs), extras={"tau_noiseless": tau_clean, **truth}, metadata=metadata,
+    )
