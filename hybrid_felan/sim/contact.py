@@ -7,8 +7,11 @@ Joint friction of the true robot (:meth:`TrueRobot.friction`) opposes the motion
 
 What is recorded, per sample (Pinocchio conventions, see :mod:`hybrid_felan.sim.mujoco_model`):
 
-- ``q, v, a``: state and acceleration at the sample (``a`` is MuJoCo's ``qacc`` of that step, the forward
-  dynamics at ``(q, v)``, converted);
+- ``q, v, a``: state and acceleration at the sample; ``a = M⁻¹(applied + Jᵀ·contact forces − bias)`` from
+  MuJoCo's quantities of that step, converted: MuJoCo's ``qacc`` up to its constraint solver's convergence
+  (extras ``solver_gap`` (N,): ``max |qacc − a|`` in MuJoCo's coordinates, m/s² or rad/s², its maximum in
+  ``metadata['solver_acceleration_gap']``; usually < 1e-9, now and then ~1e-4 when a line search stops early
+  at a contact change);
 - ``tau`` (nv,): ``Sᵀτ_motor``, the motor torques (zero on the base rows);
 - ``contact_forces[frame]`` (3,): world-frame force of the floor on that foot (sum over its contacts);
 - extras ``friction`` (nv,): joint friction torque (``Sᵀ`` of ``true_robot.friction(v)``), applied as
@@ -440,10 +443,12 @@ def simulate_contact(true_robot, config: ContactSimConfig | None = None, *,
     moments = np.zeros((n_record, n_feet, 3))
     points = np.zeros((n_record, n_feet, 3))
     in_contact = np.zeros((n_record, n_feet), dtype=bool)
+    gap = np.zeros(n_record)
 
     jq, jv, ctrl_ids = mjr.joint_qpos, mjr.joint_qvel, mjr.actuator_ids
     base_body = mjr.base_body_id
     buf = np.zeros(6)
+    gen_force = np.zeros((1, m.nv))
     bar = None
     if progress:
         from tqdm.auto import tqdm
@@ -468,7 +473,13 @@ def simulate_contact(true_robot, config: ContactSimConfig | None = None, *,
             tau_motor[i], friction[i], push_rec[i] = tau, fric, push[k]
         mujoco.mj_step(m, d)
         if record:
-            qacc[i] = d.qacc
+            # The acceleration that the recorded forces produce, M⁻¹(smooth + Jᵀ·contact forces), from the
+            # step's factorised M: it equals d.qacc up to the solver's convergence, which now and then stops
+            # early (a failed line search near a contact change, ~1e-4 m/s²); this keeps the recorded
+            # equation of motion exact, the integrated trajectory is unchanged.
+            np.add(d.qfrc_smooth, d.qfrc_constraint, out=gen_force[0])
+            mujoco.mj_solveM(m, d, qacc[i:i + 1], gen_force)
+            gap[i] = np.abs(qacc[i] - d.qacc).max()
             for c in range(d.ncon):
                 contact = d.contact[c]
                 g1, g2 = int(contact.geom[0]), int(contact.geom[1])
@@ -503,7 +514,7 @@ def simulate_contact(true_robot, config: ContactSimConfig | None = None, *,
     tau_full[:, act] = tau_motor
     friction_full = np.zeros((n_record, nv))
     friction_full[:, act] = friction
-    extras: dict[str, np.ndarray] = {"friction": friction_full}
+    extras: dict[str, np.ndarray] = {"friction": friction_full, "solver_gap": gap}
     if robot.floating_base:
         rot = quat_xyzw_to_matrix(q[:, 3:7])
         lin, omega = v[:, :3], v[:, 3:6]
@@ -540,6 +551,7 @@ def simulate_contact(true_robot, config: ContactSimConfig | None = None, *,
         "kd": kd.tolist(),
         "feet": [dataclasses.asdict(f) for f in mjr.feet],
         "contact_frames": [f.frame for f in mjr.feet],
+        "solver_acceleration_gap": float(gap.max()),
         "conventions": "Pinocchio: q quaternion xyzw, base twist local; forces world frame, on the robot",
     }
     return TrajectoryDataset(
