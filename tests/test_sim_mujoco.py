@@ -195,6 +195,8 @@ def test_recorded_acceleration_imu_and_friction_are_consistent(robots):
     rnea = true.robot.rnea(ds.q, ds.v, ds.a)
     _, _, full = _contact_balance(true.robot, ds)
     assert _relative(rnea - full, rnea) < 1e-10
+    parts = ds.extras["inertial"] + ds.extras["coriolis"] + ds.extras["gravity"]
+    assert _relative(parts - rnea, rnea) < 1e-12
     # metadata carry the config and seeds, and survive a save / load
     assert ds.metadata["config"] == config.to_dict() and ds.metadata["true_robot_seed"] == 4
 

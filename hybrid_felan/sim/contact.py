@@ -14,15 +14,16 @@ What is recorded, per sample (Pinocchio conventions, see :mod:`hybrid_felan.sim.
   at a contact change);
 - ``tau`` (nv,): ``Sᵀτ_motor``, the motor torques (zero on the base rows);
 - ``contact_forces[frame]`` (3,): world-frame force of the floor on that foot (sum over its contacts);
-- extras ``friction`` (nv,): joint friction torque (``Sᵀ`` of ``true_robot.friction(v)``), applied as
-  ``−friction``; ``push`` (nv,): generalised force of the base push; ``push_force`` (3,): the push, world
+- extras ``inertial``, ``coriolis``, ``gravity`` (nv,): the true robot's ``H a``, ``C ν``, ``g`` (Pinocchio,
+  see :func:`hybrid_felan.sim.excitation.decomposition_truth`); ``friction`` (nv,): joint friction torque
+  (``Sᵀ`` of ``true_robot.friction(v)``), applied as ``−friction``; ``push`` (nv,): generalised force of the base push; ``push_force`` (3,): the push, world
   frame, at the base body's centre of mass; ``contact_moment`` (n_feet, 3): world-frame moment of each
   foot's contact forces about the contact frame's origin (the force acts on the foot sphere's surface, not
   at the frame origin); ``contact_point`` (n_feet, 3): world position where it acts (NaN-free: the frame
   origin when the foot is in the air); ``contact_state`` (n_feet,) bool; ``imu_gyro`` (3,) base-frame
   angular velocity, rad/s; ``imu_acc`` (3,) base-frame specific force ``Rᵀ(p̈ − g)`` at the base origin, m/s².
 
-With these the true robot's equation of motion holds exactly (to MuJoCo's solver tolerance)::
+With these the true robot's equation of motion holds to rounding (about 1e-15 relative)::
 
     rnea_true(q, v, a) = tau − friction + push + Σ_c (J_c,linᵀ f_c + J_c,angᵀ m_c)
 
@@ -47,6 +48,7 @@ from ..data.dataset import TrajectoryDataset
 from ..errors import ConfigError, SimulationError, unknown_name_error
 from ..robots.robot_model import RobotModel
 from ..robots.true_robot import PerturbationBounds, TrueRobot, friction_torque, make_true_robot
+from .excitation import decomposition_truth
 from .mujoco_model import MujocoRobot, build_mujoco_model, foot_geometries, quat_xyzw_to_matrix
 
 __all__ = [
@@ -514,7 +516,11 @@ def simulate_contact(true_robot, config: ContactSimConfig | None = None, *,
     tau_full[:, act] = tau_motor
     friction_full = np.zeros((n_record, nv))
     friction_full[:, act] = friction
-    extras: dict[str, np.ndarray] = {"friction": friction_full, "solver_gap": gap}
+    truth = decomposition_truth(true, q, v, a)
+    extras: dict[str, np.ndarray] = {
+        "inertial": truth["inertial"], "coriolis": truth["coriolis"], "gravity": truth["gravity"],
+        "friction": friction_full, "solver_gap": gap,
+    }
     if robot.floating_base:
         rot = quat_xyzw_to_matrix(q[:, 3:7])
         lin, omega = v[:, :3], v[:, 3:6]
