@@ -1,0 +1,237 @@
+"""``hybrid-felan simulate``: make a data set from a true robot and a scenario, with a progress bar.
+
+The true robot is the catalogue robot's CAD model perturbed (seeded), with optional payload, armature and
+joint friction. Settings come from a JSON config file and/or flags; flags override the file; unknown keys
+are errors. The data set's metadata carry the full config, including the true robot's inertial parameters
+and friction, so that a data set explains itself.
+
+Config file layout (every key optional)::
+
+    {
+      "robot": "panda",
+      "scenario": "excitation",
+      "true_robot": {"seed": 0, "perturb": {"mass": 0.1, "com": 0.01, "inertia": 0.1},
+                     "payload": {"frame": "panda_link8", "mass": 1.0, "com": [0, 0, 0.05]},
+                     "armature": 0.0, "coulomb": 0.0, "viscous": 0.0},
+      "simulation": {...the scenario's config keys (ExcitationConfig, FreeFloatingConfig, ContactSimConfig)...}
+    }
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hybrid_felan.errors import ConfigError, unknown_name_error
+from hybrid_felan.robots import Payload, PerturbationBounds, RobotModel, TrueRobot, make_true_robot
+from hybrid_felan.sim.scenarios import get_scenario, scenario_names
+
+HELP = "Simulate a true robot (perturbed CAD, payload, friction) in a scenario and write a data set (.npz)."
+
+_TOP_KEYS = ("robot", "scenario", "true_robot", "simulation")
+_TRUE_ROBOT_KEYS = ("seed", "perturb", "payload", "armature", "coulomb", "viscous")
+_PAYLOAD_KEYS = ("frame", "mass", "com", "inertia")
+_PERTURB_KEYS = ("mass", "com", "inertia")
+# flag -> scenario config field
+_FLAG_FIELDS = {"samples": "n_samples", "duration": "duration", "dt": "dt", "seed": "seed",
+                "trajectories": "n_trajectories"}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--robot", help=f"catalogue robot ({', '.join(RobotModel.available())})")
+    parser.add_argument("--scenario", help=f"one of {', '.join(scenario_names())}")
+    parser.add_argument("--config", type=Path, help="JSON config file (flags override it)")
+    parser.add_argument("--out", type=Path, required=True, help="output data set (.npz)")
+    parser.add_argument("--force", action="store_true", help="overwrite an existing output file")
+    sim = parser.add_argument_group("simulation (override the config file's 'simulation')")
+    sim.add_argument("--samples", type=int, help="samples per trajectory (excitation: n_samples)")
+    sim.add_argument("--duration", type=float, help="simulated time per trajectory, s (free_floating, contact)")
+    sim.add_argument("--dt", type=float, help="sampling / integration period, s (excitation, free_floating)")
+    sim.add_argument("--trajectories", type=int, help="number of trajectories (excitation, free_floating)")
+    sim.add_argument("--seed", type=int, help="simulation seed (also the true robot's unless --robot-seed)")
+    sim.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                     help="any scenario setting; VALUE is parsed as JSON when it can be (repeatable)")
+    sim.add_argument("--no-progress", action="store_true", help="no progress bar")
+    true = parser.add_argument_group("true robot (override the config file's 'true_robot')")
+    true.add_argument("--robot-seed", type=int, help="seed of the CAD perturbation (default: --seed, else 0)")
+    true.add_argument("--perturb", type=float, metavar="REL",
+                      help="relative bound of the mass and inertia perturbation (0: CAD bodies)")
+    true.add_argument("--perturb-com", type=float, metavar="M", help="bound of the CoM shift per axis, m")
+    true.add_argument("--payload-mass", type=float, metavar="KG", help="add a payload of this mass")
+    true.add_argument("--payload-frame", help="frame carrying the payload (default: the robot's end effector)")
+    true.add_argument("--payload-com", type=float, nargs=3, metavar=("X", "Y", "Z"),
+                      help="payload centre of mass in its frame, m")
+    true.add_argument("--armature", type=float, help="rotor armature of every joint, kg·m²")
+    true.add_argument("--coulomb", type=float, help="Coulomb friction of every joint, N·m")
+    true.add_argument("--viscous", type=float, help="viscous friction of every joint, N·m·s/rad")
+
+
+def _check_keys(values: Any, valid: tuple[str, ...], where: str) -> dict:
+    if not isinstance(values, dict):
+        raise ConfigError(f"{where} must be a JSON object, got {type(values).__name__}")
+    for key in values:
+        if key not in valid:
+            raise unknown_name_error(f"{where} key", key, valid, cls=ConfigError)
+    return dict(values)
+
+
+def _read_config(path: Path | None) -> dict:
+    if path is None:
+        return {}
+    if not path.is_file():
+        raise ConfigError(f"config file not found: {path}")
+    try:
+        values = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise ConfigError(f"config file {path} is not valid JSON: {err}") from err
+    config = _check_keys(values, _TOP_KEYS, "config")
+    config["true_robot"] = _check_keys(config.get("true_robot", {}), _TRUE_ROBOT_KEYS, "true_robot")
+    if not isinstance(config.get("simulation", {}), dict):
+        raise ConfigError("config 'simulation' must be a JSON object of the scenario's settings")
+    return config
+
+
+def _parse_set(items: list[str]) -> dict:
+    out = {}
+    for item in items:
+        if "=" not in item:
+            raise ConfigError(f"--set expects KEY=VALUE, got {item!r}")
+        key, raw = item.split("=", 1)
+        try:
+            out[key.strip()] = json.loads(raw)
+        except json.JSONDecodeError:
+            out[key.strip()] = raw
+    return out
+
+
+def build_true_robot(cad: RobotModel, spec: dict) -> TrueRobot:
+    """The true robot from a ``true_robot`` config section (see the module docstring)."""
+    spec = _check_keys(spec, _TRUE_ROBOT_KEYS, "true_robot")
+    perturb = spec.get("perturb", {})
+    if isinstance(perturb, (int, float)):
+        perturb = {"mass": float(perturb), "inertia": float(perturb)}
+    bounds = PerturbationBounds(**_check_keys(perturb, _PERTURB_KEYS, "true_robot.perturb"))
+    payload = None
+    if spec.get("payload") is not None:
+        p = _check_keys(spec["payload"], _PAYLOAD_KEYS, "true_robot.payload")
+        frame = p.get("frame") or cad.end_effector
+        if frame is None:
+            raise ConfigError(f"{cad.name} has no end effector: give the payload's frame (--payload-frame)")
+        if "mass" not in p:
+            raise ConfigError("true_robot.payload needs a 'mass'")
+        kwargs = {"frame": frame, "mass": float(p["mass"]), "com": tuple(float(x) for x in p.get("com", (0, 0, 0)))}
+        if "inertia" in p:
+            kwargs["inertia"] = tuple(tuple(float(x) for x in row) for row in p["inertia"])
+        payload = Payload(**kwargs)
+    return make_true_robot(
+        cad, seed=int(spec.get("seed", 0)), bounds=bounds, payload=payload,
+        armature=spec.get("armature", 0.0), coulomb=spec.get("coulomb", 0.0), viscous=spec.get("viscous", 0.0),
+    )
+
+
+def describe_true_robot(true: TrueRobot) -> dict:
+    """JSON-serialisable description of a true robot (parameters in Pinocchio's order, per body)."""
+    return {
+        "seed": int(true.seed),
+        "bounds": dataclasses.asdict(true.bounds),
+        "payload": None if true.payload is None else {
+            "frame": true.payload.frame, "mass": true.payload.mass, "com": list(true.payload.com),
+            "inertia": [list(row) for row in true.payload.inertia],
+        },
+        "armature": true.robot.armature.tolist(),
+        "coulomb": np.asarray(true.coulomb).tolist(),
+        "viscous": np.asarray(true.viscous).tolist(),
+        "joint_names": list(true.robot.joint_names),
+        "body_names": list(true.robot.body_names),
+        "parameters": true.true_parameters().tolist(),
+        "cad_parameters": true.cad.inertial_parameters().tolist(),
+        "total_mass": true.robot.total_mass,
+        "cad_total_mass": true.cad.total_mass,
+    }
+
+
+def _jsonable(obj):
+    if hasattr(obj, "tolist"):
+        return obj.tolist()
+    raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
+
+
+def run(args: argparse.Namespace) -> int:
+    config = _read_config(args.config)
+    robot_name = args.robot or config.get("robot")
+    scenario_name = args.scenario or config.get("scenario")
+    if robot_name is None:
+        raise ConfigError(f"no robot: give --robot (one of {', '.join(RobotModel.available())})")
+    if scenario_name is None:
+        raise ConfigError(f"no scenario: give --scenario (one of {', '.join(scenario_names())})")
+    out = args.out if args.out.suffix == ".npz" else args.out.with_suffix(".npz")
+    if out.exists() and not args.force:
+        raise ConfigError(f"{out} exists: choose another --out or pass --force to overwrite it")
+    scenario = get_scenario(scenario_name)
+    cad = RobotModel.from_name(robot_name)
+    if scenario.floating_base is not None and scenario.floating_base != cad.floating_base:
+        kind = "a floating" if scenario.floating_base else "a fixed"
+        raise ConfigError(f"scenario {scenario_name!r} needs {kind}-base robot; {robot_name!r} is not one")
+
+    # scenario settings: file, then flags
+    sim_values = dict(config.get("simulation", {}))
+    fields = [f.name for f in dataclasses.fields(scenario.config_class)]
+    for flag, field in _FLAG_FIELDS.items():
+        value = getattr(args, flag)
+        if value is None:
+            continue
+        if field not in fields:
+            raise ConfigError(
+                f"--{flag} does not apply to scenario {scenario_name!r} (no setting {field!r}); "
+                f"its settings: {', '.join(fields)}"
+            )
+        sim_values[field] = value
+    sim_values.update(_parse_set(args.set))
+    sim_config = scenario.config_class.from_dict(sim_values)
+
+    # true robot: file, then flags
+    true_spec = dict(config.get("true_robot", {}))
+    if args.robot_seed is not None:
+        true_spec["seed"] = args.robot_seed
+    elif "seed" not in true_spec and args.seed is not None:
+        true_spec["seed"] = args.seed
+    perturb = true_spec.get("perturb", {})
+    perturb = {"mass": float(perturb), "inertia": float(perturb)} if isinstance(perturb, (int, float)) else dict(perturb)
+    if args.perturb is not None:
+        perturb.update(mass=args.perturb, inertia=args.perturb)
+    if args.perturb_com is not None:
+        perturb["com"] = args.perturb_com
+    true_spec["perturb"] = perturb
+    if args.payload_mass is not None or args.payload_frame is not None or args.payload_com is not None:
+        payload = dict(true_spec.get("payload") or {})
+        for key, value in (("mass", args.payload_mass), ("frame", args.payload_frame), ("com", args.payload_com)):
+            if value is not None:
+                payload[key] = value
+        true_spec["payload"] = payload
+    for key in ("armature", "coulomb", "viscous"):
+        if getattr(args, key) is not None:
+            true_spec[key] = getattr(args, key)
+    true = build_true_robot(cad, true_spec)
+
+    dataset = scenario.simulate(true, sim_config, progress=not args.no_progress)
+    to_dict = getattr(sim_config, "to_dict", None)
+    metadata = dict(dataset.metadata)
+    metadata["simulate"] = {
+        "robot": robot_name,
+        "scenario": scenario_name,
+        "simulation": to_dict() if to_dict else dataclasses.asdict(sim_config),
+        "true_robot_config": true_spec,
+        "true_robot": describe_true_robot(true),
+        "config_file": None if args.config is None else str(args.config),
+    }
+    dataset = dataclasses.replace(dataset, metadata=json.loads(json.dumps(metadata, default=_jsonable)))
+    path = dataset.save(out)
+    print(f"wrote {len(dataset)} samples ({len(dataset.trajectories)} trajectories) of {robot_name!r}, "
+          f"scenario {scenario_name!r}, to {path}", file=sys.stdout)
+    return 0
