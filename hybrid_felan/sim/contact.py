@@ -16,8 +16,8 @@ What is recorded, per sample (Pinocchio conventions, see :mod:`hybrid_felan.sim.
 - ``contact_forces[frame]`` (3,): world-frame force of the floor on that foot (sum over its contacts);
 - extras ``inertial``, ``coriolis``, ``gravity`` (nv,): the true robot's ``H a``, ``C ν``, ``g`` (Pinocchio,
   see :func:`hybrid_felan.sim.excitation.decomposition_truth`); ``friction`` (nv,): joint friction torque
-  (``Sᵀ`` of ``true_robot.friction(v)``), applied as ``−friction``; ``push`` (nv,): generalised force of the base push; ``push_force`` (3,): the push, world
-  frame, at the base body's centre of mass; ``contact_moment`` (n_feet, 3): world-frame moment of each
+  (``Sᵀ`` of ``true_robot.friction(v)``), applied as ``−friction``; ``push`` (nv,): generalised force of the
+  base push; ``push_force`` (3,): the push, world frame, at the base body's centre of mass; ``contact_moment`` (n_feet, 3): world-frame moment of each
   foot's contact forces about the contact frame's origin (the force acts on the foot sphere's surface, not
   at the frame origin); ``contact_point`` (n_feet, 3): world position where it acts (NaN-free: the frame
   origin when the foot is in the air); ``contact_state`` (n_feet,) bool; ``imu_gyro`` (3,) base-frame
@@ -372,6 +372,29 @@ def _as_true_robot(robot) -> TrueRobot:
     raise SimulationError(f"expected a TrueRobot or RobotModel, got {type(robot).__name__}")
 
 
+def _foot_contacts(m: mujoco.MjModel, d: mujoco.MjData, foot_of_geom: dict[int, int], forces: np.ndarray,
+                   moments: np.ndarray, points: np.ndarray, in_contact: np.ndarray) -> None:
+    """Accumulate, per foot, the world-frame contact force on the robot (n_feet, 3), ``Σ p × f`` about the
+    world origin (n_feet, 3), the contact point and whether it pushes (in place, after a step's forward)."""
+    wrench = np.zeros(6)
+    for c in range(d.ncon):
+        contact = d.contact[c]
+        g1, g2 = int(contact.geom[0]), int(contact.geom[1])
+        foot = foot_of_geom.get(g2, foot_of_geom.get(g1))
+        if foot is None:
+            continue
+        mujoco.mj_contactForce(m, d, c, wrench)
+        # in the contact frame (rows: normal, tangents), the force of geom1 on geom2
+        f = contact.frame.reshape(3, 3).T @ wrench[:3]
+        if g2 not in foot_of_geom:
+            f = -f
+        p = contact.pos
+        forces[foot] += f
+        moments[foot] += (p[1] * f[2] - p[2] * f[1], p[2] * f[0] - p[0] * f[2], p[0] * f[1] - p[1] * f[0])
+        points[foot] = p
+        in_contact[foot] |= wrench[0] > 0
+
+
 def simulate_contact(true_robot, config: ContactSimConfig | None = None, *,
                      progress: bool = False) -> TrajectoryDataset:
     """Simulate the true robot standing, excited and pushed, in MuJoCo; record a data set.
@@ -449,7 +472,6 @@ def simulate_contact(true_robot, config: ContactSimConfig | None = None, *,
 
     jq, jv, ctrl_ids = mjr.joint_qpos, mjr.joint_qvel, mjr.actuator_ids
     base_body = mjr.base_body_id
-    buf = np.zeros(6)
     gen_force = np.zeros((1, m.nv))
     bar = None
     if progress:
@@ -482,23 +504,7 @@ def simulate_contact(true_robot, config: ContactSimConfig | None = None, *,
             np.add(d.qfrc_smooth, d.qfrc_constraint, out=gen_force[0])
             mujoco.mj_solveM(m, d, qacc[i:i + 1], gen_force)
             gap[i] = np.abs(qacc[i] - d.qacc).max()
-            for c in range(d.ncon):
-                contact = d.contact[c]
-                g1, g2 = int(contact.geom[0]), int(contact.geom[1])
-                foot = foot_of_geom.get(g2, foot_of_geom.get(g1))
-                if foot is None:
-                    continue
-                mujoco.mj_contactForce(m, d, c, buf)
-                # the contact-frame force acts on geom2 (normal points from geom1 to geom2)
-                f = contact.frame.reshape(3, 3).T @ buf[:3]
-                if g2 not in foot_of_geom:
-                    f = -f
-                p = contact.pos
-                forces[i, foot] += f
-                # Σ p × f (world origin); the moment about the frame origin follows after the loop
-                moments[i, foot] += (p[1] * f[2] - p[2] * f[1], p[2] * f[0] - p[0] * f[2], p[0] * f[1] - p[1] * f[0])
-                points[i, foot] = p
-                in_contact[i, foot] |= buf[0] > 0
+            _foot_contacts(m, d, foot_of_geom, forces[i], moments[i], points[i], in_contact[i])
             if not np.all(np.isfinite(d.qacc)) or (floating and d.qpos[2] < 0):
                 raise SimulationError(
                     f"{robot.name}: MuJoCo simulation diverged at t = {t_all[k]:.3f} s (base height "
@@ -540,7 +546,7 @@ def simulate_contact(true_robot, config: ContactSimConfig | None = None, *,
     if n_feet:
         # where a foot is in the air, report its frame origin as the (unused) contact point
         origins = np.stack([robot.frame_position(q, f.frame) for f in mjr.feet], axis=1)
-        moments -= np.cross(origins, forces)
+        moments -= np.cross(origins, forces)  # Σ (p − o) × f: about each contact frame's origin
         points = np.where(in_contact[..., None], points, origins)
         contact_forces = {f.frame: forces[:, k] for k, f in enumerate(mjr.feet)}
         extras.update({"contact_moment": moments, "contact_point": points, "contact_state": in_contact})
