@@ -3,9 +3,10 @@ differences (gradcheck), Moreau's decomposition for the PSD part, and the CAD ch
 
 from __future__ import annotations
 
+import json
+import pickle
 import subprocess
 import sys
-import json
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +16,7 @@ from scipy.optimize import minimize
 
 from hybrid_felan.conventions import pseudo_inertia
 from hybrid_felan.errors import ConfigError, HybridFelanError
+from hybrid_felan.models._consistency_core import project_numpy
 from hybrid_felan.models.consistency import (
     ChainConsistencyProjection,
     ConsistencyError,
@@ -229,6 +231,22 @@ def test_matches_cad_chains_of_a_pinocchio_robot(robots):
     assert violations(proj, mp2, hp2, lo, hi) <= 1e-9
 
 
+def test_numpy_path_matches_and_imports_no_torch():
+    rng = np.random.default_rng(13)
+    m, h, lo, hi = random_case(rng, 30, 5, per_sample_box=True)
+    proj = ChainConsistencyProjection(NAMES5, 0.5, total_mass=14.0, base_mass=3.0)
+    mp, hp = proj(m, h, lo, hi)
+    mn, hn = project_numpy(proj.spec, m.numpy(), h.numpy(), lo.numpy(), hi.numpy())
+    assert np.array_equal(mn, mp.numpy()) and np.array_equal(hn, hp.numpy())
+    code = ("import sys, pickle, numpy as np\n"
+            "from hybrid_felan.models._consistency_core import project_numpy\n"
+            "spec = pickle.loads(sys.stdin.buffer.read())\n"
+            "m, h = project_numpy(spec, np.array([-1.0, 2, 3, 4, 5]), np.zeros((5, 3)))\n"
+            "assert abs(m.sum() + 3.0 - 14.0) < 1e-12 and m.min() >= 0.5\n"
+            "assert 'torch' not in sys.modules, 'the NumPy path imported torch'\n")
+    subprocess.run([sys.executable, "-c", code], input=pickle.dumps(proj.spec), check=True, timeout=60)
+
+
 # ----------------------------------------------------------------------------- gradients
 def _strict_cases(proj, m, h, lo, hi, margin=1e-3):
     """Samples whose every row is clearly active (ν > margin) or clearly inactive (slack > margin)."""
@@ -257,6 +275,18 @@ def test_gradcheck_active_constraints(total):
     act = sol.active[keep]
     assert act[:, :3].any() and act[:, 3:12].any() and act[:, 12:].any(), "mass, lower and upper CoM rows active"
     m, h, lo, hi = (t[keep].clone().requires_grad_() for t in (m, h, lo, hi))
+    assert torch.autograd.gradcheck(lambda *a: proj(*a), (m, h, lo, hi), eps=1e-6, atol=1e-7)
+
+
+def test_gradcheck_active_shared_box():
+    """A (K, 3) box shared by the batch: its gradient sums over the samples."""
+    rng = np.random.default_rng(14)
+    m, h, lo, hi = random_case(rng, 40, 3)
+    proj = ChainConsistencyProjection(NAMES3, 0.5, total_mass=6.0, base_mass=1.0, method="active_set")
+    keep = _strict_cases(proj, m, h, lo, hi)[:5]
+    assert keep.size == 5 and proj.last_solution.active[keep][:, 3:].any()
+    m, h = (t[keep].clone().requires_grad_() for t in (m, h))
+    lo, hi = lo.clone().requires_grad_(), hi.clone().requires_grad_()
     assert torch.autograd.gradcheck(lambda *a: proj(*a), (m, h, lo, hi), eps=1e-6, atol=1e-7)
 
 

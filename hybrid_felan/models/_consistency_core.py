@@ -47,6 +47,7 @@ __all__ = [
     "build_rows",
     "solve_projection",
     "projection_vjp",
+    "project_numpy",
 ]
 
 METHODS = ("proxsuite", "active_set")
@@ -394,6 +395,23 @@ def _heuristic_active_set(spec, xhat, G, b):
     return act
 
 
+def _snap_active_bounds(spec: ProjectionSpec, rows: ConstraintRows, x: np.ndarray, act: np.ndarray) -> None:
+    """Set active bound rows exactly (``m_k = m_min_k``, then ``h_kj = lo_kj·m_k`` or ``hi_kj·m_k``), in place.
+
+    The polished point meets them to rounding already; this removes the last ulp, so that active bounds
+    hold exactly (only the total-mass equality is then met to rounding).
+    """
+    k = spec.n_chains
+    for i in np.flatnonzero(rows.kind == 0):
+        c = rows.chain[i]
+        x[:, c] = np.where(act[:, i], rows.b[:, i], x[:, c])
+    for i in np.flatnonzero(rows.kind != 0):
+        c, j = rows.chain[i], rows.axis[i]
+        bound = -rows.G[:, i, c] if rows.kind[i] == 1 else rows.G[:, i, c]
+        col = k + 3 * c + j
+        x[:, col] = np.where(act[:, i], bound * x[:, c], x[:, col])
+
+
 def solve_projection(spec: ProjectionSpec, xhat: np.ndarray, rows: ConstraintRows) -> ProjectionSolution:
     """Project a batch ``xhat`` (B, n) float64 onto the consistent set (see the module docstring)."""
     batch, n = xhat.shape
@@ -403,6 +421,7 @@ def solve_projection(spec: ProjectionSpec, xhat: np.ndarray, rows: ConstraintRow
     x = xhat.copy()
     nu = np.zeros((batch, r))
     mu = np.zeros((batch, spec.n_eq))
+    snap = np.zeros((batch, r), dtype=bool)
     slack0 = np.einsum("brn,bn->br", G, xhat) - b
     feasible = (slack0 >= 0.0).all(axis=1)
     if spec.n_eq:
@@ -415,11 +434,13 @@ def solve_projection(spec: ProjectionSpec, xhat: np.ndarray, rows: ConstraintRow
             xs, nus, mus, act, conv, steps = _polish(spec, xhat[idx], G[idx], b[idx], start, tol_p[idx], tol_d[idx])
             n_refine += steps
             redo = ~conv
+            acts = act & conv[:, None]
         else:
             xs = np.empty((idx.size, n))
             nus = np.zeros((idx.size, r))
             mus = np.zeros((idx.size, spec.n_eq))
             redo = np.ones(idx.size, dtype=bool)
+            acts = np.zeros((idx.size, r), dtype=bool)
         if redo.any():
             sub = idx[redo]
             starts, x_qp = [], []
@@ -429,7 +450,7 @@ def solve_projection(spec: ProjectionSpec, xhat: np.ndarray, rows: ConstraintRow
                 starts.append((zq[:r] < -tol_d[i]) | (slack <= 1e3 * spec.eps * max(1.0, abs(xq).max())))
                 x_qp.append(xq)
             n_qp += sub.size
-            x2, nu2, mu2, _, conv2, steps = _polish(spec, xhat[sub], G[sub], b[sub], np.array(starts),
+            x2, nu2, mu2, act2, conv2, steps = _polish(spec, xhat[sub], G[sub], b[sub], np.array(starts),
                                                     tol_p[sub], tol_d[sub])
             n_refine += steps
             if not conv2.all():
@@ -441,7 +462,9 @@ def solve_projection(spec: ProjectionSpec, xhat: np.ndarray, rows: ConstraintRow
                 x_qp = np.array(x_qp)
                 x2[~conv2] = x_qp[~conv2]
             xs[redo], nus[redo], mus[redo] = x2, nu2, mu2
-        x[idx], nu[idx], mu[idx] = xs, nus, mus
+            acts[redo] = act2 & conv2[:, None]
+        x[idx], nu[idx], mu[idx], snap[idx] = xs, nus, mus, acts
+        _snap_active_bounds(spec, rows, x, snap)
     active = nu > tol_d[:, None]
     return ProjectionSolution(x=x, nu=nu, mu=mu, active=active, feasible_input=feasible, n_qp=n_qp, n_refine=n_refine)
 
@@ -466,3 +489,51 @@ def projection_vjp(spec: ProjectionSpec, rows: ConstraintRows, sol: ProjectionSo
         y_in = np.where(sol.active, -sol.nu, 0.0)
         grad_g = -(wi[..., None] * sol.x[:, None, :] + y_in[..., None] * wx[:, None, :])
     return grad_xhat, grad_g
+
+
+def project_numpy(spec: ProjectionSpec, m: np.ndarray, h: np.ndarray, lo: np.ndarray | None = None,
+                  hi: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The projection in NumPy (float64, no torch), for the exported evaluator.
+
+    Parameters
+    ----------
+    spec : ProjectionSpec
+        e.g. ``ChainConsistencyProjection(...).spec`` (a frozen, picklable dataclass).
+    m : (B, K) or (K,) kg
+    h : (B, K, 3) or (K, 3) kg·m, base frame
+    lo, hi : (K, 3) or (B, K, 3) m, CoM box (±inf: no bound), or None
+
+    Returns
+    -------
+    m_proj, h_proj with the shapes of ``m`` and ``h`` (feasible samples returned unchanged).
+    """
+    m = np.asarray(m, dtype=float)
+    h = np.asarray(h, dtype=float)
+    single = m.ndim == 1
+    if single:
+        m, h = m[None], h[None]
+    k = spec.n_chains
+    if m.ndim != 2 or m.shape[1] != k or h.shape != (m.shape[0], k, 3):
+        raise ConsistencyError(f"m must be (B, {k}) and h (B, {k}, 3) for chains {list(spec.chain_names)}, "
+                               f"got {np.shape(m)} and {np.shape(h)}")
+    batch = m.shape[0]
+    bounds = []
+    for name, value in (("lo", lo), ("hi", hi)):
+        if value is None:
+            bounds.append(None)
+            continue
+        value = np.asarray(value, dtype=float)
+        if value.shape not in ((k, 3), (batch, k, 3)) or np.isnan(value).any():
+            raise ConsistencyError(f"{name} must be a NaN-free ({k}, 3) or ({batch}, {k}, 3) array, "
+                                   f"got shape {value.shape}")
+        bounds.append(np.broadcast_to(value, (batch, k, 3)))
+    if bounds[0] is not None and bounds[1] is not None and (bounds[0] > bounds[1]).any():
+        b, c, j = np.argwhere(bounds[0] > bounds[1])[0]
+        raise ConsistencyError(f"empty CoM box for chain {spec.chain_names[c]!r}, axis {'xyz'[j]}")
+    if not (np.isfinite(m).all() and np.isfinite(h).all()):
+        raise ConsistencyError("non-finite mass or first moment")
+    xhat = np.concatenate([m, h.reshape(batch, 3 * k)], axis=1)
+    sol = solve_projection(spec, xhat, build_rows(spec, batch, *bounds))
+    x = np.where(sol.feasible_input[:, None], xhat, sol.x)
+    m_out, h_out = x[:, :k], x[:, k:].reshape(batch, k, 3)
+    return (m_out[0], h_out[0]) if single else (m_out, h_out)
