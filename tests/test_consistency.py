@@ -225,7 +225,7 @@ def test_matches_cad_chains_of_a_pinocchio_robot(robots):
     np.testing.assert_allclose(mp.numpy(), m.numpy(), rtol=0, atol=1e-12)
     np.testing.assert_allclose(hp.numpy(), h.numpy(), rtol=0, atol=1e-12)
     ip = project_rotational_inertia(mp, hp, inertia)
-    np.testing.assert_allclose(ip.numpy(), inertia.numpy(), rtol=0, atol=1e-12)
+    assert torch.equal(ip, inertia)
     # an over-heavy arm-less robot: masses change, the total is met, centres of mass stay in their boxes
     mp2, hp2 = proj(m * 1.3, h * 1.3, lo, hi)
     assert violations(proj, mp2, hp2, lo, hi) <= 1e-9

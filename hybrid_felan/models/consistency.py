@@ -338,8 +338,8 @@ def project_rotational_inertia(m: torch.Tensor, h: torch.Tensor, inertia: torch.
 
     Returns
     -------
-    (..., K, 3, 3) kg·m², the corrected rotational inertia (unchanged, up to symmetrisation rounding,
-    where ``J`` is already consistent with margin ``min_eigenvalue``).
+    (..., K, 3, 3) kg·m², the corrected rotational inertia (the input itself, bit for bit, where ``J``
+    is already consistent with margin ``min_eigenvalue``).
 
     Raises
     ------
@@ -357,7 +357,11 @@ def project_rotational_inertia(m: torch.Tensor, h: torch.Tensor, inertia: torch.
     trace = inertia.diagonal(dim1=-2, dim2=-1).sum(-1)
     sigma = 0.5 * trace[..., None, None] * eye - inertia
     outer = h[..., :, None] * h[..., None, :] / m[..., None, None]
-    sigma_c = psd_clip(sigma - outer, min_eigenvalue)
-    sigma_new = sigma_c + outer
-    return sigma_new.diagonal(dim1=-2, dim2=-1).sum(-1)[..., None, None] * eye - sigma_new
+    sigma_about_com = sigma - outer
+    sigma_new = psd_clip(sigma_about_com, min_eigenvalue) + outer
+    rebuilt = sigma_new.diagonal(dim1=-2, dim2=-1).sum(-1)[..., None, None] * eye - sigma_new
+    # consistent inputs come back bit for bit (and with an identity Jacobian)
+    sym = 0.5 * (sigma_about_com + sigma_about_com.transpose(-1, -2)).detach().to(torch.float64)
+    keep = torch.linalg.eigvalsh(sym).amin(dim=-1) >= min_eigenvalue
+    return torch.where(keep[..., None, None], inertia, rebuilt)
 
