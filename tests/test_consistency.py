@@ -361,6 +361,10 @@ def test_bad_inputs_raise_clear_errors():
     hi[2, 1] = -0.2
     with pytest.raises(ConsistencyError, match="chain 'arm', axis y"):
         proj(m, h, lo, hi)
+    lo_inf = lo.clone()
+    lo_inf[0, 2] = np.inf
+    with pytest.raises(ConsistencyError, match="lo of chain 'FL', axis z is \\+inf"):
+        proj(m, h, lo_inf, None)
     bad = m.clone()
     bad[1, 1] = float("nan")
     with pytest.raises(ConsistencyError, match="chain 'FR'"):

@@ -251,8 +251,8 @@ def _tolerances(spec: ProjectionSpec, xhat: np.ndarray):
     scale = np.maximum(1.0, np.abs(xhat).max(axis=1))
     if spec.total_mass is not None:
         scale = np.maximum(scale, abs(spec.total_mass))
-    tol_p = 1e-11 * scale
-    tol_d = 1e-11 * scale * spec.w_diag.max()
+    tol_p = 1e-12 * scale
+    tol_d = 1e-12 * scale * spec.w_diag.max()
     return tol_p, tol_d
 
 
@@ -526,6 +526,8 @@ def project_numpy(spec: ProjectionSpec, m: np.ndarray, h: np.ndarray, lo: np.nda
         if value.shape not in ((k, 3), (batch, k, 3)) or np.isnan(value).any():
             raise ConsistencyError(f"{name} must be a NaN-free ({k}, 3) or ({batch}, {k}, 3) array, "
                                    f"got shape {value.shape}")
+        if (value == (np.inf if name == "lo" else -np.inf)).any():
+            raise ConsistencyError(f"{name} has a {'+' if name == 'lo' else '-'}inf entry: an empty CoM box")
         bounds.append(np.broadcast_to(value, (batch, k, 3)))
     if bounds[0] is not None and bounds[1] is not None and (bounds[0] > bounds[1]).any():
         b, c, j = np.argwhere(bounds[0] > bounds[1])[0]

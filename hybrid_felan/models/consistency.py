@@ -180,6 +180,11 @@ class ChainConsistencyProjection(torch.nn.Module):
             raise ConsistencyError(f"{name} must have shape ({k}, 3) or ({batch}, {k}, 3), got {tuple(t.shape)}")
         if torch.isnan(t).any():
             raise ConsistencyError(f"{name} contains NaN")
+        wrong_inf = torch.isposinf(t) if name == "lo" else torch.isneginf(t)
+        if wrong_inf.any():
+            where = torch.nonzero(wrong_inf)[0].tolist()
+            raise ConsistencyError(f"{name} of chain {self.chain_names[where[-2]]!r}, axis {'xyz'[where[-1]]} is "
+                                   f"{'+' if name == 'lo' else '-'}inf: the CoM box is empty")
         return t
 
     def _check_finite(self, m, h):
