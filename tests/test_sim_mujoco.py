@@ -17,8 +17,9 @@ import mujoco
 import pinocchio as pin
 import pytest
 
-from hybrid_felan.errors import ConfigError, RobotModelError
-from hybrid_felan.robots import Payload, PerturbationBounds, make_true_robot
+from hybrid_felan.errors import ConfigError, RobotModelError, SimulationError
+from hybrid_felan.robots import Payload, PerturbationBounds, RobotModel, make_true_robot
+from hybrid_felan.sim.excitation import decomposition_truth
 from hybrid_felan.sim.contact import ContactSimConfig, simulate_contact, stance_configuration
 from hybrid_felan.sim.mujoco_model import build_mujoco_model, foot_geometries
 
@@ -197,6 +198,9 @@ def test_recorded_acceleration_imu_and_friction_are_consistent(robots):
     assert _relative(rnea - full, rnea) < 1e-10
     parts = ds.extras["inertial"] + ds.extras["coriolis"] + ds.extras["gravity"]
     assert _relative(parts - rnea, rnea) < 1e-12
+    truth = decomposition_truth(true, ds.q, ds.v, ds.a)  # CRBA and the Coriolis matrix
+    for key in ("inertial", "coriolis", "gravity", "friction"):
+        assert _relative(ds.extras[key] - truth[key], rnea) < 1e-12, key
     # metadata carry the config and seeds, and survive a save / load
     assert ds.metadata["config"] == config.to_dict() and ds.metadata["true_robot_seed"] == 4
 
@@ -250,6 +254,13 @@ def test_fixed_base_arm_is_simulated_without_floor(robots):
     rnea = true.robot.rnea(ds.q, ds.v, ds.a)
     assert _relative(rnea - (ds.tau - ds.extras["friction"]), rnea) < 1e-10
     assert np.all(ds.q.std(axis=0) > 1e-3)
+
+
+def test_floating_base_without_feet_is_refused(robots):
+    b1 = robots["b1"]
+    footless = RobotModel.from_urdf(b1.urdf_path, floating_base=True, name="b1_footless")
+    with pytest.raises(SimulationError, match="contact frames"):
+        simulate_contact(footless, ContactSimConfig(duration=0.1))
 
 
 def test_config_rejects_unknown_keys_and_bad_values():

@@ -15,8 +15,8 @@ What is recorded, per sample (Pinocchio conventions, see :mod:`hybrid_felan.sim.
 - ``tau`` (nv,): ``Sᵀτ_motor``, the motor torques (zero on the base rows);
 - ``contact_forces[frame]`` (3,): world-frame force of the floor on that foot (sum over its contacts);
 - extras ``inertial``, ``coriolis``, ``gravity`` (nv,): the true robot's ``H a``, ``C ν``, ``g`` (Pinocchio,
-  see :func:`hybrid_felan.sim.excitation.decomposition_truth`); ``friction`` (nv,): joint friction torque
-  (``Sᵀ`` of ``true_robot.friction(v)``), applied as ``−friction``; ``push`` (nv,): generalised force of the
+  the split of :func:`hybrid_felan.sim.excitation.decomposition_truth`); ``friction`` (nv,): joint friction
+  torque (``Sᵀ`` of ``true_robot.friction(v)``), applied as ``−friction``; ``push`` (nv,): generalised force of the
   base push; ``push_force`` (3,): the push, world frame, at the base body's centre of mass; ``contact_moment`` (n_feet, 3): world-frame moment of each
   foot's contact forces about the contact frame's origin (the force acts on the foot sphere's surface, not
   at the frame origin); ``contact_point`` (n_feet, 3): world position where it acts (NaN-free: the frame
@@ -48,7 +48,6 @@ from ..data.dataset import TrajectoryDataset
 from ..errors import ConfigError, SimulationError, unknown_name_error
 from ..robots.robot_model import RobotModel
 from ..robots.true_robot import PerturbationBounds, TrueRobot, friction_torque, make_true_robot
-from .excitation import decomposition_truth
 from .mujoco_model import MujocoRobot, build_mujoco_model, foot_geometries, quat_xyzw_to_matrix
 
 __all__ = [
@@ -372,27 +371,42 @@ def _as_true_robot(robot) -> TrueRobot:
     raise SimulationError(f"expected a TrueRobot or RobotModel, got {type(robot).__name__}")
 
 
-def _foot_contacts(m: mujoco.MjModel, d: mujoco.MjData, foot_of_geom: dict[int, int], forces: np.ndarray,
-                   moments: np.ndarray, points: np.ndarray, in_contact: np.ndarray) -> None:
-    """Accumulate, per foot, the world-frame contact force on the robot (n_feet, 3), ``Σ p × f`` about the
-    world origin (n_feet, 3), the contact point and whether it pushes (in place, after a step's forward)."""
-    wrench = np.zeros(6)
-    for c in range(d.ncon):
-        contact = d.contact[c]
-        g1, g2 = int(contact.geom[0]), int(contact.geom[1])
-        foot = foot_of_geom.get(g2, foot_of_geom.get(g1))
-        if foot is None:
-            continue
-        mujoco.mj_contactForce(m, d, c, wrench)
-        # in the contact frame (rows: normal, tangents), the force of geom1 on geom2
-        f = contact.frame.reshape(3, 3).T @ wrench[:3]
-        if g2 not in foot_of_geom:
-            f = -f
-        p = contact.pos
-        forces[foot] += f
-        moments[foot] += (p[1] * f[2] - p[2] * f[1], p[2] * f[0] - p[0] * f[2], p[0] * f[1] - p[1] * f[0])
-        points[foot] = p
-        in_contact[foot] |= wrench[0] > 0
+def _frame_origins(robot: RobotModel, q: np.ndarray, frames: list[str]) -> np.ndarray:
+    """(N, n_frames, 3) world positions of frames, one forward-kinematics pass per sample."""
+    model, data = robot.model, robot.new_data()
+    ids = [robot.frame_id(f) for f in frames]
+    out = np.empty((q.shape[0], len(ids), 3))
+    for i in range(q.shape[0]):
+        pin.framesForwardKinematics(model, data, q[i])
+        for k, fid in enumerate(ids):
+            out[i, k] = data.oMf[fid].translation
+    return out
+
+
+def _foot_contacts(m: mujoco.MjModel, d: mujoco.MjData, foot_of_geom: np.ndarray, forces: np.ndarray,
+                   points: np.ndarray, in_contact: np.ndarray) -> None:
+    """Accumulate, in place and per foot, the world-frame contact force on the robot (n_feet, 3), the contact
+    point (n_feet, 3) and whether the foot is pushed (n_feet,), from a step's forward computations.
+
+    ``foot_of_geom`` (ngeom,) maps a geom id to its foot index, -1 for other geoms.
+    """
+    ncon = d.ncon
+    if ncon == 0:
+        return
+    contacts = d.contact
+    geoms = contacts.geom
+    local = np.empty((ncon, 6))
+    for c in range(ncon):
+        mujoco.mj_contactForce(m, d, c, local[c])
+    # contact frame rows: normal (from geom1 to geom2), tangents; the force is geom1's on geom2
+    world = np.einsum("nji,nj->ni", contacts.frame.reshape(ncon, 3, 3), local[:, :3])
+    second = foot_of_geom[geoms[:, 1]]
+    foot = np.where(second >= 0, second, foot_of_geom[geoms[:, 0]])
+    world[second < 0] *= -1.0
+    for c in np.flatnonzero(foot >= 0):
+        forces[foot[c]] += world[c]
+        points[foot[c]] = contacts.pos[c]
+        in_contact[foot[c]] |= local[c, 0] > 0
 
 
 def simulate_contact(true_robot, config: ContactSimConfig | None = None, *,
@@ -416,12 +430,18 @@ def simulate_contact(true_robot, config: ContactSimConfig | None = None, *,
     Raises
     ------
     SimulationError
-        The simulation diverged (non-finite state, or the base fell below the floor), with the time.
+        The simulation diverged (non-finite state, or the base fell below the floor), with the time; or a
+        floating-base robot has no contact frames.
     """
     config = config or ContactSimConfig()
     true = _as_true_robot(true_robot)
     robot, cad = true.robot, true.cad
-    floating = robot.floating_base and bool(robot.contact_frames)
+    if robot.floating_base and not robot.contact_frames:
+        raise SimulationError(
+            f"{robot.name}: a floating-base robot without contact frames has nothing to stand on; give "
+            "contact_frames to RobotModel.from_urdf (or use the free-floating simulator)"
+        )
+    floating = robot.floating_base
     mjr: MujocoRobot = build_mujoco_model(
         robot, timestep=config.timestep, floor=floating, friction=config.floor_friction,
         foot_radius=config.foot_radius, solver_tolerance=config.solver_tolerance,
@@ -456,7 +476,8 @@ def simulate_contact(true_robot, config: ContactSimConfig | None = None, *,
     mjr.set_state(d, q_stance)
     mujoco.mj_forward(m, d)
     n_feet = len(mjr.feet)
-    foot_of_geom = {int(g): k for k, g in enumerate(mjr.foot_geom_ids)}
+    foot_of_geom = np.full(m.ngeom, -1, dtype=np.int64)
+    foot_of_geom[mjr.foot_geom_ids] = np.arange(n_feet)
 
     qpos = np.empty((n_record, m.nq))
     qvel = np.empty((n_record, m.nv))
@@ -465,7 +486,6 @@ def simulate_contact(true_robot, config: ContactSimConfig | None = None, *,
     friction = np.empty((n_record, n_act))
     push_rec = np.empty((n_record, 3))
     forces = np.zeros((n_record, n_feet, 3))
-    moments = np.zeros((n_record, n_feet, 3))
     points = np.zeros((n_record, n_feet, 3))
     in_contact = np.zeros((n_record, n_feet), dtype=bool)
     gap = np.zeros(n_record)
@@ -504,7 +524,7 @@ def simulate_contact(true_robot, config: ContactSimConfig | None = None, *,
             np.add(d.qfrc_smooth, d.qfrc_constraint, out=gen_force[0])
             mujoco.mj_solveM(m, d, qacc[i:i + 1], gen_force)
             gap[i] = np.abs(qacc[i] - d.qacc).max()
-            _foot_contacts(m, d, foot_of_geom, forces[i], moments[i], points[i], in_contact[i])
+            _foot_contacts(m, d, foot_of_geom, forces[i], points[i], in_contact[i])
             if not np.all(np.isfinite(d.qacc)) or (floating and d.qpos[2] < 0):
                 raise SimulationError(
                     f"{robot.name}: MuJoCo simulation diverged at t = {t_all[k]:.3f} s (base height "
@@ -522,10 +542,14 @@ def simulate_contact(true_robot, config: ContactSimConfig | None = None, *,
     tau_full[:, act] = tau_motor
     friction_full = np.zeros((n_record, nv))
     friction_full[:, act] = friction
-    truth = decomposition_truth(true, q, v, a)
+    gravity_torque = robot.gravity(q)
     extras: dict[str, np.ndarray] = {
-        "inertial": truth["inertial"], "coriolis": truth["coriolis"], "gravity": truth["gravity"],
-        "friction": friction_full, "solver_gap": gap,
+        # the split of decomposition_truth, by cheaper passes: H a = rnea(q, 0, a) − g, C ν = nle(q, ν) − g
+        "inertial": robot.rnea(q, np.zeros_like(v), a) - gravity_torque,
+        "coriolis": robot.nonlinear_effects(q, v) - gravity_torque,
+        "gravity": gravity_torque,
+        "friction": friction_full,
+        "solver_gap": gap,
     }
     if robot.floating_base:
         rot = quat_xyzw_to_matrix(q[:, 3:7])
@@ -545,9 +569,9 @@ def simulate_contact(true_robot, config: ContactSimConfig | None = None, *,
     contact_forces = {}
     if n_feet:
         # where a foot is in the air, report its frame origin as the (unused) contact point
-        origins = np.stack([robot.frame_position(q, f.frame) for f in mjr.feet], axis=1)
-        moments -= np.cross(origins, forces)  # Σ (p − o) × f: about each contact frame's origin
+        origins = _frame_origins(robot, q, [f.frame for f in mjr.feet])
         points = np.where(in_contact[..., None], points, origins)
+        moments = np.cross(points - origins, forces)  # about each contact frame's origin
         contact_forces = {f.frame: forces[:, k] for k, f in enumerate(mjr.feet)}
         extras.update({"contact_moment": moments, "contact_point": points, "contact_state": in_contact})
     t = np.arange(n_record) * config.timestep * config.decimation

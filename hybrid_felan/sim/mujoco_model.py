@@ -101,11 +101,10 @@ def _fmt(values) -> str:
     return " ".join(repr(float(x)) for x in np.ravel(values))
 
 
-def _urdf_sphere(urdf_path: Path | None, link: str) -> tuple[np.ndarray, float] | None:
-    """(origin xyz, radius) of the first sphere collision of ``link`` in the URDF, if any."""
-    if urdf_path is None or not Path(urdf_path).is_file():
+def _urdf_sphere(root: ET.Element | None, link: str) -> tuple[np.ndarray, float] | None:
+    """(origin xyz, radius) of the first sphere collision of ``link`` in a parsed URDF, if any."""
+    if root is None:
         return None
-    root = ET.parse(urdf_path).getroot()
     for node in root.iter("link"):
         if node.get("name") != link:
             continue
@@ -132,10 +131,12 @@ def foot_geometries(robot: RobotModel, *, foot_radius: float | None = None) -> t
         radius centred at the frame origin.
     """
     model = robot.model
+    urdf = robot.urdf_path
+    root = ET.parse(urdf).getroot() if foot_radius is None and urdf is not None and Path(urdf).is_file() else None
     feet = []
     for name in robot.contact_frames:
         frame = model.frames[robot.frame_id(name)]
-        found = None if foot_radius is not None else _urdf_sphere(robot.urdf_path, name)
+        found = _urdf_sphere(root, name)
         if found is None:
             offset, radius = np.zeros(3), DEFAULT_FOOT_RADIUS if foot_radius is None else float(foot_radius)
         else:
