@@ -109,15 +109,14 @@ def test_state_conversions_round_trip_and_match_mujoco_kinematics(robots, rng):
     # power is convention-independent
     np.testing.assert_allclose(np.sum(mjr.qfrc_from_force(q, f) * mjr.qvel_from_v(q, v), axis=1),
                                np.sum(f * v, axis=1), rtol=1e-12)
-    data, pdata = mjr.new_data(), robot.new_data()
+    m, data, pdata = mjr.model, mjr.new_data(), robot.new_data()
     base_fid = robot.frame_id(robot.model.frames[2].name)
     vel6, acc6 = np.zeros(6), np.zeros(6)
     for i in range(n):
-        data.qpos[:], data.qvel[:], data.qacc[:] = mjr.qpos_from_q(q[i]), mjr.qvel_from_v(q[i], v[i]), \
-            mjr.qacc_from_a(q[i], v[i], a[i])
-        mujoco.mj_forward(m := mjr.model, data)
+        data.qpos[:], data.qvel[:] = mjr.qpos_from_q(q[i]), mjr.qvel_from_v(q[i], v[i])
+        mujoco.mj_forward(m, data)
         data.qacc[:] = mjr.qacc_from_a(q[i], v[i], a[i])
-        mujoco.mj_rnePostConstraint(m, data)
+        mujoco.mj_rnePostConstraint(m, data)  # body accelerations (cacc) from this qacc
         pin.forwardKinematics(robot.model, pdata, q[i], v[i], a[i])
         pin.updateFramePlacements(robot.model, pdata)
         for foot in mjr.feet:  # foot sphere centres
