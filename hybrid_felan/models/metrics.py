@@ -203,7 +203,8 @@ def chain_mass_errors(estimated: Mapping[str, float], true_robot) -> ChainMassEr
     Parameters
     ----------
     estimated : mapping chain name -> kg
-        E.g. ``{k: float(ci.mass) for k, ci in model.chain_inertia(q).items()}`` (masses do not depend on q).
+        E.g. ``{k: float(ci.mass) for k, ci in model.chain_inertia(q).items()}`` (masses do not depend on q);
+        ``{"total": m}`` for a model that estimates only the total mass.
     true_robot : TrueRobot or RobotModel
 
     Raises
@@ -214,6 +215,9 @@ def chain_mass_errors(estimated: Mapping[str, float], true_robot) -> ChainMassEr
     robot = getattr(true_robot, "robot", true_robot)
     truth = {k: float(np.ravel(ci.mass)[0]) for k, ci in robot.chain_inertia(robot.neutral()).items()}
     est = {k: float(np.ravel(v)[0]) for k, v in estimated.items()}
+    if set(est) == {"total"}:  # a model without chain structure (FeLaN) estimates the total mass only
+        return ChainMassErrors(estimated=est, true={"total": sum(truth.values())},
+                               total=abs(est["total"] - sum(truth.values())), base=None, arm=None, legs=None)
     if set(est) != set(truth):
         raise DatasetError(f"estimated chains {sorted(est)} differ from the true robot's {sorted(truth)}")
     groups = chain_groups(robot)
@@ -283,6 +287,17 @@ def _row_names(robot, nv: int) -> tuple[str, ...]:
     return names if len(names) == nv else tuple(f"row{i}" for i in range(nv))
 
 
+def _model_robot(model, name: str):
+    """The RobotModel a model holds for robot ``name`` (``model.robot``, or one of ``model.robots``)."""
+    robot = getattr(model, "robot", None)
+    if robot is not None:
+        return robot
+    for r in getattr(model, "robots", None) or ():
+        if r.name == name:
+            return r
+    return None
+
+
 def evaluate_model(model, dataset, *, robot=None, true_robot=None, truth_keys=None,
                    actuated_only: bool = True) -> EvaluationReport:
     """Score a fitted model on a test data set.
@@ -300,9 +315,11 @@ def evaluate_model(model, dataset, *, robot=None, true_robot=None, truth_keys=No
     actuated_only : bool
         ``nmse_mean`` averages the actuated joints only (the base rows are reported per row either way).
     """
-    robot = robot if robot is not None else getattr(model, "robot", None)
+    robot = robot if robot is not None else _model_robot(model, dataset.robot)
     target = generalized_force_target(dataset, robot)
-    dec = model.decompose(dataset.q, dataset.v, dataset.a)
+    multi = hasattr(model, "decompose_robot")  # a multi-robot model answers for the data set's robot
+    dec = (model.decompose_robot(dataset.robot, dataset.q, dataset.v, dataset.a) if multi
+           else model.decompose(dataset.q, dataset.v, dataset.a))
     pred = dec.total
     nmse = nmse_per_joint(target, pred)
     rows = slice(None)
@@ -313,8 +330,9 @@ def evaluate_model(model, dataset, *, robot=None, true_robot=None, truth_keys=No
     truth = truth_decomposition(dataset, truth_keys)
     chain_mass = None
     if true_robot is not None:
+        q0 = robot.neutral() if robot is not None else dataset.q[0]
         try:
-            ci = model.chain_inertia(robot.neutral() if robot is not None else dataset.q[0])
+            ci = model.chain_inertia(q0, robot=dataset.robot) if multi else model.chain_inertia(q0)
         except NotImplementedError:
             ci = None
         if ci is not None:

@@ -53,6 +53,9 @@ def load_model(folder: Path):
             key = "robots" if "robots" in params else "robot"
             return loader(saved, **{key: robots if isinstance(cfg["robot"], list) else robots[0]}), cfg
         return loader(saved), cfg
+    if saved.exists() and hasattr(cls, "load_weights"):  # rebuild from the config, then the weights
+        model, _ = build_model(cfg)
+        return model.load_weights(saved), cfg
     if cfg.get("training") is not None:
         raise ConfigError(f"{folder} has no saved model ('model/') for the learned family {family!r}")
     model, _ = build_model(cfg)
@@ -76,15 +79,16 @@ def load_true_robot(path: Path):
 
 def run(args: argparse.Namespace) -> int:
     from hybrid_felan.data import TrajectoryDataset
-    from hybrid_felan.models.metrics import evaluate_model
+    from hybrid_felan.models.metrics import _model_robot, evaluate_model
 
     model, cfg = load_model(args.model)
     if not args.data.exists():
         raise DatasetError(f"data file {args.data} does not exist")
     data = TrajectoryDataset.load(args.data)
-    if hasattr(model, "for_robot"):  # a multi-robot model answers for one of its robots
-        model = model.for_robot(data.robot)
-    robot = getattr(model, "robot", None)
+    robot = _model_robot(model, data.robot)
+    if robot is None and getattr(model, "robots", None):
+        raise DatasetError(f"data set {args.data} is of robot {data.robot!r}; the model has robots "
+                           f"{[r.name for r in model.robots]}")
     if robot is not None:
         data.check_robot(robot)
     true_robot = load_true_robot(args.true_robot) if args.true_robot else None
