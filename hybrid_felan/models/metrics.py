@@ -27,6 +27,7 @@ __all__ = [
     "model_parameter_count",
     "EvaluationReport",
     "evaluate_model",
+    "model_robot",
     "DECOMPOSITION_TERMS",
     "TRUTH_KEY_PATTERNS",
 ]
@@ -287,7 +288,7 @@ def _row_names(robot, nv: int) -> tuple[str, ...]:
     return names if len(names) == nv else tuple(f"row{i}" for i in range(nv))
 
 
-def _model_robot(model, name: str):
+def model_robot(model, name: str):
     """The RobotModel a model holds for robot ``name`` (``model.robot``, or one of ``model.robots``)."""
     robot = getattr(model, "robot", None)
     if robot is not None:
@@ -315,7 +316,7 @@ def evaluate_model(model, dataset, *, robot=None, true_robot=None, truth_keys=No
     actuated_only : bool
         ``nmse_mean`` averages the actuated joints only (the base rows are reported per row either way).
     """
-    robot = robot if robot is not None else _model_robot(model, dataset.robot)
+    robot = robot if robot is not None else model_robot(model, dataset.robot)
     target = generalized_force_target(dataset, robot)
     multi = hasattr(model, "decompose_robot")  # a multi-robot model answers for the data set's robot
     dec = (model.decompose_robot(dataset.robot, dataset.q, dataset.v, dataset.a) if multi

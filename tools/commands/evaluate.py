@@ -79,13 +79,13 @@ def load_true_robot(path: Path):
 
 def run(args: argparse.Namespace) -> int:
     from hybrid_felan.data import TrajectoryDataset
-    from hybrid_felan.models.metrics import _model_robot, evaluate_model
+    from hybrid_felan.models.metrics import model_robot, evaluate_model
 
     model, cfg = load_model(args.model)
     if not args.data.exists():
         raise DatasetError(f"data file {args.data} does not exist")
     data = TrajectoryDataset.load(args.data)
-    robot = _model_robot(model, data.robot)
+    robot = model_robot(model, data.robot)
     if robot is None and getattr(model, "robots", None):
         raise DatasetError(f"data set {args.data} is of robot {data.robot!r}; the model has robots "
                            f"{[r.name for r in model.robots]}")
