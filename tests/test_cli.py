@@ -52,6 +52,16 @@ def test_simulate_free_floating_b1_with_config_file(tmp_path, robots):
     assert not data.tau[:, :6].any()
 
 
+@pytest.mark.parametrize("scenario, robot, flags, expected", [
+    ("excitation", "panda", ["--duration", "2.0", "--dt", "0.05"], 40),
+    ("free_floating", "b1", ["--samples", "7", "--set", "record_every=4"], 7),
+])
+def test_samples_and_duration_convert(tmp_path, scenario, robot, flags, expected):
+    out = tmp_path / "s.npz"
+    assert main(["simulate", "--robot", robot, "--scenario", scenario, *flags, "--no-progress", "--out", str(out)]) == 0
+    assert len(TrajectoryDataset.load(out)) == expected
+
+
 def test_simulate_refuses_to_overwrite(tmp_path, capsys):
     out = tmp_path / "x.npz"
     args = ["simulate", "--robot", "panda", "--scenario", "excitation", "--samples", "5", "--no-progress",
@@ -67,7 +77,8 @@ def test_simulate_refuses_to_overwrite(tmp_path, capsys):
     (["--robot", "nobot", "--scenario", "excitation"], "valid robots: anymal, anymal_kinova, b1, b1_z1"),
     (["--robot", "panda", "--scenario", "walk"], "valid scenarios: contact, excitation, free_floating"),
     (["--robot", "panda", "--scenario", "free_floating"], "needs a floating-base robot"),
-    (["--robot", "b1", "--scenario", "free_floating", "--samples", "3"], "--samples does not apply"),
+    (["--robot", "b1", "--scenario", "free_floating", "--samples", "3", "--duration", "1"], "not both"),
+    (["--robot", "b1", "--scenario", "free_floating", "--set", "controller=walk"], "controller"),
     (["--robot", "panda", "--scenario", "excitation", "--set", "wobble=1"], "unknown ExcitationConfig key 'wobble'"),
 ])
 def test_simulate_errors(tmp_path, capsys, argv, message):

@@ -50,8 +50,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, required=True, help="output data set (.npz)")
     parser.add_argument("--force", action="store_true", help="overwrite an existing output file")
     sim = parser.add_argument_group("simulation (override the config file's 'simulation')")
-    sim.add_argument("--samples", type=int, help="samples per trajectory (excitation: n_samples)")
-    sim.add_argument("--duration", type=float, help="simulated time per trajectory, s (free_floating, contact)")
+    sim.add_argument("--samples", type=int, help="recorded samples per trajectory")
+    sim.add_argument("--duration", type=float, help="simulated time per trajectory, s (excitation: samples = duration / dt)")
     sim.add_argument("--dt", type=float, help="sampling / integration period, s (excitation, free_floating)")
     sim.add_argument("--trajectories", type=int, help="number of trajectories (excitation, free_floating)")
     sim.add_argument("--seed", type=int, help="simulation seed (also the true robot's unless --robot-seed)")
@@ -156,6 +156,42 @@ def describe_true_robot(true: TrueRobot) -> dict:
     }
 
 
+def _convertible(fields: list[str]) -> bool:
+    """Whether --samples and --duration can be turned into each other for a config with these fields."""
+    return ("n_samples" in fields and "dt" in fields) or (
+        "duration" in fields and ({"dt", "record_every"} <= set(fields) or {"timestep", "decimation"} <= set(fields)))
+
+
+def _samples_or_duration(config_class, values: dict, samples: int | None, duration: float | None) -> dict:
+    """Apply --samples / --duration, converting one into the other where the scenario counts the other.
+
+    Excitation counts samples (``duration / dt`` of them); the integrating simulators count time
+    (``samples × dt × record_every``, or ``× timestep × decimation`` for MuJoCo).
+    """
+    fields = [f.name for f in dataclasses.fields(config_class)]
+    if not _convertible(fields) or (samples is None and duration is None):
+        return values
+    if samples is not None and duration is not None:
+        raise ConfigError("give --samples or --duration, not both")
+    values = dict(values)
+    defaults = config_class()
+    if "n_samples" in fields:
+        if samples is not None:
+            values["n_samples"] = samples
+        else:
+            values["n_samples"] = max(2, int(round(duration / values.get("dt", defaults.dt))))
+        return values
+    if duration is not None:
+        values["duration"] = duration
+        return values
+    if "record_every" in fields:
+        period = values.get("dt", defaults.dt) * values.get("record_every", defaults.record_every)
+    else:
+        period = values.get("timestep", defaults.timestep) * values.get("decimation", defaults.decimation)
+    values["duration"] = samples * period
+    return values
+
+
 def _jsonable(obj):
     if hasattr(obj, "tolist"):
         return obj.tolist()
@@ -184,7 +220,7 @@ def run(args: argparse.Namespace) -> int:
     fields = [f.name for f in dataclasses.fields(scenario.config_class)]
     for flag, field in _FLAG_FIELDS.items():
         value = getattr(args, flag)
-        if value is None:
+        if value is None or (flag in ("samples", "duration") and _convertible(fields)):
             continue
         if field not in fields:
             raise ConfigError(
@@ -193,6 +229,7 @@ def run(args: argparse.Namespace) -> int:
             )
         sim_values[field] = value
     sim_values.update(_parse_set(args.set))
+    sim_values = _samples_or_duration(scenario.config_class, sim_values, args.samples, args.duration)
     sim_config = scenario.config_class.from_dict(sim_values)
 
     # true robot: file, then flags
