@@ -78,6 +78,10 @@ def test_panda_reference_derivatives(shared_data):
     np.testing.assert_allclose(((q_p - q_m) / (2 * h))[inside], qd[inside], atol=1e-6)
     np.testing.assert_allclose(((qd_p - qd_m) / (2 * h))[inside], qdd[inside], atol=1e-5)
     np.testing.assert_allclose(qd[[0, -1]], 0.0, atol=1e-12)  # starts and ends at rest
+    # on the generator's own grid (gen_time.txt) it starts at gen_q0 and ends at rest
+    q_gen, qd_gen, _ = panda_gaz2019_reference(shared_data / "panda_gaz2019")
+    np.testing.assert_allclose(q_gen[0], np.loadtxt(shared_data / "panda_gaz2019" / "gen_q0.txt"), atol=1e-12)
+    assert q_gen.shape == (20545, 7) and np.abs(qd_gen[-1]).max() < 1e-4
 
 
 def test_panda_filtered_derivatives(shared_data, panda):

@@ -183,7 +183,7 @@ def _read_column_file(path: Path, width: int) -> np.ndarray:
     return x
 
 
-def panda_gaz2019_reference(folder: str | Path, t: np.ndarray, *, delay: float = 0.0):
+def panda_gaz2019_reference(folder: str | Path, t: np.ndarray | None = None, *, delay: float = 0.0):
     """The commanded excitation trajectory of Gaz et al., analytic, at times ``t``.
 
     Their generator (``AutomaticExcTrjGen.m``) builds, per joint ``k``, with ``ω_f = 0.15π`` rad/s, ``L = 5``
@@ -201,8 +201,9 @@ def panda_gaz2019_reference(folder: str | Path, t: np.ndarray, *, delay: float =
     ----------
     folder : str or Path
         The ``panda_gaz2019`` folder.
-    t : (N,) s
-        Times of the measured log.
+    t : (N,) s, optional
+        Times at which to evaluate (e.g. the measured log's); default: the generator's own time grid,
+        ``gen_time.txt`` (0 to 21 s, about 1 ms apart).
     delay : float, s
         The measured motion lags the command by this much: the reference is evaluated at ``t − delay``
         (:data:`PANDA_GAZ2019_DELAY` fits the published log).
@@ -219,6 +220,8 @@ def panda_gaz2019_reference(folder: str | Path, t: np.ndarray, *, delay: float =
             f"{folder}: gen_params.txt must be 14 x {_GAZ_HARMONICS} and gen_q0.txt 7 values, got "
             f"{params.shape} and {q0.shape}"
         )
+    if t is None:
+        t = _read_column_file(folder / "gen_time.txt", 1).ravel()
     a, b = params[:7], params[7:]
     w = PANDA_GAZ2019_OMEGA_F * np.arange(1, _GAZ_HARMONICS + 1)
     ramp, half, dur = _GAZ_RAMP, 0.5 * _GAZ_RAMP, _GAZ_DURATION
