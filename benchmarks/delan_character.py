@@ -1,0 +1,194 @@
+"""DeLaN on the DeLaN reference's own 2-DOF character data: test torque MSE and wall time vs the reference.
+
+The reference implementation (Lutter et al.) trains 10,000 epochs (about 11-15 min on these machines) and
+reports a test torque MSE of 4.3e-4 on the characters ``e``, ``q``, ``v``. Here the project's DeLaN
+(``hybrid_felan.models.delan.DeLaN``, trained by ``hybrid_felan.models.training.train``) is trained on the
+other 17 characters, of which 3 (drawn with the seed) are held out for validation: early stopping and the
+restored weights use the validation loss only; the test characters are touched once, at the end.
+Target: below 4.3e-4 in at most a fifth of the reference's time (<= ~2.5 min).
+
+``--tune`` runs a small grid (Adam learning rate, batch size, width, dtype) at a shorter budget and ranks it
+by validation loss (written to ``results/delan_character_tune.json``); the default settings below are the
+ones that grid chose.
+
+Run: ``python benchmarks/delan_character.py [--quick] [--tune] [--data PATH]``; writes
+``benchmarks/results/delan_character.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+HERE = Path(__file__).resolve().parent
+RESULTS = HERE / "results" / "delan_character.json"
+TUNE_RESULTS = HERE / "results" / "delan_character_tune.json"
+DEFAULT_DATA = HERE.parent.parent / "shared" / "data" / "delan_character"
+REFERENCE_TEST_MSE = 4.3e-4
+REFERENCE_MINUTES = (11.0, 15.0)
+TEST_CHARACTERS = ("e", "q", "v")
+
+#: chosen by ``--tune`` on the validation characters (see results/delan_character_tune.json)
+DEFAULT = {"width": 64, "depth": 2, "activation": "softplus", "diag_eps": 1e-3, "lr": 3e-3, "batch_size": 128,
+           "epochs": 1000, "lr_schedule": "cosine", "lr_min_ratio": 0.01, "dtype": "float64", "weight_decay": 0.0,
+           "max_seconds": 150.0, "patience": None}
+
+
+def machine_notes() -> dict:
+    import importlib.metadata as md
+
+    versions = {}
+    for pkg in ("torch", "numpy"):
+        try:
+            versions[pkg] = md.version(pkg)
+        except md.PackageNotFoundError:
+            versions[pkg] = None
+    try:
+        load = os.getloadavg()
+    except OSError:
+        load = None
+    return {"platform": platform.platform(), "python": platform.python_version(), "cpu_count": os.cpu_count(),
+            "processor": platform.processor() or platform.machine(), "torch_threads": torch.get_num_threads(),
+            "load_average_at_end": load, "versions": versions}
+
+
+def load_data(path: Path):
+    """The character data as a TrajectoryDataset (the project's loader when present)."""
+    try:
+        from hybrid_felan.data.loaders import load_delan_character
+    except ImportError:
+        load_delan_character = None
+    if load_delan_character is not None:
+        return load_delan_character(path)
+    from hybrid_felan.data import TrajectoryDataset
+
+    path = path / "character_data.npz" if path.is_dir() else path
+    with np.load(path, allow_pickle=False) as d:
+        return TrajectoryDataset(
+            t=d["t"], q=d["qp"], v=d["qv"], a=d["qa"], tau=d["tau"], robot="delan_2dof",
+            trajectory=d["trajectory_index"].astype(np.int64),
+            extras={"inertial": d["m"], "coriolis": d["c"], "gravity": d["g"], "friction": np.zeros_like(d["tau"])},
+            metadata={"labels": [str(x) for x in d["labels"]]},
+        )
+
+
+def split(dataset):
+    labels = list(dataset.metadata["labels"])
+    test_ids = [labels.index(c) for c in TEST_CHARACTERS]
+    train, test = dataset.split_by_trajectory(test_ids)
+    return train, test, labels
+
+
+def make_model(settings: dict, seed: int, n_dof: int = 2):
+    from hybrid_felan.models.delan import DeLaN
+    from hybrid_felan.models.training import TrainingConfig
+
+    s = settings
+    training = TrainingConfig(
+        epochs=s["epochs"], batch_size=s["batch_size"], lr=s["lr"], weight_decay=s["weight_decay"],
+        lr_schedule=s["lr_schedule"], lr_min=s["lr"] * s["lr_min_ratio"], patience=s["patience"],
+        val_fraction=0.18, seed=seed, max_seconds=s["max_seconds"], dtype=s["dtype"], progress=s.get("progress", False),
+    )
+    return DeLaN(n_dof=n_dof, width=s["width"], depth=s["depth"], activation=s["activation"],
+                 diag_eps=s["diag_eps"], seed=seed, training=training)
+
+
+def fit_and_score(settings: dict, train, test, seed: int) -> dict:
+    from hybrid_felan.models.metrics import decomposition_errors, nmse_per_joint, torque_mse, truth_decomposition
+
+    model = make_model(settings, seed)
+    t0 = time.perf_counter()
+    model.fit(train)
+    wall = time.perf_counter() - t0
+    h = model.history_
+    val_chars = None
+    out = {"settings": settings, "wall_time_s": wall, "epochs_run": h.epochs_run, "best_epoch": h.best_epoch,
+           "stopped_reason": h.stopped_reason, "best_val_loss": h.best_val_loss,
+           "val_loss_curve_every_50": list(h.val_loss[::50]) if h.val_loss else None, "val_characters": val_chars}
+    if test is not None:
+        dec = model.decompose(test.q, test.v, test.a)
+        out.update({
+            "test_torque_mse": torque_mse(test.tau, dec.total),
+            "test_torque_mse_per_joint": torque_mse(test.tau, dec.total, per_joint=True).tolist(),
+            "test_nmse_per_joint": nmse_per_joint(test.tau, dec.total).tolist(),
+            "test_decomposition": decomposition_errors(dec, truth_decomposition(test)),
+        })
+    return out
+
+
+def tune(train, seed: int, quick: bool) -> dict:
+    """A small grid ranked by validation loss (the test characters are not used)."""
+    grid = [dict(DEFAULT, lr=lr, batch_size=bs, width=w, dtype=dt, epochs=30 if quick else 300, max_seconds=None)
+            for lr, bs, w, dt in ([(3e-3, 128, 64, "float64"), (1e-3, 512, 64, "float64")] if quick else
+                                  [(1e-3, 128, 64, "float64"), (3e-3, 128, 64, "float64"), (1e-2, 128, 64, "float64"),
+                                   (3e-3, 512, 64, "float64"), (3e-3, 128, 32, "float64"), (3e-3, 128, 128, "float64"),
+                                   (3e-3, 128, 64, "float32")])]
+    rows = []
+    for s in grid:
+        r = fit_and_score(s, train, None, seed)
+        rows.append(r)
+        print(f"  tune lr={s['lr']:.0e} batch={s['batch_size']} width={s['width']} {s['dtype']}: "
+              f"val {r['best_val_loss']:.3e} ({r['wall_time_s']:.1f} s)", flush=True)
+    best = min(rows, key=lambda r: r["best_val_loss"])
+    return {"rows": rows, "best": best["settings"]}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="small version (< 1 min) for the smoke test")
+    parser.add_argument("--tune", action="store_true", help="rank a small grid by validation loss first")
+    parser.add_argument("--data", type=Path, default=DEFAULT_DATA)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--progress", action="store_true")
+    parser.add_argument("--output", type=Path, default=RESULTS)
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    dataset = load_data(args.data)
+    train, test, labels = split(dataset)
+    settings = dict(DEFAULT, progress=args.progress)
+    if args.quick:
+        settings.update(epochs=20, max_seconds=30.0)
+    tuned = None
+    if args.tune:
+        print("tuning on the validation characters:")
+        tuned = tune(train, args.seed, args.quick)
+        (TUNE_RESULTS if not args.quick else args.output.with_name("delan_character_tune_quick.json")).write_text(
+            json.dumps({"benchmark": "delan_character_tune", "quick": args.quick, "seed": args.seed, **tuned,
+                        "machine": machine_notes()}, indent=2))
+        settings.update({k: tuned["best"][k] for k in ("lr", "batch_size", "width", "dtype")})
+    print(f"DeLaN on {len(train)} training samples (17 characters, 3 of them validation), "
+          f"test {', '.join(TEST_CHARACTERS)} ({len(test)} samples); settings {settings}")
+    result = fit_and_score(settings, train, test, args.seed)
+    minutes = result["wall_time_s"] / 60
+    budget = REFERENCE_MINUTES[0] / 5
+    print(f"test torque MSE {result['test_torque_mse']:.3e} (reference DeLaN 4.3e-4 after 10,000 epochs, "
+          f"{REFERENCE_MINUTES[0]:.0f}-{REFERENCE_MINUTES[1]:.0f} min)")
+    print(f"training wall time {result['wall_time_s']:.1f} s = {minutes:.2f} min over {result['epochs_run']} epochs "
+          f"(target <= {budget:.1f}-{REFERENCE_MINUTES[1] / 5:.1f} min); best epoch {result['best_epoch']}, "
+          f"stopped: {result['stopped_reason']}")
+    for term, e in result["test_decomposition"].items():
+        print(f"  {term:<9} MSE {e['mse']:.3e}  relative RMS {e['relative_rms']:.3f}")
+    out = {"benchmark": "delan_character", "quick": args.quick, "seed": args.seed, "data": str(args.data),
+           "model": "hybrid_felan.models.delan.DeLaN", "train_samples": len(train), "test_samples": len(test),
+           "test_characters": list(TEST_CHARACTERS), "reference_test_mse": REFERENCE_TEST_MSE,
+           "reference_minutes": list(REFERENCE_MINUTES),
+           "below_reference_mse": result["test_torque_mse"] < REFERENCE_TEST_MSE,
+           "within_fifth_of_reference_time": minutes <= REFERENCE_MINUTES[1] / 5,
+           "tuned_here": tuned is not None, **result, "machine": machine_notes()}
+    args.output.parent.mkdir(parents=True, exist_ok=True)
+    args.output.write_text(json.dumps(out, indent=2, default=float))
+    print(f"wrote {args.output}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
