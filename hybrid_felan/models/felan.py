@@ -1,0 +1,662 @@
+"""Floating-base Deep Lagrangian Networks: FeLaN and modular FeLaN (first seed, eq. 3-10 and 19-22).
+
+Both estimate the reordered factor ``H = LᵀL`` (eq. 3-4) with branch-induced sparsity: chain ``k``'s rows
+of ``L`` are ``[A_k (n_k×6), 0, …, L_k (n_k×n_k lower triangular, softplus diagonal), …, 0]``, produced by
+one network per chain on that chain's joints ``q_k`` only, so ``H_kk = L_kᵀL_k``, ``H_kB = L_kᵀA_k`` and
+``H_kl = 0`` for chains ``k ≠ l``. The base block ``H_BB`` is the composite spatial inertia
+``M = [[m·1, −[h]×], [[h]×, I_B]]`` (constant total mass ``m``, first mass moment ``h``, rotational inertia
+``I_B`` about the base origin); the base rows ``L_B`` of the factor are then the (reversed) Cholesky factor
+of the Schur complement ``S = M − Σ_k A_kᵀA_k``, which the parametrisation keeps positive definite:
+
+* the linear columns of ``A_k`` are ``A_kL = Ã_kL R⁻ᵀ`` with ``R Rᵀ = 1 + Ã_kLᵀÃ_kL / m_k``, so
+  ``U_k = A_kLᵀA_kL = m_k(1 − R⁻¹R⁻ᵀ) ≺ m_k·1`` (the bound of eq. 19, here exact);
+* the rotational inertia is ``I = A_RᵀA_R + (XR)(XR)ᵀ/m + tr(Σ)·1 − Σ`` with ``X = [h]× − A_RᵀA_L`` and
+  ``Σ = L_ΣᵀL_Σ`` the mass-distribution covariance factor (eq. in section II), which makes the
+  rotational Schur complement of ``S`` equal to ``tr(Σ)·1 − Σ ⪰ 0``.
+
+**FeLaN** (the original): ``m`` is one trainable scalar; ``h(q)`` and ``L_Σ(q)`` come from one extra
+network on all joints; the ``U_k`` bound uses the total mass for all chains together.
+
+**Modular FeLaN**: no all-joint network. ``m = m_b + Σ m_k`` (eq. 8), ``h = h_b + Σ h_k(q_k)`` (eq. 9),
+``I_B = I_b + Σ I_k(q_k)`` (eq. 10); ``m_k``, ``h_k``, ``L_Σk`` per chain (``h_k``, ``L_Σk`` from chain
+``k``'s network), ``m_b``, ``h_b``, ``Σ_b`` constants per robot (the base is a consistent rigid body). Each
+chain's composite ``M_k − A_kᵀA_k ⪰ 0``, so ``S ⪰ M_b ≻ 0``. The auxiliary loss (eq. 20-22)
+``w_m Σ_k mean softplus(λ_max(U_k) − m_k)``. One model can hold several robots (a quadruped with and
+without an arm): chain networks and chain masses are shared by chain name, base constants and friction
+are per robot.
+
+Gravity follows from ``m`` and ``h``: ``P = −gᵀ(m p_B + R_B h(q))``, so the base rows are
+``[−m g_B, g_B × h]`` (``g_B = R_Bᵀ g``) and the joint rows ``∂P/∂q`` (one reverse pass).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+from ..conventions import GRAVITY
+from ..errors import ConfigError, DatasetError, unknown_name_error
+from ..robots.robot_model import ChainInertia
+from .base import InverseDynamicsModel, TorqueDecomposition, as_batch
+from .lagrangian import (
+    MLP,
+    JointFriction,
+    TorchInverseDynamicsModel,
+    _row_scale,
+    gravity_in_base,
+    lagrangian_terms,
+    n_tril,
+    seeded_generator,
+    skew,
+    spatial_inertia,
+    tril_from_vector,
+)
+
+__all__ = ["ChainLayout", "RobotLayout", "robot_layout", "FeLaNNetwork", "FeLaN", "ModularFeLaN",
+           "reversed_cholesky", "inv_softplus"]
+
+
+def inv_softplus(x: float) -> float:
+    return float(np.log(np.expm1(x)))
+
+
+@dataclass(frozen=True)
+class ChainLayout:
+    """One chain's place in ``ν``: ``v_slice`` in the generalised velocity, ``j_slice`` in the joints."""
+
+    name: str
+    nv: int
+    v_slice: slice
+    j_slice: slice
+
+
+@dataclass(frozen=True)
+class RobotLayout:
+    """The chains of a floating-base robot with one coordinate per joint (``nq = nv + 1``)."""
+
+    name: str
+    nq: int
+    nv: int
+    chains: tuple[ChainLayout, ...]
+
+    @property
+    def n_joints(self) -> int:
+        return self.nv - 6
+
+
+def robot_layout(robot) -> RobotLayout:
+    """The :class:`RobotLayout` of a RobotModel; ConfigError unless floating-base with 1-DOF joints."""
+    if not robot.floating_base:
+        raise ConfigError(f"FeLaN needs a floating-base robot; {robot.name} has a fixed base (use DeLaN)")
+    if robot.nq != robot.nv + 1:
+        raise ConfigError(f"FeLaN needs one position coordinate per joint; {robot.name} has nq={robot.nq}, "
+                          f"nv={robot.nv}")
+    chains = tuple(ChainLayout(c.name, c.nv, c.v_slice, slice(c.v_slice.start - 6, c.v_slice.stop - 6))
+                   for c in robot.chains)
+    return RobotLayout(robot.name, robot.nq, robot.nv, chains)
+
+
+def reversed_cholesky(S: torch.Tensor) -> torch.Tensor:
+    """Lower-triangular ``L`` with ``LᵀL = S`` (the reordered factor of a (…, n, n) SPD matrix)."""
+    flip = torch.flip(S, (-2, -1))
+    C = torch.linalg.cholesky(flip)  # flip(S) = C Cᵀ
+    return torch.flip(C, (-2, -1)).transpose(-1, -2)
+
+
+def _chain_out_dim(n: int, modular: bool) -> int:
+    return n_tril(n) + 6 * n + (9 if modular else 0)
+
+
+def _bounded_linear_coupling(a_lin: torch.Tensor, m: torch.Tensor):
+    """``A_L = Ã_L R⁻ᵀ`` with ``R Rᵀ = 1 + Ã_LᵀÃ_L/m`` (so ``A_LᵀA_L ≺ m·1``); returns ``(A_L, R)``.
+
+    a_lin : (B, n, 3); m : (B,) or broadcastable, kg.
+    """
+    G = a_lin.transpose(-1, -2) @ a_lin
+    eye = torch.eye(3, dtype=a_lin.dtype)
+    R = torch.linalg.cholesky(eye + G / m[..., None, None])
+    AL_t = torch.linalg.solve_triangular(R, a_lin.transpose(-1, -2), upper=False)  # R⁻¹ Ãᵀ
+    return AL_t.transpose(-1, -2), R
+
+
+def _trace_form(LS: torch.Tensor, eps: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """``Σ = L_ΣᵀL_Σ + eps·1`` and ``tr(Σ)·1 − Σ`` (rotational inertia of a mass distribution)."""
+    sigma = LS.transpose(-1, -2) @ LS + eps * torch.eye(3, dtype=LS.dtype)
+    tr = sigma.diagonal(dim1=-2, dim2=-1).sum(-1)
+    return sigma, tr[..., None, None] * torch.eye(3, dtype=LS.dtype) - sigma
+
+
+class _RobotPart(nn.Module):
+    """Per-robot parameters: base constants (modular) or total mass + composite network (FeLaN), friction."""
+
+    def __init__(self, layout: RobotLayout, *, modular: bool, width, depth, activation, friction: bool,
+                 base_mass: float, total_mass: float, gen: torch.Generator):
+        super().__init__()
+        if modular:
+            self.raw_mass = nn.Parameter(torch.tensor(inv_softplus(base_mass), dtype=torch.float64))
+            self.first_moment = nn.Parameter(torch.zeros(3, dtype=torch.float64))
+            scale = 0.3 * np.sqrt(base_mass)  # Σ ≈ m·(0.3 m)² per axis
+            self.sigma_factor = nn.Parameter(torch.tensor([scale, scale, scale, 0, 0, 0], dtype=torch.float64))
+            self.composite = None
+        else:
+            self.raw_mass = nn.Parameter(torch.tensor(inv_softplus(total_mass), dtype=torch.float64))
+            self.composite = MLP(layout.n_joints, 9, width=width, depth=depth, activation=activation, generator=gen)
+        self.friction = JointFriction(layout.n_joints) if friction else None
+        self.register_buffer("tau_scale", torch.ones(layout.nv, dtype=torch.float64))
+
+    @property
+    def mass(self) -> torch.Tensor:
+        return nn.functional.softplus(self.raw_mass)
+
+
+class FeLaNNetwork(nn.Module):
+    """Torch module of FeLaN (``modular=False``, one robot) or modular FeLaN (``modular=True``, ≥ 1 robots).
+
+    Parameters
+    ----------
+    layouts : sequence of RobotLayout
+        The robots (chains matched by name must have the same number of joints).
+    modular : bool
+    width, depth, activation : network settings (every network)
+    w_m : float
+        Weight of the auxiliary per-chain mass loss (modular only).
+    friction : bool
+        Learn Coulomb + viscous friction per joint (per robot).
+    diag_eps : float
+        Added to the softplus diagonal of each ``L_k`` (and to ``Σ``'s eigenvalues, in kg·m²·… units).
+    energy_loss : float
+        Weight of the energy residual ``ν̇ᵀ…`` (the DeLaN eq. 10 term; 0 by default).
+    total_mass_guess : float
+        kg; initial total mass (split half base, half chains in the modular model).
+    seed : int
+    """
+
+    def __init__(self, layouts: Sequence[RobotLayout], *, modular: bool, width: int = 16, depth: int = 2,
+                 activation: str = "softplus", w_m: float = 0.0, friction: bool = True, diag_eps: float = 1e-4,
+                 energy_loss: float = 0.0, total_mass_guess: float = 10.0, seed: int = 0):
+        super().__init__()
+        layouts = tuple(layouts)
+        if not layouts:
+            raise ConfigError("FeLaN needs at least one robot")
+        if not modular and len(layouts) != 1:
+            raise ConfigError("the original FeLaN has an all-joint network: one robot only (use modular=True)")
+        if w_m < 0 or energy_loss < 0 or diag_eps <= 0 or total_mass_guess <= 0:
+            raise ConfigError("w_m and energy_loss must be >= 0, diag_eps and total_mass_guess > 0")
+        self.layouts = layouts
+        self.robot_names = tuple(lay.name for lay in layouts)
+        if len(set(self.robot_names)) != len(self.robot_names):
+            raise ConfigError(f"robot names must be distinct, got {self.robot_names}")
+        self.modular = bool(modular)
+        self.w_m, self.diag_eps, self.energy_loss = float(w_m), float(diag_eps), float(energy_loss)
+        gen = seeded_generator(seed)
+        chain_dims: dict[str, int] = {}
+        for lay in layouts:
+            for c in lay.chains:
+                if chain_dims.setdefault(c.name, c.nv) != c.nv:
+                    raise ConfigError(f"chain {c.name!r} has {chain_dims[c.name]} joints in one robot and {c.nv} "
+                                      f"in {lay.name}: chains shared by name must match")
+        self.chain_names = tuple(chain_dims)
+        self.chain_nets = nn.ModuleDict({
+            name: MLP(n, _chain_out_dim(n, modular), width=width, depth=depth, activation=activation, generator=gen)
+            for name, n in chain_dims.items()})
+        n_chains_max = max(len(lay.chains) for lay in layouts)
+        if modular:
+            m0 = 0.5 * total_mass_guess / n_chains_max
+            self.chain_raw_mass = nn.ParameterDict({
+                name: nn.Parameter(torch.tensor(inv_softplus(m0), dtype=torch.float64)) for name in chain_dims})
+        else:
+            self.chain_raw_mass = None
+        self.robots = nn.ModuleDict({
+            lay.name: _RobotPart(lay, modular=modular, width=width, depth=depth, activation=activation,
+                                 friction=friction, base_mass=0.5 * total_mass_guess, total_mass=total_mass_guess,
+                                 gen=gen)
+            for lay in layouts})
+
+    # -------------------------------------------------------------------------------------- structure
+    def layout(self, robot: str) -> RobotLayout:
+        for lay in self.layouts:
+            if lay.name == robot:
+                return lay
+        raise unknown_name_error("robot", robot, self.robot_names, ConfigError)
+
+    def chain_mass(self, name: str) -> torch.Tensor:
+        return nn.functional.softplus(self.chain_raw_mass[name])
+
+    def _chain_outputs(self, lay: RobotLayout, qj: torch.Tensor) -> list[dict]:
+        out = []
+        for c in lay.chains:
+            n = c.nv
+            y = self.chain_nets[c.name](qj[..., c.j_slice])
+            nt = n_tril(n)
+            d = {"L": tril_from_vector(y[..., :nt], n, diag=nn.functional.softplus, eps=self.diag_eps),
+                 "A_raw": y[..., nt:nt + 6 * n].reshape(y.shape[:-1] + (n, 6))}
+            if self.modular:
+                d["h"] = y[..., nt + 6 * n:nt + 6 * n + 3]
+                d["LS"] = tril_from_vector(y[..., nt + 6 * n + 3:], 3)
+            out.append(d)
+        return out
+
+    def composite_terms(self, robot: str, qj: torch.Tensor) -> dict:
+        """Blocks of ``H`` and the composite inertia at joint positions ``qj`` (B, n_joints).
+
+        Returns a dict with ``H`` (B, nv, nv), ``m`` (B,), ``h`` (B, 3), ``I`` (B, 3, 3) (whole robot,
+        base frame), ``chains``: per chain ``L`` (B, n, n), ``A`` (B, n, 6), ``U`` (B, 3, 3), ``m``,
+        ``h``, ``I`` (modular), ``base``: ``m``, ``h``, ``I`` (modular), ``S`` (B, 6, 6) Schur complement.
+        """
+        lay = self.layout(robot)
+        part = self.robots[robot]
+        B = qj.shape[0]
+        dt = qj.dtype
+        eye3 = torch.eye(3, dtype=dt)
+        outs = self._chain_outputs(lay, qj)
+        chains = {}
+        if self.modular:
+            mb = part.mass.to(dt).expand(B)
+            hb = part.first_moment.to(dt).expand(B, 3)
+            _, Ib_c = _trace_form(tril_from_vector(part.sigma_factor.to(dt), 3), self.diag_eps)
+            sh = skew(hb)
+            Ib = sh.transpose(-1, -2) @ sh / mb[:, None, None] + Ib_c
+            M = spatial_inertia(mb, hb, Ib)
+            m_tot, h_tot, I_tot = mb, hb, Ib
+            for c, d in zip(lay.chains, outs):
+                mk = self.chain_mass(c.name).to(dt).expand(B)
+                AL, R = _bounded_linear_coupling(d["A_raw"][..., :3], mk)
+                AR = d["A_raw"][..., 3:]
+                X = skew(d["h"]) - AR.transpose(-1, -2) @ AL
+                XR = X @ R
+                _, Ik_c = _trace_form(d["LS"], 0.0)
+                Ik = AR.transpose(-1, -2) @ AR + XR @ XR.transpose(-1, -2) / mk[:, None, None] + Ik_c
+                A = torch.cat([AL, AR], -1)
+                chains[c.name] = {"L": d["L"], "A": A, "U": AL.transpose(-1, -2) @ AL, "m": mk, "h": d["h"],
+                                  "I": Ik}
+                M = M + spatial_inertia(mk, d["h"], Ik)
+                m_tot, h_tot, I_tot = m_tot + mk, h_tot + d["h"], I_tot + Ik
+            base = {"m": mb, "h": hb, "I": Ib}
+        else:
+            y = part.composite(qj)
+            h_tot = y[..., :3]
+            m_tot = part.mass.to(dt).expand(B)
+            a_lin = torch.cat([d["A_raw"][..., :3] for d in outs], -2)
+            AL_all, R = _bounded_linear_coupling(a_lin, m_tot)
+            X = skew(h_tot)
+            I_tot = torch.zeros(B, 3, 3, dtype=dt)
+            start = 0
+            for c, d in zip(lay.chains, outs):
+                AL = AL_all[..., start:start + c.nv, :]
+                start += c.nv
+                AR = d["A_raw"][..., 3:]
+                X = X - AR.transpose(-1, -2) @ AL
+                I_tot = I_tot + AR.transpose(-1, -2) @ AR
+                chains[c.name] = {"L": d["L"], "A": torch.cat([AL, AR], -1), "U": AL.transpose(-1, -2) @ AL}
+            XR = X @ R
+            _, I_c = _trace_form(tril_from_vector(y[..., 3:], 3), self.diag_eps)
+            I_tot = I_tot + XR @ XR.transpose(-1, -2) / m_tot[:, None, None] + I_c
+            M = spatial_inertia(m_tot, h_tot, I_tot)
+            base = None
+        # assemble H by blocks (branch-induced sparsity is structural: the off-chain blocks are zeros)
+        n = lay.nv
+        row_base = [M]
+        rows = []
+        for c in lay.chains:
+            d = chains[c.name]
+            HkB = d["L"].transpose(-1, -2) @ d["A"]  # (B, n_k, 6)
+            Hkk = d["L"].transpose(-1, -2) @ d["L"]
+            row_base.append(HkB.transpose(-1, -2))
+            blocks = [HkB]
+            for c2 in lay.chains:
+                blocks.append(Hkk if c2.name == c.name else torch.zeros(B, c.nv, c2.nv, dtype=dt))
+            rows.append(torch.cat(blocks, -1))
+        H = torch.cat([torch.cat(row_base, -1)] + rows, -2)
+        assert H.shape[-1] == n
+        S = M - sum(d["A"].transpose(-1, -2) @ d["A"] for d in chains.values())
+        return {"H": H, "m": m_tot, "h": h_tot, "I": I_tot, "chains": chains, "base": base, "S": S, "M": M}
+
+    def factor(self, robot: str, qj: torch.Tensor) -> torch.Tensor:
+        """(B, nv, nv) lower-triangular ``L`` with ``LᵀL = H`` and the branch-induced sparsity (eq. 4)."""
+        t = self.composite_terms(robot, qj)
+        lay = self.layout(robot)
+        B = qj.shape[0]
+        L = torch.zeros(B, lay.nv, lay.nv, dtype=qj.dtype)
+        L[:, :6, :6] = reversed_cholesky(t["S"])
+        for c in lay.chains:
+            d = t["chains"][c.name]
+            L[:, c.v_slice, :6] = d["A"]
+            L[:, c.v_slice, c.v_slice] = d["L"]
+        return L
+
+    # -------------------------------------------------------------------------------------- dynamics
+    def terms(self, robot: str, q: torch.Tensor, v: torch.Tensor, a: torch.Tensor, *,
+              create_graph: bool = False) -> dict:
+        """Inertial, Coriolis, gravity, friction (B, nv) of ``robot``; plus ``mass_aux`` and energy terms."""
+        lay = self.layout(robot)
+        qj = q[..., 7:lay.nq]
+        g_base = gravity_in_base(q[..., 3:7], GRAVITY).detach()
+
+        def fn(x):
+            t = self.composite_terms(robot, x)
+            P = -(g_base * t["h"]).sum(-1)
+            aux = {"m": t["m"], "h": t["h"], "U": {k: d["U"] for k, d in t["chains"].items()}}
+            return (t["H"], P), aux
+
+        t = lagrangian_terms(fn, qj, v, a, n_base=6, create_graph=create_graph)
+        m, h = t.aux["m"], t.aux["h"]
+        g_rows = torch.cat([-m[:, None] * g_base, torch.linalg.cross(g_base, h)], -1)
+        gravity = t.gravity + torch.cat([g_rows, torch.zeros_like(v[..., 6:])], -1)
+        part = self.robots[robot]
+        friction = torch.zeros_like(v)
+        if part.friction is not None:
+            friction = torch.cat([torch.zeros_like(v[..., :6]), part.friction(v[..., 6:])], -1)
+        return {"inertial": t.inertial, "coriolis": t.coriolis, "gravity": gravity, "friction": friction,
+                "energy_rate": t.kinetic_power + (v * gravity).sum(-1), "U": t.aux["U"], "H": t.H}
+
+    def mass_loss(self, U: dict) -> torch.Tensor:
+        """Auxiliary chain-mass loss (eq. 20-21): ``Σ_k mean softplus(λ_max(U_k) − m_k)``."""
+        total = 0.0
+        for name, u in U.items():
+            lam = torch.linalg.eigvalsh(0.5 * (u + u.transpose(-1, -2)))[..., -1]
+            total = total + nn.functional.softplus(lam - self.chain_mass(name).to(lam.dtype)).mean()
+        return total
+
+    def loss(self, batch: dict) -> tuple[torch.Tensor, dict]:
+        create = torch.is_grad_enabled()
+        robot_idx = batch.get("robot")
+        sse, count, mass, energy, n_rob = 0.0, 0, 0.0, 0.0, 0
+        for r, name in enumerate(self.robot_names):
+            lay = self.layouts[r]
+            if robot_idx is None:
+                rows = slice(None)
+                nb = batch["q"].shape[0]
+            else:
+                sel = robot_idx == r
+                nb = int(sel.sum())
+                if nb == 0:
+                    continue
+                rows = sel
+            q = batch["q"][rows][..., :lay.nq]
+            v = batch["v"][rows][..., :lay.nv]
+            a = batch["a"][rows][..., :lay.nv]
+            tau = batch["tau"][rows][..., :lay.nv]
+            t = self.terms(name, q, v, a, create_graph=create)
+            pred = t["inertial"] + t["coriolis"] + t["gravity"] + t["friction"]
+            scale = self.robots[name].tau_scale.to(q.dtype)
+            sse = sse + (((pred - tau) / scale) ** 2).sum()
+            count += nb * lay.nv
+            if self.modular and self.w_m > 0:
+                mass = mass + self.mass_loss(t["U"]) * nb
+            if self.energy_loss > 0:
+                power = (v * (tau - t["friction"])).sum(-1)
+                p_scale = (scale * v.abs()).sum(-1).mean().clamp_min(1e-12)
+                energy = energy + (((t["energy_rate"] - power) / p_scale) ** 2).sum()
+            n_rob += nb
+        torque = sse / count
+        loss = torque
+        logs = {"torque": float(torque.detach())}
+        if self.modular and self.w_m > 0:
+            mass = mass / n_rob
+            loss = loss + self.w_m * mass
+            logs["mass"] = float(mass.detach())
+        if self.energy_loss > 0:
+            energy = energy / n_rob
+            loss = loss + self.energy_loss * energy
+            logs["energy"] = float(energy.detach())
+        return loss, logs
+
+    @staticmethod
+    def loss_fn(module: "FeLaNNetwork", batch: dict):
+        """``loss_fn(module, batch)`` for :func:`hybrid_felan.models.training.train`."""
+        return module.loss(batch)
+
+    def potential(self, robot: str, q: torch.Tensor) -> torch.Tensor:
+        """(B,) potential energy ``−gᵀ(m p_B + R_B h)`` (J), world frame."""
+        lay = self.layout(robot)
+        t = self.composite_terms(robot, q[..., 7:lay.nq])
+        g_base = gravity_in_base(q[..., 3:7], GRAVITY)
+        g = torch.as_tensor(GRAVITY, dtype=q.dtype)
+        return -(t["m"] * (q[..., :3] @ g)) - (g_base * t["h"]).sum(-1)
+
+
+# ============================================================================================== wrappers
+class _FeLaNBase(TorchInverseDynamicsModel, InverseDynamicsModel):
+    """Shared numpy-facing part of FeLaN and modular FeLaN."""
+
+    _modular = False
+
+    def __init__(self, robots, *, width, depth, activation, w_m, friction, diag_eps, energy_loss,
+                 total_mass_guess, seed, training, freeze_chains):
+        robots = (robots,) if hasattr(robots, "floating_base") else tuple(robots)
+        self.robots = robots
+        self.layouts = tuple(robot_layout(r) for r in robots)
+        self.width, self.depth, self.activation = width, depth, activation
+        self.w_m, self.friction, self.diag_eps, self.energy_loss = w_m, friction, diag_eps, energy_loss
+        self.total_mass_guess, self.seed, self.training = total_mass_guess, seed, training
+        self.freeze_chains = tuple(freeze_chains)
+        self.module_ = self._build_module()
+        for name in self.freeze_chains:
+            if name not in self.module_.chain_names:
+                raise unknown_name_error("chain", name, self.module_.chain_names, ConfigError)
+        self._apply_freeze()
+
+    @property
+    def robot(self):
+        """The robot (a single-robot model) — used by metrics for contact-force targets."""
+        return self.robots[0] if len(self.robots) == 1 else None
+
+    def _settings(self) -> dict:
+        return {"robots": [r.name for r in self.robots], "width": self.width, "depth": self.depth,
+                "activation": self.activation, "w_m": self.w_m, "friction": self.friction,
+                "diag_eps": self.diag_eps, "energy_loss": self.energy_loss,
+                "total_mass_guess": self.total_mass_guess, "seed": self.seed,
+                "freeze_chains": list(self.freeze_chains)}
+
+    def _build_module(self) -> FeLaNNetwork:
+        return FeLaNNetwork(self.layouts, modular=self._modular, width=self.width, depth=self.depth,
+                            activation=self.activation, w_m=self.w_m, friction=self.friction,
+                            diag_eps=self.diag_eps, energy_loss=self.energy_loss,
+                            total_mass_guess=self.total_mass_guess, seed=self.seed)
+
+    def _apply_freeze(self):
+        m = self.module_
+        for name in self.freeze_chains:
+            for p in m.chain_nets[name].parameters():
+                p.requires_grad_(False)
+            if m.chain_raw_mass is not None:
+                m.chain_raw_mass[name].requires_grad_(False)
+
+    # -------------------------------------------------------------------------------------- data
+    def _robot_index(self, name: str) -> int:
+        for i, r in enumerate(self.robots):
+            if r.name == name:
+                return i
+        raise DatasetError(f"data of robot {name!r}; this model has robots {[r.name for r in self.robots]}")
+
+    def tensors(self, data) -> dict:
+        """Training tensors: ``q``, ``v``, ``a`` and the generalised-force target ``tau`` (padded to the
+        largest robot), ``robot`` (N,) index, ``trajectory`` (N,) (offset per robot to stay distinct)."""
+        from ..data.dataset import DatasetCollection
+        from .metrics import generalized_force_target
+
+        parts = data.parts if isinstance(data, DatasetCollection) else (data,)
+        nq = max(lay.nq for lay in self.layouts)
+        nv = max(lay.nv for lay in self.layouts)
+        cols = {k: [] for k in ("q", "v", "a", "tau", "robot", "trajectory")}
+        offset = 0
+        for p in parts:
+            r = self._robot_index(p.robot)
+            robot = self.robots[r]
+            p.check_robot(robot)
+            target = generalized_force_target(p, robot)
+            pad = lambda x, w: np.pad(np.asarray(x, float), ((0, 0), (0, w - x.shape[1])))  # noqa: E731
+            cols["q"].append(pad(p.q, nq))
+            cols["v"].append(pad(p.v, nv))
+            cols["a"].append(pad(p.a, nv))
+            cols["tau"].append(pad(target, nv))
+            cols["robot"].append(np.full(len(p), r))
+            traj = np.asarray(p.trajectory, dtype=np.int64)
+            cols["trajectory"].append(traj + offset)
+            offset += int(traj.max()) + 1
+        out = {k: torch.as_tensor(np.concatenate(v), dtype=torch.float64) for k, v in cols.items()
+               if k not in ("robot", "trajectory")}
+        out["robot"] = torch.as_tensor(np.concatenate(cols["robot"]), dtype=torch.int64)
+        out["trajectory"] = torch.as_tensor(np.concatenate(cols["trajectory"]), dtype=torch.int64)
+        return out
+
+    def _fit(self, data, val_data=None) -> None:
+        train_data = self.tensors(data)
+        val = None if val_data is None else self.tensors(val_data)
+        m = self.module_
+        for r, name in enumerate(m.robot_names):
+            sel = train_data["robot"] == r
+            if sel.any():
+                nv = self.layouts[r].nv
+                m.robots[name].tau_scale.copy_(_row_scale(train_data["tau"][sel][:, :nv]))
+        self._train_module(train_data, val)
+
+    def fit(self, data, val_data=None):
+        """Train on a TrajectoryDataset or a DatasetCollection (optionally with validation data); return self."""
+        self._fit(data, val_data)
+        self.fitted_ = True
+        return self
+
+    # -------------------------------------------------------------------------------------- evaluation
+    def _pick_robot(self, robot: str | None, nq: int) -> RobotLayout:
+        if robot is not None:
+            return self.module_.layout(robot)
+        matches = [lay for lay in self.layouts if lay.nq == nq]
+        if len(matches) != 1:
+            raise ConfigError(f"cannot tell the robot from nq={nq} among {[lay.name for lay in self.layouts]}: "
+                              "use decompose_robot(robot, q, v, a)")
+        return matches[0]
+
+    def decompose_robot(self, robot: str | None, q, v, a) -> TorqueDecomposition:
+        """:meth:`decompose` for one named robot of a multi-robot model."""
+        self._check_fitted()
+        lay = self._pick_robot(robot, np.shape(q)[-1])
+        q, v, a = as_batch(q, lay.nq, "q"), as_batch(v, lay.nv, "v"), as_batch(a, lay.nv, "a")
+        self._eval_robot = lay.name
+        out = self._evaluate(q, v, a)
+        return TorqueDecomposition(out["inertial"], out["coriolis"], out["gravity"], out["friction"])
+
+    def _eval_batch(self, q, v, a):
+        t = lambda x: torch.as_tensor(x, dtype=torch.float64)  # noqa: E731
+        out = self.module_.terms(self._eval_robot, t(q), t(v), t(a), create_graph=False)
+        return {k: out[k] for k in ("inertial", "coriolis", "gravity", "friction")}
+
+    def _decompose(self, q, v, a) -> TorqueDecomposition:
+        return self.decompose_robot(None, q, v, a)
+
+    def _mass_matrix(self, q, robot: str | None = None) -> np.ndarray:
+        lay = self._pick_robot(robot, np.shape(q)[-1])
+        q = as_batch(q, lay.nq, "q")
+        with torch.no_grad():
+            return self.module_.composite_terms(lay.name, torch.as_tensor(q[:, 7:]))["H"].numpy()
+
+    def mass_matrix_robot(self, robot: str, q) -> np.ndarray:
+        self._check_fitted()
+        return self._mass_matrix(q, robot)
+
+    def chain_inertia(self, q, robot: str | None = None) -> dict:
+        """Composite inertia per chain (modular) or of the whole robot (``"total"``, FeLaN), base frame."""
+        self._check_fitted()
+        lay = self._pick_robot(robot, np.shape(q)[-1])
+        qb = as_batch(q, lay.nq, "q")
+        single = np.ndim(q) == 1
+        with torch.no_grad():
+            t = self.module_.composite_terms(lay.name, torch.as_tensor(qb[:, 7:]))
+
+        def pack(m, h, inertia):
+            m, h, inertia = (x.numpy() for x in (m, h, inertia))
+            return ChainInertia(m[0], h[0], inertia[0]) if single else ChainInertia(m, h, inertia)
+
+        if t["base"] is None:
+            return {"total": pack(t["m"], t["h"], t["I"])}
+        out = {"base": pack(t["base"]["m"], t["base"]["h"], t["base"]["I"])}
+        for name, d in t["chains"].items():
+            out[name] = pack(d["m"], d["h"], d["I"])
+        return out
+
+    # -------------------------------------------------------------------------------------- chain reuse
+    def load_chains(self, source, chains: Sequence[str] | None = None) -> "_FeLaNBase":
+        """Copy chain networks (and chain masses) by name from another modular FeLaN or a saved folder.
+
+        Parameters
+        ----------
+        source : ModularFeLaN or path of a folder written by :meth:`save`
+        chains : names to copy (default: every chain both models have)
+        """
+        if isinstance(source, _FeLaNBase):
+            state = source.module_.state_dict()
+        else:
+            from pathlib import Path
+
+            state = torch.load(Path(source) / "weights.pt", weights_only=True)
+        m = self.module_
+        names = self.module_.chain_names if chains is None else tuple(chains)
+        copied = []
+        for name in names:
+            prefix = f"chain_nets.{name}."
+            sub = {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}
+            if not sub:
+                if chains is not None:
+                    raise ConfigError(f"source has no chain {name!r}")
+                continue
+            m.chain_nets[name].load_state_dict(sub)
+            key = f"chain_raw_mass.{name}"
+            if m.chain_raw_mass is not None and key in state:
+                with torch.no_grad():
+                    m.chain_raw_mass[name].copy_(state[key])
+            copied.append(name)
+        self.loaded_chains_ = tuple(copied)
+        return self
+
+
+class FeLaN(_FeLaNBase):
+    """The original FeLaN of one floating-base robot (chain networks + one all-joint composite network).
+
+    Parameters
+    ----------
+    robot : RobotModel (floating base)
+    width, depth, activation : network settings (default 2 × 16, softplus)
+    friction : bool; diag_eps : float; energy_loss : float; total_mass_guess : float (kg); seed : int
+    training : TrainingConfig, optional
+    """
+
+    family = "felan"
+    _modular = False
+
+    def __init__(self, robot, *, width: int = 16, depth: int = 2, activation: str = "softplus",
+                 friction: bool = True, diag_eps: float = 1e-4, energy_loss: float = 0.0,
+                 total_mass_guess: float = 10.0, seed: int = 0, training=None):
+        super().__init__(robot, width=width, depth=depth, activation=activation, w_m=0.0, friction=friction,
+                         diag_eps=diag_eps, energy_loss=energy_loss, total_mass_guess=total_mass_guess,
+                         seed=seed, training=training, freeze_chains=())
+
+
+class ModularFeLaN(_FeLaNBase):
+    """Modular FeLaN of one or several floating-base robots (chain networks shared by name).
+
+    Parameters
+    ----------
+    robots : RobotModel or sequence of RobotModel
+    width, depth, activation : network settings (default 2 × 16, softplus)
+    w_m : float
+        Weight of the auxiliary chain-mass loss (eq. 22).
+    friction : bool; diag_eps : float; energy_loss : float; total_mass_guess : float (kg); seed : int
+    training : TrainingConfig, optional
+    freeze_chains : sequence of str
+        Chains whose networks and masses do not train (reused from another model, see :meth:`load_chains`).
+    """
+
+    family = "modular_felan"
+    _modular = True
+
+    def __init__(self, robots, *, width: int = 16, depth: int = 2, activation: str = "softplus",
+                 w_m: float = 0.0, friction: bool = True, diag_eps: float = 1e-4, energy_loss: float = 0.0,
+                 total_mass_guess: float = 10.0, seed: int = 0, training=None, freeze_chains: Sequence[str] = ()):
+        super().__init__(robots, width=width, depth=depth, activation=activation, w_m=w_m, friction=friction,
+                         diag_eps=diag_eps, energy_loss=energy_loss, total_mass_guess=total_mass_guess,
+                         seed=seed, training=training, freeze_chains=freeze_chains)

@@ -1,0 +1,362 @@
+"""Shared torch pieces of the Lagrangian models (DeLaN, FeLaN, modular FeLaN, the hybrid residual).
+
+The equation of motion of a Lagrangian ``K − P`` with ``K = ½ νᵀ H(q) ν``:
+
+* fixed base (``ν = q̇``): ``τ = H q̈ + Ḣ q̇ − ½ ∂(q̇ᵀ H q̇)/∂q + ∂P/∂q``;
+* floating base (``ν = [v_B, ω_B, q̇]``, base twist in the base frame, Pinocchio's convention): the joint
+  rows are as above; the base rows follow the Euler-Poincaré equations
+  ``d/dt(p_B) + V_B ×* p_B = f_B`` with ``p_B = (H ν)[:6]`` the spatial momentum in the base frame, so
+  the base rows gain ``[ω × f, ω × n + v × f]`` (``p_B = [f, n]``) and ``H`` depends on the joints only.
+
+``Ḣν`` is one forward-mode JVP (``torch.func.jvp`` of ``q ↦ H(q)`` along ``q̇``), ``∂(νᵀHν)/∂q`` and
+``∂P/∂q`` are one reverse pass of a scalar each: the ``(N, n, n, n)`` tensor ``∂H/∂q`` is never built.
+All of this was checked against Pinocchio (see ``tests/test_models_lagrangian.py``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+import torch
+from torch import nn
+from torch.func import jvp
+
+from ..errors import ConfigError, unknown_name_error
+from ..robots.true_robot import COULOMB_VELOCITY_SCALE
+
+__all__ = [
+    "ACTIVATIONS",
+    "MLP",
+    "seeded_generator",
+    "tril_from_vector",
+    "n_tril",
+    "skew",
+    "spatial_inertia",
+    "base_bias_force",
+    "LagrangianTerms",
+    "lagrangian_terms",
+    "JointFriction",
+    "friction_torch",
+    "gravity_in_base",
+]
+
+ACTIVATIONS: dict[str, Callable[[], nn.Module]] = {
+    "softplus": nn.Softplus,
+    "tanh": nn.Tanh,
+    "relu": nn.ReLU,
+    "elu": nn.ELU,
+    "silu": nn.SiLU,
+}
+
+
+def seeded_generator(seed: int) -> torch.Generator:
+    """A CPU generator for weight initialisation: the same seed gives the same weights."""
+    if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool):
+        raise ConfigError(f"seed must be an integer, got {seed!r}")
+    g = torch.Generator()
+    g.manual_seed(int(seed))
+    return g
+
+
+class MLP(nn.Module):
+    """Fully connected network ``in_dim -> depth × width -> out_dim`` (linear output layer).
+
+    Initialised from ``generator`` (Xavier-uniform weights, zero biases); the output layer is scaled by
+    ``out_scale`` (small for residual networks).
+    """
+
+    def __init__(self, in_dim: int, out_dim: int, *, width: int, depth: int, activation: str,
+                 generator: torch.Generator, out_scale: float = 1.0):
+        super().__init__()
+        if activation not in ACTIVATIONS:
+            raise unknown_name_error("activation", activation, ACTIVATIONS, ConfigError)
+        if not (isinstance(width, int) and width >= 1 and isinstance(depth, int) and depth >= 0):
+            raise ConfigError(f"width must be >= 1 and depth >= 0, got width={width!r}, depth={depth!r}")
+        dims = [in_dim] + [width] * depth + [out_dim]
+        self.layers = nn.ModuleList(nn.Linear(a, b, dtype=torch.float64) for a, b in zip(dims[:-1], dims[1:]))
+        self.act = ACTIVATIONS[activation]()
+        self.activation = activation
+        with torch.no_grad():
+            for k, layer in enumerate(self.layers):
+                bound = float(np.sqrt(6.0 / (layer.in_features + layer.out_features)))
+                layer.weight.copy_(torch.rand(layer.weight.shape, generator=generator, dtype=torch.float64)
+                                   * 2 * bound - bound)
+                layer.bias.zero_()
+                if k == len(self.layers) - 1:
+                    layer.weight.mul_(out_scale)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        for layer in self.layers[:-1]:
+            x = self.act(layer(x))
+        return self.layers[-1](x)
+
+
+def n_tril(n: int) -> int:
+    """Number of entries of an n×n lower triangle (diagonal included)."""
+    return n * (n + 1) // 2
+
+
+def tril_from_vector(x: torch.Tensor, n: int, *, diag: Callable | None = None, eps: float = 0.0) -> torch.Tensor:
+    """(..., n(n+1)/2) entries -> (..., n, n) lower-triangular matrix.
+
+    The first ``n`` entries are the diagonal (mapped by ``diag`` and shifted by ``eps`` when given), the
+    rest fill the strict lower triangle row by row.
+    """
+    d = x[..., :n]
+    if diag is not None:
+        d = diag(d) + eps
+    out = torch.diag_embed(d)
+    if n > 1:
+        out = out + (x[..., n:] @ _strict_lower_scatter(n, x.dtype)).reshape(x.shape[:-1] + (n, n))
+    return out
+
+
+_SCATTER_CACHE: dict = {}
+
+
+def _strict_lower_scatter(n: int, dtype: torch.dtype) -> torch.Tensor:
+    """(n(n-1)/2, n·n) 0/1 matrix placing strict-lower entries (row by row) into a flattened n×n matrix."""
+    key = (n, dtype)
+    if key not in _SCATTER_CACHE:
+        rows, cols = np.tril_indices(n, -1)
+        e = torch.zeros(len(rows), n * n, dtype=dtype)
+        e[torch.arange(len(rows)), torch.as_tensor(rows * n + cols)] = 1.0
+        _SCATTER_CACHE[key] = e
+    return _SCATTER_CACHE[key]
+
+
+def skew(x: torch.Tensor) -> torch.Tensor:
+    """(..., 3) -> (..., 3, 3) cross-product matrix ``[x]×`` with ``[x]× y = x × y``."""
+    z = torch.zeros_like(x[..., 0])
+    return torch.stack([
+        torch.stack([z, -x[..., 2], x[..., 1]], -1),
+        torch.stack([x[..., 2], z, -x[..., 0]], -1),
+        torch.stack([-x[..., 1], x[..., 0], z], -1),
+    ], -2)
+
+
+def spatial_inertia(m: torch.Tensor, h: torch.Tensor, inertia: torch.Tensor) -> torch.Tensor:
+    """Spatial inertia in Pinocchio's ``[linear; angular]`` order: ``[[m·1, −[h]×], [[h]×, I]]``.
+
+    Parameters
+    ----------
+    m : (...,) kg; h : (..., 3) kg·m, first moment; inertia : (..., 3, 3) kg·m² about the frame origin.
+
+    Returns
+    -------
+    (..., 6, 6)
+    """
+    shape = torch.broadcast_shapes(m.shape, h.shape[:-1], inertia.shape[:-2])
+    eye = torch.eye(3, dtype=h.dtype)
+    mm = m.expand(shape)[..., None, None] * eye
+    s = skew(h).expand(shape + (3, 3))
+    top = torch.cat([mm, -s], -1)
+    bottom = torch.cat([s, inertia.expand(shape + (3, 3))], -1)
+    return torch.cat([top, bottom], -2)
+
+
+def base_bias_force(v_base: torch.Tensor, p_base: torch.Tensor) -> torch.Tensor:
+    """``V ×* p`` of a base twist ``V = [v, ω]`` and spatial momentum ``p = [f, n]`` (both (..., 6)).
+
+    Returns ``[ω × f, ω × n + v × f]``: the term of the floating-base rows of the equation of motion that
+    the local-frame (quasi-)velocities add to ``d/dt (Hν)``.
+    """
+    v, w = v_base[..., :3], v_base[..., 3:6]
+    f, n = p_base[..., :3], p_base[..., 3:6]
+    return torch.cat([torch.linalg.cross(w, f), torch.linalg.cross(w, n) + torch.linalg.cross(v, f)], -1)
+
+
+def gravity_in_base(quat_xyzw: torch.Tensor, gravity: np.ndarray) -> torch.Tensor:
+    """World gravity expressed in the base frame, ``Rᵀ g`` (..., 3), from base quaternions (..., 4) xyzw."""
+    q = quat_xyzw / torch.linalg.norm(quat_xyzw, dim=-1, keepdim=True)
+    x, y, z, w = q.unbind(-1)
+    g = torch.as_tensor(gravity, dtype=q.dtype)
+    # rows of R (R maps base to world); Rᵀ g = Σ_i g_i R[i, :]
+    r0 = torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1)
+    r1 = torch.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1)
+    r2 = torch.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1)
+    return g[0] * r0 + g[1] * r1 + g[2] * r2
+
+
+@dataclass
+class LagrangianTerms:
+    """Terms of the equation of motion of one batch, each (B, nv) unless stated.
+
+    Attributes
+    ----------
+    H : (B, nv, nv) joint-space inertia
+    inertial : ``H a``
+    coriolis : ``Ḣν − ½∂(νᵀHν)/∂q`` (+ ``V ×* p`` on the base rows)
+    gravity : ``∂P/∂q`` (joint rows; base rows as the model adds them)
+    kinetic_power : (B,) ``νᵀ H a + ½ νᵀ Ḣ ν`` (``dK/dt``), for the energy loss
+    Hv : (B, nv) generalised momentum ``H ν``
+    aux : what ``mass_and_potential`` returned besides ``(H, P)``
+    """
+
+    H: torch.Tensor
+    inertial: torch.Tensor
+    coriolis: torch.Tensor
+    gravity: torch.Tensor
+    kinetic_power: torch.Tensor
+    Hv: torch.Tensor
+    aux: object = None
+
+
+def lagrangian_terms(
+    mass_and_potential: Callable,
+    q_joints: torch.Tensor,
+    v: torch.Tensor,
+    a: torch.Tensor,
+    *,
+    n_base: int,
+    create_graph: bool,
+) -> LagrangianTerms:
+    """Equation-of-motion terms of ``K = ½νᵀH(q)ν`` and a potential ``P(q)`` by one JVP and reverse passes.
+
+    Parameters
+    ----------
+    mass_and_potential : callable ``q_joints (B, n_j) -> ((H (B, nv, nv), P (B,)), aux)``
+        ``H`` depends on the joint positions only; ``P`` is the joint-dependent part of the potential
+        (its base rows, if any, are added by the caller); ``aux`` is anything the caller wants back
+        (returned as ``LagrangianTerms.aux``, without tangents).
+    q_joints : (B, n_j) joint positions (one coordinate per joint velocity)
+    v, a : (B, nv) generalised velocity / acceleration; the last ``n_j`` entries are the joints'
+    n_base : int
+        Number of leading base velocity coordinates (6 for a floating base, 0 for a fixed one).
+    create_graph : bool
+        Keep the graph of the reverse pass (training: the loss is differentiated again).
+    """
+    nj = q_joints.shape[-1]
+    if v.shape[-1] != n_base + nj:
+        raise ConfigError(f"velocity has {v.shape[-1]} entries, expected {n_base} base + {nj} joints")
+    with torch.enable_grad():
+        qj = q_joints.detach().requires_grad_(True)
+        (H, P), (H_dot, _), aux = jvp(mass_and_potential, (qj,), (v[..., n_base:].detach().to(qj.dtype),),
+                                      has_aux=True)
+        Hv = torch.einsum("bij,bj->bi", H, v)
+        kinetic = 0.5 * (v * Hv).sum()
+        dK, = torch.autograd.grad(kinetic, qj, create_graph=create_graph, retain_graph=True)
+        if P.requires_grad:
+            dP, = torch.autograd.grad(P.sum(), qj, create_graph=create_graph)
+        else:
+            dP = torch.zeros_like(qj)
+    Hdot_v = torch.einsum("bij,bj->bi", H_dot, v)
+    zeros = torch.zeros(v.shape[:-1] + (n_base,), dtype=v.dtype)
+    coriolis = Hdot_v - torch.cat([zeros, dK], -1)
+    if n_base:
+        coriolis = coriolis + torch.cat([base_bias_force(v[..., :6], Hv[..., :6]),
+                                         torch.zeros_like(v[..., 6:])], -1)
+    gravity = torch.cat([zeros, dP], -1)
+    inertial = torch.einsum("bij,bj->bi", H, a)
+    kinetic_power = (v * inertial).sum(-1) + 0.5 * (v * Hdot_v).sum(-1)
+    return LagrangianTerms(H, inertial, coriolis, gravity, kinetic_power, Hv, aux)
+
+
+def friction_torch(v: torch.Tensor, coulomb: torch.Tensor, viscous: torch.Tensor) -> torch.Tensor:
+    """``f_c·tanh(q̇/v_s) + f_v·q̇`` (the same model as ``hybrid_felan.robots.friction_torque``)."""
+    return coulomb * torch.tanh(v / COULOMB_VELOCITY_SCALE) + viscous * v
+
+
+class JointFriction(nn.Module):
+    """Learned non-negative Coulomb and viscous friction per actuated joint (softplus parameters)."""
+
+    def __init__(self, n: int, *, init_coulomb: float = 0.05, init_viscous: float = 0.05):
+        super().__init__()
+        inv = lambda x: float(np.log(np.expm1(x)))  # noqa: E731  (softplus⁻¹)
+        self.raw_coulomb = nn.Parameter(torch.full((n,), inv(init_coulomb), dtype=torch.float64))
+        self.raw_viscous = nn.Parameter(torch.full((n,), inv(init_viscous), dtype=torch.float64))
+
+    @property
+    def coulomb(self) -> torch.Tensor:
+        return nn.functional.softplus(self.raw_coulomb)
+
+    @property
+    def viscous(self) -> torch.Tensor:
+        return nn.functional.softplus(self.raw_viscous)
+
+    def forward(self, v_joints: torch.Tensor) -> torch.Tensor:
+        return friction_torch(v_joints, self.coulomb, self.viscous)
+
+
+# ---------------------------------------------------------------------------------------------- model wrapper
+def _row_scale(target: torch.Tensor, floor: float = 1e-6) -> torch.Tensor:
+    """(nv,) per-row standard deviation of a training target, floored (rows without signal get 1)."""
+    std = target.std(0) if target.shape[0] > 1 else torch.ones(target.shape[-1], dtype=target.dtype)
+    return torch.where(std > floor, std, torch.ones_like(std))
+
+
+class TorchInverseDynamicsModel:
+    """Mixin for the torch models: numpy ↔ torch evaluation in chunks, training through ``train``, save/load.
+
+    A subclass (also an :class:`InverseDynamicsModel`) provides ``_build_module()``, ``_training_tensors(data)
+    -> (train, val)``, ``_eval_batch(q, v, a) -> dict of tensors``, and ``_settings()`` (its JSON-able
+    keyword settings). The learned state is ``module_`` (a torch module) and ``history_``.
+    """
+
+    _chunk = 4096
+
+    # -- training -------------------------------------------------------------------------------------
+    def _train_module(self, train_data: dict, val_data: dict | None) -> None:
+        from .training import TrainingConfig, train  # lazy: training pulls in the loop machinery
+
+        config = self.training if self.training is not None else TrainingConfig()
+        if not isinstance(config, TrainingConfig):
+            raise ConfigError(f"training must be a TrainingConfig, got {type(config).__name__}")
+        module = self.module_
+        self.history_ = train(module, type(module).loss_fn, train_data, val_data, config)
+        module.to(torch.float64)
+
+    # -- evaluation -----------------------------------------------------------------------------------
+    def _chunks(self, n: int):
+        for start in range(0, n, self._chunk):
+            yield slice(start, min(n, start + self._chunk))
+
+    def _evaluate(self, q: np.ndarray, v: np.ndarray, a: np.ndarray) -> dict[str, np.ndarray]:
+        module = self.module_
+        module.eval()
+        parts: dict[str, list] = {}
+        for sl in self._chunks(q.shape[0]):
+            out = self._eval_batch(q[sl], v[sl], a[sl])
+            for k, x in out.items():
+                parts.setdefault(k, []).append(x.detach().cpu().numpy())
+        return {k: np.concatenate(x, 0) for k, x in parts.items()}
+
+    # -- persistence ----------------------------------------------------------------------------------
+    def save(self, folder) -> "Path":
+        """Write ``model.json`` (family, settings) and ``weights.pt`` (the module's state_dict) into ``folder``."""
+        import json
+        from pathlib import Path
+
+        self._check_fitted_or_built()
+        folder = Path(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        meta = {"family": self.family, "settings": self._settings(), "format": 1}
+        tmp = folder / "weights.pt.tmp"
+        torch.save(self.module_.state_dict(), tmp)
+        tmp.replace(folder / "weights.pt")
+        (folder / "model.json").write_text(json.dumps(meta, indent=2, sort_keys=True))
+        return folder
+
+    def _check_fitted_or_built(self):
+        if getattr(self, "module_", None) is None:
+            from ..errors import NotFittedError
+
+            raise NotFittedError(f"{type(self).__name__} has no module yet: call fit(data) first")
+
+    def load_weights(self, folder, *, strict: bool = True) -> "TorchInverseDynamicsModel":
+        """Load ``weights.pt`` of a model saved with the same settings; marks the model fitted."""
+        from pathlib import Path
+
+        path = Path(folder) / "weights.pt"
+        if not path.is_file():
+            from ..errors import ConfigError as _CE
+
+            raise _CE(f"no weights file {path}")
+        if getattr(self, "module_", None) is None:
+            self.module_ = self._build_module()
+        state = torch.load(path, weights_only=True)
+        self.module_.load_state_dict(state, strict=strict)
+        self.fitted_ = True
+        return self
