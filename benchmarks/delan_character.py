@@ -88,8 +88,56 @@ def split(dataset):
     return train, test, labels
 
 
+class OwnDeLaN:
+    """Fallback when the project's DeLaN is unavailable: the DeLaN network of ``delan_training_step.py``
+    (hand-written JVP), trained by the same ``train`` loop, answering ``fit`` / ``decompose``."""
+
+    def __init__(self, n_dof, *, width, depth, diag_eps, seed, training):
+        sys.path.insert(0, str(HERE))
+        from delan_training_step import DelanNet
+
+        self.net = DelanNet(n_dof, width, depth, eps=diag_eps, seed=seed).double()
+        self.training = training
+
+    def _terms(self, q, v, a):
+        H, Hdot_qd, dT, dV = self.net.terms_jvp(q, v, separate=True)
+        return (H @ a[..., None])[..., 0], Hdot_qd - dT, dV
+
+    def fit(self, data):
+        from hybrid_felan.models.training import dataset_tensors, train
+
+        def loss_fn(module, batch):
+            inertial, coriolis, gravity = self._terms(batch["q"], batch["v"], batch["a"])
+            loss = ((inertial + coriolis + gravity - batch["tau"]) ** 2).mean()
+            return loss, {"torque": float(loss.detach())}
+
+        self.history_ = train(self.net, loss_fn, dataset_tensors(data), None, self.training)
+        self.net.double()
+        return self
+
+    def decompose(self, q, v, a):
+        from hybrid_felan.models import TorqueDecomposition
+
+        t = [torch.as_tensor(np.asarray(x), dtype=torch.float64) for x in (q, v, a)]
+        inertial, coriolis, gravity = (x.detach().numpy() for x in self._terms(*t))
+        return TorqueDecomposition(inertial, coriolis, gravity, np.zeros_like(inertial))
+
+
+def project_delan():
+    """The project's DeLaN class, or (None, reason)."""
+    try:
+        from hybrid_felan.models.delan import DeLaN, DeLaNNetwork
+    except ImportError as err:
+        return None, f"hybrid_felan.models.delan not importable: {err}"
+    x = torch.zeros(2, 2, dtype=torch.float64)
+    try:
+        DeLaNNetwork(2).loss({"q": x, "v": x, "a": x, "tau": x})
+    except Exception as err:  # noqa: BLE001 - report why and fall back
+        return None, f"hybrid_felan.models.delan.DeLaNNetwork failed: {type(err).__name__}: {err}"
+    return DeLaN, None
+
+
 def make_model(settings: dict, seed: int, n_dof: int = 2):
-    from hybrid_felan.models.delan import DeLaN
     from hybrid_felan.models.training import TrainingConfig
 
     s = settings
@@ -98,7 +146,11 @@ def make_model(settings: dict, seed: int, n_dof: int = 2):
         lr_schedule=s["lr_schedule"], lr_min=s["lr"] * s["lr_min_ratio"], patience=s["patience"],
         val_fraction=0.18, seed=seed, max_seconds=s["max_seconds"], dtype=s["dtype"], progress=s.get("progress", False),
     )
-    return DeLaN(n_dof=n_dof, width=s["width"], depth=s["depth"], activation=s["activation"],
+    delan, _ = project_delan()
+    if delan is None:
+        return OwnDeLaN(n_dof, width=s["width"], depth=s["depth"], diag_eps=s["diag_eps"], seed=seed,
+                        training=training)
+    return delan(n_dof=n_dof, width=s["width"], depth=s["depth"], activation=s["activation"],
                  diag_eps=s["diag_eps"], seed=seed, training=training)
 
 
@@ -165,6 +217,9 @@ def main(argv=None) -> int:
             json.dumps({"benchmark": "delan_character_tune", "quick": args.quick, "seed": args.seed, **tuned,
                         "machine": machine_notes()}, indent=2))
         settings.update({k: tuned["best"][k] for k in ("lr", "batch_size", "width", "dtype")})
+    why = project_delan()[1]
+    if why is not None:
+        print(f"NOTE: the project's DeLaN is unavailable ({why}); using the benchmark's own DeLaN network")
     print(f"DeLaN on {len(train)} training samples (17 characters, 3 of them validation), "
           f"test {', '.join(TEST_CHARACTERS)} ({len(test)} samples); settings {settings}")
     result = fit_and_score(settings, train, test, args.seed)
@@ -178,7 +233,9 @@ def main(argv=None) -> int:
     for term, e in result["test_decomposition"].items():
         print(f"  {term:<9} MSE {e['mse']:.3e}  relative RMS {e['relative_rms']:.3f}")
     out = {"benchmark": "delan_character", "quick": args.quick, "seed": args.seed, "data": str(args.data),
-           "model": "hybrid_felan.models.delan.DeLaN", "train_samples": len(train), "test_samples": len(test),
+           "model": "hybrid_felan.models.delan.DeLaN" if project_delan()[0] is not None else
+           "the benchmark's own DeLaN network (delan_training_step.DelanNet)",
+           "project_delan_missing": project_delan()[1], "train_samples": len(train), "test_samples": len(test),
            "test_characters": list(TEST_CHARACTERS), "reference_test_mse": REFERENCE_TEST_MSE,
            "reference_minutes": list(REFERENCE_MINUTES),
            "below_reference_mse": result["test_torque_mse"] < REFERENCE_TEST_MSE,
