@@ -23,6 +23,9 @@ Generalised forces (floating or fixed base)::
 * ``ΔC ν = ΔḢν − ½∂(νᵀΔHν)/∂q (+ V ×* (ΔHν)_base)`` by one JVP and one reverse pass (``lagrangian``).
 
 With ``residual=False`` (and ``δ = 0``, no friction) the model is Pinocchio's CAD model exactly.
+One model can hold several robots (a quadruped with and without an arm): the residual networks and the
+relative mass corrections ``δ_k`` are shared by chain name (modular FeLaN's reuse), the CAD prior, the
+projection (total and base mass), the base factor and the friction are per robot.
 The prior terms are computed by Pinocchio in NumPy and fed to torch as data (they carry no gradient with
 respect to the weights); :meth:`HybridModel.export` bakes ``s_k`` into one scaled Pinocchio model for the
 NumPy evaluator (``export``).
@@ -36,7 +39,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from ..errors import ConfigError, DatasetError
+from ..errors import ConfigError, DatasetError, unknown_name_error
 from ..robots.robot_model import ChainInertia
 from .base import InverseDynamicsModel, TorqueDecomposition, as_batch
 from .lagrangian import (
@@ -91,150 +94,229 @@ def residual_layout(cad) -> list[dict]:
     return out
 
 
+class _HybridRobot(nn.Module):
+    """Per-robot part of the hybrid: CAD chain masses, projection, base residual factor, friction."""
+
+    def __init__(self, cad, *, residual: bool, residual_scale: float, friction: bool, total_mass,
+                 m_min_fraction: float, com_lo, com_hi, mass_weights, gen: torch.Generator):
+        super().__init__()
+        from .consistency import ChainConsistencyProjection  # lazy: proxsuite
+
+        self.name = cad.name
+        self.floating = bool(cad.floating_base)
+        self.nq, self.nv = cad.nq, cad.nv
+        self.n_base = 6 if self.floating else 0
+        self.layout = residual_layout(cad)
+        self.chain_names = tuple(d["name"] for d in self.layout)
+        ci = cad.chain_inertia(cad.neutral())
+        m_cad = np.array([float(ci[n].mass) for n in self.chain_names])
+        h_cad = np.array([ci[n].first_moment for n in self.chain_names])
+        self.register_buffer("m_cad", torch.as_tensor(m_cad, dtype=torch.float64))
+        self.register_buffer("h_cad_neutral", torch.as_tensor(h_cad, dtype=torch.float64))
+        self.base_mass = float(ci["base"].mass) if "base" in ci else 0.0
+        self.projection = ChainConsistencyProjection(
+            self.chain_names, m_min_fraction * m_cad, total_mass=total_mass, base_mass=self.base_mass,
+            weights=mass_weights)
+        self.com_lo = None if com_lo is None else torch.as_tensor(np.asarray(com_lo, float))
+        self.com_hi = None if com_hi is None else torch.as_tensor(np.asarray(com_hi, float))
+        if residual and self.floating:
+            base = torch.zeros(6, dtype=torch.float64)
+            base[:3] = residual_scale * 0.1 * (torch.rand(3, generator=gen, dtype=torch.float64) + 0.5)
+            self.base_factor = nn.Parameter(base)
+        else:
+            self.base_factor = None
+        self.friction = JointFriction(cad.n_actuated) if friction else None
+        self.register_buffer("tau_scale", torch.ones(cad.nv, dtype=torch.float64))
+
+
+def _per_robot(value, cads, what: str):
+    """A setting given once (one robot) or as a dict robot name -> value."""
+    names = [c.name for c in cads]
+    if isinstance(value, Mapping):
+        unknown = sorted(set(value) - set(names))
+        if unknown:
+            raise ConfigError(f"{what} given for unknown robots {unknown}; robots: {names}")
+        return {n: value.get(n) for n in names}
+    if value is not None and len(cads) > 1:
+        raise ConfigError(f"{what} must be a dict robot name -> value for a model of several robots")
+    return {n: value for n in names}
+
+
 class HybridNetwork(nn.Module):
     """Torch module of the hybrid model (see the module docstring).
 
     Parameters
     ----------
-    cad : RobotModel
+    cads : sequence of RobotModel
+        The CAD robots (chains shared by name must have the same number of joints).
     width, depth, activation : residual networks' settings
     residual : bool
         Learn the residual inertia ``ΔH`` (False: only mass corrections and friction).
     residual_scale : float
         Scale of the residual networks' initial output layer.
     friction : bool
-    total_mass : float or None
+    total_mass : float, dict robot -> float, or None
         Known total mass (kg), a constraint of the projection.
     m_min_fraction : float
         Lower bound of each chain mass as a fraction of its CAD mass.
-    com_lo, com_hi : (K, 3) or None
+    com_lo, com_hi : (K, 3) (or dict robot -> (K, 3)) or None
         CoM boxes (m, base frame, at the neutral configuration) per chain for the projection.
-    mass_weights : (K,) or None
+    mass_weights : (K,) (or dict) or None
         Projection weights of the masses.
     seed : int
     """
 
-    def __init__(self, cad, *, width: int = 16, depth: int = 2, activation: str = "softplus",
+    def __init__(self, cads, *, width: int = 16, depth: int = 2, activation: str = "softplus",
                  residual: bool = True, residual_scale: float = 0.1, friction: bool = True,
-                 total_mass: float | None = None, m_min_fraction: float = 0.2,
-                 com_lo=None, com_hi=None, mass_weights=None, seed: int = 0):
+                 total_mass=None, m_min_fraction: float = 0.2, com_lo=None, com_hi=None, mass_weights=None,
+                 seed: int = 0):
         super().__init__()
-        from .consistency import ChainConsistencyProjection  # lazy: proxsuite
-
-        self.floating = bool(cad.floating_base)
-        self.nv = cad.nv
-        self.nq = cad.nq
-        self.n_base = 6 if self.floating else 0
-        self.layout = residual_layout(cad)
-        self.chain_names = tuple(d["name"] for d in self.layout)
+        cads = tuple(cads)
+        if not cads:
+            raise ConfigError("the hybrid model needs at least one CAD robot")
+        if not 0 < m_min_fraction < 1:
+            raise ConfigError(f"m_min_fraction must be in (0, 1), got {m_min_fraction!r}")
+        self.robot_names = tuple(c.name for c in cads)
+        if len(set(self.robot_names)) != len(cads):
+            raise ConfigError(f"robot names must be distinct, got {self.robot_names}")
         gen = seeded_generator(seed)
         self.residual = bool(residual)
+        dims: dict[str, int] = {}
+        for cad in cads:
+            for d in residual_layout(cad):
+                if dims.setdefault(d["name"], d["nv"]) != d["nv"]:
+                    raise ConfigError(f"chain {d['name']!r} has {dims[d['name']]} joints in one robot and "
+                                      f"{d['nv']} in {cad.name}: chains shared by name must match")
+        floating = {c.floating_base for c in cads}
+        if len(floating) != 1:
+            raise ConfigError("the robots of one hybrid model must all be floating-base or all fixed-base")
+        self.floating = floating.pop()
+        self.chain_names = tuple(dims)
         if self.residual:
+            n_out = lambda n: n_tril(n) + (3 * n if self.floating else 0)  # noqa: E731
             self.nets = nn.ModuleDict({
-                d["name"]: MLP(d["nv"], d["n_out"], width=width, depth=depth, activation=activation,
-                               generator=gen, out_scale=residual_scale) for d in self.layout})
-            base = torch.zeros(6, dtype=torch.float64)
-            if self.floating:
-                base[:3] = residual_scale * 0.1 * (torch.rand(3, generator=gen, dtype=torch.float64) + 0.5)
-            self.base_factor = nn.Parameter(base)
+                name: MLP(n, n_out(n), width=width, depth=depth, activation=activation, generator=gen,
+                          out_scale=residual_scale) for name, n in dims.items()})
         else:
             self.nets = None
-            self.base_factor = None
-        ci = cad.chain_inertia(cad.neutral())
-        m_cad = np.array([float(ci[n].mass) for n in self.chain_names])
-        h_cad = np.array([ci[n].first_moment for n in self.chain_names])
-        self.register_buffer("m_cad", torch.as_tensor(m_cad, dtype=torch.float64))
-        self.register_buffer("h_cad_neutral", torch.as_tensor(h_cad, dtype=torch.float64))
-        self.mass_delta = nn.Parameter(torch.zeros(len(self.chain_names), dtype=torch.float64))
-        base_mass = float(ci["base"].mass) if "base" in ci else 0.0
-        self.base_mass = base_mass
-        self.projection = ChainConsistencyProjection(
-            self.chain_names, m_min_fraction * m_cad, total_mass=total_mass, base_mass=base_mass,
-            weights=mass_weights)
-        self.com_lo = None if com_lo is None else torch.as_tensor(np.asarray(com_lo, float))
-        self.com_hi = None if com_hi is None else torch.as_tensor(np.asarray(com_hi, float))
-        self.friction = JointFriction(cad.n_actuated) if friction else None
-        self.register_buffer("tau_scale", torch.ones(cad.nv, dtype=torch.float64))
+        self.mass_delta = nn.ParameterDict({
+            name: nn.Parameter(torch.zeros((), dtype=torch.float64)) for name in dims})
+        tm = _per_robot(total_mass, cads, "total_mass")
+        lo = _per_robot(com_lo, cads, "com_lo")
+        hi = _per_robot(com_hi, cads, "com_hi")
+        mw = _per_robot(mass_weights, cads, "mass_weights")
+        self.robots = nn.ModuleDict({
+            c.name: _HybridRobot(c, residual=self.residual, residual_scale=residual_scale, friction=friction,
+                                 total_mass=tm[c.name], m_min_fraction=m_min_fraction, com_lo=lo[c.name],
+                                 com_hi=hi[c.name], mass_weights=mw[c.name], gen=gen)
+            for c in cads})
+
+    def part(self, robot: str) -> _HybridRobot:
+        if robot not in self.robots:
+            raise unknown_name_error("robot", robot, self.robot_names, ConfigError)
+        return self.robots[robot]
 
     # -------------------------------------------------------------------------------------- masses
-    def corrected_masses(self) -> tuple[torch.Tensor, torch.Tensor]:
+    def corrected_masses(self, robot: str) -> tuple[torch.Tensor, torch.Tensor]:
         """Projected chain masses ``m̂`` (K,) kg and first moments at the neutral configuration (K, 3)."""
-        m_raw = self.m_cad * (1.0 + self.mass_delta)
-        h_raw = (1.0 + self.mass_delta)[:, None] * self.h_cad_neutral
-        m, h = self.projection(m_raw[None], h_raw[None], lo=self.com_lo, hi=self.com_hi)
+        p = self.part(robot)
+        delta = torch.stack([self.mass_delta[n] for n in p.chain_names])
+        m_raw = p.m_cad * (1.0 + delta)
+        h_raw = (1.0 + delta)[:, None] * p.h_cad_neutral
+        m, h = p.projection(m_raw[None], h_raw[None], lo=p.com_lo, hi=p.com_hi)
         return m[0], h[0]
 
-    def mass_scales(self) -> torch.Tensor:
-        """(K,) ``s_k = m̂_k / m_k^CAD``."""
-        return self.corrected_masses()[0] / self.m_cad
+    def mass_scales(self, robot: str) -> torch.Tensor:
+        """(K,) ``s_k = m̂_k / m_k^CAD`` in the robot's chain order."""
+        return self.corrected_masses(robot)[0] / self.part(robot).m_cad
 
     # -------------------------------------------------------------------------------------- residual
-    def residual_factor(self, qj: torch.Tensor) -> torch.Tensor:
+    def residual_factor(self, robot: str, qj: torch.Tensor) -> torch.Tensor:
         """(B, n_rows, nv) rows of ``ΔL`` (chain rows, then 3 angular base rows on a floating base)."""
+        p = self.part(robot)
         B = qj.shape[0]
         dt = qj.dtype
         rows = []
-        for d in self.layout:
+        for d in p.layout:
             n = d["nv"]
             y = self.nets[d["name"]](qj[..., d["j_slice"]])
             Lk = tril_from_vector(y[..., :n_tril(n)], n)
             blocks = []
-            if self.floating:
+            if p.floating:
                 blocks += [torch.zeros(B, n, 3, dtype=dt), y[..., n_tril(n):].reshape(B, n, 3)]
-            for d2 in self.layout:
+            for d2 in p.layout:
                 blocks.append(Lk if d2 is d else torch.zeros(B, n, d2["nv"], dtype=dt))
             rows.append(torch.cat(blocks, -1))
-        if self.floating:
-            LB = tril_from_vector(self.base_factor.to(dt), 3).expand(B, 3, 3)
+        if p.floating:
+            LB = tril_from_vector(p.base_factor.to(dt), 3).expand(B, 3, 3)
             rows.append(torch.cat([torch.zeros(B, 3, 3, dtype=dt), LB,
-                                   torch.zeros(B, 3, self.nv - 6, dtype=dt)], -1))
+                                   torch.zeros(B, 3, p.nv - 6, dtype=dt)], -1))
         return torch.cat(rows, -2)
 
-    def residual_mass_matrix(self, qj: torch.Tensor) -> torch.Tensor:
-        R = self.residual_factor(qj)
+    def residual_mass_matrix(self, robot: str, qj: torch.Tensor) -> torch.Tensor:
+        R = self.residual_factor(robot, qj)
         return R.transpose(-1, -2) @ R
 
-    def residual_terms(self, q, v, a, *, create_graph: bool) -> dict:
+    def residual_terms(self, robot: str, q, v, a, *, create_graph: bool) -> dict:
         """Residual inertial and Coriolis forces (B, nv) and ``ΔH`` (B, nv, nv)."""
-        qj = q[..., (7 if self.floating else 0):]
+        p = self.part(robot)
+        qj = q[..., (7 if p.floating else 0):]
         if not self.residual:
             z = torch.zeros_like(v)
-            return {"inertial": z, "coriolis": z, "H": torch.zeros(v.shape + (v.shape[-1],), dtype=v.dtype)}
+            return {"inertial": z, "coriolis": z}
         zero = torch.zeros(qj.shape[0], dtype=qj.dtype)
-        t = lagrangian_terms(lambda x: ((self.residual_mass_matrix(x), zero), {}), qj, v, a,
-                             n_base=self.n_base, create_graph=create_graph)
-        return {"inertial": t.inertial, "coriolis": t.coriolis, "H": t.H}
+        t = lagrangian_terms(lambda x: ((self.residual_mass_matrix(robot, x), zero), {}), qj, v, a,
+                             n_base=p.n_base, create_graph=create_graph)
+        return {"inertial": t.inertial, "coriolis": t.coriolis}
 
-    def joint_friction(self, v: torch.Tensor) -> torch.Tensor:
+    def joint_friction(self, robot: str, v: torch.Tensor) -> torch.Tensor:
+        p = self.part(robot)
         f = torch.zeros_like(v)
-        if self.friction is not None:
-            f = torch.cat([torch.zeros_like(v[..., :self.n_base]), self.friction(v[..., self.n_base:])], -1)
+        if p.friction is not None:
+            f = torch.cat([torch.zeros_like(v[..., :p.n_base]), p.friction(v[..., p.n_base:])], -1)
         return f
 
     # -------------------------------------------------------------------------------------- dynamics
-    def terms(self, batch: Mapping[str, torch.Tensor], *, create_graph: bool = False) -> dict:
-        """Inertial / Coriolis / gravity / friction (B, nv) from a batch with the prior tensors.
+    def terms(self, robot: str, batch: Mapping[str, torch.Tensor], *, create_graph: bool = False) -> dict:
+        """Inertial / Coriolis / gravity / friction (B, nv) of ``robot`` from a batch with the prior tensors.
 
         The batch holds ``q, v, a`` and, per prior term ``x ∈ {inertial, coriolis, gravity}``,
-        ``cad_x`` (B, nv) (the CAD robot) and ``chain_x`` (B, K, nv) (each chain's bodies alone).
+        ``cad_x`` (B, nv) (the CAD robot) and ``chain_x`` (B, K, nv) (each chain's bodies alone, in the
+        robot's chain order).
         """
-        s = self.mass_scales().to(batch["q"].dtype)
+        s = self.mass_scales(robot).to(batch["q"].dtype)
         out = {}
         for x in ("inertial", "coriolis", "gravity"):
             out[x] = batch[f"cad_{x}"] + torch.einsum("k,bkn->bn", s - 1.0, batch[f"chain_{x}"])
-        res = self.residual_terms(batch["q"], batch["v"], batch["a"], create_graph=create_graph)
+        res = self.residual_terms(robot, batch["q"], batch["v"], batch["a"], create_graph=create_graph)
         out["inertial"] = out["inertial"] + res["inertial"]
         out["coriolis"] = out["coriolis"] + res["coriolis"]
-        out["friction"] = self.joint_friction(batch["v"])
+        out["friction"] = self.joint_friction(robot, batch["v"])
         return out
 
     def loss(self, batch: dict) -> tuple[torch.Tensor, dict]:
-        s = self.mass_scales().to(batch["q"].dtype)
-        rigid = batch["cad_rnea"] + torch.einsum("k,bkn->bn", s - 1.0, batch["chain_rnea"])
-        res = self.residual_terms(batch["q"], batch["v"], batch["a"], create_graph=torch.is_grad_enabled())
-        pred = rigid + res["inertial"] + res["coriolis"] + self.joint_friction(batch["v"])
-        scale = self.tau_scale.to(pred.dtype)
-        torque = (((pred - batch["tau"]) / scale) ** 2).mean()
+        create = torch.is_grad_enabled()
+        idx = batch.get("robot")
+        sse, count = 0.0, 0
+        for r, name in enumerate(self.robot_names):
+            p = self.robots[name]
+            rows = slice(None) if idx is None else (idx == r)
+            if idx is not None and not bool(rows.any()):
+                continue
+            q = batch["q"][rows][..., :p.nq]
+            v = batch["v"][rows][..., :p.nv]
+            a = batch["a"][rows][..., :p.nv]
+            tau = batch["tau"][rows][..., :p.nv]
+            K = len(p.chain_names)
+            s = self.mass_scales(name).to(q.dtype)
+            rigid = batch["cad_rnea"][rows][..., :p.nv] + torch.einsum(
+                "k,bkn->bn", s - 1.0, batch["chain_rnea"][rows][:, :K, :p.nv])
+            res = self.residual_terms(name, q, v, a, create_graph=create)
+            pred = rigid + res["inertial"] + res["coriolis"] + self.joint_friction(name, v)
+            scale = p.tau_scale.to(pred.dtype)
+            sse = sse + (((pred - tau) / scale) ** 2).sum()
+            count += q.shape[0] * p.nv
+        torque = sse / count
         return torque, {"torque": float(torque.detach())}
 
     @staticmethod
@@ -248,8 +330,8 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
 
     Parameters
     ----------
-    cad : RobotModel
-        The CAD (nominal) robot.
+    cads : RobotModel or sequence of RobotModel
+        The CAD (nominal) robot(s).
     width, depth, activation, residual, residual_scale, friction, total_mass, m_min_fraction, com_lo,
     com_hi, mass_weights, seed
         See :class:`HybridNetwork`.
@@ -258,41 +340,66 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
 
     family = "hybrid"
 
-    def __init__(self, cad, *, width: int = 16, depth: int = 2, activation: str = "softplus",
+    def __init__(self, cads, *, width: int = 16, depth: int = 2, activation: str = "softplus",
                  residual: bool = True, residual_scale: float = 0.1, friction: bool = True,
-                 total_mass: float | None = None, m_min_fraction: float = 0.2, com_lo=None, com_hi=None,
+                 total_mass=None, m_min_fraction: float = 0.2, com_lo=None, com_hi=None,
                  mass_weights=None, seed: int = 0, training=None):
-        self.robot = cad
+        self.robots = (cads,) if hasattr(cads, "floating_base") else tuple(cads)
         self.width, self.depth, self.activation = width, depth, activation
         self.residual, self.residual_scale, self.friction = residual, residual_scale, friction
         self.total_mass, self.m_min_fraction = total_mass, m_min_fraction
         self.com_lo, self.com_hi, self.mass_weights = com_lo, com_hi, mass_weights
         self.seed, self.training = seed, training
-        self._chain_robots = chain_prior_robots(cad)
+        self._chain_robots = {r.name: chain_prior_robots(r) for r in self.robots}
         self.module_ = self._build_module()
 
+    @property
+    def robot(self):
+        """The CAD robot of a single-robot model (None for several)."""
+        return self.robots[0] if len(self.robots) == 1 else None
+
     def _settings(self) -> dict:
-        arr = lambda x: None if x is None else np.asarray(x, float).tolist()  # noqa: E731
-        return {"robot": self.robot.name, "width": self.width, "depth": self.depth,
+        def clean(x):
+            if x is None or isinstance(x, (int, float)):
+                return x
+            if isinstance(x, Mapping):
+                return {k: clean(v) for k, v in x.items()}
+            return np.asarray(x, float).tolist()
+
+        return {"robots": [r.name for r in self.robots], "width": self.width, "depth": self.depth,
                 "activation": self.activation, "residual": self.residual, "residual_scale": self.residual_scale,
-                "friction": self.friction, "total_mass": self.total_mass, "m_min_fraction": self.m_min_fraction,
-                "com_lo": arr(self.com_lo), "com_hi": arr(self.com_hi), "mass_weights": arr(self.mass_weights),
-                "seed": self.seed}
+                "friction": self.friction, "total_mass": clean(self.total_mass),
+                "m_min_fraction": self.m_min_fraction, "com_lo": clean(self.com_lo), "com_hi": clean(self.com_hi),
+                "mass_weights": clean(self.mass_weights), "seed": self.seed}
 
     def _build_module(self) -> HybridNetwork:
-        return HybridNetwork(self.robot, width=self.width, depth=self.depth, activation=self.activation,
+        return HybridNetwork(self.robots, width=self.width, depth=self.depth, activation=self.activation,
                              residual=self.residual, residual_scale=self.residual_scale, friction=self.friction,
                              total_mass=self.total_mass, m_min_fraction=self.m_min_fraction, com_lo=self.com_lo,
                              com_hi=self.com_hi, mass_weights=self.mass_weights, seed=self.seed)
 
+    def _cad(self, robot: str | None, nq: int | None = None):
+        if robot is not None:
+            for r in self.robots:
+                if r.name == robot:
+                    return r
+            raise unknown_name_error("robot", robot, [r.name for r in self.robots], ConfigError)
+        matches = [r for r in self.robots if r.nq == nq]
+        if len(matches) != 1:
+            raise ConfigError(f"cannot tell the robot from nq={nq} among {[r.name for r in self.robots]}: "
+                              "pass robot=")
+        return matches[0]
+
     # -------------------------------------------------------------------------------------- prior
-    def prior_terms(self, q: np.ndarray, v: np.ndarray, a: np.ndarray, *, split: bool = True) -> dict:
+    def prior_terms(self, robot: str, q: np.ndarray, v: np.ndarray, a: np.ndarray, *, split: bool = True) -> dict:
         """Pinocchio terms of the CAD robot and of each chain alone, as float64 tensors.
 
         ``split``: ``cad_{inertial,coriolis,gravity}`` (N, nv) and ``chain_…`` (N, K, nv); otherwise
         ``cad_rnea`` and ``chain_rnea`` (what training needs).
         """
-        robots = [self.robot] + [self._chain_robots[n] for n in self.module_.chain_names]
+        cad = self._cad(robot)
+        p = self.module_.part(robot)
+        robots = [cad] + [self._chain_robots[robot][n] for n in p.chain_names]
         out = {}
         if split:
             parts = {"inertial": [], "coriolis": [], "gravity": []}
@@ -312,69 +419,110 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
         return out
 
     def tensors(self, data) -> dict:
-        """Training tensors: ``q, v, a``, the generalised-force target ``tau``, the prior terms, ``trajectory``."""
+        """Training tensors (padded to the largest robot): ``q, v, a``, the generalised-force target
+        ``tau``, the prior ``cad_rnea`` (N, nv) and ``chain_rnea`` (N, K, nv), ``robot`` and ``trajectory``."""
+        from ..data.dataset import DatasetCollection
         from .metrics import generalized_force_target
 
-        data.check_robot(self.robot)
-        target = generalized_force_target(data, self.robot) if self.robot.floating_base else data.tau
-        out = {k: torch.as_tensor(np.asarray(getattr(data, k)), dtype=torch.float64) for k in ("q", "v", "a")}
-        out["tau"] = torch.as_tensor(np.asarray(target), dtype=torch.float64)
-        out.update(self.prior_terms(data.q, data.v, data.a, split=False))
-        out["trajectory"] = torch.as_tensor(np.asarray(data.trajectory), dtype=torch.int64)
+        parts = data.parts if isinstance(data, DatasetCollection) else (data,)
+        nq = max(r.nq for r in self.robots)
+        nv = max(r.nv for r in self.robots)
+        K = max(len(r.chains) for r in self.robots)
+        cols = {k: [] for k in ("q", "v", "a", "tau", "cad_rnea", "chain_rnea", "robot", "trajectory")}
+        offset = 0
+        names = [r.name for r in self.robots]
+        for part in parts:
+            if part.robot not in names:
+                raise DatasetError(f"data of robot {part.robot!r}; this model has robots {names}")
+            cad = self._cad(part.robot)
+            part.check_robot(cad)
+            target = generalized_force_target(part, cad)
+            pad = lambda x, w: np.pad(np.asarray(x, float), ((0, 0), (0, w - np.shape(x)[1])))  # noqa: E731
+            prior = self.prior_terms(part.robot, part.q, part.v, part.a, split=False)
+            cols["q"].append(pad(part.q, nq))
+            cols["v"].append(pad(part.v, nv))
+            cols["a"].append(pad(part.a, nv))
+            cols["tau"].append(pad(target, nv))
+            cols["cad_rnea"].append(pad(prior["cad_rnea"].numpy(), nv))
+            cr = prior["chain_rnea"].numpy()
+            cols["chain_rnea"].append(np.pad(cr, ((0, 0), (0, K - cr.shape[1]), (0, nv - cr.shape[2]))))
+            cols["robot"].append(np.full(len(part), names.index(part.robot)))
+            traj = np.asarray(part.trajectory, dtype=np.int64)
+            cols["trajectory"].append(traj + offset)
+            offset += int(traj.max()) + 1
+        out = {k: torch.as_tensor(np.concatenate(v), dtype=torch.float64) for k, v in cols.items()
+               if k not in ("robot", "trajectory")}
+        out["robot"] = torch.as_tensor(np.concatenate(cols["robot"]), dtype=torch.int64)
+        out["trajectory"] = torch.as_tensor(np.concatenate(cols["trajectory"]), dtype=torch.int64)
         return out
 
     def _fit(self, data, val_data=None) -> None:
-        from ..data.dataset import DatasetCollection
-
-        if isinstance(data, DatasetCollection):
-            data = data[self.robot.name]
         train_data = self.tensors(data)
         val = None if val_data is None else self.tensors(val_data)
-        self.module_.tau_scale.copy_(_row_scale(train_data["tau"]))
+        m = self.module_
+        for r, name in enumerate(m.robot_names):
+            sel = train_data["robot"] == r
+            if sel.any():
+                nv = m.robots[name].nv
+                m.robots[name].tau_scale.copy_(_row_scale(train_data["tau"][sel][:, :nv]))
         self._train_module(train_data, val)
 
     def fit(self, data, val_data=None) -> "HybridModel":
-        """Train on a TrajectoryDataset of the CAD robot (optionally with validation data); return self."""
+        """Train on a TrajectoryDataset or DatasetCollection of the CAD robot(s); return self."""
         self._fit(data, val_data)
         self.fitted_ = True
         return self
 
     # -------------------------------------------------------------------------------------- evaluation
-    def _eval_batch(self, q, v, a):
-        batch = {"q": torch.as_tensor(q), "v": torch.as_tensor(v), "a": torch.as_tensor(a)}
-        batch.update(self.prior_terms(q, v, a, split=True))
-        out = self.module_.terms(batch, create_graph=False)
-        return {k: out[k] for k in ("inertial", "coriolis", "gravity", "friction")}
-
-    def _decompose(self, q, v, a) -> TorqueDecomposition:
-        r = self.robot
-        q, v, a = as_batch(q, r.nq, "q"), as_batch(v, r.nv, "v"), as_batch(a, r.nv, "a")
+    def decompose_robot(self, robot: str | None, q, v, a) -> TorqueDecomposition:
+        """:meth:`decompose` for one named robot of a multi-robot model."""
+        self._check_fitted()
+        cad = self._cad(robot, np.shape(q)[-1])
+        q, v, a = as_batch(q, cad.nq, "q"), as_batch(v, cad.nv, "v"), as_batch(a, cad.nv, "a")
+        self._eval_robot = cad.name
         out = self._evaluate(q, v, a)
         return TorqueDecomposition(out["inertial"], out["coriolis"], out["gravity"], out["friction"])
 
-    def _mass_matrix(self, q) -> np.ndarray:
-        r = self.robot
-        q = as_batch(q, r.nq, "q")
+    def _eval_batch(self, q, v, a):
+        batch = {"q": torch.as_tensor(q), "v": torch.as_tensor(v), "a": torch.as_tensor(a)}
+        batch.update(self.prior_terms(self._eval_robot, q, v, a, split=True))
+        out = self.module_.terms(self._eval_robot, batch, create_graph=False)
+        return {k: out[k] for k in ("inertial", "coriolis", "gravity", "friction")}
+
+    def _decompose(self, q, v, a) -> TorqueDecomposition:
+        return self.decompose_robot(None, q, v, a)
+
+    def _mass_matrix(self, q, robot: str | None = None) -> np.ndarray:
+        cad = self._cad(robot, np.shape(q)[-1])
+        q = as_batch(q, cad.nq, "q")
+        m = self.module_
+        p = m.part(cad.name)
         with torch.no_grad():
-            s = self.module_.mass_scales().numpy()
-            H = r.mass_matrix(q)
-            for k, name in enumerate(self.module_.chain_names):
-                H = H + (s[k] - 1.0) * self._chain_robots[name].mass_matrix(q)
-            if self.module_.residual:
-                qj = torch.as_tensor(q[:, (7 if r.floating_base else 0):])
-                H = H + self.module_.residual_mass_matrix(qj).numpy()
+            s = m.mass_scales(cad.name).numpy()
+            H = cad.mass_matrix(q)
+            for k, name in enumerate(p.chain_names):
+                H = H + (s[k] - 1.0) * self._chain_robots[cad.name][name].mass_matrix(q)
+            if m.residual:
+                qj = torch.as_tensor(q[:, (7 if cad.floating_base else 0):])
+                H = H + m.residual_mass_matrix(cad.name, qj).numpy()
         return H
 
-    def chain_masses(self) -> dict[str, float]:
+    def mass_matrix_robot(self, robot: str, q) -> np.ndarray:
+        self._check_fitted()
+        return self._mass_matrix(q, robot)
+
+    def chain_masses(self, robot: str | None = None) -> dict[str, float]:
         """Corrected (projected) chain masses, kg (and the CAD base mass under ``"base"``)."""
         self._check_fitted()
+        cad = self._cad(robot, self.robots[0].nq if robot is None and len(self.robots) == 1 else None)
+        p = self.module_.part(cad.name)
         with torch.no_grad():
-            m = self.module_.corrected_masses()[0].numpy()
-        out = {"base": self.module_.base_mass} if self.robot.floating_base else {}
-        out.update({n: float(m[k]) for k, n in enumerate(self.module_.chain_names)})
+            m = self.module_.corrected_masses(cad.name)[0].numpy()
+        out = {"base": p.base_mass} if cad.floating_base else {}
+        out.update({n: float(m[k]) for k, n in enumerate(p.chain_names)})
         return out
 
-    def chain_inertia(self, q) -> dict:
+    def chain_inertia(self, q, robot: str | None = None) -> dict:
         """Per-chain composite inertia (base frame) of the corrected model.
 
         Chain ``k``: mass ``m̂_k``, first moment ``s_k h_k^CAD(q)``, rotational inertia
@@ -382,17 +530,18 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
         plus ``ΔL_BᵀΔL_B``.
         """
         self._check_fitted()
-        r = self.robot
+        r = self._cad(robot, np.shape(q)[-1])
         qb = as_batch(q, r.nq, "q")
         single = np.ndim(q) == 1
         cad = r.chain_inertia(qb)
         m = self.module_
+        p = m.part(r.name)
         with torch.no_grad():
-            s = m.mass_scales().numpy()
+            s = m.mass_scales(r.name).numpy()
             extra = {}
             if m.residual and r.floating_base:
-                R = m.residual_factor(torch.as_tensor(qb[:, 7:])).numpy()
-                for d in m.layout:
+                R = m.residual_factor(r.name, torch.as_tensor(qb[:, 7:])).numpy()
+                for d in p.layout:
                     rows = slice(d["v_slice"].start - 6, d["v_slice"].stop - 6)
                     A = R[:, rows, 3:6]
                     extra[d["name"]] = np.einsum("bni,bnj->bij", A, A)
@@ -400,33 +549,34 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
                 extra["base"] = np.einsum("bni,bnj->bij", B, B)
         out = {}
         for name, ci in cad.items():
-            k = m.chain_names.index(name) if name in m.chain_names else None
-            sk = 1.0 if k is None else s[k]
+            sk = s[p.chain_names.index(name)] if name in p.chain_names else 1.0
             inertia = sk * ci.rotational_inertia + extra.get(name, 0.0)
             mass, h = sk * ci.mass, sk * ci.first_moment
             out[name] = (ChainInertia(mass[0], h[0], inertia[0]) if single
                          else ChainInertia(mass, h, inertia))
         return out
 
-    def export(self):
-        """The NumPy evaluator of this model (``hybrid_felan.models.export.HybridEvaluator``)."""
+    def export(self, robot: str | None = None):
+        """The NumPy evaluator (``hybrid_felan.models.export.HybridEvaluator``) of one robot of this model."""
         from .export import HybridEvaluator
 
         self._check_fitted()
+        r = self._cad(robot, self.robots[0].nq if robot is None and len(self.robots) == 1 else None)
         m = self.module_
-        r = self.robot
+        p = m.part(r.name)
         with torch.no_grad():
-            s = m.mass_scales().numpy()
+            s = m.mass_scales(r.name).numpy()
             params = r.inertial_parameters().copy()
-            for k, c in enumerate(r.chains):
-                params[list(c.body_indices)] *= s[m.chain_names.index(c.name)]
+            for c in r.chains:
+                params[list(c.body_indices)] *= s[p.chain_names.index(c.name)]
             nets = {}
             if m.residual:
-                for name, net in m.nets.items():
-                    nets[name] = [(layer.weight.numpy().copy(), layer.bias.numpy().copy()) for layer in net.layers]
-            base_factor = None if m.base_factor is None else m.base_factor.numpy().copy()
+                for name in p.chain_names:
+                    nets[name] = [(layer.weight.numpy().copy(), layer.bias.numpy().copy())
+                                  for layer in m.nets[name].layers]
+            base_factor = None if p.base_factor is None else p.base_factor.numpy().copy()
             coulomb = viscous = None
-            if m.friction is not None:
-                coulomb, viscous = m.friction.coulomb.numpy().copy(), m.friction.viscous.numpy().copy()
+            if p.friction is not None:
+                coulomb, viscous = p.friction.coulomb.numpy().copy(), p.friction.viscous.numpy().copy()
         return HybridEvaluator(r, inertial_parameters=params, networks=nets, activation=self.activation,
                                base_factor=base_factor, coulomb=coulomb, viscous=viscous)
