@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import argparse
 import json
+from pathlib import Path
 
 import numpy as np
 
+from hybrid_felan.errors import unknown_name_error
 from hybrid_felan.robots import RobotModel
 
 HELP = "Show a robot's chains, joints, body masses and degrees of freedom."
@@ -23,6 +25,8 @@ def load_robot(name_or_path: str, floating_base: bool = False, lock=None) -> Rob
     """A catalogue robot by name, else a URDF file."""
     if name_or_path in RobotModel.available():
         return RobotModel.from_name(name_or_path, locked_joints=lock)
+    if not name_or_path.endswith(".urdf") and not Path(name_or_path).is_file():
+        raise unknown_name_error("robot", name_or_path, RobotModel.available())
     return RobotModel.from_urdf(name_or_path, floating_base=floating_base, locked_joints=lock or ())
 
 
