@@ -26,12 +26,17 @@ from ..robots.true_robot import COULOMB_VELOCITY_SCALE
 __all__ = ["HybridEvaluator", "NUMPY_ACTIVATIONS"]
 
 
+_SOFTPLUS_THRESHOLD = 20.0  # torch.nn.Softplus: x itself above the threshold (and slope 1)
+
+
 def _softplus(x):
-    return np.logaddexp(0.0, x)
+    e = np.exp(np.minimum(x, _SOFTPLUS_THRESHOLD))
+    return np.where(x > _SOFTPLUS_THRESHOLD, x, np.log1p(e))
 
 
 def _d_softplus(x):
-    return 0.5 * (1.0 + np.tanh(0.5 * x))  # the logistic function, overflow-free
+    e = np.exp(np.minimum(x, _SOFTPLUS_THRESHOLD))
+    return np.where(x > _SOFTPLUS_THRESHOLD, 1.0, e / (1.0 + e))
 
 
 def _tanh(x):
@@ -65,6 +70,14 @@ def _silu(x):
 def _d_silu(x):
     s = 0.5 * (1.0 + np.tanh(0.5 * x))
     return s * (1.0 + x * (1.0 - s))
+
+
+def _softplus_and_slope(x):
+    if x.max() > _SOFTPLUS_THRESHOLD:  # rare: torch's linear branch
+        return _softplus(x), _d_softplus(x)
+    e = np.exp(x)
+    e1 = e + 1.0
+    return np.log(e1), e / e1
 
 
 NUMPY_ACTIVATIONS = {"softplus": (_softplus, _d_softplus), "tanh": (_tanh, _d_tanh), "relu": (_relu, _d_relu),
@@ -114,6 +127,8 @@ class HybridEvaluator:
         self.data = self.model.createData()
         self.activation = activation
         self._act, self._dact = NUMPY_ACTIVATIONS[activation]
+        act, dact = self._act, self._dact
+        self._act_slope = _softplus_and_slope if activation == "softplus" else (lambda z: (act(z), dact(z)))
         self.floating = cad.floating_base
         self.nv, self.nq = cad.nv, cad.nq
         self.nb = 6 if self.floating else 0
@@ -145,9 +160,14 @@ class HybridEvaluator:
             W = _block_diag([self.networks[c.name][k][0] for c in chains])
             b = np.concatenate([self.networks[c.name][k][1] for c in chains])
             self.layers.append((W, b))
-        # input permutation: the chains' joint coordinates in the network order
+        # the chains' joint coordinates in network order; folded into the first layer's columns so the
+        # stacked network reads the joint vector directly and its Jacobian comes out in joint order
         self.in_index = np.concatenate([np.arange(c.v_slice.start - self.nb, c.v_slice.stop - self.nb)
                                         for c in chains])
+        W0, b0 = self.layers[0]
+        W0full = np.zeros((W0.shape[0], self.nv - self.nb))
+        W0full[:, self.in_index] = W0
+        self.layers[0] = (W0full, b0)
         # output -> (row, col) of ΔL (chain rows first, in network order; base rows appended)
         rows, cols = [], []
         row0 = 0
@@ -166,6 +186,8 @@ class HybridEvaluator:
             rows += rr
             cols += cc
             row0 += n
+        # contiguous transposes for the reverse pass
+        self.layers_T = [np.ascontiguousarray(W.T) for W, _ in self.layers]
         self.n_rows_chain = row0
         self.out_rows = np.asarray(rows)
         self.out_cols = np.asarray(cols)
@@ -186,52 +208,67 @@ class HybridEvaluator:
     # ------------------------------------------------------------------------------------------ networks
     def network_outputs(self, qj: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Stacked residual-network outputs ``y`` (n_out,) and their Jacobian (n_out, n_joints)."""
-        x = qj[self.in_index]
+        x = qj
         J = None
+        act, dact = self._act, self._dact
         for W, b in self.layers[:-1]:
             z = W @ x + b
-            d = self._dact(z)
-            J = d[:, None] * (W if J is None else W @ J)
-            x = self._act(z)
+            J = dact(z)[:, None] * (W if J is None else W @ J)
+            x = act(z)
         W, b = self.layers[-1]
-        y = W @ x + b
-        J = W if J is None else W @ J
-        # columns back in joint order
-        Jfull = np.zeros((J.shape[0], qj.shape[0]))
-        Jfull[:, self.in_index] = J
-        return y, Jfull
+        return W @ x + b, (W if J is None else W @ J)
 
     # ------------------------------------------------------------------------------------------ dynamics
-    def _residual(self, q: np.ndarray, v: np.ndarray, need_bias: bool):
-        qj = q[self.q0:]
-        y, J = self.network_outputs(qj)
+    def _residual(self, q: np.ndarray, v: np.ndarray | None, need_bias: bool):
+        """``ΔH`` (nv, nv) and, with ``need_bias``, ``ΔḢν − ½∂(νᵀΔHν)/∂q (+ V ×* (ΔHν)_B)`` (nv,).
+
+        One forward pass of the stacked network with one tangent (``ẏ = (∂y/∂q) q̇``) and one reverse
+        pass with the cotangent ``ȳ_o = w[row_o] ν[col_o]`` (``w = ΔLν``) give ``∂(½νᵀΔHν)/∂q``: the
+        network's Jacobian itself is never formed.
+        """
         R = self._R
-        R.flat[self.out_flat] = y
-        dH = R.T @ R
+        layers = self.layers
+        x = q[self.q0:]
         if not need_bias:
-            return dH, None
-        vj = v[self.nb:]
+            for W, b in layers[:-1]:
+                x = self._act(W @ x + b)
+            W, b = layers[-1]
+            R.flat[self.out_flat] = W @ x + b
+            return R.T @ R, None
+        nb = self.nb
+        xd = v[nb:]
+        slopes = []
+        act_slope = self._act_slope
+        for W, b in layers[:-1]:
+            x, s = act_slope(W @ x + b)
+            xd = s * (W @ xd)
+            slopes.append(s)
+        W, b = layers[-1]
+        R.flat[self.out_flat] = W @ x + b
         Rd = self._Rd
-        Rd.flat[self.out_flat] = J @ vj
+        Rd.flat[self.out_flat] = W @ xd
         w = R @ v
-        wd = Rd @ v
-        Hd_v = Rd.T @ w + R.T @ wd
-        # ∂(½νᵀΔHν)/∂q_j = Σ_o w[row_o] ν[col_o] ∂y_o/∂q_j
-        dT = (w[self.out_rows] * v[self.out_cols]) @ J
-        bias = Hd_v
-        bias[self.nb:] -= dT
+        RT = R.T
+        dH = RT @ R
+        bias = Rd.T @ w + RT @ (Rd @ v)
+        # reverse pass: ∂(½|ΔLν|²)/∂q = (∂y/∂q)ᵀ ȳ
+        WT = self.layers_T
+        g = WT[-1] @ (w[self.out_rows] * v[self.out_cols])
+        for k in range(len(slopes) - 1, -1, -1):
+            g = WT[k] @ (slopes[k] * g)
+        bias[nb:] -= g
         if self.floating:
-            p = R.T @ w
-            f, n = p[:3], p[3:6]
-            lin, om = v[:3], v[3:6]
-            bias[:3] += np.cross(om, f)
-            bias[3:6] += np.cross(om, n) + np.cross(lin, f)
+            # V ×* p with p = (ΔHν)[:6] = [0, n]: ΔL has no linear base columns, so only ω × n remains
+            n0, n1, n2 = (RT[3:6] @ w).tolist()
+            w0, w1, w2 = v[3], v[4], v[5]
+            bias[3] += w1 * n2 - w2 * n1
+            bias[4] += w2 * n0 - w0 * n2
+            bias[5] += w0 * n1 - w1 * n0
         return dH, bias
 
     def mass_matrix(self, q: np.ndarray) -> np.ndarray:
         """(nv, nv) ``H(q)`` of the hybrid model."""
-        H = pin.crba(self.model, self.data, q)
-        H = np.triu(H) + np.triu(H, 1).T
+        H = pin.crba(self.model, self.data, q)  # the Python binding returns a symmetrised copy
         if self.has_residual:
             H = H + self._residual(q, None, False)[0]
         return H
@@ -254,8 +291,7 @@ class HybridEvaluator:
     def evaluate(self, q: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(H(q) (nv, nv), nle(q, ν) (nv,))`` in one call — the online path (crba + nle + residual)."""
         model, data = self.model, self.data
-        H = pin.crba(model, data, q)
-        H = np.triu(H) + np.triu(H, 1).T
+        H = pin.crba(model, data, q)  # the Python binding returns a symmetrised copy
         nle = pin.nonLinearEffects(model, data, q, v).copy()
         if self.has_residual:
             dH, bias = self._residual(q, v, True)
