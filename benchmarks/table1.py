@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import importlib
 import json
 import os
 import platform
@@ -187,22 +186,26 @@ def build_models(trues: dict, cfg: dict, seed: int, budget: float | None, progre
 
 
 def _hybrid_factory(cads: dict, common: dict):
-    """The project's hybrid model on both robots, when its module exists."""
+    """The project's hybrid model on both robots (total mass learned, not given), when its module exists."""
     try:
-        mod = importlib.import_module("hybrid_felan.models.hybrid")
+        from hybrid_felan.models.hybrid import HybridModel
     except ImportError:
         return None
-    cls = getattr(mod, "HybridModel", None) or getattr(mod, "Hybrid", None)
-    if cls is None:
-        return None
-    return lambda: cls([cads["b1"], cads["b1_z1"]], **common)
+    return lambda: HybridModel([cads["b1"], cads["b1_z1"]], total_mass=None, **common)
 
 
 def score(model, tests: dict, trues: dict) -> dict:
     from hybrid_felan.models.metrics import evaluate_model, model_parameter_count
 
+    n_params = model_parameter_count(model)
+    module = getattr(model, "module_", None)
+    if module is not None:
+        # evaluation only: frozen parameters (felan.py's chain_inertia returns the base-constant parameters
+        # themselves, and calls .numpy() on them, which fails while they require grad)
+        for p in module.parameters():
+            p.requires_grad_(False)
     robots = [r.name for r in getattr(model, "robots", ())] or [model.robot.name]
-    out = {"parameter_count": model_parameter_count(model), "per_robot": {}}
+    out = {"parameter_count": n_params, "per_robot": {}}
     for name in robots:
         report = evaluate_model(model, tests[name], true_robot=trues[name])
         out["per_robot"][name] = report.to_dict()
@@ -259,6 +262,8 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--rows", nargs="*", default=None, help="train only these rows (substring match)")
     parser.add_argument("--progress", action="store_true")
+    parser.add_argument("--merge", action="store_true",
+                        help="keep the rows already in --output that succeeded with the same config (run rows in parts)")
     parser.add_argument("--output", type=Path, default=RESULTS_JSON)
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
@@ -278,7 +283,16 @@ def main(argv=None) -> int:
         named = ", ".join(f"{c} {x:.1e}" for c, x in v.items() if c not in ("regressor_rank", "n_parameters"))
         print(f"  identifiability {k} (null-space component of each chain mass, 0 = identified): {named}")
     rows = {"CAD model (reference)": cad_score(trues, tests)}
+    previous = {}
+    if args.merge and args.output.exists():
+        old = json.loads(args.output.read_text())
+        if old.get("config") == cfg and old.get("seed") == args.seed:
+            previous = {k: v for k, v in old["rows"].items() if "error" not in v}
     for name, (factory, which) in build_models(trues, cfg, args.seed, args.budget, args.progress).items():
+        if name in previous and not (args.rows and any(s in name for s in args.rows)):
+            rows[name] = previous[name]
+            print(f"  {name}: kept from {args.output}", flush=True)
+            continue
         if args.rows and not any(s in name for s in args.rows):
             continue
         fit_data = combined if which == "combined" else train_sets[which]
