@@ -5,9 +5,10 @@ Stand-ins for the seed's "Spot" and "Spot with arm": two true robots made from t
 differ from each other as the seed's two Spots do), standing on the floor in MuJoCo under PD control with
 joint excitation and base pushes (``hybrid_felan.sim.contact.simulate_contact``).
 
-Data: 24k training samples per robot (12 trajectories × 2k), 6k test samples per robot (3 trajectories);
-the robot-specific FeLaN models train on their robot's 24k, the modular models on the combined 12k + 12k
-(the first 6 training trajectories of each robot). Validation (early stopping, restored weights) uses
+Data: 24k training samples per robot (24 trajectories × 1k, 10 s at 100 Hz), 6k test samples per robot
+(6 trajectories); the robot-specific FeLaN models train on their robot's 24k, the modular models on the
+combined 12k + 12k (the first 12 training trajectories of each robot). A simulation in which the robot
+falls is re-run with the next seed (recorded). Validation (early stopping, restored weights) uses
 whole held-out training trajectories, never the test set. Every network is 2 layers × 16 neurons.
 
 Rows: FeLaN b1, FeLaN b1_z1, modular FeLaN ``w_m = 0``, modular FeLaN ``w_m = 1e-3``, the hybrid (when
@@ -50,7 +51,7 @@ TRUE_ROBOTS = {  # make_true_robot arguments: the two robots differ from CAD and
     "b1_z1": {"seed": 202, "bounds": {"mass": 0.15, "com": 0.01, "inertia": 0.1}, "armature": 0.015,
               "coulomb": 0.4, "viscous": 0.08},
 }
-FULL = {"trajectory_duration": 20.0, "decimation": 10, "n_train_traj": 12, "n_test_traj": 3, "n_modular_traj": 6,
+FULL = {"trajectory_duration": 10.0, "decimation": 10, "n_train_traj": 24, "n_test_traj": 6, "n_modular_traj": 12,
         "epochs": 300, "batch_size": 512, "lr": 3e-3, "lr_schedule": "cosine", "lr_min_ratio": 0.02,
         "patience": 40, "val_fraction": 0.17, "width": 16, "depth": 2, "identifiability_samples": 1500}
 QUICK = dict(FULL, trajectory_duration=2.0, n_train_traj=3, n_test_traj=1, n_modular_traj=2, epochs=3,
@@ -89,9 +90,13 @@ def true_robots() -> dict:
     return out
 
 
+SKIPPED: list = []  # simulations that diverged (recorded in the results)
+
+
 def simulate(trues: dict, cfg: dict, data_dir: Path, seed: int, progress: bool) -> dict:
     """{robot: (train, test)} TrajectoryDatasets, cached as .npz in ``data_dir`` (keyed by the settings)."""
     from hybrid_felan.data import TrajectoryDataset, concatenate
+    from hybrid_felan.errors import SimulationError
     from hybrid_felan.sim.contact import ContactSimConfig, simulate_contact
 
     data_dir.mkdir(parents=True, exist_ok=True)
@@ -100,15 +105,26 @@ def simulate(trues: dict, cfg: dict, data_dir: Path, seed: int, progress: bool) 
     for r_index, name in enumerate(ROBOTS):
         parts = []
         for k in range(n_traj):
-            sim_seed = seed * 1000 + 100 * r_index + k
-            sim_cfg = ContactSimConfig(duration=cfg["trajectory_duration"], decimation=cfg["decimation"], seed=sim_seed)
-            tag = f"{name}_seed{TRUE_ROBOTS[name]['seed']}_sim{sim_seed}_{cfg['trajectory_duration']:g}s_dec{cfg['decimation']}"
-            path = data_dir / f"{tag}.npz"
-            if path.exists():
-                ds = TrajectoryDataset.load(path)
-            else:
-                ds = simulate_contact(trues[name], sim_cfg, progress=progress)
+            for attempt in range(5):  # a robot that falls (base below the floor) is re-run with another seed
+                sim_seed = seed * 100_000 + 10_000 * r_index + 100 * attempt + k
+                sim_cfg = ContactSimConfig(duration=cfg["trajectory_duration"], decimation=cfg["decimation"],
+                                           seed=sim_seed)
+                tag = (f"{name}_seed{TRUE_ROBOTS[name]['seed']}_sim{sim_seed}_{cfg['trajectory_duration']:g}s"
+                       f"_dec{cfg['decimation']}")
+                path = data_dir / f"{tag}.npz"
+                if path.exists():
+                    ds = TrajectoryDataset.load(path)
+                    break
+                try:
+                    ds = simulate_contact(trues[name], sim_cfg, progress=progress)
+                except SimulationError as err:
+                    print(f"  {name} trajectory {k}: {err}; another seed", flush=True)
+                    SKIPPED.append({"robot": name, "sim_seed": sim_seed, "error": str(err)})
+                    continue
                 ds.save(path)
+                break
+            else:
+                raise SimulationError(f"{name}: five simulations of trajectory {k} diverged")
             parts.append(dataclasses.replace(ds, trajectory=np.full(len(ds), k)))
         train = concatenate(parts[:cfg["n_train_traj"]])
         test = concatenate(parts[cfg["n_train_traj"]:])
@@ -325,7 +341,7 @@ def _write(args, cfg, trues, ident, rows, t_start, *, partial: bool):
                                for c in t.robot.all_chains} for k, t in trues.items()},
            "cad_masses": {k: {c.name: float(np.sum(t.cad.inertial_parameters()[list(c.body_indices), 0]))
                               for c in t.cad.all_chains} for k, t in trues.items()},
-           "identifiability": ident, "table": records, "rows": rows,
+           "diverged_simulations": SKIPPED, "identifiability": ident, "table": records, "rows": rows,
            "wall_time_s": time.perf_counter() - t_start, "machine": machine_notes()}
     args.output.parent.mkdir(parents=True, exist_ok=True)
     args.output.write_text(json.dumps(out, indent=2, default=float))
