@@ -206,6 +206,19 @@ def test_fixed_com_coordinate_lo_equals_hi():
     assert abs(float(hp.detach()[0, 1, 2] - 0.05 * mp.detach()[0, 1])) <= 1e-14
     assert violations(proj, mp.detach(), hp.detach(), lo, hi) <= 1e-12
     assert torch.autograd.gradcheck(lambda a, b: proj(a, b, lo, hi), (m, h), eps=1e-6, atol=1e-8)
+    # along lo = hi = c (the pinned value moves, the box stays non-empty)
+    c = torch.tensor(0.05, dtype=torch.float64, requires_grad=True)
+
+    def along(c):
+        lo_c, hi_c = lo.clone(), hi.clone()
+        lo_c[1, 2] = c
+        hi_c[1, 2] = c
+        return proj(m.detach(), h.detach(), lo_c, hi_c)
+
+    assert torch.autograd.gradcheck(along, (c,), eps=1e-6, atol=1e-8)
+    # masses pinned by the specification (Σ m_min + base = total): dependent rows, unique answer
+    pinned = ChainConsistencyProjection(NAMES3, [1.0, 2.0, 3.0], total_mass=8.0, base_mass=2.0)
+    assert torch.autograd.gradcheck(lambda a, b: pinned(a, b, lo, hi), (m, h), eps=1e-6, atol=1e-8)
 
 
 def test_matches_cad_chains_of_a_pinocchio_robot(robots):

@@ -17,7 +17,13 @@ inequality rows (all of the form ``G_i x ≥ b_i``)
 * upper CoM rows ``hi_kj·m_k − h_kj ≥ 0`` (3K rows, present when ``hi`` is given).
 
 A row whose bound is infinite is kept with zero coefficients and ``b = −∞`` (never active), so every
-sample of a batch has the same row layout.
+sample of a batch has the same row layout. Two degenerate cases would make the active rows linearly
+dependent (multipliers not unique, so the sign test of an active-set method is meaningless); they are
+turned into *equality rows* (always active, multiplier of free sign): a pinned CoM coordinate
+``lo_kj = hi_kj`` keeps its lower row as ``h_kj − lo_kj·m_k = 0`` and drops the upper one, and
+``Σ m_min + m_base = M`` makes every mass row ``m_k = m_min_k``. With these, the active rows at the
+optimum are always linearly independent (both CoM rows of one coordinate cannot be active when
+``lo < hi`` and ``m > 0``; all K mass rows with the total mass only in the pinned-mass case).
 
 Solution strategy: proxsuite (``proxqp.dense``) solves each infeasible sample to ``eps``; its active set
 is then *polished*: the equality-constrained KKT system at that active set is solved exactly (batched
@@ -100,6 +106,14 @@ class ProjectionSpec:
         return 0 if self.total_mass is None else 1
 
     @property
+    def masses_pinned(self) -> bool:
+        """True when ``Σ m_min + base_mass = total_mass`` (to 1e-12 relative): every mass is ``m_min``."""
+        if self.total_mass is None:
+            return False
+        gap = self.total_mass - self.base_mass - float(self.m_min.sum())
+        return gap <= 1e-12 * max(1.0, abs(self.total_mass))
+
+    @property
     def w_diag(self) -> np.ndarray:
         """(n,) diagonal of W in the variable order ``[m (K), h (K·3)]``."""
         return np.concatenate([self.weights[:, 0], self.weights[:, 1:].reshape(-1)])
@@ -175,6 +189,7 @@ class ConstraintRows:
     kind : (r,) int, 0 mass, 1 lower CoM, 2 upper CoM
     chain : (r,) int
     axis : (r,) int (−1 for mass rows)
+    equality : (B, r) bool, rows held as equalities ``G_i x = b_i`` (pinned CoM coordinate, pinned masses)
     """
 
     G: np.ndarray
@@ -182,6 +197,18 @@ class ConstraintRows:
     kind: np.ndarray
     chain: np.ndarray
     axis: np.ndarray
+    equality: np.ndarray
+
+    @property
+    def pairs(self) -> tuple[np.ndarray, np.ndarray]:
+        """Indices (lower rows, upper rows) of the CoM coordinates that have both rows."""
+        lower = {(c, j): i for i, (kd, c, j) in enumerate(zip(self.kind, self.chain, self.axis)) if kd == 1}
+        pairs = [(lower[(c, j)], i) for i, (kd, c, j) in enumerate(zip(self.kind, self.chain, self.axis))
+                 if kd == 2 and (c, j) in lower]
+        if not pairs:
+            return np.zeros(0, dtype=int), np.zeros(0, dtype=int)
+        arr = np.array(pairs)
+        return arr[:, 0], arr[:, 1]
 
 
 def build_rows(spec: ProjectionSpec, batch: int, lo: np.ndarray | None, hi: np.ndarray | None) -> ConstraintRows:
@@ -197,13 +224,20 @@ def build_rows(spec: ProjectionSpec, batch: int, lo: np.ndarray | None, hi: np.n
     kinds += [0] * k
     chains += list(range(k))
     axes += [-1] * k
+    equality = [np.full((batch, k), spec.masses_pinned)]
     h_index = k + 3 * np.arange(k)[:, None] + np.arange(3)[None, :]  # (K, 3)
     m_index = np.repeat(np.arange(k)[:, None], 3, axis=1)
     rows = np.arange(3 * k)
+    pinned = np.zeros((batch, 3 * k), dtype=bool)
+    if lo is not None and hi is not None:
+        pinned = (np.isfinite(lo) & (lo == hi)).reshape(batch, 3 * k)
     for kind, bound, sign in ((1, lo, 1.0), (2, hi, -1.0)):
         if bound is None:
             continue
         finite = np.isfinite(bound).reshape(batch, 3 * k)
+        if kind == 2:
+            finite = finite & ~pinned  # the lower row carries a pinned coordinate
+        equality.append(pinned if kind == 1 else np.zeros_like(pinned))
         g = np.zeros((batch, 3 * k, n))
         # lower: h − lo·m ≥ 0 ; upper: hi·m − h ≥ 0  →  sign·h − sign·bound·m ≥ 0
         g[:, rows, h_index.reshape(-1)] = sign
@@ -220,6 +254,7 @@ def build_rows(spec: ProjectionSpec, batch: int, lo: np.ndarray | None, hi: np.n
         kind=np.asarray(kinds),
         chain=np.asarray(chains),
         axis=np.asarray(axes),
+        equality=np.concatenate(equality, axis=1),
     )
 
 
@@ -230,9 +265,9 @@ class ProjectionSolution:
     Attributes
     ----------
     x : (B, n) projected variables
-    nu : (B, r) inequality multipliers (≥ 0; zero on inactive rows)
+    nu : (B, r) inequality multipliers (≥ 0; zero on inactive rows; any sign on equality rows)
     mu : (B, n_eq) equality multiplier
-    active : (B, r) bool, strictly active rows (ν > tol), used by the derivative
+    active : (B, r) bool, strictly active rows (ν > tol) and equality rows, used by the derivative
     feasible_input : (B,) bool, samples returned unchanged
     n_qp : int, samples sent to proxsuite
     n_refine : int, active-set polishing steps taken
@@ -320,13 +355,40 @@ def _solve_sym(S: np.ndarray, rhs: np.ndarray) -> np.ndarray:
     return y
 
 
-def _polish(spec, xhat, G, b, act, tol_p, tol_d):
-    """Primal-dual active-set steps from ``act``; returns x, nu, mu, act, converged, steps."""
+def _resolve_conflicts(spec, new, old, slack, nus, pairs):
+    """Keep the proposed active set consistent (in place).
+
+    Both rows of one CoM coordinate (``lo < hi``) cannot be active at ``m > 0``: the row newly violated
+    replaces its previously active partner (the two-sided rule of primal-dual active-set methods); with
+    a total mass (masses not pinned) at most K − 1 mass rows can be active: the least violated one of
+    the newly proposed set is released (ties: the smallest multiplier).
+    """
+    low, up = pairs
+    if low.size:
+        both = new[:, low] & new[:, up]
+        if both.any():
+            keep_low = np.where(old[:, low] & ~old[:, up], False,
+                                np.where(~old[:, low] & old[:, up], True, slack[:, low] <= slack[:, up]))
+            new[:, low] &= ~both | keep_low
+            new[:, up] &= ~both | ~keep_low
+    k = spec.n_chains
+    if spec.n_eq and not spec.masses_pinned:
+        for i in np.flatnonzero(new[:, :k].all(axis=1)):
+            order = np.lexsort((nus[i, :k], -slack[i, :k]))  # largest slack first, then smallest ν
+            new[i, order[0]] = False
+
+
+def _polish(spec, xhat, G, b, act, tol_p, tol_d, equality, pairs):
+    """Primal-dual active-set steps from ``act``; returns x, nu, mu, act, converged, steps.
+
+    ``equality`` (B, r) rows are always active and their multipliers are not sign-tested; ``pairs``
+    from :attr:`ConstraintRows.pairs`.
+    """
     neq = spec.n_eq
     batch, r, _ = G.shape
     wx = spec.w_diag * xhat
     b_eq = None if spec.total_mass is None else spec.total_mass - spec.base_mass
-    act = act.copy()
+    act = act | equality
     converged = np.zeros(batch, dtype=bool)
     x = np.empty_like(xhat)
     nu = np.zeros((batch, r))
@@ -339,7 +401,8 @@ def _polish(spec, xhat, G, b, act, tol_p, tol_d):
         xs, ys, yi = _kkt_solve(spec, G[todo], a, wx[todo], b_eq, b[todo])
         nus = np.where(a, -yi, 0.0)
         slack = np.einsum("brn,bn->br", G[todo], xs) - b[todo]
-        new = np.where(a, nus > -tol_d[todo, None], slack < -tol_p[todo, None])
+        new = np.where(a, nus > -tol_d[todo, None], slack < -tol_p[todo, None]) | equality[todo]
+        _resolve_conflicts(spec, new, a, slack, nus, pairs)
         # an inconsistent active set (e.g. contradicting CoM rows) leaves active rows unsatisfied: give up
         consistent = (np.abs(np.where(a, slack, 0.0)) <= tol_p[todo, None]).all(axis=1)
         done = (new == a).all(axis=1) & consistent
@@ -352,7 +415,7 @@ def _polish(spec, xhat, G, b, act, tol_p, tol_d):
     return x, nu, mu, act, converged, steps
 
 
-def _proxsuite_solve(spec, xhat_b, G_b, b_b):
+def _proxsuite_solve(spec, xhat_b, G_b, b_b, eq_b):
     """One sample with proxsuite's dense ProxQP; returns (x, z) or raises ConsistencyError."""
     import proxsuite
 
@@ -372,7 +435,8 @@ def _proxsuite_solve(spec, xhat_b, G_b, b_b):
         a = np.zeros((1, n))
         a[0, :spec.n_chains] = 1.0
         eq = dict(A=a, b=np.array([spec.total_mass - spec.base_mass]))
-    qp.init(H=np.diag(w), g=-w * xhat_b, **eq, C=G_b, l=np.maximum(b_b, -_INF), u=np.full(r, _INF))
+    qp.init(H=np.diag(w), g=-w * xhat_b, **eq, C=G_b, l=np.maximum(b_b, -_INF),
+            u=np.where(eq_b, b_b, _INF))
     qp.solve()
     status = qp.results.info.status
     if status != proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED:
@@ -415,7 +479,8 @@ def _snap_active_bounds(spec: ProjectionSpec, rows: ConstraintRows, x: np.ndarra
 def solve_projection(spec: ProjectionSpec, xhat: np.ndarray, rows: ConstraintRows) -> ProjectionSolution:
     """Project a batch ``xhat`` (B, n) float64 onto the consistent set (see the module docstring)."""
     batch, n = xhat.shape
-    G, b = rows.G, rows.b
+    G, b, eq_rows = rows.G, rows.b, rows.equality
+    pairs = rows.pairs
     r = G.shape[1]
     tol_p, tol_d = _tolerances(spec, xhat)
     x = xhat.copy()
@@ -423,7 +488,7 @@ def solve_projection(spec: ProjectionSpec, xhat: np.ndarray, rows: ConstraintRow
     mu = np.zeros((batch, spec.n_eq))
     snap = np.zeros((batch, r), dtype=bool)
     slack0 = np.einsum("brn,bn->br", G, xhat) - b
-    feasible = (slack0 >= 0.0).all(axis=1)
+    feasible = (slack0 >= 0.0).all(axis=1) & (np.where(eq_rows, np.abs(slack0), 0.0) <= tol_p[:, None]).all(axis=1)
     if spec.n_eq:
         feasible &= np.abs(xhat[:, :spec.n_chains].sum(axis=1) + spec.base_mass - spec.total_mass) <= tol_p
     idx = np.flatnonzero(~feasible)
@@ -431,7 +496,8 @@ def solve_projection(spec: ProjectionSpec, xhat: np.ndarray, rows: ConstraintRow
     if idx.size:
         if spec.method == "active_set":
             start = _heuristic_active_set(spec, xhat[idx], G[idx], b[idx])
-            xs, nus, mus, act, conv, steps = _polish(spec, xhat[idx], G[idx], b[idx], start, tol_p[idx], tol_d[idx])
+            xs, nus, mus, act, conv, steps = _polish(spec, xhat[idx], G[idx], b[idx], start, tol_p[idx], tol_d[idx],
+                                                     eq_rows[idx], pairs)
             n_refine += steps
             redo = ~conv
             acts = act & conv[:, None]
@@ -443,16 +509,34 @@ def solve_projection(spec: ProjectionSpec, xhat: np.ndarray, rows: ConstraintRow
             acts = np.zeros((idx.size, r), dtype=bool)
         if redo.any():
             sub = idx[redo]
-            starts, x_qp = [], []
+            starts, x_qp, failures = [], [], {}
             for i in sub:
-                xq, zq = _proxsuite_solve(spec, xhat[i], G[i], b[i])
-                slack = G[i] @ xq - b[i]
-                starts.append((zq[:r] < -tol_d[i]) | (slack <= 1e3 * spec.eps * max(1.0, abs(xq).max())))
+                try:
+                    xq, zq = _proxsuite_solve(spec, xhat[i], G[i], b[i], eq_rows[i])
+                except ConsistencyError as err:  # the active-set steps may still solve it exactly
+                    failures[i] = err
+                    starts.append(_heuristic_active_set(spec, xhat[i:i + 1], G[i:i + 1], b[i:i + 1])[0])
+                    x_qp.append(np.full(n, np.nan))
+                    continue
+                # active by proxsuite's multipliers only: weakly active rows do not matter, and a slack
+                # threshold would pick rows that are merely close (e.g. a mass 1e-6 kg above m_min)
+                starts.append((zq[:r] < -max(tol_d[i], 10 * spec.eps)) | eq_rows[i])
                 x_qp.append(xq)
             n_qp += sub.size
             x2, nu2, mu2, act2, conv2, steps = _polish(spec, xhat[sub], G[sub], b[sub], np.array(starts),
-                                                    tol_p[sub], tol_d[sub])
+                                                       tol_p[sub], tol_d[sub], eq_rows[sub], pairs)
             n_refine += steps
+            if not conv2.all():  # second chance: from the cheap heuristic start
+                again = np.flatnonzero(~conv2)
+                s3 = sub[again]
+                x3, nu3, mu3, act3, conv3, steps = _polish(
+                    spec, xhat[s3], G[s3], b[s3], _heuristic_active_set(spec, xhat[s3], G[s3], b[s3]),
+                    tol_p[s3], tol_d[s3], eq_rows[s3], pairs)
+                n_refine += steps
+                x2[again], nu2[again], mu2[again], act2[again], conv2[again] = x3, nu3, mu3, act3, conv3
+            lost = [i for i, ok in zip(sub, conv2) if not ok and i in failures]
+            if lost:
+                raise failures[lost[0]]
             if not conv2.all():
                 warnings.warn(
                     f"consistency projection: active-set polishing did not converge on {int((~conv2).sum())} "
@@ -465,7 +549,7 @@ def solve_projection(spec: ProjectionSpec, xhat: np.ndarray, rows: ConstraintRow
             acts[redo] = act2 & conv2[:, None]
         x[idx], nu[idx], mu[idx], snap[idx] = xs, nus, mus, acts
         _snap_active_bounds(spec, rows, x, snap)
-    active = nu > tol_d[:, None]
+    active = (nu > tol_d[:, None]) | eq_rows
     return ProjectionSolution(x=x, nu=nu, mu=mu, active=active, feasible_input=feasible, n_qp=n_qp, n_refine=n_refine)
 
 

@@ -252,19 +252,24 @@ class _Projection(torch.autograd.Function):
         gm = back(g_xhat[:, :k]) if ctx.needs_input_grad[0] else None
         gh = back(g_xhat[:, k:].reshape(batch, k, 3)) if ctx.needs_input_grad[1] else None
         glo = ghi = None
-        for kind, need, shape in ((1, need_lo, ctx.lo_shape), (2, need_hi, ctx.hi_shape)):
-            if not need:
-                continue
-            sel = np.flatnonzero(rows.kind == kind)
-            # G[row, m_k] = −lo (lower rows) or +hi (upper rows)
-            coef = g_rows[:, sel, rows.chain[sel]]
-            g = (-coef if kind == 1 else coef).reshape(batch, k, 3)
-            if len(shape) == 2:
-                g = g.sum(axis=0)
-            if kind == 1:
-                glo = back(g)
-            else:
-                ghi = back(g)
+        if need_lo or need_hi:
+            # G[row, m_k] = −lo on lower rows, +hi on upper rows; a pinned coordinate (lo = hi) has only
+            # its lower row, whose gradient is shared equally by lo and hi (their sum is the derivative
+            # along lo = hi, the only direction that keeps the box non-empty)
+            grads = {}
+            for kind in (1, 2):
+                sel = np.flatnonzero(rows.kind == kind)
+                grads[kind] = (g_rows[:, sel, rows.chain[sel]].reshape(batch, k, 3) if sel.size
+                               else np.zeros((batch, k, 3)))
+                if kind == 1:
+                    pinned = rows.equality[:, sel].reshape(batch, k, 3) if sel.size else np.zeros((batch, k, 3), bool)
+            g_lo = -grads[1]
+            g_hi = grads[2] + np.where(pinned, 0.5 * g_lo, 0.0)
+            g_lo = np.where(pinned, 0.5 * g_lo, g_lo)
+            if need_lo:
+                glo = back(g_lo.sum(axis=0) if len(ctx.lo_shape) == 2 else g_lo)
+            if need_hi:
+                ghi = back(g_hi.sum(axis=0) if len(ctx.hi_shape) == 2 else g_hi)
         return gm, gh, glo, ghi, None
 
 
