@@ -54,8 +54,8 @@ TRUE_ROBOTS = {  # make_true_robot arguments: the two robots differ from CAD and
 FULL = {"trajectory_duration": 10.0, "decimation": 10, "n_train_traj": 24, "n_test_traj": 6, "n_modular_traj": 12,
         "epochs": 300, "batch_size": 512, "lr": 3e-3, "lr_schedule": "cosine", "lr_min_ratio": 0.02,
         "patience": 40, "val_fraction": 0.17, "width": 16, "depth": 2, "identifiability_samples": 1500}
-QUICK = dict(FULL, trajectory_duration=2.0, n_train_traj=3, n_test_traj=1, n_modular_traj=2, epochs=3,
-             patience=None, val_fraction=0.34, identifiability_samples=200)
+QUICK = dict(FULL, trajectory_duration=1.0, n_train_traj=2, n_test_traj=1, n_modular_traj=1, epochs=2,
+             patience=None, val_fraction=0.34, identifiability_samples=100)
 
 
 def machine_notes() -> dict:
