@@ -19,7 +19,7 @@ Scenarios (batch B of raw network-like outputs, float64):
 * ``far`` — raw values far from consistent (masses down to −1 kg): many active rows per sample;
 * ``feasible`` — consistent inputs, no total mass: the layer returns them unchanged.
 
-Reported: median forward and backward wall time per batch, the worst constraint violation, the
+Reported: median forward and backward wall time per batch (repeats interleaved), the worst constraint violation, the
 distance of each output to ``proj/proxsuite``'s, and the error of each gradient against central finite
 differences of the (exact) projection along random directions (a few samples).
 
@@ -55,6 +55,8 @@ def machine_notes() -> dict:
             versions[pkg] = None
     return {"platform": platform.platform(), "python": platform.python_version(), "cpu_count": os.cpu_count(),
             "processor": platform.processor() or platform.machine(), "torch_threads": torch.get_num_threads(),
+            "load_average_1_5_15min": list(os.getloadavg()),
+            "note": "2 cores shared with other engineers' jobs; compare methods within one run (interleaved)",
             "versions": versions}
 
 
@@ -132,21 +134,16 @@ def violation(m, h, m_min, total, base, lo, hi):
     return float(max(worst))
 
 
-def time_method(solve, m0, h0, gm, gh, repeats):
-    fwd, bwd = [], []
-    out = None
-    for _ in range(repeats):
-        m = m0.clone().requires_grad_()
-        h = h0.clone().requires_grad_()
-        t0 = time.perf_counter()
-        mp, hp = solve(m, h)
-        t1 = time.perf_counter()
-        ((mp * gm).sum() + (hp * gh).sum()).backward()
-        t2 = time.perf_counter()
-        fwd.append(t1 - t0)
-        bwd.append(t2 - t1)
-        out = (mp.detach(), hp.detach(), m.grad.detach().clone(), h.grad.detach().clone())
-    return statistics.median(fwd), statistics.median(bwd), out
+def run_once(solve, m0, h0, gm, gh):
+    """One forward + backward; returns (forward s, backward s, (m, h, ∂L/∂m, ∂L/∂h))."""
+    m = m0.clone().requires_grad_()
+    h = h0.clone().requires_grad_()
+    t0 = time.perf_counter()
+    mp, hp = solve(m, h)
+    t1 = time.perf_counter()
+    ((mp * gm).sum() + (hp * gh).sum()).backward()
+    t2 = time.perf_counter()
+    return t1 - t0, t2 - t1, (mp.detach(), hp.detach(), m.grad.detach().clone(), h.grad.detach().clone())
 
 
 def fd_gradient_error(exact, grads, m0, h0, gm, gh, samples, rng, step=1e-6):
@@ -208,12 +205,19 @@ def main(argv=None) -> int:
         if t is not None:
             solvers["QPFunction"] = qpfunction_solver(k, weights, m_min, t, base, lo, hi)
         exact = solvers["proj/proxsuite"]
-        ref = None
         fd_samples = list(range(min(4, args.batch)))
-        for name, solve in solvers.items():
-            fwd, bwd, out = time_method(solve, m0, h0, gm, gh, args.repeats)
-            if ref is None:
-                ref = out
+        # repeats interleaved (A, B, C, A, B, C, ...) so that load changes hit every method alike
+        times = {name: ([], []) for name in solvers}
+        outs = {}
+        for _ in range(args.repeats):
+            for name, solve in solvers.items():
+                fwd, bwd, outs[name] = run_once(solve, m0, h0, gm, gh)
+                times[name][0].append(fwd)
+                times[name][1].append(bwd)
+        ref = outs["proj/proxsuite"]
+        for name in solvers:
+            fwd, bwd = (statistics.median(v) for v in times[name])
+            out = outs[name]
             sol = projs[name].last_solution if name in projs else None
             row = {
                 "scenario": scenario,

@@ -7,6 +7,7 @@ import json
 import pickle
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -146,6 +147,36 @@ def test_equals_independent_slsqp_solve(method):
         dx = np.concatenate([(mp[i] - m[i]).numpy(), (hp[i] - h[i]).numpy().ravel()])
         w = np.concatenate([weights[:, 0], weights[:, 1:].ravel()])
         assert 0.5 * np.sum(w * dx ** 2) <= fr + 1e-10  # never worse than the independent optimum
+
+
+@pytest.mark.parametrize("gap", [0.0, 1e-6, 3.0])
+def test_hard_cases_solved_exactly_without_fallback(gap):
+    """Near-pinned masses, thin / pinned / one-sided / off-origin CoM boxes, weights spanning 1e5."""
+    rng = np.random.default_rng(15)
+    k, batch = 6, 128
+    m_min = rng.uniform(0.01, 2.0, k)
+    lo = -rng.uniform(-0.1, 0.5, (batch, k, 3))
+    hi = lo + rng.uniform(0.0, 0.6, (batch, k, 3))
+    pin = rng.random((batch, k, 3)) < 0.1
+    hi[pin] = lo[pin]
+    lo[rng.random((batch, k, 3)) < 0.1] = -np.inf
+    hi[rng.random((batch, k, 3)) < 0.1] = np.inf
+    weights = np.exp(rng.uniform(-5.0, 5.0, (k, 4)))
+    m = torch.tensor(rng.normal(1.0, 3.0, (batch, k)))
+    h = torch.tensor(rng.normal(0.0, 2.0, (batch, k, 3)))
+    lo_t, hi_t = torch.tensor(lo), torch.tensor(hi)
+    outs = []
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for method in METHODS:
+            proj = ChainConsistencyProjection([f"c{i}" for i in range(k)], m_min, total_mass=m_min.sum() + gap,
+                                              weights=weights, method=method)
+            outs.append(proj(m, h, lo_t, hi_t))
+            assert violations(proj, *outs[-1], lo_t, hi_t) <= 1e-10
+    for x, y in zip(*outs):
+        np.testing.assert_allclose(x.numpy(), y.numpy(), rtol=0, atol=1e-10)
+    if gap == 0.0:
+        np.testing.assert_array_equal(outs[0][0].numpy(), np.broadcast_to(m_min, (batch, k)))
 
 
 def test_methods_agree():
