@@ -221,3 +221,25 @@ def test_template_is_a_complete_config(tmp_path, registry, capsys):
     cfg = json.loads(capsys.readouterr().out)
     assert cfg["model"] == {"family": "test_friction", "settings": {"init": 0.0}}
     assert cfg["training"] == TrainingConfig().to_dict()
+
+
+def test_registered_delan_family_round_trip(tmp_path, true_panda):
+    """The real DeLaN family: train via the CLI, reload from the folder, evaluate; reload predicts the same."""
+    pytest.importorskip("hybrid_felan.models.delan")
+    write_data(tmp_path / "train.npz", true_panda, 2, seed=1, n=40)
+    test_file = write_data(tmp_path / "test.npz", true_panda, 1, seed=2, n=40)
+    cfg = {"model": {"family": "delan", "settings": {"width": 8, "depth": 1, "seed": 0}}, "robot": ROBOT,
+           "data": {"train": ["train.npz"], "val": None}, "training": training_dict(epochs=2, lr=1e-3),
+           "output": "delan"}
+    assert main(["train", "--config", str(write_config(tmp_path, cfg))]) == 0
+    assert main(["evaluate", "--model", str(tmp_path / "delan"), "--data", str(test_file)]) == 0
+    metrics = json.loads((tmp_path / "delan" / "metrics_test.json").read_text())
+    from tools.commands.evaluate import load_model
+
+    model, _ = load_model(tmp_path / "delan")
+    ds = TrajectoryDataset.load(test_file)
+    pred = model.predict(ds.q, ds.v, ds.a)
+    manual = np.mean((ds.tau - pred) ** 2, axis=0) / np.var(ds.tau, axis=0)
+    np.testing.assert_allclose(metrics["nmse_per_joint"], manual, rtol=1e-10)
+    assert metrics["parameter_count"] == sum(p.numel() for p in model.module_.parameters())
+    assert json.loads((tmp_path / "delan" / "train.json").read_text())["stopped_reason"] == "epochs"

@@ -24,6 +24,7 @@ import dataclasses
 import inspect
 import json
 import time
+from collections import ChainMap
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -127,7 +128,9 @@ def template(family: str) -> dict:
     settings = {}
     for name, p in list(inspect.signature(cls.__init__).parameters.items())[2:]:
         if p.kind is p.KEYWORD_ONLY and name != "training" and p.default is not p.empty:
-            settings[name] = p.default if isinstance(p.default, (int, float, str, bool, type(None))) else None
+            d = p.default
+            settings[name] = list(d) if isinstance(d, (tuple, list)) else (
+                d if isinstance(d, (int, float, str, bool, type(None))) else None)
     return {"model": {"family": family, "settings": settings}, "robot": "b1_z1",
             "data": {"train": ["train.npz"], "val": None},
             "training": TrainingConfig().to_dict() if _takes(cls, "training") else None,
@@ -139,9 +142,8 @@ def model_families() -> dict:
     """The model registry ``hybrid_felan.models.MODELS`` (family name -> class); the nominal model at least."""
     import hybrid_felan.models as models
 
-    registry = dict(getattr(models, "MODELS", {}) or {})
-    registry.setdefault("nominal", models.NominalModel)
-    return registry
+    # a ChainMap keeps the registry lazy: only the family asked for is imported
+    return ChainMap(getattr(models, "MODELS", None) or {}, {"nominal": models.NominalModel})
 
 
 def build_robot(spec):
