@@ -179,6 +179,32 @@ def test_hard_cases_solved_exactly_without_fallback(gap):
         np.testing.assert_array_equal(outs[0][0].numpy(), np.broadcast_to(m_min, (batch, k)))
 
 
+def test_fallback_to_proxsuite_solution_warns(monkeypatch):
+    """If polishing never converges, proxsuite's own solution (to eps) is used, with a warning."""
+    from hybrid_felan.models import _consistency_core as core
+
+    rng = np.random.default_rng(16)
+    m, h, lo, hi = random_case(rng, 20, 5)
+    exact = ChainConsistencyProjection(NAMES5, 0.5, total_mass=12.0)(m, h, lo, hi)
+    real = core._polish
+
+    def never(*args, **kwargs):
+        out = list(real(*args, **kwargs))
+        out[4] = np.zeros_like(out[4])  # "converged" flags
+        return tuple(out)
+
+    monkeypatch.setattr(core, "_polish", never)
+    proj = ChainConsistencyProjection(NAMES5, 0.5, total_mass=12.0)
+    mm = m.clone().requires_grad_()
+    with pytest.warns(RuntimeWarning, match="did not converge"):
+        mp, hp = proj(mm, h, lo, hi)
+    assert violations(proj, mp.detach(), hp.detach(), lo, hi) <= 1e-8
+    np.testing.assert_allclose(mp.detach().numpy(), exact[0].numpy(), atol=1e-7)
+    np.testing.assert_allclose(hp.detach().numpy(), exact[1].numpy(), atol=1e-7)
+    mp.sum().backward()
+    assert torch.isfinite(mm.grad).all()
+
+
 def test_methods_agree():
     rng = np.random.default_rng(4)
     m, h, lo, hi = random_case(rng, 300, 5, per_sample_box=True)

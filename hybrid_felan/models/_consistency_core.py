@@ -509,7 +509,7 @@ def solve_projection(spec: ProjectionSpec, xhat: np.ndarray, rows: ConstraintRow
             acts = np.zeros((idx.size, r), dtype=bool)
         if redo.any():
             sub = idx[redo]
-            starts, x_qp, failures = [], [], {}
+            starts, x_qp, nu_qp, failures = [], [], [], {}
             for i in sub:
                 try:
                     xq, zq = _proxsuite_solve(spec, xhat[i], G[i], b[i], eq_rows[i])
@@ -517,11 +517,13 @@ def solve_projection(spec: ProjectionSpec, xhat: np.ndarray, rows: ConstraintRow
                     failures[i] = err
                     starts.append(_heuristic_active_set(spec, xhat[i:i + 1], G[i:i + 1], b[i:i + 1])[0])
                     x_qp.append(np.full(n, np.nan))
+                    nu_qp.append(np.zeros(r))
                     continue
                 # active by proxsuite's multipliers only: weakly active rows do not matter, and a slack
                 # threshold would pick rows that are merely close (e.g. a mass 1e-6 kg above m_min)
                 starts.append((zq[:r] < -max(tol_d[i], 10 * spec.eps)) | eq_rows[i])
                 x_qp.append(xq)
+                nu_qp.append(np.where(eq_rows[i], -zq[:r], np.maximum(-zq[:r], 0.0)))  # proxsuite: z < 0 at l
             n_qp += sub.size
             x2, nu2, mu2, act2, conv2, steps = _polish(spec, xhat[sub], G[sub], b[sub], np.array(starts),
                                                        tol_p[sub], tol_d[sub], eq_rows[sub], pairs)
@@ -543,8 +545,8 @@ def solve_projection(spec: ProjectionSpec, xhat: np.ndarray, rows: ConstraintRow
                     f"sample(s); using proxsuite's solution (tolerance eps={spec.eps}) there",
                     RuntimeWarning, stacklevel=3,
                 )
-                x_qp = np.array(x_qp)
-                x2[~conv2] = x_qp[~conv2]
+                x2[~conv2] = np.array(x_qp)[~conv2]
+                nu2[~conv2] = np.array(nu_qp)[~conv2]  # the derivative then uses proxsuite's active set
             xs[redo], nus[redo], mus[redo] = x2, nu2, mu2
             acts[redo] = act2 & conv2[:, None]
         x[idx], nu[idx], mu[idx], snap[idx] = xs, nus, mus, acts
