@@ -408,6 +408,15 @@ def test_infeasible_and_bad_specifications():
         ChainConsistencyProjection(NAMES3, {"FL": 1.0, "FR": 1.0, "arm": 1.0, "tail": 1.0})
     with pytest.raises(ConfigError, match="weights"):
         ChainConsistencyProjection(NAMES3, 1.0, weights=[1.0, -1.0, 1.0])
+    with pytest.raises(ConfigError, match="one entry per chain"):
+        ChainConsistencyProjection(NAMES3, 1.0, weights=[1.0, 2.0])
+    # 1-D weights are per chain, also for K = 4 (no silent per-component reading)
+    four = ChainConsistencyProjection(NAMES5[:4], 1.0, weights=[1.0, 2.0, 3.0, 4.0])
+    np.testing.assert_array_equal(four.spec.weights, np.repeat([[1.0], [2.0], [3.0], [4.0]], 4, axis=1))
+    shared = ChainConsistencyProjection(NAMES5[:4], 1.0, weights=[[1.0, 2.0, 3.0, 4.0]])
+    np.testing.assert_array_equal(shared.spec.weights, np.tile([1.0, 2.0, 3.0, 4.0], (4, 1)))
+    by_name = ChainConsistencyProjection(NAMES3, 1.0, weights={"FL": 2.0, "FR": [1.0, 2.0, 2.0, 2.0], "arm": 1.0})
+    np.testing.assert_array_equal(by_name.spec.weights[:, 0], [2.0, 1.0, 1.0])
     with pytest.raises(ConfigError, match="valid methods"):
         ChainConsistencyProjection(NAMES3, 1.0, method="cvx")
     # Σ m_min + base = total exactly is feasible (a single mass point)

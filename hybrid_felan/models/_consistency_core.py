@@ -74,7 +74,8 @@ class ProjectionSpec:
     m_min : (K,) kg, positive lower mass bounds
     total_mass : float or None, kg (robot total, base included)
     base_mass : float, kg (subtracted from ``total_mass``; not a variable)
-    weights : (K, 4) positive, ``[w_m, w_hx, w_hy, w_hz]`` per chain (1/kg², 1/(kg·m)²)
+    weights : (K, 4) positive, ``[w_m, w_hx, w_hy, w_hz]`` per chain (1/kg², 1/(kg·m)²), from a scalar, a
+        (K,) array (one weight per chain), a (1, 4) or (K, 4) array, or a dict chain -> scalar or (4,)
     eps : float, proxsuite absolute tolerance
     max_iter : int, proxsuite outer iterations
     max_iter_in : int, proxsuite inner iterations
@@ -147,6 +148,11 @@ class ProjectionSpec:
         if weights is None:
             weights = np.ones((k, 4))
         else:
+            if not isinstance(weights, dict) and np.ndim(weights) == 1:
+                if np.shape(weights)[0] != k:
+                    raise ConfigError(f"weights of shape {np.shape(weights)}: a 1-D weights array has one entry "
+                                      f"per chain ({k}); use (1, 4) for one [w_m, w_hx, w_hy, w_hz] for all")
+                weights = np.asarray(weights, dtype=float)[:, None]  # one weight per chain
             weights = _per_chain(weights, names, "weights", (k, 4))
         if not (np.all(np.isfinite(weights)) and np.all(weights > 0.0)):
             bad = [names[i] for i in range(k) if not np.all(np.isfinite(weights[i]) & (weights[i] > 0))]

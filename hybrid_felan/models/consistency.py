@@ -77,8 +77,10 @@ class ChainConsistencyProjection(torch.nn.Module):
         Known total mass of the robot, kg, base included. ``None``: no equality.
     base_mass : float
         Mass of the base (trunk), kg, not a variable of the projection.
-    weights : float, (K,), (K, 4) array or dict chain -> float or (4,), optional
+    weights : float, (K,), (1, 4), (K, 4) array or dict chain -> float or (4,), optional
         Positive weights ``[w_m, w_hx, w_hy, w_hz]`` per chain (1/kg² and 1/(kg·m)²); default all ones.
+        A 1-D array is one weight per chain (mass and first moment alike), also when K = 4; a pattern
+        shared by all chains is a (1, 4) array.
     eps : float
         proxsuite's absolute tolerance (the returned point is then polished to rounding).
     max_iter, max_iter_in : int
