@@ -8,8 +8,10 @@ restored weights use the validation loss only; the test characters are touched o
 Target: below 4.3e-4 in at most a fifth of the reference's time (<= ~2.5 min).
 
 ``--tune`` runs a small grid (Adam learning rate, batch size, width, dtype) at a shorter budget and ranks it
-by validation loss (written to ``results/delan_character_tune.json``); the default settings below are the
-ones that grid chose.
+by validation loss (written to ``results/delan_character_tune.json``). The default settings below come from
+exploratory runs (Adam 3e-3 vs 1e-2, batch 128 vs 256, float64 vs float32; float32 and 1e-2 diverged) and
+from the first two grid points (300 epochs, batch 128: validation loss 7.3e-3 at lr 1e-3, 3.2e-3 at 3e-3);
+the full grid did not fit in the time available on the shared machine.
 
 Run: ``python benchmarks/delan_character.py [--quick] [--tune] [--data PATH]``; writes
 ``benchmarks/results/delan_character.json``.
@@ -37,7 +39,7 @@ REFERENCE_TEST_MSE = 4.3e-4
 REFERENCE_MINUTES = (11.0, 15.0)
 TEST_CHARACTERS = ("e", "q", "v")
 
-#: chosen by ``--tune`` on the validation characters (see results/delan_character_tune.json)
+#: see the module docstring for how these were chosen
 DEFAULT = {"width": 64, "depth": 2, "activation": "softplus", "diag_eps": 1e-3, "lr": 3e-3, "batch_size": 128,
            "epochs": 1000, "lr_schedule": "cosine", "lr_min_ratio": 0.01, "dtype": "float64", "weight_decay": 0.0,
            "max_seconds": 150.0, "patience": None}
