@@ -151,7 +151,8 @@ def chain_mass_identifiability(true, data, n_samples: int, seed: int) -> dict:
     Y = robot.regressor(data.q[idx], data.v[idx], data.a[idx]).reshape(-1, 10 * robot.n_bodies)
     scale = np.linalg.norm(Y, axis=0)
     scale[scale == 0] = 1.0
-    _, s, vt = np.linalg.svd(Y / scale, full_matrices=True)
+    # vt must span R^p: full only when there are fewer rows than parameters (never the (rows, rows) U otherwise)
+    _, s, vt = np.linalg.svd(Y / scale, full_matrices=Y.shape[0] < Y.shape[1])
     rank = int((s > s[0] * 1e-9).sum())
     null = vt[rank:].T  # null space in scaled coordinates
     out = {"regressor_rank": rank, "n_parameters": 10 * robot.n_bodies}
