@@ -30,6 +30,7 @@ Run: ``python benchmarks/consistency_qp.py [--quick] [--output PATH]``; writes
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import os
 import platform
@@ -138,6 +139,7 @@ def run_once(solve, m0, h0, gm, gh):
     """One forward + backward; returns (forward s, backward s, (m, h, ∂L/∂m, ∂L/∂h))."""
     m = m0.clone().requires_grad_()
     h = h0.clone().requires_grad_()
+    gc.collect()  # the previous method's graph and solver objects are freed outside the timed region
     t0 = time.perf_counter()
     mp, hp = solve(m, h)
     t1 = time.perf_counter()

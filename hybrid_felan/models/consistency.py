@@ -20,7 +20,15 @@ physically consistent, with exact gradients for training:
   semidefinite, by eigenvalue clipping of the second moment about the centre of mass, with its exact
   derivative (Daleckii–Krein divided differences; stable at repeated eigenvalues).
 
-Both accept float32 and float64 tensors (solved in float64, returned in the input dtype).
+Both accept float32 and float64 tensors (solved in float64, returned in the input dtype; a float32
+output meets the constraints to float32 rounding).
+
+Why not ``proxsuite.torch.qplayer.QPFunction`` (proxsuite 0.8) directly: measured on the same QP
+(``benchmarks/consistency_qp.py``) its forward leaves constraint violations of about 3e-7 at
+``eps=1e-9``, its backward is inexact (``eps_backward=1e-4``, and it allocates the gradients in torch's
+default dtype, float32, whatever the input dtype: errors ~1e-5 against finite differences), it re-solves
+feasible samples, keeps a ``BatchQP`` alive in the autograd context (nanobind reports it leaked at exit),
+and it is slower than this layer in both passes.
 """
 
 from __future__ import annotations
