@@ -27,8 +27,9 @@ Why not ``proxsuite.torch.qplayer.QPFunction`` (proxsuite 0.8) directly: measure
 (``benchmarks/consistency_qp.py``) its forward leaves constraint violations of about 3e-7 at
 ``eps=1e-9``, its backward is inexact (``eps_backward=1e-4``, and it allocates the gradients in torch's
 default dtype, float32, whatever the input dtype: errors ~1e-5 against finite differences), it re-solves
-feasible samples, keeps a ``BatchQP`` alive in the autograd context (nanobind reports it leaked at exit),
-and it is slower than this layer in both passes.
+feasible samples, keeps every sample's solver in the autograd graph until backward, and it is slower than
+this layer in both passes. (A ``BatchQP`` still referenced at interpreter exit makes nanobind report
+leaks; the per-sample dense ``QP`` objects used here are freed after each solve.)
 """
 
 from __future__ import annotations
