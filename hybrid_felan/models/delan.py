@@ -194,4 +194,4 @@ class DeLaN(TorchInverseDynamicsModel, InverseDynamicsModel):
     def _mass_matrix(self, q) -> np.ndarray:
         q = as_batch(q, self.n_dof, "q")
         with torch.no_grad():
-            return self.module_.mass_matrix(torch.as_tensor(q, dtype=torch.float64)).numpy()
+            return self.module_.mass_matrix(torch.as_tensor(q, dtype=torch.float64)).detach().numpy()

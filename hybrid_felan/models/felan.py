@@ -8,7 +8,7 @@ one network per chain on that chain's joints ``q_k`` only, so ``H_kk = L_kᵀL_k
 ``I_B`` about the base origin); the base rows ``L_B`` of the factor are then the (reversed) Cholesky factor
 of the Schur complement ``S = M − Σ_k A_kᵀA_k``, which the parametrisation keeps positive definite:
 
-* the linear columns of ``A_k`` are ``A_kL = Ã_kL R⁻ᵀ`` with ``R Rᵀ = 1 + Ã_kLᵀÃ_kL / m_k``, so
+* the linear columns of ``A_k`` are ``A_kL = √m_k·Ã_kL R⁻ᵀ`` with ``R Rᵀ = 1 + Ã_kLᵀÃ_kL``, so
   ``U_k = A_kLᵀA_kL = m_k(1 − R⁻¹R⁻ᵀ) ≺ m_k·1`` (the bound of eq. 19, here exact);
 * the rotational inertia is ``I = A_RᵀA_R + (XR)(XR)ᵀ/m + tr(Σ)·1 − Σ`` with ``X = [h]× − A_RᵀA_L`` and
   ``Σ = L_ΣᵀL_Σ`` the mass-distribution covariance factor (eq. in section II), which makes the
@@ -112,16 +112,17 @@ def _chain_out_dim(n: int, modular: bool) -> int:
     return n_tril(n) + 6 * n + (9 if modular else 0)
 
 
-def _bounded_linear_coupling(a_lin: torch.Tensor, m: torch.Tensor):
-    """``A_L = Ã_L R⁻ᵀ`` with ``R Rᵀ = 1 + Ã_LᵀÃ_L/m`` (so ``A_LᵀA_L ≺ m·1``); returns ``(A_L, R)``.
+def _bounded_linear_coupling(raw: torch.Tensor, m: torch.Tensor):
+    """``A_L = Ã_L R⁻ᵀ`` with ``Ã_L = √m·raw`` and ``R Rᵀ = 1 + rawᵀraw`` (so ``A_LᵀA_L ≺ m·1``).
 
-    a_lin : (B, n, 3); m : (B,) or broadcastable, kg.
+    raw : (B, n, 3) network output; m : (B,) kg. Returns ``(A_L, R)``. Scaling by ``√m`` keeps ``R`` of
+    order one whatever the mass, so the Schur complement is formed without cancellation.
     """
-    G = a_lin.transpose(-1, -2) @ a_lin
-    eye = torch.eye(3, dtype=a_lin.dtype)
-    R = torch.linalg.cholesky(eye + G / m[..., None, None])
-    AL_t = torch.linalg.solve_triangular(R, a_lin.transpose(-1, -2), upper=False)  # R⁻¹ Ãᵀ
-    return AL_t.transpose(-1, -2), R
+    G = raw.transpose(-1, -2) @ raw
+    eye = torch.eye(3, dtype=raw.dtype)
+    R = torch.linalg.cholesky(eye + G)
+    AL_t = torch.linalg.solve_triangular(R, raw.transpose(-1, -2), upper=False)  # R⁻¹ rawᵀ
+    return torch.sqrt(m)[..., None, None] * AL_t.transpose(-1, -2), R
 
 
 def _trace_form(LS: torch.Tensor, eps: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -268,7 +269,7 @@ class FeLaNNetwork(nn.Module):
                 AL, R = _bounded_linear_coupling(d["A_raw"][..., :3], mk)
                 AR = d["A_raw"][..., 3:]
                 X = skew(d["h"]) - AR.transpose(-1, -2) @ AL
-                XR = X @ R
+                XR = X @ R.transpose(-1, -2)  # S_LL⁻¹ = RᵀR / m
                 _, Ik_c = _trace_form(d["LS"], 0.0)
                 Ik = AR.transpose(-1, -2) @ AR + XR @ XR.transpose(-1, -2) / mk[:, None, None] + Ik_c
                 A = torch.cat([AL, AR], -1)
@@ -293,7 +294,7 @@ class FeLaNNetwork(nn.Module):
                 X = X - AR.transpose(-1, -2) @ AL
                 I_tot = I_tot + AR.transpose(-1, -2) @ AR
                 chains[c.name] = {"L": d["L"], "A": torch.cat([AL, AR], -1), "U": AL.transpose(-1, -2) @ AL}
-            XR = X @ R
+            XR = X @ R.transpose(-1, -2)  # S_LL⁻¹ = RᵀR / m
             _, I_c = _trace_form(tril_from_vector(y[..., 3:], 3), self.diag_eps)
             I_tot = I_tot + XR @ XR.transpose(-1, -2) / m_tot[:, None, None] + I_c
             M = spatial_inertia(m_tot, h_tot, I_tot)
@@ -553,7 +554,7 @@ class _FeLaNBase(TorchInverseDynamicsModel, InverseDynamicsModel):
         lay = self._pick_robot(robot, np.shape(q)[-1])
         q = as_batch(q, lay.nq, "q")
         with torch.no_grad():
-            return self.module_.composite_terms(lay.name, torch.as_tensor(q[:, 7:]))["H"].numpy()
+            return self.module_.composite_terms(lay.name, torch.as_tensor(q[:, 7:]))["H"].detach().numpy()
 
     def mass_matrix_robot(self, robot: str, q) -> np.ndarray:
         self._check_fitted()
@@ -569,7 +570,7 @@ class _FeLaNBase(TorchInverseDynamicsModel, InverseDynamicsModel):
             t = self.module_.composite_terms(lay.name, torch.as_tensor(qb[:, 7:]))
 
         def pack(m, h, inertia):
-            m, h, inertia = (x.numpy() for x in (m, h, inertia))
+            m, h, inertia = (x.detach().numpy() for x in (m, h, inertia))
             return ChainInertia(m[0], h[0], inertia[0]) if single else ChainInertia(m, h, inertia)
 
         if t["base"] is None:

@@ -443,8 +443,8 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
             cols["v"].append(pad(part.v, nv))
             cols["a"].append(pad(part.a, nv))
             cols["tau"].append(pad(target, nv))
-            cols["cad_rnea"].append(pad(prior["cad_rnea"].numpy(), nv))
-            cr = prior["chain_rnea"].numpy()
+            cols["cad_rnea"].append(pad(prior["cad_rnea"].detach().numpy(), nv))
+            cr = prior["chain_rnea"].detach().numpy()
             cols["chain_rnea"].append(np.pad(cr, ((0, 0), (0, K - cr.shape[1]), (0, nv - cr.shape[2]))))
             cols["robot"].append(np.full(len(part), names.index(part.robot)))
             traj = np.asarray(part.trajectory, dtype=np.int64)
@@ -498,13 +498,13 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
         m = self.module_
         p = m.part(cad.name)
         with torch.no_grad():
-            s = m.mass_scales(cad.name).numpy()
+            s = m.mass_scales(cad.name).detach().numpy()
             H = cad.mass_matrix(q)
             for k, name in enumerate(p.chain_names):
                 H = H + (s[k] - 1.0) * self._chain_robots[cad.name][name].mass_matrix(q)
             if m.residual:
                 qj = torch.as_tensor(q[:, (7 if cad.floating_base else 0):])
-                H = H + m.residual_mass_matrix(cad.name, qj).numpy()
+                H = H + m.residual_mass_matrix(cad.name, qj).detach().numpy()
         return H
 
     def mass_matrix_robot(self, robot: str, q) -> np.ndarray:
@@ -517,7 +517,7 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
         cad = self._cad(robot, self.robots[0].nq if robot is None and len(self.robots) == 1 else None)
         p = self.module_.part(cad.name)
         with torch.no_grad():
-            m = self.module_.corrected_masses(cad.name)[0].numpy()
+            m = self.module_.corrected_masses(cad.name)[0].detach().numpy()
         out = {"base": p.base_mass} if cad.floating_base else {}
         out.update({n: float(m[k]) for k, n in enumerate(p.chain_names)})
         return out
@@ -537,10 +537,10 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
         m = self.module_
         p = m.part(r.name)
         with torch.no_grad():
-            s = m.mass_scales(r.name).numpy()
+            s = m.mass_scales(r.name).detach().numpy()
             extra = {}
             if m.residual and r.floating_base:
-                R = m.residual_factor(r.name, torch.as_tensor(qb[:, 7:])).numpy()
+                R = m.residual_factor(r.name, torch.as_tensor(qb[:, 7:])).detach().numpy()
                 for d in p.layout:
                     rows = slice(d["v_slice"].start - 6, d["v_slice"].stop - 6)
                     A = R[:, rows, 3:6]
@@ -565,18 +565,18 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
         m = self.module_
         p = m.part(r.name)
         with torch.no_grad():
-            s = m.mass_scales(r.name).numpy()
+            s = m.mass_scales(r.name).detach().numpy()
             params = r.inertial_parameters().copy()
             for c in r.chains:
                 params[list(c.body_indices)] *= s[p.chain_names.index(c.name)]
             nets = {}
             if m.residual:
                 for name in p.chain_names:
-                    nets[name] = [(layer.weight.numpy().copy(), layer.bias.numpy().copy())
+                    nets[name] = [(layer.weight.detach().numpy().copy(), layer.bias.detach().numpy().copy())
                                   for layer in m.nets[name].layers]
-            base_factor = None if p.base_factor is None else p.base_factor.numpy().copy()
+            base_factor = None if p.base_factor is None else p.base_factor.detach().numpy().copy()
             coulomb = viscous = None
             if p.friction is not None:
-                coulomb, viscous = p.friction.coulomb.numpy().copy(), p.friction.viscous.numpy().copy()
+                coulomb, viscous = p.friction.coulomb.detach().numpy().copy(), p.friction.viscous.detach().numpy().copy()
         return HybridEvaluator(r, inertial_parameters=params, networks=nets, activation=self.activation,
                                base_factor=base_factor, coulomb=coulomb, viscous=viscous)

@@ -1,0 +1,28 @@
+"""Synthetic data sets for the model tests: random states of a (true) robot and its rigid-body forces."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from hybrid_felan.data import TrajectoryDataset
+
+
+def random_state_dataset(robot, n: int, rng: np.random.Generator, *, n_traj: int = 4, truth=None,
+                         friction=None, v_scale: float = 1.0) -> TrajectoryDataset:
+    """``n`` random states of ``robot`` with ``tau = truth.rnea(q, v, a) (+ friction(v))`` on every row.
+
+    The floating-base rows then hold the base wrench that produces the motion (as a push would).
+    """
+    truth = robot if truth is None else truth
+    q = robot.random_configurations(n, rng)
+    v = v_scale * rng.standard_normal((n, robot.nv))
+    a = rng.standard_normal((n, robot.nv))
+    tau = truth.rnea(q, v, a)
+    if friction is not None:
+        tau[:, robot.actuated_v_slice] += friction(v[:, robot.actuated_v_slice])
+    traj = np.repeat(np.arange(n_traj), int(np.ceil(n / n_traj)))[:n]
+    t = np.zeros(n)
+    for k in range(n_traj):
+        idx = traj == k
+        t[idx] = 0.01 * np.arange(idx.sum())
+    return TrajectoryDataset(t=t, q=q, v=v, a=a, tau=tau, robot=robot.name, trajectory=traj)

@@ -1,0 +1,217 @@
+"""FeLaN and modular FeLaN: structure (SPD, branch sparsity, factor), Lagrangian terms, energy, reuse."""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+import pytest
+import torch
+from torch.autograd.functional import jacobian
+
+from _model_data import random_state_dataset
+from hybrid_felan.data import DatasetCollection
+from hybrid_felan.errors import ConfigError, NotFittedError
+from hybrid_felan.models import FeLaN, ModularFeLaN
+from hybrid_felan.models.felan import FeLaNNetwork, robot_layout
+from hybrid_felan.models.lagrangian import base_bias_force
+from hybrid_felan.models.training import TrainingConfig
+
+
+def _network(robot, modular, seed=0):
+    return FeLaNNetwork([robot_layout(robot)], modular=modular, width=16, depth=2, w_m=1e-3, seed=seed,
+                        total_mass_guess=robot.total_mass)
+
+
+def _chain_of_index(robot):
+    owner = np.full(robot.nv, -1)
+    for k, c in enumerate(robot.chains):
+        owner[c.v_slice] = k
+    return owner
+
+
+@pytest.mark.parametrize("name", ["b1_z1", "anymal_kinova"])
+@pytest.mark.parametrize("modular", [True, False])
+def test_mass_matrix_spd_and_exactly_branch_sparse(robots, rng, name, modular):
+    robot = robots[name]
+    net = _network(robot, modular)
+    q = torch.as_tensor(robot.random_configurations(1000, rng))
+    with torch.no_grad():
+        H = net.composite_terms(name, q[:, 7:])["H"]
+    assert torch.equal(H, H.transpose(1, 2))
+    assert torch.linalg.eigvalsh(H).min() > 0
+    owner = _chain_of_index(robot)
+    off = (owner[:, None] >= 0) & (owner[None, :] >= 0) & (owner[:, None] != owner[None, :])
+    assert off.any()
+    assert torch.count_nonzero(H[:, torch.as_tensor(off)]) == 0  # exact zeros between chains
+    # the reordered factor: lower triangular, LᵀL = H, same sparsity
+    with torch.no_grad():
+        L = net.factor(name, q[:20, 7:])
+    assert torch.count_nonzero(torch.triu(L, 1)) == 0
+    torch.testing.assert_close(L.transpose(1, 2) @ L, H[:20], atol=1e-10, rtol=1e-10)
+    assert torch.count_nonzero(L[:, torch.as_tensor(off)]) == 0
+
+
+@pytest.mark.parametrize("modular", [True, False])
+def test_jvp_coriolis_equals_full_jacobian(robots, rng, modular):
+    robot = robots["b1_z1"]
+    net = _network(robot, modular)
+    q = torch.as_tensor(robot.random_configurations(3, rng))
+    v = torch.as_tensor(rng.standard_normal((3, robot.nv)))
+    a = torch.zeros_like(v)
+    out = net.terms("b1_z1", q, v, a)
+    for b in range(3):
+        Hfun = lambda x: net.composite_terms("b1_z1", x[None])["H"][0]  # noqa: E731
+        dH = jacobian(Hfun, q[b, 7:], vectorize=True, strategy="forward-mode")  # (nv, nv, n_j): never built by the models
+        H = Hfun(q[b, 7:])
+        cor = torch.einsum("ijk,k,j->i", dH, v[b, 6:], v[b])
+        cor[6:] -= 0.5 * torch.einsum("i,ijk,j->k", v[b], dH, v[b])
+        cor[:6] += base_bias_force(v[b, :6], (H @ v[b])[:6])
+        torch.testing.assert_close(out["coriolis"][b].detach(), cor.detach(), atol=1e-10, rtol=0)
+
+
+def test_modular_composite_is_the_sum_of_chains(robots, rng):
+    robot = robots["b1_z1"]
+    model = ModularFeLaN(robot, seed=3, total_mass_guess=robot.total_mass)
+    model.fitted_ = True  # untrained weights are fine for structural checks
+    q = robot.random_configurations(4, rng)
+    ci = model.chain_inertia(q)
+    assert set(ci) == {"base", *[c.name for c in robot.chains]}
+    H = model.mass_matrix(q)
+    m = sum(c.mass for c in ci.values())
+    h = sum(c.first_moment for c in ci.values())
+    inertia = sum(c.rotational_inertia for c in ci.values())
+    np.testing.assert_allclose(H[:, 0, 0], m, rtol=1e-12)
+    np.testing.assert_allclose(H[:, 4, 2], -h[:, 0], atol=1e-12)  # [h]× in the angular-linear block
+    np.testing.assert_allclose(H[:, 3:6, 3:6], inertia, atol=1e-12)
+    # eq. 19 holds by construction: λmax(U_k) < m_k
+    with torch.no_grad():
+        t = model.module_.composite_terms("b1_z1", torch.as_tensor(q[:, 7:]))
+    for name, d in t["chains"].items():
+        assert (torch.linalg.eigvalsh(d["U"])[:, -1] < d["m"]).all()
+
+
+def _simulate_free_motion(accel, q0, v0, model, dt, steps):
+    """RK4 in ν with Pinocchio's exponential map for q; returns the visited (q, v)."""
+    qs, vs = [q0], [v0]
+    q, v = q0, v0
+    for _ in range(steps):
+        k1 = accel(q, v)
+        q2, v2 = pin.integrate(model, q, 0.5 * dt * v), v + 0.5 * dt * k1
+        k2 = accel(q2, v2)
+        q3, v3 = pin.integrate(model, q, 0.5 * dt * v2), v + 0.5 * dt * k2
+        k3 = accel(q3, v3)
+        q4, v4 = pin.integrate(model, q, dt * v3), v + dt * k3
+        k4 = accel(q4, v4)
+        q = pin.integrate(model, q, dt / 6 * (v + 2 * v2 + 2 * v3 + v4))
+        v = v + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        qs.append(q)
+        vs.append(v)
+    return np.array(qs), np.array(vs)
+
+
+def test_energy_balance_along_free_motion(robots, rng):
+    """d/dt(½νᵀHν) + dP/dt = νᵀ(Sᵀτ − friction) (τ = 0: free motion with friction), by central differences."""
+    robot = robots["b1"]
+    net = _network(robot, True, seed=5)
+    with torch.no_grad():
+        for p in net.robots["b1"].friction.parameters():
+            p.fill_(-1.0)  # softplus(-1) ≈ 0.31: friction clearly dissipates
+    name = "b1"
+
+    def terms(q, v):
+        t = net.terms(name, torch.as_tensor(q)[None], torch.as_tensor(v)[None], torch.zeros(1, robot.nv, dtype=torch.float64))
+        return {k: t[k].detach().numpy()[0] for k in ("coriolis", "gravity", "friction", "H")}
+
+    def accel(q, v):
+        t = terms(q, v)
+        return np.linalg.solve(t["H"], -(t["coriolis"] + t["gravity"] + t["friction"]))
+
+    q0 = robot.random_configurations(1, rng)[0]
+    v0 = 0.5 * rng.standard_normal(robot.nv)
+    dt = 2e-3
+    qs, vs = _simulate_free_motion(accel, q0, v0, robot.model, dt, 60)
+    energy, power = [], []
+    for q, v in zip(qs, vs):
+        t = terms(q, v)
+        with torch.no_grad():
+            P = net.potential(name, torch.as_tensor(q)[None]).item()
+        energy.append(0.5 * v @ t["H"] @ v + P)
+        power.append(-v @ t["friction"])
+    energy, power = np.array(energy), np.array(power)
+    fd = (energy[2:] - energy[:-2]) / (2 * dt)
+    assert np.abs(power).max() > 1e-2
+    np.testing.assert_allclose(fd, power[1:-1], atol=2e-3 * np.abs(power).max())
+
+
+def _quick(epochs=2, seed=0):
+    return TrainingConfig(epochs=epochs, batch_size=128, lr=3e-3, seed=seed)
+
+
+def test_fit_same_seed_same_weights_and_unfitted_raises(robots, rng):
+    robot = robots["b1"]
+    data = random_state_dataset(robot, 256, rng)
+    with pytest.raises(NotFittedError):
+        ModularFeLaN(robot).predict(data.q, data.v, data.a)
+    a = ModularFeLaN(robot, seed=1, training=_quick(), total_mass_guess=50.0).fit(data)
+    b = ModularFeLaN(robot, seed=1, training=_quick(), total_mass_guess=50.0).fit(data)
+    for (ka, pa), (kb, pb) in zip(a.module_.state_dict().items(), b.module_.state_dict().items()):
+        assert ka == kb and torch.equal(pa, pb), ka
+    c = ModularFeLaN(robot, seed=2, training=_quick(), total_mass_guess=50.0)
+    assert not torch.equal(c.module_.chain_nets["FL"].layers[0].weight, a.module_.chain_nets["FL"].layers[0].weight)
+    assert a.history_.epochs_run == 2
+    assert a.history_.train_loss[-1] < a.history_.train_loss[0]
+    pred = a.predict(data.q, data.v, data.a)
+    assert pred.shape == data.tau.shape and np.isfinite(pred).all()
+
+
+def test_chain_reuse_b1_to_b1_z1(robots, rng, tmp_path):
+    """Leg chains trained on b1 load into a b1_z1 model; only the arm trains there."""
+    b1, b1_z1 = robots["b1"], robots["b1_z1"]
+    src = ModularFeLaN(b1, seed=4, training=_quick(1), total_mass_guess=50.0)
+    src.fit(random_state_dataset(b1, 128, rng))
+    src.save(tmp_path / "b1")
+    legs = ("FL", "FR", "RL", "RR")
+    dst = ModularFeLaN(b1_z1, seed=9, training=_quick(2), total_mass_guess=55.0, freeze_chains=legs)
+    dst.load_chains(tmp_path / "b1")
+    assert set(dst.loaded_chains_) == set(legs)
+    arm_before = dst.module_.chain_nets["arm"].layers[0].weight.clone()
+    dst.fit(random_state_dataset(b1_z1, 128, rng))
+    for leg in legs:
+        for p_src, p_dst in zip(src.module_.chain_nets[leg].parameters(), dst.module_.chain_nets[leg].parameters()):
+            assert torch.equal(p_src, p_dst)
+        assert torch.equal(src.module_.chain_raw_mass[leg], dst.module_.chain_raw_mass[leg])
+    assert not torch.equal(arm_before, dst.module_.chain_nets["arm"].layers[0].weight)
+    # the reused leg blocks of H are those of the b1 model at the same leg joints
+    q1 = b1.random_configurations(3, rng)
+    q2 = b1_z1.random_configurations(3, rng)
+    q2[:, 7:7 + 12] = q1[:, 7:]
+    H1, H2 = src.mass_matrix(q1), dst.mass_matrix(q2)
+    np.testing.assert_array_equal(H1[:, 6:, 6:], H2[:, 6:18, 6:18])
+    with pytest.raises(ConfigError, match="valid chains"):
+        ModularFeLaN(b1, freeze_chains=("tail",))
+
+
+def test_multi_robot_modular_shares_leg_networks(robots, rng):
+    b1, b1_z1 = robots["b1"], robots["b1_z1"]
+    data = DatasetCollection((random_state_dataset(b1, 96, rng), random_state_dataset(b1_z1, 96, rng)))
+    model = ModularFeLaN([b1, b1_z1], w_m=1e-3, seed=0, training=_quick(1), total_mass_guess=50.0).fit(data)
+    assert set(model.module_.chain_nets) == {"FL", "FR", "RL", "RR", "arm"}
+    assert set(model.module_.robots) == {"b1", "b1_z1"}
+    assert model.history_.logs[0]["mass"] > 0
+    d1 = model.decompose(data["b1"].q, data["b1"].v, data["b1"].a)
+    d2 = model.decompose(data["b1_z1"].q, data["b1_z1"].v, data["b1_z1"].a)
+    assert d1.total.shape == (96, 18) and d2.total.shape == (96, 24)
+    # the original FeLaN is one robot only
+    with pytest.raises(ConfigError):
+        FeLaNNetwork([robot_layout(b1), robot_layout(b1_z1)], modular=False)
+    felan = FeLaN(b1, training=_quick(1), total_mass_guess=50.0).fit(data["b1"])
+    assert set(felan.chain_inertia(b1.neutral())) == {"total"}
+
+
+def test_save_load_roundtrip(robots, rng, tmp_path):
+    robot = robots["b1"]
+    model = FeLaN(robot, seed=2, training=_quick(1), total_mass_guess=50.0).fit(random_state_dataset(robot, 64, rng))
+    model.save(tmp_path / "m")
+    other = FeLaN(robot, seed=99).load_weights(tmp_path / "m")
+    q = robot.random_configurations(3, rng)
+    np.testing.assert_array_equal(model.mass_matrix(q), other.mass_matrix(q))
