@@ -1,0 +1,48 @@
+"""What every benchmark records beside its figures: the machine, the versions, the load."""
+
+from __future__ import annotations
+
+import importlib.metadata
+import json
+import os
+import platform
+from pathlib import Path
+
+__all__ = ["machine_notes", "write_results"]
+
+_PACKAGES = ("numpy", "scipy", "pin", "proxsuite", "torch", "mujoco", "coal")
+
+
+def machine_notes(packages: tuple[str, ...] = _PACKAGES) -> dict:
+    """Platform, CPU count, torch threads (if torch is loaded), load average and package versions."""
+    versions = {}
+    for pkg in packages:
+        try:
+            versions[pkg] = importlib.metadata.version(pkg)
+        except importlib.metadata.PackageNotFoundError:
+            versions[pkg] = None
+    try:
+        load = list(os.getloadavg())
+    except OSError:
+        load = None
+    notes = {
+        "platform": platform.platform(), "python": platform.python_version(), "cpu_count": os.cpu_count(),
+        "processor": platform.processor() or platform.machine(), "load_average_1_5_15min": load,
+        "note": "shared 2-core machine: compare figures within one run (side by side), not across runs",
+        "versions": versions,
+    }
+    import sys
+
+    if "torch" in sys.modules:
+        notes["torch_threads"] = sys.modules["torch"].get_num_threads()
+    return notes
+
+
+def write_results(path: Path, payload: dict) -> Path:
+    """Write the results JSON atomically (tmp file + rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(payload, indent=2, default=float))
+    tmp.replace(path)
+    return path
