@@ -1,1 +1,32 @@
-"""Physically consistent inertial identification (proxsuite), payload / arm calibration, calibrated URDFs."""
+"""Physically consistent inertial identification (proxsuite), payload / arm calibration, calibrated URDFs.
+
+Typical use::
+
+    from calibration import parse_free, identify, write_calibrated_urdf
+    free = parse_free(robot, "payload", payload_frame="panda_link8")
+    result = identify(robot, data, free)            # CalibrationResult with certificate + identifiability
+    write_calibrated_urdf(result, robot, "out/panda_calibrated.urdf")
+"""
+
+from .constraints import Box, ConsistencyReport, LinearConstraint, body_constraints, check_parameters, collision_boxes
+from .excitation_design import (
+    ExcitationLimits, FourierTrajectory, design_excitation, regressor_condition, sample_dataset, trajectory_states,
+)
+from .identifiability import BaseParameters, Identifiability, QuantityFlag, analyse, flag_quantity
+from .identification import DEFAULT_PAYLOAD_BOX, CalibrationResult, identify
+from .jobs import calibrate_arm_on_quadruped, calibrate_payload
+from .regressor import FreeSpec, ParameterLayout, StackedRegressor, build_regressor, parse_free, payload_map, predict_torque
+from .report import LEARNED_LOADERS, compare, load_learned_model, register_learned_loader
+from .solver import PSD_METHODS, Certificate, ConsistentLeastSquares, IdentificationError, SolverSettings
+from .urdf_io import read_link_inertials, write_calibrated_urdf
+
+__all__ = [
+    "Box", "ConsistencyReport", "LinearConstraint", "body_constraints", "check_parameters", "collision_boxes",
+    "ExcitationLimits", "FourierTrajectory", "design_excitation", "regressor_condition", "sample_dataset",
+    "trajectory_states", "BaseParameters", "Identifiability", "QuantityFlag", "analyse", "flag_quantity",
+    "DEFAULT_PAYLOAD_BOX", "CalibrationResult", "identify", "calibrate_arm_on_quadruped", "calibrate_payload",
+    "FreeSpec", "ParameterLayout", "StackedRegressor", "build_regressor", "parse_free", "payload_map",
+    "predict_torque", "LEARNED_LOADERS", "compare", "load_learned_model", "register_learned_loader", "PSD_METHODS",
+    "Certificate", "ConsistentLeastSquares", "IdentificationError", "SolverSettings", "read_link_inertials",
+    "write_calibrated_urdf",
+]

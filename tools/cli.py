@@ -19,6 +19,8 @@ COMMANDS = {
     "simulate": "tools.commands.simulate",
     "train": "tools.commands.train",
     "evaluate": "tools.commands.evaluate",
+    "calibrate": "tools.commands.calibrate",
+    "compare": "tools.commands.compare",
 }
 
 

@@ -1,0 +1,563 @@
+"""Physically consistent least squares with proxsuite.
+
+Problem (x the free columns of θ, see ``regressor``)::
+
+    min_x  ½‖A x − b‖² + ½ Σ_i ρ_i (x_i − x_prior,i)²,   ρ_i = λ·(AᵀA)_ii   (scale-free ridge towards CAD)
+    s.t.   c_k · π_block ≤ d_k         (mass, CoM in box, mass in box: ``constraints``)
+           Σ masses = M                (optional known total mass)
+           f_c, f_v ≥ 0                (friction)
+           J(π_block) ⪰ 0              (every freed body / payload)
+
+The semidefinite constraint is carried by QPs in one of two ways (``method``):
+
+``"lmi"``
+    Inner linear approximation re-centred: with ``L Lᵀ = J_c`` the current centre, require
+    ``M = L⁻¹ J(π) L⁻ᵀ`` diagonally dominant (``M_ii ≥ Σ_j |M_ij|``, 32 linear rows per body without extra
+    variables). DD ⊂ PSD, so every iterate is consistent; the DD cone around the last solution contains it,
+    so the objective does not increase when re-centring.
+``"log_cholesky"``
+    Gauss-Newton on log-Cholesky parameters θ (``J = U Uᵀ``, consistent by construction; Pinocchio's
+    ``LogCholeskyParameters``): each step a QP in Δθ with a box trust region, linear constraints linearised;
+    a step is accepted when it decreases the objective and keeps the linear constraints within tolerance.
+
+proxsuite is used as DESIGN.md says: box bounds by keyword, warm start only through its own options,
+``max_iter_in`` capped, infeasibility tolerances 1e-9.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import pinocchio as pin
+import proxsuite
+
+from hybrid_felan.conventions import N_INERTIAL, pseudo_inertia, pseudo_inertia_to_parameters
+from hybrid_felan.errors import ConfigError, HybridFelanError
+
+from .constraints import LinearConstraint, pseudo_inertia_basis
+
+__all__ = ["SolverSettings", "Block", "ConsistentLeastSquares", "Certificate", "QPSolution", "solve_qp",
+           "PSD_METHODS", "IdentificationError"]
+
+PSD_METHODS = ("lmi", "log_cholesky")
+_INF = 1e20
+_DEBUG = False
+_WARM = False
+
+
+class IdentificationError(HybridFelanError, RuntimeError):
+    """The identification QP failed (infeasible constraints, solver failure)."""
+
+
+@dataclass(frozen=True)
+class SolverSettings:
+    """Settings of the consistent least-squares solver.
+
+    Attributes
+    ----------
+    method : {"lmi", "log_cholesky"}
+    regularization : float
+        λ of the ridge towards the prior, relative to each column's ``(AᵀA)_ii``.
+    recentre_iterations : int
+        Maximum re-centrings of the LMI inner approximation.
+    gn_iterations : int
+        Maximum Gauss-Newton steps of the log-Cholesky method.
+    tolerance : float
+        Relative objective change that stops either outer loop.
+    feasibility_tolerance : float
+        Largest accepted residual of a linear constraint (scaled units, see ``Certificate``).
+    eps_abs, rho, max_iter, max_iter_in : proxsuite settings (its default rho 1e-5 took ~30x more iterations
+        on the identification QPs than 1e-7).
+    """
+
+    method: str = "lmi"
+    regularization: float = 1e-6
+    recentre_iterations: int = 12
+    gn_iterations: int = 60
+    tolerance: float = 1e-5
+    feasibility_tolerance: float = 1e-8
+    eps_abs: float = 1e-8
+    rho: float = 1e-7
+    max_iter: int = 2000
+    max_iter_in: int = 500
+
+    def __post_init__(self):
+        if self.method not in PSD_METHODS:
+            raise ConfigError(f"unknown PSD method {self.method!r}; valid: {', '.join(PSD_METHODS)}")
+        if not self.regularization >= 0:
+            raise ConfigError("regularization must be >= 0")
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "SolverSettings":
+        unknown = set(d) - set(cls.__dataclass_fields__)
+        if unknown:
+            raise ConfigError(f"unknown solver setting(s) {sorted(unknown)}; valid: {sorted(cls.__dataclass_fields__)}")
+        return cls(**d)
+
+
+@dataclass(frozen=True)
+class Block:
+    """A group of 10 free variables that are the inertial parameters of one body or payload.
+
+    Attributes
+    ----------
+    label : str
+    indices : (10,) int, positions in the free vector x
+    constraints : tuple of LinearConstraint on the block's π
+    centre : (10,) parameters with a positive-definite pseudo-inertia, strictly inside the constraints
+        (start of the LMI re-centring and of Gauss-Newton).
+    """
+
+    label: str
+    indices: np.ndarray
+    constraints: tuple[LinearConstraint, ...]
+    centre: np.ndarray
+
+
+@dataclass(frozen=True)
+class Certificate:
+    """Evidence that a solution is physically consistent.
+
+    Attributes
+    ----------
+    min_eigenvalues : dict label -> float
+        Smallest eigenvalue of each freed block's pseudo-inertia (≥ 0 consistent).
+    constraint_residuals : dict name -> float
+        Violation of every linear constraint (0 when satisfied), in its own units (kg, kg·m, kg·m²).
+    status : str
+        proxsuite status of the last QP and the outer loop's outcome.
+    iterations : int
+        Outer iterations (re-centrings or Gauss-Newton steps).
+    qp_iterations : int
+        proxsuite iterations summed over all QPs.
+    objective : float
+        ½‖Ax − b‖² + ridge at the solution.
+    method : str
+    """
+
+    min_eigenvalues: dict
+    constraint_residuals: dict
+    status: str
+    iterations: int
+    qp_iterations: int
+    objective: float
+    method: str
+    feasibility_tolerance: float = 1e-8
+
+    @property
+    def max_residual(self) -> float:
+        return max(self.constraint_residuals.values(), default=0.0)
+
+    @property
+    def min_eigenvalue(self) -> float:
+        return min(self.min_eigenvalues.values(), default=np.inf)
+
+    @property
+    def consistent(self) -> bool:
+        """Every pseudo-inertia PSD (to -1e-12) and every residual within the feasibility tolerance."""
+        return self.min_eigenvalue >= -1e-12 and self.max_residual <= self.feasibility_tolerance
+
+    def to_dict(self) -> dict:
+        return {
+            "consistent": self.consistent, "method": self.method, "status": self.status,
+            "iterations": self.iterations, "qp_iterations": self.qp_iterations, "objective": self.objective,
+            "min_eigenvalue": self.min_eigenvalue, "max_residual": self.max_residual,
+            "feasibility_tolerance": self.feasibility_tolerance,
+            "min_eigenvalues": dict(self.min_eigenvalues), "constraint_residuals": dict(self.constraint_residuals),
+        }
+
+
+@dataclass(frozen=True)
+class QPSolution:
+    x: np.ndarray
+    status: str
+    iterations: int
+    solved: bool
+
+
+def _make_qp(H, g, C, u, E, f, settings: SolverSettings, l_box=None, u_box=None):
+    n = H.shape[0]
+    n_eq = 0 if E is None else E.shape[0]
+    n_in = 0 if C is None else C.shape[0]
+    box = l_box is not None
+    qp = proxsuite.proxqp.dense.QP(n, n_eq, n_in, box)
+    s = qp.settings
+    s.eps_abs = settings.eps_abs
+    s.eps_rel = 0.0
+    s.max_iter = settings.max_iter
+    s.max_iter_in = settings.max_iter_in
+    s.eps_primal_inf = 1e-9
+    s.eps_dual_inf = 1e-9
+    s.verbose = False
+    s.initial_guess = proxsuite.proxqp.InitialGuess.EQUALITY_CONSTRAINED_INITIAL_GUESS
+    lo = None if C is None else np.full(n_in, -_INF)
+    kwargs = {}
+    if box:  # by keyword: positional box bounds can bind the wrong overload
+        kwargs = {"l_box": np.asarray(l_box, float), "u_box": np.asarray(u_box, float)}
+    qp.init(np.ascontiguousarray(H), np.ascontiguousarray(g), E, f, C, lo, u, rho=settings.rho, **kwargs)
+    return qp
+
+
+def _solution(qp) -> QPSolution:
+    status = qp.results.info.status
+    solved = status == proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
+    return QPSolution(np.array(qp.results.x), str(status).split(".")[-1], int(qp.results.info.iter), solved)
+
+
+def solve_qp(H, g, *, C=None, u=None, E=None, f=None, l_box=None, u_box=None,
+             settings: SolverSettings = SolverSettings()) -> QPSolution:
+    """``min ½xᵀHx + gᵀx`` s.t. ``Cx ≤ u``, ``Ex = f``, ``l_box ≤ x ≤ u_box`` with proxsuite's dense solver."""
+    qp = _make_qp(H, g, C, u, E, f, settings, l_box, u_box)
+    qp.solve()
+    return _solution(qp)
+
+
+def _dd_rows(centre_pi: np.ndarray) -> np.ndarray:
+    """(32, 10) rows ``r`` with ``r·π ≤ 0`` ⇔ ``L⁻¹J(π)L⁻ᵀ`` diagonally dominant, ``LLᵀ = J(centre)``."""
+    jc = pseudo_inertia(centre_pi)
+    w = np.linalg.eigvalsh(jc)
+    jc = jc + max(1e-9 * w.max(), -w.min() + 1e-12 * w.max(), 0.0) * np.eye(4)
+    L = np.linalg.cholesky(jc)
+    linv = np.linalg.inv(L)
+    mk = np.einsum("ab,kbc,dc->kad", linv, pseudo_inertia_basis(), linv)  # (10, 4, 4)
+    rows = []
+    for i in range(4):
+        others = [j for j in range(4) if j != i]
+        for signs in np.ndindex(2, 2, 2):
+            s = 1.0 - 2.0 * np.array(signs)
+            coeff = mk[:, i, i] - sum(s[k] * mk[:, i, others[k]] for k in range(3))
+            rows.append(-coeff)
+    rows = np.array(rows)
+    return rows / np.linalg.norm(rows, axis=1, keepdims=True)
+
+
+def _log_cholesky_from_parameters(pi: np.ndarray) -> np.ndarray:
+    """θ (10,) of Pinocchio's ``LogCholeskyParameters`` with ``J(π) = U Uᵀ`` (π must have J ≻ 0)."""
+    j = pseudo_inertia(pi)
+    p = np.eye(4)[::-1]
+    lower = np.linalg.cholesky(p @ j @ p)  # J = (P L P)(P L P)ᵀ with P L P upper triangular
+    u = p @ lower @ p
+    alpha = np.log(u[3, 3])
+    v = u / u[3, 3]
+    return np.array([alpha, np.log(v[0, 0]), np.log(v[1, 1]), np.log(v[2, 2]), v[0, 1], v[1, 2], v[0, 2],
+                     v[0, 3], v[1, 3], v[2, 3]])
+
+
+@dataclass
+class _Outcome:
+    x: np.ndarray
+    status: str
+    iterations: int
+    qp_iterations: int
+    history: list = field(default_factory=list)
+
+
+class ConsistentLeastSquares:
+    """The consistent identification problem on the free vector x (see the module docstring).
+
+    Parameters
+    ----------
+    ata : (n, n) ``AᵀA`` of the weighted regressor of the free columns
+    atb : (n,) ``Aᵀb``
+    bb : float ``bᵀb``
+    prior : (n,) prior of the free columns (CAD or an earlier calibration)
+    blocks : sequence of Block
+    nonnegative : (k,) int indices of x bounded below by 0 (friction)
+    equalities : sequence of (coefficients (n,), value) on x (known total mass)
+    settings : SolverSettings
+    """
+
+    def __init__(self, ata, atb, bb, prior, blocks, *, nonnegative=(), equalities=(),
+                 settings: SolverSettings = SolverSettings()):
+        self.settings = settings
+        ata = np.asarray(ata, float)
+        atb = np.asarray(atb, float)
+        self.n = ata.shape[0]
+        diag = np.diag(ata).copy()
+        floor = 1e-12 * max(diag.mean(), 1e-300)
+        self.rho = settings.regularization * np.maximum(diag, floor)
+        self.prior = np.asarray(prior, float)
+        self.H = ata + np.diag(self.rho)
+        self.g = -(atb + self.rho * self.prior)
+        self.const = 0.5 * float(bb) + 0.5 * float(self.rho @ self.prior ** 2)
+        self.ata, self.atb, self.bb = ata, atb, float(bb)
+        d = np.diag(self.H)
+        self.scale = 1.0 / np.sqrt(np.where(d > 0, d, 1.0))
+        self.blocks = tuple(blocks)
+        self.nonnegative = np.asarray(nonnegative, dtype=np.int64)
+        self.equalities = tuple(equalities)
+        rows, bounds, names = [], [], []
+        for blk in self.blocks:
+            for c in blk.constraints:
+                r = np.zeros(self.n)
+                r[blk.indices] = c.coefficients
+                rows.append(r)
+                bounds.append(c.bound)
+                names.append(c.name)
+        for i in self.nonnegative:
+            r = np.zeros(self.n)
+            r[i] = -1.0
+            rows.append(r)
+            bounds.append(0.0)
+            names.append(f"x{i}>=0")
+        self.C = np.array(rows).reshape(-1, self.n)
+        self.d = np.array(bounds, dtype=float)
+        self.constraint_names = tuple(names)
+
+    # ------------------------------------------------------------------ helpers
+    def objective(self, x: np.ndarray) -> float:
+        return float(0.5 * x @ self.H @ x + self.g @ x + self.const)
+
+    def data_residual(self, x: np.ndarray) -> float:
+        """‖Ax − b‖² (weighted)."""
+        return float(max(x @ self.ata @ x - 2.0 * self.atb @ x + self.bb, 0.0))
+
+    def residuals(self, x: np.ndarray) -> dict:
+        out = {}
+        if self.C.size:
+            viol = np.maximum(self.C @ x - self.d, 0.0)
+            out.update(zip(self.constraint_names, viol.tolist()))
+        for k, (coeff, value) in enumerate(self.equalities):
+            out[f"equality{k}"] = abs(float(coeff @ x - value))
+        return out
+
+    def min_eigenvalues(self, x: np.ndarray) -> dict:
+        return {blk.label: float(np.linalg.eigvalsh(pseudo_inertia(x[blk.indices])).min()) for blk in self.blocks}
+
+    def _scaled_constraints(self, extra_rows=None):
+        """Inequalities and equalities in the scaled variable z = x / scale, rows normalised."""
+        rows, bounds = [self.C], [self.d]
+        if extra_rows is not None:
+            rows.append(extra_rows)
+            bounds.append(np.zeros(extra_rows.shape[0]))
+        C = np.concatenate(rows) * self.scale[None, :]
+        u = np.concatenate(bounds)
+        if C.shape[0] == 0:
+            return None, None, *self._scaled_eq()
+        norm = np.linalg.norm(C, axis=1)
+        norm[norm == 0] = 1.0
+        return C / norm[:, None], u / norm, *self._scaled_eq()
+
+    def _scaled_eq(self):
+        if not self.equalities:
+            return None, None
+        E = np.array([c for c, _ in self.equalities]) * self.scale[None, :]
+        f = np.array([v for _, v in self.equalities], dtype=float)
+        norm = np.linalg.norm(E, axis=1)
+        return E / norm[:, None], f / norm
+
+    def centre(self) -> np.ndarray:
+        x = self.prior.copy()
+        for blk in self.blocks:
+            x[blk.indices] = blk.centre
+        if self.nonnegative.size:
+            x[self.nonnegative] = np.maximum(x[self.nonnegative], 0.0)
+        return x
+
+    # ------------------------------------------------------------------ methods
+    def unconstrained(self) -> np.ndarray:
+        """Ridge solution without any constraint."""
+        return np.linalg.solve(self.H, -self.g)
+
+    def solve(self) -> tuple[np.ndarray, Certificate]:
+        """Solve with ``settings.method``; return x and its certificate.
+
+        Raises
+        ------
+        IdentificationError
+            The constraints are infeasible or proxsuite fails on the first QP.
+        """
+        run = self._solve_lmi if self.settings.method == "lmi" else self._solve_log_cholesky
+        out = run()
+        cert = Certificate(
+            min_eigenvalues=self.min_eigenvalues(out.x), constraint_residuals=self.residuals(out.x),
+            status=out.status, iterations=out.iterations, qp_iterations=out.qp_iterations,
+            objective=self.objective(out.x), method=self.settings.method,
+            feasibility_tolerance=self.settings.feasibility_tolerance,
+        )
+        return out.x, cert
+
+    def _solve_lmi(self) -> _Outcome:
+        """Re-centred DD inner approximation, added only on the blocks that need it.
+
+        The first QP carries the linear constraints only; a block whose pseudo-inertia is not PSD at a solution
+        gets the DD rows (centred at its strictly consistent centre, then at each solution), so blocks that are
+        consistent anyway cost nothing. Every block with DD rows is consistent by construction, the others
+        are checked at each solution.
+        """
+        S = self.scale
+        Hz = S[:, None] * self.H * S[None, :]
+        gz = S * self.g
+        centres = {k: blk.centre.copy() for k, blk in enumerate(self.blocks)}
+        active: list[int] = []
+        best, best_f, qp_iters, status, it = None, np.inf, 0, "not run", 0
+        max_it = self.settings.recentre_iterations + len(self.blocks)
+        while it < max_it:
+            it += 1
+            extra = None
+            if active:
+                extra = np.zeros((32 * len(active), self.n))
+                for r, k in enumerate(active):
+                    extra[32 * r: 32 * (r + 1), self.blocks[k].indices] = _dd_rows(centres[k])
+            C, u, E, f = self._scaled_constraints(extra)
+            sol = solve_qp(Hz, gz, C=C, u=u, E=E, f=f, settings=self.settings)
+            qp_iters += sol.iterations
+            status = sol.status
+            if not sol.solved:
+                if best is None:
+                    raise IdentificationError(
+                        f"identification QP not solved ({sol.status}): the constraints may be infeasible "
+                        f"(check the boxes, the known total mass and the frozen parameters)"
+                    )
+                break
+            x = S * sol.x
+            fx = self.objective(x)
+            if _DEBUG:
+                print(f"LMI {it}: f {fx:.10g} {sol.status} {sol.iterations} it, DD on {len(active)} blocks")
+            newly = [k for k, blk in enumerate(self.blocks) if k not in active
+                     and np.linalg.eigvalsh(pseudo_inertia(x[blk.indices])).min() < 0.0]
+            if newly:
+                active.extend(newly)  # their centres stay the strictly consistent ones for the first pass
+                best, best_f = None, np.inf  # x is not consistent: not a candidate
+                continue
+            done = best is not None and best_f - fx <= self.settings.tolerance * max(abs(best_f), 1e-300)
+            if fx < best_f:
+                best, best_f = x, fx
+            if done or not active:
+                break
+            for k in active:
+                centres[k] = x[self.blocks[k].indices]
+        if best is None:
+            raise IdentificationError(f"no consistent solution after {it} QPs ({status})")
+        return _Outcome(best, f"{status}; {it} QPs, DD on {len(active)} of {len(self.blocks)} blocks", it, qp_iters)
+
+    def _gn_start(self) -> np.ndarray:
+        """Start of Gauss-Newton: the unconstrained solution with each block's pseudo-inertia clipped to be
+        positive definite and projected onto the linear constraints; the centre if that fails."""
+        x = self.unconstrained()
+        for blk in self.blocks:
+            w, u = np.linalg.eigh(pseudo_inertia(x[blk.indices]))
+            floor = 1e-6 * max(w.max(), 1e-12)
+            x[blk.indices] = pseudo_inertia_to_parameters((u * np.maximum(w, floor)) @ u.T)
+        if self.nonnegative.size:
+            x[self.nonnegative] = np.maximum(x[self.nonnegative], 0.0)
+        if max(self.residuals(x).values(), default=0.0) > self.settings.feasibility_tolerance:
+            projected = self._project(x)
+            x = projected if projected is not None else self.centre()
+        return x
+
+    def _project(self, x0: np.ndarray) -> np.ndarray | None:
+        """H-metric projection of x0 onto the linear constraints; None unless every block stays J ≻ 0."""
+        S = self.scale
+        Hz = S[:, None] * self.H * S[None, :]
+        z0 = x0 / S
+        C, u, E, f = self._scaled_constraints()
+        sol = solve_qp(Hz, -Hz @ z0, C=C, u=u, E=E, f=f, settings=self.settings)
+        if not sol.solved:
+            return None
+        x = S * sol.x
+        for blk in self.blocks:
+            w = np.linalg.eigvalsh(pseudo_inertia(x[blk.indices]))
+            if w.min() <= 1e-10 * max(w.max(), 1e-300):
+                return None
+        return x
+
+    def _solve_log_cholesky(self) -> _Outcome:
+        S = self.scale
+        x = self._gn_start()
+        in_block = np.zeros(self.n, dtype=bool)
+        for blk in self.blocks:
+            in_block[blk.indices] = True
+        free_lin = np.flatnonzero(~in_block)
+        thetas = [_log_cholesky_from_parameters(x[blk.indices]) for blk in self.blocks]
+        # initial linear variables: optimal given the blocks at their centres would need a QP; start at prior
+        z_lin = x[free_lin] / S[free_lin]
+
+        def assemble(thetas_, z_lin_):
+            out = np.empty(self.n)
+            out[free_lin] = S[free_lin] * z_lin_
+            for blk, th in zip(self.blocks, thetas_):
+                out[blk.indices] = pin.LogCholeskyParameters(th).toDynamicParameters()
+            return out
+
+        def jacobian(thetas_):
+            G = np.zeros((self.n, self.n))
+            G[free_lin, free_lin] = S[free_lin]
+            for blk, th in zip(self.blocks, thetas_):
+                G[np.ix_(blk.indices, blk.indices)] = pin.LogCholeskyParameters(th).calculateJacobian()
+            return G
+
+        # variable order: y = [θ_block0 … θ_blockK, z_lin]; map y-index -> x position
+        order = np.concatenate([blk.indices for blk in self.blocks] + [free_lin]).astype(np.int64)
+        radius = np.where(in_block[order], 0.5, 1e6)
+        x = assemble(thetas, z_lin)
+        fx = self.objective(x)
+        qp_iters, status, it, accepted = 0, "not run", 0, 0
+        tol_feas = self.settings.feasibility_tolerance
+        mu = 0.0
+        for it in range(1, self.settings.gn_iterations + 1):
+            G = jacobian(thetas)[:, order]
+            Hy = G.T @ self.H @ G
+            Hy = 0.5 * (Hy + Hy.T) + mu * np.eye(self.n)
+            gy = G.T @ (self.H @ x + self.g)
+            # linearised inequalities C(x + GΔ) ≤ d, equalities E(x + GΔ) = f
+            C = u = E = f = None
+            if self.C.size:
+                C = self.C @ G
+                u = np.maximum(self.d - self.C @ x, 0.0)  # iterates are feasible to tolerance
+                norm = np.linalg.norm(C, axis=1)
+                norm[norm == 0] = 1.0
+                C, u = C / norm[:, None], u / norm
+            if self.equalities:
+                Ex = np.array([c for c, _ in self.equalities])
+                E = Ex @ G
+                f = np.array([v for _, v in self.equalities]) - Ex @ x
+            sol = solve_qp(Hy, gy, C=C, u=u, E=E, f=f, l_box=-radius, u_box=radius, settings=self.settings)
+            qp_iters += sol.iterations
+            status = sol.status
+            if not sol.solved:
+                if _DEBUG:
+                    print(f"GN {it}: QP {sol.status}")
+                radius = np.where(in_block[order], radius * 0.25, radius)
+                if radius[in_block[order]].max(initial=0.0) < 1e-12:
+                    break
+                continue
+            delta = sol.x
+            predicted = -(gy @ delta + 0.5 * delta @ Hy @ delta)
+            new_thetas = [th + delta[k * N_INERTIAL:(k + 1) * N_INERTIAL] for k, th in enumerate(thetas)]
+            new_z = z_lin + delta[len(self.blocks) * N_INERTIAL:]
+            x_new = assemble(new_thetas, new_z)
+            viol = max(self.residuals(x_new).values(), default=0.0)
+            if viol > tol_feas:
+                # restoration: project onto the linear constraints (H-metric); keep it if J stays positive definite
+                projected = self._project(x_new)
+                if projected is not None:
+                    x_new = projected
+                    new_thetas = [_log_cholesky_from_parameters(x_new[blk.indices]) for blk in self.blocks]
+                    new_z = x_new[free_lin] / S[free_lin]
+                    viol = max(self.residuals(x_new).values(), default=0.0)
+            f_new = self.objective(x_new)
+            ratio = (fx - f_new) / predicted if predicted > 0 else -1.0
+            if _DEBUG:
+                print(f"GN {it}: f {fx:.6g} -> {f_new:.6g} predicted {predicted:.3g} viol {viol:.3g} "
+                      f"radius {radius[in_block[order]].max(initial=0):.3g} {sol.status}")
+            in_region = bool(np.all(np.abs(delta[: len(self.blocks) * N_INERTIAL]) < 0.99 * radius[: len(self.blocks) * N_INERTIAL]))
+            small = predicted <= self.settings.tolerance * max(abs(fx), 1e-300)
+            if f_new <= fx and viol <= tol_feas:
+                thetas, z_lin, x, fx = new_thetas, new_z, x_new, f_new
+                accepted += 1
+                if ratio > 0.75 and not in_region:
+                    radius = np.where(in_block[order], np.minimum(radius * 2.0, 8.0), radius)
+                elif ratio < 0.25:
+                    radius = np.where(in_block[order], radius * 0.5, radius)
+                if small and in_region:
+                    break
+            else:
+                if small and in_region:
+                    break
+                radius = np.where(in_block[order], radius * 0.25, radius)
+                if radius[in_block[order]].max(initial=0.0) < 1e-12:
+                    break
+        return _Outcome(x, f"{status}; {it} Gauss-Newton steps ({accepted} accepted)", it, qp_iters)
