@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
+import torch
 
 from hybrid_felan.data import TrajectoryDataset
 
@@ -26,3 +28,12 @@ def random_state_dataset(robot, n: int, rng: np.random.Generator, *, n_traj: int
         idx = traj == k
         t[idx] = 0.01 * np.arange(idx.sum())
     return TrajectoryDataset(t=t, q=q, v=v, a=a, tau=tau, robot=robot.name, trajectory=traj)
+
+
+@pytest.fixture(autouse=True)
+def one_torch_thread():
+    """Small torch problems run far faster on one thread on a shared machine; restore the setting after."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)

@@ -8,7 +8,7 @@ import pytest
 import torch
 from torch.autograd.functional import jacobian
 
-from _model_data import random_state_dataset
+from _model_data import one_torch_thread, random_state_dataset  # noqa: F401 (autouse fixture)
 from hybrid_felan.data import DatasetCollection
 from hybrid_felan.errors import ConfigError, NotFittedError
 from hybrid_felan.models import FeLaN, ModularFeLaN
@@ -113,14 +113,20 @@ def test_energy_balance_along_free_motion(robots, rng):
     """d/dt(½νᵀHν) + dP/dt = νᵀ(Sᵀτ − friction) (τ = 0: free motion with friction), by central differences."""
     robot = robots["b1"]
     net = _network(robot, True, seed=5)
-    with torch.no_grad():
-        for p in net.robots["b1"].friction.parameters():
-            p.fill_(-1.0)  # softplus(-1) ≈ 0.31: friction clearly dissipates
+    with torch.no_grad():  # viscous friction only: Coulomb's tanh(q̇/0.01) is too stiff for this step
+        net.robots["b1"].friction.raw_coulomb.fill_(-40.0)
+        net.robots["b1"].friction.raw_viscous.fill_(0.0)
     name = "b1"
 
+    cache = {}
+
     def terms(q, v):
-        t = net.terms(name, torch.as_tensor(q)[None], torch.as_tensor(v)[None], torch.zeros(1, robot.nv, dtype=torch.float64))
-        return {k: t[k].detach().numpy()[0] for k in ("coriolis", "gravity", "friction", "H")}
+        key = (q.tobytes(), v.tobytes())
+        if key not in cache:
+            t = net.terms(name, torch.as_tensor(q)[None], torch.as_tensor(v)[None],
+                          torch.zeros(1, robot.nv, dtype=torch.float64))
+            cache[key] = {k: t[k].detach().numpy()[0] for k in ("coriolis", "gravity", "friction", "H")}
+        return cache[key]
 
     def accel(q, v):
         t = terms(q, v)
@@ -128,13 +134,13 @@ def test_energy_balance_along_free_motion(robots, rng):
 
     q0 = robot.random_configurations(1, rng)[0]
     v0 = 0.5 * rng.standard_normal(robot.nv)
-    dt = 2e-3
-    qs, vs = _simulate_free_motion(accel, q0, v0, robot.model, dt, 60)
+    dt = 1e-3
+    qs, vs = _simulate_free_motion(accel, q0, v0, robot.model, dt, 40)
+    with torch.no_grad():
+        potential = net.potential(name, torch.as_tensor(qs)).numpy()
     energy, power = [], []
-    for q, v in zip(qs, vs):
+    for q, v, P in zip(qs, vs, potential):
         t = terms(q, v)
-        with torch.no_grad():
-            P = net.potential(name, torch.as_tensor(q)[None]).item()
         energy.append(0.5 * v @ t["H"] @ v + P)
         power.append(-v @ t["friction"])
     energy, power = np.array(energy), np.array(power)

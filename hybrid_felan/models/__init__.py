@@ -10,7 +10,7 @@ from __future__ import annotations
 import importlib
 from collections.abc import Mapping
 
-from ..errors import ConfigError, unknown_name_error
+from ..errors import ConfigError
 from .base import InverseDynamicsModel, TorqueDecomposition, as_batch
 from .nominal import NominalModel
 
@@ -66,7 +66,7 @@ MODELS = _Registry(_FAMILIES)
 def model_family(name: str) -> type:
     """The model class registered under ``name``; ConfigError listing the valid names otherwise."""
     if name not in MODELS:
-        raise unknown_name_error("model family", name, MODELS, ConfigError)
+        raise ConfigError(f"unknown model family {name!r}; valid model families: {', '.join(sorted(MODELS))}")
     return MODELS[name]
 
 

@@ -1,0 +1,67 @@
+"""DeLaN: the JVP Lagrangian terms against a full Jacobian, SPD mass matrix, energy terms, training."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from torch.autograd.functional import jacobian
+
+from _model_data import one_torch_thread, random_state_dataset  # noqa: F401 (autouse fixture)
+from hybrid_felan.errors import ConfigError, NotFittedError
+from hybrid_felan.models import DeLaN
+from hybrid_felan.models.delan import DeLaNNetwork
+from hybrid_felan.models.training import TrainingConfig
+from hybrid_felan.robots.true_robot import friction_torque
+
+
+def test_jvp_terms_equal_full_jacobian_float64(rng):
+    net = DeLaNNetwork(7, width=32, depth=2, friction=True, seed=3)
+    q, v, a = (torch.as_tensor(rng.standard_normal((4, 7))) for _ in range(3))
+    out = net.terms(q, v, a)
+    for b in range(4):
+        H = lambda x: net.mass_matrix(x[None])[0]  # noqa: E731
+        dH = jacobian(H, q[b], vectorize=True, strategy="forward-mode")  # (n, n, n): what DeLaN avoids
+        cor = torch.einsum("ijk,k,j->i", dH, v[b], v[b]) - 0.5 * torch.einsum("i,ijk,j->k", v[b], dH, v[b])
+        torch.testing.assert_close(out["coriolis"][b].detach(), cor.detach(), atol=1e-10, rtol=0)
+        V = lambda x: net.mass_and_potential(x[None])[1][0]  # noqa: E731
+        torch.testing.assert_close(out["gravity"][b].detach(), jacobian(V, q[b]).detach(), atol=1e-12, rtol=0)
+    # Ê of eq. 9 is q̇ᵀ(τ̂ − friction) exactly
+    rigid = out["inertial"] + out["coriolis"] + out["gravity"]
+    torch.testing.assert_close(out["energy_rate"], (v * rigid).sum(-1), atol=1e-10, rtol=1e-12)
+
+
+def test_mass_matrix_spd(rng):
+    net = DeLaNNetwork(7, width=64, depth=2, diag_eps=1e-3)
+    with torch.no_grad():
+        H = net.mass_matrix(torch.as_tensor(rng.uniform(-3, 3, (1000, 7))))
+    assert torch.equal(H, H.transpose(1, 2))
+    assert torch.linalg.eigvalsh(H).min() >= 1e-3 * (1 - 1e-9)
+
+
+def test_fit_learns_panda_dynamics_and_repeats(robots, rng):
+    robot = robots["panda"]
+    coulomb, viscous = np.full(robot.nv, 0.5), np.full(robot.nv, 0.2)
+    train = random_state_dataset(robot, 512, rng, friction=lambda v: friction_torque(v, coulomb, viscous))
+    cfg = TrainingConfig(epochs=15, batch_size=128, lr=3e-3, seed=5)
+    with pytest.raises(NotFittedError):
+        DeLaN(robot).predict(train.q, train.v, train.a)
+    a = DeLaN(robot, width=32, depth=2, friction=True, energy_loss=1.0, seed=1, training=cfg).fit(train)
+    b = DeLaN(robot, width=32, depth=2, friction=True, energy_loss=1.0, seed=1, training=cfg).fit(train)
+    for (ka, pa), (kb, pb) in zip(a.module_.state_dict().items(), b.module_.state_dict().items()):
+        assert torch.equal(pa, pb), ka
+    h = a.history_
+    assert h.train_loss[-1] < 0.5 * h.train_loss[0]
+    assert "energy" in h.logs[0]
+    dec = a.decompose(train.q, train.v, train.a)
+    assert dec.total.shape == train.tau.shape
+    assert (dec.friction * train.v >= -1e-12).all()  # learned friction dissipates
+
+
+def test_settings_are_checked(robots):
+    with pytest.raises(ConfigError, match="fixed-base"):
+        DeLaN(robots["b1"])
+    with pytest.raises(ConfigError):
+        DeLaN()
+    model = DeLaN(n_dof=2)
+    assert model.n_dof == 2 and model.robot is None

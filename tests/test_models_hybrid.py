@@ -1,0 +1,218 @@
+"""The hybrid model (CAD prior + chain residuals + consistency projection) and its NumPy evaluator."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pinocchio as pin
+import pytest
+import torch
+from torch.autograd.functional import jacobian
+
+from _model_data import one_torch_thread, random_state_dataset  # noqa: F401 (autouse fixture)
+from hybrid_felan.data import DatasetCollection
+from hybrid_felan.models import HybridModel, MODELS, model_family
+from hybrid_felan.models.export import HybridEvaluator
+from hybrid_felan.models.lagrangian import base_bias_force
+from hybrid_felan.models.training import TrainingConfig
+from hybrid_felan.errors import ConfigError
+
+
+def _perturbed(robot, seed=0, residual=True, friction=True, **kw):
+    """A hybrid with random residual weights and non-zero mass corrections (untrained is enough here)."""
+    model = HybridModel(robot, residual=residual, friction=friction, residual_scale=0.5, seed=seed, **kw)
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for name, p in model.module_.mass_delta.items():
+            p.copy_(0.3 * (torch.rand((), generator=g, dtype=torch.float64) - 0.5))
+        for part in model.module_.robots.values():
+            if part.friction is not None:
+                part.friction.raw_coulomb.fill_(-1.0)
+    model.fitted_ = True
+    return model
+
+
+@pytest.mark.parametrize("name", ["b1_z1", "panda"])
+def test_zero_residual_is_pinocchio(robots, rng, name):
+    robot = robots[name]
+    model = HybridModel(robot, residual=False, friction=False)
+    model.fitted_ = True
+    q = robot.random_configurations(50, rng)
+    v, a = rng.standard_normal((50, robot.nv)), rng.standard_normal((50, robot.nv))
+    dec = model.decompose(q, v, a)
+    np.testing.assert_allclose(model.mass_matrix(q), robot.mass_matrix(q), atol=1e-8, rtol=0)
+    np.testing.assert_allclose(dec.coriolis + dec.gravity, robot.nonlinear_effects(q, v), atol=1e-8, rtol=0)
+    np.testing.assert_allclose(dec.gravity, robot.gravity(q), atol=1e-8, rtol=0)
+    np.testing.assert_allclose(dec.total, robot.rnea(q, v, a), atol=1e-8, rtol=0)
+    ev = model.export()
+    H, nle = ev.evaluate(q[0], v[0])
+    np.testing.assert_allclose(H, robot.mass_matrix(q[0]), atol=1e-8, rtol=0)
+    np.testing.assert_allclose(nle, robot.nonlinear_effects(q[0], v[0]), atol=1e-8, rtol=0)
+
+
+@pytest.mark.parametrize("name", ["b1_z1", "anymal_kinova"])
+def test_mass_matrix_spd_and_branch_sparse(robots, rng, name):
+    robot = robots[name]
+    model = _perturbed(robot, seed=1)
+    q = robot.random_configurations(1000, rng)
+    H = model.mass_matrix(q)
+    assert np.abs(H - H.transpose(0, 2, 1)).max() < 1e-12
+    assert np.linalg.eigvalsh(H).min() > 0
+    owner = np.full(robot.nv, -1)
+    for k, c in enumerate(robot.chains):
+        owner[c.v_slice] = k
+    off = (owner[:, None] >= 0) & (owner[None, :] >= 0) & (owner[:, None] != owner[None, :])
+    assert np.count_nonzero(H[:, off]) == 0
+    # the residual alone is PSD with the same pattern, and changes no mass or first moment
+    with torch.no_grad():
+        dH = model.module_.residual_mass_matrix(name, torch.as_tensor(q[:50, 7:])).numpy()
+    assert np.linalg.eigvalsh(dH).min() > -1e-12
+    assert np.count_nonzero(dH[:, off]) == 0
+    assert np.count_nonzero(dH[:, :3, :]) == 0
+
+
+def test_residual_coriolis_jvp_equals_full_jacobian(robots, rng):
+    robot = robots["b1_z1"]
+    model = _perturbed(robot, seed=2)
+    net = model.module_
+    q = torch.as_tensor(robot.random_configurations(2, rng))
+    v = torch.as_tensor(rng.standard_normal((2, robot.nv)))
+    out = net.residual_terms("b1_z1", q, v, torch.zeros_like(v), create_graph=False)
+    for b in range(2):
+        Hf = lambda x: net.residual_mass_matrix("b1_z1", x[None])[0]  # noqa: E731
+        dH = jacobian(Hf, q[b, 7:], vectorize=True, strategy="forward-mode")
+        cor = torch.einsum("ijk,k,j->i", dH, v[b, 6:], v[b])
+        cor[6:] -= 0.5 * torch.einsum("i,ijk,j->k", v[b], dH, v[b])
+        cor[:6] += base_bias_force(v[b, :6], (Hf(q[b, 7:]) @ v[b])[:6])
+        torch.testing.assert_close(out["coriolis"][b].detach(), cor.detach(), atol=1e-10, rtol=0)
+
+
+@pytest.mark.parametrize("name", ["b1_z1", "panda"])
+def test_numpy_evaluator_equals_torch_model(robots, rng, tmp_path, name):
+    robot = robots[name]
+    model = _perturbed(robot, seed=3)
+    q = robot.random_configurations(5, rng)
+    v, a = rng.standard_normal((5, robot.nv)), rng.standard_normal((5, robot.nv))
+    dec = model.decompose(q, v, a)
+    H = model.mass_matrix(q)
+    ci = model.chain_inertia(q)
+    ev = HybridEvaluator.load(model.export().save(tmp_path / "hybrid.npz"))
+    for i in range(5):
+        Hn, nle = ev.evaluate(q[i], v[i])
+        np.testing.assert_allclose(Hn, H[i], atol=1e-10, rtol=0)
+        np.testing.assert_allclose(nle, dec.coriolis[i] + dec.gravity[i], atol=1e-10, rtol=0)
+        np.testing.assert_allclose(ev.friction(v[i]), dec.friction[i], atol=1e-10, rtol=0)
+        np.testing.assert_allclose(ev.rnea(q[i], v[i], a[i]), dec.total[i], atol=1e-10, rtol=0)
+        np.testing.assert_allclose(ev.mass_matrix(q[i]), H[i], atol=1e-10, rtol=0)
+        cn = ev.chain_inertia(q[i])
+        assert set(cn) == set(ci)
+        for k in ci:
+            np.testing.assert_allclose(cn[k].mass, ci[k].mass[i], rtol=1e-12)
+            np.testing.assert_allclose(cn[k].first_moment, ci[k].first_moment[i], atol=1e-10)
+            np.testing.assert_allclose(cn[k].rotational_inertia, ci[k].rotational_inertia[i], atol=1e-10)
+
+
+def test_evaluator_imports_no_torch(robots, tmp_path):
+    path = _perturbed(robots["b1_z1"], seed=4).export().save(tmp_path / "ev.npz")
+    code = textwrap.dedent(f"""
+        import sys
+        import numpy as np
+        from hybrid_felan.models.export import HybridEvaluator
+        ev = HybridEvaluator.load({str(path)!r})
+        H, nle = ev.evaluate(ev.robot.neutral(), np.ones(ev.nv))
+        assert np.isfinite(H).all() and np.isfinite(nle).all()
+        assert "torch" not in sys.modules, "torch was imported"
+        print("ok")
+    """)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "ok"
+
+
+def test_energy_balance_of_the_evaluator_along_free_motion(robots, rng):
+    """d/dt(½νᵀHν) + dP/dt = −νᵀ friction along a free motion of the learned model (finite differences)."""
+    robot = robots["b1_z1"]
+    model = _perturbed(robot, seed=5)
+    with torch.no_grad():  # viscous friction only: Coulomb's tanh(q̇/0.01) is too stiff for this step
+        model.module_.robots["b1_z1"].friction.raw_coulomb.fill_(-40.0)
+    ev = model.export()
+    data = ev.robot.new_data()
+
+    def accel(q, v):
+        H, nle = ev.evaluate(q, v)
+        return np.linalg.solve(H, -(nle + ev.friction(v)))
+
+    q, v = robot.random_configurations(1, rng)[0], 0.5 * rng.standard_normal(robot.nv)
+    dt, energy, power = 1e-3, [], []
+    for _ in range(60):
+        H, _ = ev.evaluate(q, v)
+        energy.append(0.5 * v @ H @ v + pin.computePotentialEnergy(ev.model, data, q))
+        power.append(-v @ ev.friction(v))
+        k1 = accel(q, v)
+        k2 = accel(pin.integrate(ev.model, q, 0.5 * dt * v), v + 0.5 * dt * k1)
+        v2 = v + 0.5 * dt * k1
+        k3 = accel(pin.integrate(ev.model, q, 0.5 * dt * v2), v + 0.5 * dt * k2)
+        v3 = v + 0.5 * dt * k2
+        v4 = v + dt * k3
+        k4 = accel(pin.integrate(ev.model, q, dt * v3), v4)
+        q = pin.integrate(ev.model, q, dt / 6 * (v + 2 * v2 + 2 * v3 + v4))
+        v = v + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    energy, power = np.array(energy), np.array(power)
+    fd = (energy[2:] - energy[:-2]) / (2 * dt)
+    assert np.abs(power).max() > 1e-2
+    np.testing.assert_allclose(fd, power[1:-1], atol=2e-3 * np.abs(power).max())
+
+
+def test_projection_enforces_total_mass_and_passes_gradients(robots, rng):
+    robot = robots["b1_z1"]
+    total = robot.total_mass + 2.0
+    model = HybridModel(robot, total_mass=total, friction=False)
+    model.fitted_ = True
+    masses = model.chain_masses()
+    assert abs(sum(masses.values()) - total) < 1e-9
+    assert all(masses[c.name] >= 0.2 * float(robot.chain_inertia(robot.neutral())[c.name].mass) for c in robot.chains)
+    # the gradient of the loss reaches the mass corrections through the QP
+    data = random_state_dataset(robot, 32, rng)
+    batch = model.tensors(data)
+    loss, _ = model.module_.loss(batch)
+    loss.backward()
+    grads = [p.grad for p in model.module_.mass_delta.values()]
+    assert all(g is not None for g in grads) and any(float(g.abs()) > 0 for g in grads)
+
+
+def test_fit_recovers_scaled_chain_masses(robots, rng):
+    """Data of a robot whose arm is 30 % heavier (and legs unchanged): the fit moves the arm mass up."""
+    robot = robots["b1_z1"]
+    params = robot.inertial_parameters().copy()
+    arm = robot.chain("arm")
+    params[list(arm.body_indices)] *= 1.3
+    truth = robot.with_inertial_parameters(params)
+    data = random_state_dataset(robot, 512, rng, truth=truth, v_scale=0.5)
+    cfg = TrainingConfig(epochs=40, batch_size=256, lr=1e-2, seed=0)
+    model = HybridModel(robot, residual=False, friction=False, training=cfg).fit(data)
+    m_cad = float(robot.chain_inertia(robot.neutral())["arm"].mass)
+    assert abs(model.chain_masses()["arm"] / m_cad - 1.3) < 0.05
+    assert model.history_.train_loss[-1] < 0.1 * model.history_.train_loss[0]
+
+
+def test_multi_robot_hybrid_shares_chain_residuals(robots, rng):
+    b1, b1_z1 = robots["b1"], robots["b1_z1"]
+    data = DatasetCollection((random_state_dataset(b1, 64, rng), random_state_dataset(b1_z1, 64, rng)))
+    model = HybridModel([b1, b1_z1], training=TrainingConfig(epochs=1, batch_size=64, seed=0)).fit(data)
+    assert set(model.module_.nets) == {"FL", "FR", "RL", "RR", "arm"}
+    d = model.decompose(data["b1_z1"].q, data["b1_z1"].v, data["b1_z1"].a)
+    assert d.total.shape == (64, 24)
+    ev1, ev2 = model.export("b1"), model.export("b1_z1")
+    assert ev1.nv == 18 and ev2.nv == 24
+    with pytest.raises(ConfigError):
+        model.export()
+
+
+def test_registry_lists_families():
+    assert {"nominal", "delan", "felan", "modular_felan", "hybrid"} <= set(MODELS)
+    assert model_family("hybrid") is HybridModel
+    with pytest.raises(ConfigError, match="valid model families: .*hybrid"):
+        model_family("gp-typo")
