@@ -1,0 +1,148 @@
+"""One-sample cost of the exported hybrid evaluator against Pinocchio's ``crba + nonLinearEffects`` (b1_z1).
+
+Side by side in one process, on the same configurations (repeats interleaved, medians reported):
+
+* ``pinocchio`` — ``pin.crba`` + ``pin.nonLinearEffects`` on the CAD model (the cost the online EKF would
+  pay with the nominal model);
+* ``evaluator`` — :meth:`HybridEvaluator.evaluate`: ``H(q)`` and ``nle(q, ν)`` of the hybrid model
+  (crba + nle of the chain-scaled model, then the residual: one forward pass of the stacked chain networks
+  with one tangent and one reverse pass, the factor ``ΔL``, ``ΔH = ΔLᵀΔL``, ``ΔḢν − ½∂(νᵀΔHν)/∂q`` and
+  the base term);
+* ``evaluator_residual`` — the residual part alone (profile).
+
+The hybrid model has residual networks of width ``--width`` and depth ``--depth`` (default 2 × 16, the
+Table I size) on every chain, randomly initialised with ``--seed``: the cost does not depend on the weights.
+The evaluator's output is checked against the torch model (max abs difference, float64).
+
+Target (issue 3): evaluator ≤ 10× Pinocchio.
+
+Run: ``python benchmarks/hybrid_evaluator.py [--quick] [--output PATH]``; writes
+``benchmarks/results/hybrid_evaluator.json`` by default.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import machine_notes, write_results  # noqa: E402
+
+RESULTS = Path(__file__).resolve().parent / "results" / "hybrid_evaluator.json"
+TARGET_RATIO = 10.0
+
+
+def _time_block(fn, samples, calls: int) -> float:
+    """Mean seconds per call over ``calls`` calls cycling through ``samples``."""
+    n = len(samples)
+    t0 = time.perf_counter()
+    for i in range(calls):
+        fn(*samples[i % n])
+    return (time.perf_counter() - t0) / calls
+
+
+def run(quick: bool, robot_name: str, width: int, depth: int, seed: int) -> dict:
+    import pinocchio as pin
+    import torch
+
+    from hybrid_felan.models import HybridModel
+    from hybrid_felan.robots import RobotModel
+
+    torch.set_num_threads(1)
+    cad = RobotModel.from_name(robot_name)
+    model = HybridModel(cad, width=width, depth=depth, residual=True, friction=True, residual_scale=0.5, seed=seed)
+    with torch.no_grad():  # non-trivial mass corrections (the projection is evaluated at export time)
+        for k, p in enumerate(model.module_.mass_delta.values()):
+            p.fill_(0.05 * (k + 1))
+    model.fitted_ = True
+    ev = model.export()
+    rng = np.random.default_rng(seed)
+    n_samples = 20 if quick else 200
+    q = cad.random_configurations(n_samples, rng)
+    v = rng.standard_normal((n_samples, cad.nv))
+    samples = list(zip(q, v))
+
+    # correctness against the torch model (same samples)
+    dec = model.decompose(q[:10], v[:10], np.zeros((10, cad.nv)))
+    H_t = model.mass_matrix(q[:10])
+    err_H = max(float(np.abs(ev.evaluate(q[i], v[i])[0] - H_t[i]).max()) for i in range(10))
+    err_nle = max(float(np.abs(ev.evaluate(q[i], v[i])[1] - dec.coriolis[i] - dec.gravity[i]).max())
+                  for i in range(10))
+
+    model_cad, data_cad = cad.model, cad.new_data()
+
+    def pinocchio(qi, vi):
+        pin.crba(model_cad, data_cad, qi)
+        pin.nonLinearEffects(model_cad, data_cad, qi, vi)
+
+    def evaluator(qi, vi):
+        ev.evaluate(qi, vi)
+
+    def residual(qi, vi):
+        ev._residual(qi, vi, True)
+
+    paths = {"pinocchio": pinocchio, "evaluator": evaluator, "evaluator_residual": residual}
+    repeats, calls = (5, 200) if quick else (25, 1000)
+    times = {k: [] for k in paths}
+    for fn in paths.values():
+        _time_block(fn, samples, 50)  # warm up
+    for _ in range(repeats):
+        for name, fn in paths.items():
+            times[name].append(_time_block(fn, samples, calls))
+    med = {k: statistics.median(t) for k, t in times.items()}
+    best = {k: min(t) for k, t in times.items()}
+    ratio = med["evaluator"] / med["pinocchio"]
+    rows = [{"path": k, "median_us": 1e6 * med[k], "best_us": 1e6 * best[k],
+             "ratio_to_pinocchio_median": med[k] / med["pinocchio"],
+             "ratio_to_pinocchio_best": best[k] / best["pinocchio"]} for k in paths]
+    return {
+        "quick": quick,
+        "config": {"robot": robot_name, "nv": cad.nv, "chains": [c.name for c in cad.chains], "width": width,
+                   "depth": depth, "activation": model.activation, "seed": seed, "samples": n_samples,
+                   "repeats": repeats, "calls_per_repeat": calls, "torch_threads": 1},
+        "rows": rows,
+        "ratio_evaluator_to_pinocchio": ratio,
+        "ratio_best_to_best": best["evaluator"] / best["pinocchio"],
+        "target_ratio": TARGET_RATIO,
+        "meets_target": bool(ratio <= TARGET_RATIO),
+        "max_abs_difference_vs_torch": {"H": err_H, "nle": err_nle},
+        "machine": machine_notes(),
+    }
+
+
+def print_table(result: dict) -> None:
+    c = result["config"]
+    print(f"hybrid evaluator vs Pinocchio on {c['robot']} (nv={c['nv']}, chains {', '.join(c['chains'])}; "
+          f"residual nets {c['depth']}x{c['width']} {c['activation']})")
+    print(f"{'path':<22}{'median µs':>12}{'best µs':>12}{'× Pinocchio (median)':>24}")
+    for r in result["rows"]:
+        print(f"{r['path']:<22}{r['median_us']:>12.2f}{r['best_us']:>12.2f}{r['ratio_to_pinocchio_median']:>24.2f}")
+    d = result["max_abs_difference_vs_torch"]
+    print(f"evaluator / Pinocchio = {result['ratio_evaluator_to_pinocchio']:.2f}x (target <= "
+          f"{result['target_ratio']:.0f}x: {'met' if result['meets_target'] else 'NOT met'}); "
+          f"max |Δ| vs torch model: H {d['H']:.1e}, nle {d['nle']:.1e}")
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="small run (< 1 min) for the smoke test")
+    parser.add_argument("--output", type=Path, default=RESULTS)
+    parser.add_argument("--robot", default="b1_z1")
+    parser.add_argument("--width", type=int, default=16)
+    parser.add_argument("--depth", type=int, default=2)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    result = run(args.quick, args.robot, args.width, args.depth, args.seed)
+    print_table(result)
+    write_results(args.output, result)
+    print(f"wrote {args.output}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
