@@ -125,7 +125,9 @@ def test_energy_balance_along_free_motion(robots, rng):
         if key not in cache:
             t = net.terms(name, torch.as_tensor(q)[None], torch.as_tensor(v)[None],
                           torch.zeros(1, robot.nv, dtype=torch.float64))
-            cache[key] = {k: t[k].detach().numpy()[0] for k in ("coriolis", "gravity", "friction", "H")}
+            cache[key] = {k: t[k].detach().numpy()[0] for k in ("coriolis", "gravity", "friction")}
+            with torch.no_grad():
+                cache[key]["H"] = net.composite_terms(name, torch.as_tensor(q)[None, 7:])["H"][0].numpy()
         return cache[key]
 
     def accel(q, v):

@@ -79,9 +79,17 @@ class DeLaNNetwork(nn.Module):
     def mass_matrix(self, q: torch.Tensor) -> torch.Tensor:
         return self.mass_and_potential(q)[0]
 
+    def _products(self, q: torch.Tensor, v: torch.Tensor, a: torch.Tensor):
+        """``(H v, H a, V)`` without forming ``H``: ``H x = L(Lᵀx) + εx``."""
+        out = self.net(q)
+        L = tril_from_vector(out[..., :-1], self.n_dof, diag=nn.functional.softplus)
+        Lt = L.transpose(-1, -2)
+        prod = lambda x: torch.einsum("bij,bj->bi", L, torch.einsum("bij,bj->bi", Lt, x)) + self.diag_eps * x  # noqa: E731
+        return prod(v), prod(a), out[..., -1]
+
     def terms(self, q, v, a, *, create_graph: bool = False) -> dict[str, torch.Tensor]:
         """Inertial, Coriolis, gravity and friction torques (B, n) and the energy terms (B,)."""
-        t = lagrangian_terms(lambda x: (self.mass_and_potential(x), {}), q, v, a, n_base=0,
+        t = lagrangian_terms(lambda x: (self._products(x, v, a), {}), q, v, a, n_base=0,
                              create_graph=create_graph)
         friction = self.friction(v) if self.friction is not None else torch.zeros_like(v)
         return {"inertial": t.inertial, "coriolis": t.coriolis, "gravity": t.gravity, "friction": friction,

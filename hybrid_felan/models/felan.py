@@ -242,12 +242,12 @@ class FeLaNNetwork(nn.Module):
             out.append(d)
         return out
 
-    def composite_terms(self, robot: str, qj: torch.Tensor) -> dict:
+    def blocks(self, robot: str, qj: torch.Tensor) -> dict:
         """Blocks of ``H`` and the composite inertia at joint positions ``qj`` (B, n_joints).
 
-        Returns a dict with ``H`` (B, nv, nv), ``m`` (B,), ``h`` (B, 3), ``I`` (B, 3, 3) (whole robot,
-        base frame), ``chains``: per chain ``L`` (B, n, n), ``A`` (B, n, 6), ``U`` (B, 3, 3), ``m``,
-        ``h``, ``I`` (modular), ``base``: ``m``, ``h``, ``I`` (modular), ``S`` (B, 6, 6) Schur complement.
+        Returns a dict with ``M`` (B, 6, 6) (``H_BB``), ``m`` (B,), ``h`` (B, 3), ``I`` (B, 3, 3) (whole
+        robot, base frame), ``chains``: per chain ``L`` (B, n, n), ``A`` (B, n, 6), ``U`` (B, 3, 3), ``m``,
+        ``h``, ``I`` (modular), ``base``: ``m``, ``h``, ``I`` (modular; None for FeLaN).
         """
         lay = self.layout(robot)
         part = self.robots[robot]
@@ -299,8 +299,33 @@ class FeLaNNetwork(nn.Module):
             I_tot = I_tot + XR @ XR.transpose(-1, -2) / m_tot[:, None, None] + I_c
             M = spatial_inertia(m_tot, h_tot, I_tot)
             base = None
+        return {"M": M, "m": m_tot, "h": h_tot, "I": I_tot, "chains": chains, "base": base}
+
+    def products(self, robot: str, blocks: dict, x: torch.Tensor) -> torch.Tensor:
+        """``H x`` (B, nv) from the blocks, without forming ``H``.
+
+        ``(Hx)_B = M x_B + Σ_k A_kᵀ(L_k x_k)``, ``(Hx)_k = L_kᵀ(A_k x_B + L_k x_k)``.
+        """
+        lay = self.layout(robot)
+        xb = x[..., :6]
+        mv = lambda A, y: torch.einsum("bij,bj->bi", A, y)  # noqa: E731
+        mtv = lambda A, y: torch.einsum("bji,bj->bi", A, y)  # noqa: E731
+        base = mv(blocks["M"], xb)
+        rows = []
+        for c in lay.chains:
+            d = blocks["chains"][c.name]
+            Lx = mv(d["L"], x[..., c.v_slice])
+            base = base + mtv(d["A"], Lx)
+            rows.append(mtv(d["L"], mv(d["A"], xb) + Lx))
+        return torch.cat([base] + rows, -1)
+
+    def composite_terms(self, robot: str, qj: torch.Tensor) -> dict:
+        """:meth:`blocks` plus the dense ``H`` (B, nv, nv) and the Schur complement ``S`` (B, 6, 6)."""
+        t = self.blocks(robot, qj)
+        lay = self.layout(robot)
+        B, dt = qj.shape[0], qj.dtype
+        chains, M = t["chains"], t["M"]
         # assemble H by blocks (branch-induced sparsity is structural: the off-chain blocks are zeros)
-        n = lay.nv
         row_base = [M]
         rows = []
         for c in lay.chains:
@@ -312,10 +337,9 @@ class FeLaNNetwork(nn.Module):
             for c2 in lay.chains:
                 blocks.append(Hkk if c2.name == c.name else torch.zeros(B, c.nv, c2.nv, dtype=dt))
             rows.append(torch.cat(blocks, -1))
-        H = torch.cat([torch.cat(row_base, -1)] + rows, -2)
-        assert H.shape[-1] == n
-        S = M - sum(d["A"].transpose(-1, -2) @ d["A"] for d in chains.values())
-        return {"H": H, "m": m_tot, "h": h_tot, "I": I_tot, "chains": chains, "base": base, "S": S, "M": M}
+        t["H"] = torch.cat([torch.cat(row_base, -1)] + rows, -2)
+        t["S"] = M - sum(d["A"].transpose(-1, -2) @ d["A"] for d in chains.values())
+        return t
 
     def factor(self, robot: str, qj: torch.Tensor) -> torch.Tensor:
         """(B, nv, nv) lower-triangular ``L`` with ``LᵀL = H`` and the branch-induced sparsity (eq. 4)."""
@@ -339,10 +363,10 @@ class FeLaNNetwork(nn.Module):
         g_base = gravity_in_base(q[..., 3:7], GRAVITY).detach()
 
         def fn(x):
-            t = self.composite_terms(robot, x)
+            t = self.blocks(robot, x)
             P = -(g_base * t["h"]).sum(-1)
             aux = {"m": t["m"], "h": t["h"], "U": {k: d["U"] for k, d in t["chains"].items()}}
-            return (t["H"], P), aux
+            return (self.products(robot, t, v), self.products(robot, t, a), P), aux
 
         t = lagrangian_terms(fn, qj, v, a, n_base=6, create_graph=create_graph)
         m, h = t.aux["m"], t.aux["h"]
@@ -353,7 +377,7 @@ class FeLaNNetwork(nn.Module):
         if part.friction is not None:
             friction = torch.cat([torch.zeros_like(v[..., :6]), part.friction(v[..., 6:])], -1)
         return {"inertial": t.inertial, "coriolis": t.coriolis, "gravity": gravity, "friction": friction,
-                "energy_rate": t.kinetic_power + (v * gravity).sum(-1), "U": t.aux["U"], "H": t.H}
+                "energy_rate": t.kinetic_power + (v * gravity).sum(-1), "U": t.aux["U"]}
 
     def mass_loss(self, U: dict) -> torch.Tensor:
         """Auxiliary chain-mass loss (eq. 20-21): ``Σ_k mean softplus(λ_max(U_k) − m_k)``."""
@@ -415,7 +439,7 @@ class FeLaNNetwork(nn.Module):
     def potential(self, robot: str, q: torch.Tensor) -> torch.Tensor:
         """(B,) potential energy ``−gᵀ(m p_B + R_B h)`` (J), world frame."""
         lay = self.layout(robot)
-        t = self.composite_terms(robot, q[..., 7:lay.nq])
+        t = self.blocks(robot, q[..., 7:lay.nq])
         g_base = gravity_in_base(q[..., 3:7], GRAVITY)
         g = torch.as_tensor(GRAVITY, dtype=q.dtype)
         return -(t["m"] * (q[..., :3] @ g)) - (g_base * t["h"]).sum(-1)

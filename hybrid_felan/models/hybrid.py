@@ -265,8 +265,13 @@ class HybridNetwork(nn.Module):
             z = torch.zeros_like(v)
             return {"inertial": z, "coriolis": z}
         zero = torch.zeros(qj.shape[0], dtype=qj.dtype)
-        t = lagrangian_terms(lambda x: ((self.residual_mass_matrix(robot, x), zero), {}), qj, v, a,
-                             n_base=p.n_base, create_graph=create_graph)
+
+        def products(x):  # ΔH y = ΔLᵀ(ΔL y), without forming ΔH
+            R = self.residual_factor(robot, x)
+            prod = lambda y: torch.einsum("bri,br->bi", R, torch.einsum("bri,bi->br", R, y))  # noqa: E731
+            return (prod(v), prod(a), zero), {}
+
+        t = lagrangian_terms(products, qj, v, a, n_base=p.n_base, create_graph=create_graph)
         return {"inertial": t.inertial, "coriolis": t.coriolis}
 
     def joint_friction(self, robot: str, v: torch.Tensor) -> torch.Tensor:

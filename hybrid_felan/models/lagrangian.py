@@ -37,6 +37,7 @@ __all__ = [
     "base_bias_force",
     "LagrangianTerms",
     "lagrangian_terms",
+    "matrix_products",
     "JointFriction",
     "friction_torch",
     "gravity_in_base",
@@ -186,16 +187,14 @@ class LagrangianTerms:
 
     Attributes
     ----------
-    H : (B, nv, nv) joint-space inertia
     inertial : ``H a``
     coriolis : ``Ḣν − ½∂(νᵀHν)/∂q`` (+ ``V ×* p`` on the base rows)
     gravity : ``∂P/∂q`` (joint rows; base rows as the model adds them)
     kinetic_power : (B,) ``νᵀ H a + ½ νᵀ Ḣ ν`` (``dK/dt``), for the energy loss
     Hv : (B, nv) generalised momentum ``H ν``
-    aux : what ``mass_and_potential`` returned besides ``(H, P)``
+    aux : what the model's function returned besides ``(Hν, Ha, P)``
     """
 
-    H: torch.Tensor
     inertial: torch.Tensor
     coriolis: torch.Tensor
     gravity: torch.Tensor
@@ -205,7 +204,7 @@ class LagrangianTerms:
 
 
 def lagrangian_terms(
-    mass_and_potential: Callable,
+    products: Callable,
     q_joints: torch.Tensor,
     v: torch.Tensor,
     a: torch.Tensor,
@@ -217,7 +216,8 @@ def lagrangian_terms(
 
     Parameters
     ----------
-    mass_and_potential : callable ``q_joints (B, n_j) -> ((H (B, nv, nv), P (B,)), aux)``
+    products : callable ``q_joints (B, n_j) -> ((H ν (B, nv), H a (B, nv), P (B,)), aux)``
+        The model's mass-matrix products at the batch's ``ν`` and ``a`` (it never needs to build ``H``);
         ``H`` depends on the joint positions only; ``P`` is the joint-dependent part of the potential
         (its base rows, if any, are added by the caller); ``aux`` is anything the caller wants back
         (returned as ``LagrangianTerms.aux``, without tangents).
@@ -227,31 +227,38 @@ def lagrangian_terms(
         Number of leading base velocity coordinates (6 for a floating base, 0 for a fixed one).
     create_graph : bool
         Keep the graph of the reverse pass (training: the loss is differentiated again).
+
+    Notes
+    -----
+    The forward-mode tangent of ``q ↦ H(q)ν`` along ``q̇`` is ``Ḣν``; ``∂(½νᵀHν)/∂q`` is the reverse pass of
+    the scalar ``½ Σ ν·(Hν)``; ``∂P/∂q`` that of ``Σ P``.
     """
     nj = q_joints.shape[-1]
     if v.shape[-1] != n_base + nj:
         raise ConfigError(f"velocity has {v.shape[-1]} entries, expected {n_base} base + {nj} joints")
     with torch.enable_grad():
         qj = q_joints.detach().requires_grad_(True)
-        (H, P), (H_dot, _), aux = jvp(mass_and_potential, (qj,), (v[..., n_base:].detach().to(qj.dtype),),
-                                      has_aux=True)
-        Hv = torch.einsum("bij,bj->bi", H, v)
+        (Hv, Ha, P), (Hdot_v, _, _), aux = jvp(products, (qj,), (v[..., n_base:].detach().to(qj.dtype),),
+                                               has_aux=True)
         kinetic = 0.5 * (v * Hv).sum()
         dK, = torch.autograd.grad(kinetic, qj, create_graph=create_graph, retain_graph=True)
         if P.requires_grad:
-            dP, = torch.autograd.grad(P.sum(), qj, create_graph=create_graph)
+            dP, = torch.autograd.grad(P.sum(), qj, create_graph=create_graph, retain_graph=create_graph)
         else:
             dP = torch.zeros_like(qj)
-    Hdot_v = torch.einsum("bij,bj->bi", H_dot, v)
     zeros = torch.zeros(v.shape[:-1] + (n_base,), dtype=v.dtype)
     coriolis = Hdot_v - torch.cat([zeros, dK], -1)
     if n_base:
         coriolis = coriolis + torch.cat([base_bias_force(v[..., :6], Hv[..., :6]),
                                          torch.zeros_like(v[..., 6:])], -1)
     gravity = torch.cat([zeros, dP], -1)
-    inertial = torch.einsum("bij,bj->bi", H, a)
-    kinetic_power = (v * inertial).sum(-1) + 0.5 * (v * Hdot_v).sum(-1)
-    return LagrangianTerms(H, inertial, coriolis, gravity, kinetic_power, Hv, aux)
+    kinetic_power = (v * Ha).sum(-1) + 0.5 * (v * Hdot_v).sum(-1)
+    return LagrangianTerms(Ha, coriolis, gravity, kinetic_power, Hv, aux)
+
+
+def matrix_products(H: torch.Tensor, v: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(H v, H a)`` of a batch of matrices (B, n, n) — for models that do build ``H``."""
+    return torch.einsum("bij,bj->bi", H, v), torch.einsum("bij,bj->bi", H, a)
 
 
 def friction_torch(v: torch.Tensor, coulomb: torch.Tensor, viscous: torch.Tensor) -> torch.Tensor:
