@@ -228,13 +228,38 @@ class FeLaNNetwork(nn.Module):
     def chain_mass(self, name: str) -> torch.Tensor:
         return nn.functional.softplus(self.chain_raw_mass[name])
 
-    def _chain_outputs(self, lay: RobotLayout, qj: torch.Tensor) -> list[dict]:
-        out = []
+    def _chain_groups(self, lay: RobotLayout) -> list[tuple[ChainLayout, ...]]:
+        """Chains with the same number of joints, evaluated together (one batched network pass)."""
+        groups: dict[int, list[ChainLayout]] = {}
         for c in lay.chains:
-            n = c.nv
-            y = self.chain_nets[c.name](qj[..., c.j_slice])
+            groups.setdefault(c.nv, []).append(c)
+        return [tuple(g) for g in groups.values()]
+
+    def _group_forward(self, chains: tuple[ChainLayout, ...], qj: torch.Tensor) -> torch.Tensor:
+        """Outputs (G, B, n_out) of the networks of same-size chains, by batched matrix products."""
+        nets = [self.chain_nets[c.name] for c in chains]
+        if len(nets) == 1:
+            return nets[0](qj[..., chains[0].j_slice])[None]
+        x = torch.stack([qj[..., c.j_slice] for c in chains])
+        n_layers = len(nets[0].layers)
+        for k in range(n_layers):
+            W = torch.stack([net.layers[k].weight for net in nets]).to(x.dtype)
+            b = torch.stack([net.layers[k].bias for net in nets]).to(x.dtype)
+            x = torch.baddbmm(b[:, None, :], x, W.transpose(1, 2))
+            if k < n_layers - 1:
+                x = nets[0].act(x)
+        return x
+
+    def _chain_outputs(self, lay: RobotLayout, qj: torch.Tensor) -> list[dict]:
+        """Per group of same-size chains: ``chains``, ``L`` (G, B, n, n), ``A_raw`` (G, B, n, 6) and, modular,
+        ``h`` (G, B, 3), ``LS`` (G, B, 3, 3)."""
+        out = []
+        for chains in self._chain_groups(lay):
+            n = chains[0].nv
+            y = self._group_forward(chains, qj)
             nt = n_tril(n)
-            d = {"L": tril_from_vector(y[..., :nt], n, diag=nn.functional.softplus, eps=self.diag_eps),
+            d = {"chains": chains,
+                 "L": tril_from_vector(y[..., :nt], n, diag=nn.functional.softplus, eps=self.diag_eps),
                  "A_raw": y[..., nt:nt + 6 * n].reshape(y.shape[:-1] + (n, 6))}
             if self.modular:
                 d["h"] = y[..., nt + 6 * n:nt + 6 * n + 3]
@@ -264,42 +289,51 @@ class FeLaNNetwork(nn.Module):
             Ib = sh.transpose(-1, -2) @ sh / mb[:, None, None] + Ib_c
             M = spatial_inertia(mb, hb, Ib)
             m_tot, h_tot, I_tot = mb, hb, Ib
-            for c, d in zip(lay.chains, outs):
-                mk = self.chain_mass(c.name).to(dt).expand(B)
+            for d in outs:  # one group of same-size chains at a time, leading dim G
+                group = d["chains"]
+                mk = torch.stack([self.chain_mass(c.name) for c in group]).to(dt)[:, None].expand(len(group), B)
                 AL, R = _bounded_linear_coupling(d["A_raw"][..., :3], mk)
                 AR = d["A_raw"][..., 3:]
                 X = skew(d["h"]) - AR.transpose(-1, -2) @ AL
                 XR = X @ R.transpose(-1, -2)  # S_LL⁻¹ = RᵀR / m
                 _, Ik_c = _trace_form(d["LS"], 0.0)
-                Ik = AR.transpose(-1, -2) @ AR + XR @ XR.transpose(-1, -2) / mk[:, None, None] + Ik_c
+                Ik = AR.transpose(-1, -2) @ AR + XR @ XR.transpose(-1, -2) / mk[..., None, None] + Ik_c
                 A = torch.cat([AL, AR], -1)
-                chains[c.name] = {"L": d["L"], "A": A, "U": AL.transpose(-1, -2) @ AL, "m": mk, "h": d["h"],
-                                  "I": Ik}
-                M = M + spatial_inertia(mk, d["h"], Ik)
-                m_tot, h_tot, I_tot = m_tot + mk, h_tot + d["h"], I_tot + Ik
+                U = AL.transpose(-1, -2) @ AL
+                for g, c in enumerate(group):
+                    chains[c.name] = {"L": d["L"][g], "A": A[g], "U": U[g], "m": mk[g], "h": d["h"][g], "I": Ik[g]}
+                M = M + spatial_inertia(mk, d["h"], Ik).sum(0)
+                m_tot, h_tot, I_tot = m_tot + mk.sum(0), h_tot + d["h"].sum(0), I_tot + Ik.sum(0)
+                d["A"] = A
             base = {"m": mb, "h": hb, "I": Ib}
         else:
             y = part.composite(qj)
             h_tot = y[..., :3]
             m_tot = part.mass.to(dt).expand(B)
-            a_lin = torch.cat([d["A_raw"][..., :3] for d in outs], -2)
+            raw = {c.name: d["A_raw"][g] for d in outs for g, c in enumerate(d["chains"])}
+            a_lin = torch.cat([raw[c.name][..., :3] for c in lay.chains], -2)
             AL_all, R = _bounded_linear_coupling(a_lin, m_tot)
             X = skew(h_tot)
             I_tot = torch.zeros(B, 3, 3, dtype=dt)
             start = 0
-            for c, d in zip(lay.chains, outs):
+            for c in lay.chains:
                 AL = AL_all[..., start:start + c.nv, :]
                 start += c.nv
-                AR = d["A_raw"][..., 3:]
+                AR = raw[c.name][..., 3:]
                 X = X - AR.transpose(-1, -2) @ AL
                 I_tot = I_tot + AR.transpose(-1, -2) @ AR
-                chains[c.name] = {"L": d["L"], "A": torch.cat([AL, AR], -1), "U": AL.transpose(-1, -2) @ AL}
+                chains[c.name] = {"L": None, "A": torch.cat([AL, AR], -1), "U": AL.transpose(-1, -2) @ AL}
+            for d in outs:
+                for g, c in enumerate(d["chains"]):
+                    chains[c.name]["L"] = d["L"][g]
+                d["A"] = torch.stack([chains[c.name]["A"] for c in d["chains"]])
             XR = X @ R.transpose(-1, -2)  # S_LL⁻¹ = RᵀR / m
             _, I_c = _trace_form(tril_from_vector(y[..., 3:], 3), self.diag_eps)
             I_tot = I_tot + XR @ XR.transpose(-1, -2) / m_tot[:, None, None] + I_c
             M = spatial_inertia(m_tot, h_tot, I_tot)
             base = None
-        return {"M": M, "m": m_tot, "h": h_tot, "I": I_tot, "chains": chains, "base": base}
+        groups = [{"chains": d["chains"], "L": d["L"], "A": d["A"]} for d in outs]
+        return {"M": M, "m": m_tot, "h": h_tot, "I": I_tot, "chains": chains, "base": base, "groups": groups}
 
     def products(self, robot: str, blocks: dict, x: torch.Tensor) -> torch.Tensor:
         """``H x`` (B, nv) from the blocks, without forming ``H``.
@@ -308,16 +342,17 @@ class FeLaNNetwork(nn.Module):
         """
         lay = self.layout(robot)
         xb = x[..., :6]
-        mv = lambda A, y: torch.einsum("bij,bj->bi", A, y)  # noqa: E731
-        mtv = lambda A, y: torch.einsum("bji,bj->bi", A, y)  # noqa: E731
-        base = mv(blocks["M"], xb)
-        rows = []
-        for c in lay.chains:
-            d = blocks["chains"][c.name]
-            Lx = mv(d["L"], x[..., c.v_slice])
-            base = base + mtv(d["A"], Lx)
-            rows.append(mtv(d["L"], mv(d["A"], xb) + Lx))
-        return torch.cat([base] + rows, -1)
+        base = torch.einsum("bij,bj->bi", blocks["M"], xb)
+        rows = {}
+        for grp in blocks["groups"]:
+            L, A = grp["L"], grp["A"]
+            xs = torch.stack([x[..., c.v_slice] for c in grp["chains"]])
+            Lx = torch.einsum("gbij,gbj->gbi", L, xs)
+            base = base + torch.einsum("gbji,gbj->bi", A, Lx)
+            r = torch.einsum("gbji,gbj->gbi", L, torch.einsum("gbij,bj->gbi", A, xb) + Lx)
+            for g, c in enumerate(grp["chains"]):
+                rows[c.name] = r[g]
+        return torch.cat([base] + [rows[c.name] for c in lay.chains], -1)
 
     def composite_terms(self, robot: str, qj: torch.Tensor) -> dict:
         """:meth:`blocks` plus the dense ``H`` (B, nv, nv) and the Schur complement ``S`` (B, 6, 6)."""
