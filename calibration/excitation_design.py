@@ -270,7 +270,7 @@ def design_excitation(
                                       options={"maxfev": int(max_evaluations), "xtol": 1e-3, "ftol": 1e-4})
         if res.fun < best_cost:
             best, best_cost = res.x, float(res.fun)
-    return make(best), float(np.exp(best_cost))
+    return make(best), float(np.exp(best_cost)) if best_cost < 700 else float("inf")
 
 
 def sample_dataset(true_robot, trajectory: FourierTrajectory, *, duration: float, rate: float, noise: float | np.ndarray,

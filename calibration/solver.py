@@ -246,7 +246,7 @@ def _log_cholesky_from_parameters(pi: np.ndarray) -> np.ndarray:
 
 
 @dataclass
-class _Outcome:
+class _Outcome:  # mutable on purpose: solve() polishes x
     x: np.ndarray
     status: str
     iterations: int
@@ -276,7 +276,7 @@ class ConsistentLeastSquares:
         atb = np.asarray(atb, float)
         self.n = ata.shape[0]
         diag = np.diag(ata).copy()
-        floor = 1e-12 * max(diag.mean(), 1e-300)
+        floor = 1e-6 * max(diag.mean(), 1e-300)  # unexcited columns are still pulled towards the prior
         self.rho = settings.regularization * np.maximum(diag, floor)
         self.prior = np.asarray(prior, float)
         self.H = ata + np.diag(self.rho)
@@ -284,7 +284,9 @@ class ConsistentLeastSquares:
         self.const = 0.5 * float(bb) + 0.5 * float(self.rho @ self.prior ** 2)
         self.ata, self.atb, self.bb = ata, atb, float(bb)
         d = np.diag(self.H)
-        self.scale = 1.0 / np.sqrt(np.where(d > 0, d, 1.0))
+        # Jacobi scaling, floored: unexcited columns must not get huge coefficients (proxsuite's tolerances
+        # are absolute in the scaled rows, a 1e6 scale let the DD rows be violated by 0.1 in x units)
+        self.scale = 1.0 / np.sqrt(np.maximum(d, 1e-4 * max(d.max(), 1e-300)))
         self.blocks = tuple(blocks)
         self.nonnegative = np.asarray(nonnegative, dtype=np.int64)
         self.equalities = tuple(equalities)
@@ -371,6 +373,7 @@ class ConsistentLeastSquares:
         """
         run = self._solve_lmi if self.settings.method == "lmi" else self._solve_log_cholesky
         out = run()
+        out.x = self._polish(out.x)
         cert = Certificate(
             min_eigenvalues=self.min_eigenvalues(out.x), constraint_residuals=self.residuals(out.x),
             status=out.status, iterations=out.iterations, qp_iterations=out.qp_iterations,
@@ -415,7 +418,8 @@ class ConsistentLeastSquares:
             x = S * sol.x
             fx = self.objective(x)
             if _DEBUG:
-                print(f"LMI {it}: f {fx:.10g} {sol.status} {sol.iterations} it, DD on {len(active)} blocks")
+                print(f"LMI {it}: f {fx:.10g} {sol.status} {sol.iterations} it, DD on {len(active)} blocks, "
+                      f"max row violation {(C @ sol.x - u).max() if C is not None else 0:.3g}")
             newly = [k for k, blk in enumerate(self.blocks) if k not in active
                      and np.linalg.eigvalsh(pseudo_inertia(x[blk.indices])).min() < 0.0]
             if newly:
@@ -432,6 +436,26 @@ class ConsistentLeastSquares:
         if best is None:
             raise IdentificationError(f"no consistent solution after {it} QPs ({status})")
         return _Outcome(best, f"{status}; {it} QPs, DD on {len(active)} of {len(self.blocks)} blocks", it, qp_iters)
+
+    def _polish(self, x: np.ndarray) -> np.ndarray:
+        """Remove QP-tolerance violations of J ⪰ 0: move a block towards its strictly consistent centre by the
+        smallest step (bisection) that makes its pseudo-inertia PSD; the linear constraints, convex and strictly
+        satisfied at the centre, stay satisfied."""
+        x = x.copy()
+        for blk in self.blocks:
+            pi, c = x[blk.indices], blk.centre
+
+            def ok(t):
+                return np.linalg.eigvalsh(pseudo_inertia((1 - t) * pi + t * c)).min() >= 0.0
+
+            if ok(0.0):
+                continue
+            lo, hi = 0.0, 1.0
+            for _ in range(60):
+                mid = 0.5 * (lo + hi)
+                lo, hi = (lo, mid) if ok(mid) else (mid, hi)
+            x[blk.indices] = (1 - hi) * pi + hi * c
+        return x
 
     def _gn_start(self) -> np.ndarray:
         """Start of Gauss-Newton: the unconstrained solution with each block's pseudo-inertia clipped to be

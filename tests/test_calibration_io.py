@@ -1,0 +1,93 @@
+"""Calibration: URDF round trip through Pinocchio, the comparison report, the calibrate / compare commands."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from calibration import (
+    SolverSettings, compare, design_excitation, identify, load_learned_model, parse_free, sample_dataset,
+    write_calibrated_urdf,
+)
+from hybrid_felan.errors import ConfigError
+from hybrid_felan.models import NominalModel
+from hybrid_felan.robots import Payload, PerturbationBounds, RobotModel, make_true_robot
+from tools.cli import main
+
+PAYLOAD = Payload("panda_link8", 1.2, (0.01, 0.02, 0.05))
+
+
+@pytest.fixture(scope="module")
+def panda_case():
+    panda = RobotModel.from_name("panda")
+    true = make_true_robot(panda, seed=7, bounds=PerturbationBounds(0, 0, 0), payload=PAYLOAD, coulomb=0.1, viscous=0.05)
+    free = parse_free(panda, "payload", payload_frame="panda_link8")
+    traj, _ = design_excitation(panda, free, seed=3, n_candidates=2)
+    data = sample_dataset(true, traj, duration=8.0, rate=25.0, noise=0.01, seed=1)
+    return panda, true, free, data
+
+
+@pytest.mark.parametrize("payload_as", ["link", "merge"])
+def test_urdf_round_trip_payload(panda_case, tmp_path, payload_as):
+    panda, _, free, data = panda_case
+    res = identify(panda, data, free)
+    out = tmp_path / "panda_cal.urdf"
+    write_calibrated_urdf(res, panda, out, payload_as=payload_as)
+    back = RobotModel.from_urdf(out, floating_base=False, locked_joints=panda.locked_joints)
+    np.testing.assert_allclose(back.inertial_parameters(), res.merged_parameters(), atol=1e-9, rtol=0)
+    with pytest.raises(ConfigError, match="overwrite"):
+        write_calibrated_urdf(res, panda, panda.urdf_path)
+
+
+def test_urdf_round_trip_floating_base_bodies(tmp_path):
+    b1 = RobotModel.from_name("b1")
+    true = make_true_robot(b1, seed=2)
+    free = parse_free(b1, ["chain:FL", "bodies:root_joint"], friction=False, offsets=False)
+    traj, _ = design_excitation(b1, free, seed=0, n_candidates=1)
+    data = sample_dataset(true, traj, duration=3.0, rate=20.0, noise=0.01, seed=0)
+    res = identify(b1, data, free)
+    out = tmp_path / "b1_cal.urdf"
+    write_calibrated_urdf(res, b1, out)
+    back = RobotModel.from_urdf(out, floating_base=True)
+    np.testing.assert_allclose(back.inertial_parameters(), res.merged_parameters(), atol=1e-9, rtol=0)
+
+
+def test_compare_report_with_truth_and_learned_stand_in(panda_case, tmp_path):
+    panda, true, free, data = panda_case
+    res = identify(panda, data, free)
+    learned = NominalModel(make_true_robot(panda, seed=9).robot)
+    rep = compare(panda, res, truth=true.true_parameters(), learned=learned, out=tmp_path)
+    arm = rep["chains"][0]
+    # the independent composite mass: sum of the truth's body masses
+    assert arm["truth"]["mass"] == pytest.approx(true.true_parameters()[:, 0].sum(), rel=1e-12)
+    assert arm["identified_mass_rel_error"] < 5e-3
+    assert "learned_mass_rel_error" in arm
+    for name in ("comparison.md", "comparison.json", "bodies.png", "chains.png"):
+        assert (tmp_path / name).stat().st_size > 0
+
+
+def test_calibrate_and_compare_commands(panda_case, tmp_path, capsys):
+    panda, true, _, data = panda_case
+    path = data.save(tmp_path / "data.npz")
+    rc = main(["calibrate", "--robot", "panda", "--data", str(path), "--free", "payload",
+               "--payload-frame", "panda_link8", "--out", str(tmp_path / "cal")])
+    assert rc == 0
+    result = json.loads((tmp_path / "cal" / "calibration.json").read_text())
+    assert result["certificate"]["consistent"]
+    assert abs(result["payload"]["mass"] - PAYLOAD.mass) < 0.01 * PAYLOAD.mass
+    assert (tmp_path / "cal" / "panda_calibrated.urdf").is_file()
+    (tmp_path / "truth.json").write_text(json.dumps({"parameters": true.true_parameters().tolist()}))
+    (tmp_path / "learned.json").write_text(json.dumps({"parameters": true.true_parameters().tolist()}))
+    rc = main(["compare", "--robot", "panda", "--calibration", str(tmp_path / "cal" / "calibration.json"),
+               "--true", str(tmp_path / "truth.json"), "--model", f"nominal:{tmp_path / 'learned.json'}",
+               "--out", str(tmp_path / "cmp")])
+    assert rc == 0
+    assert (tmp_path / "cmp" / "chains.png").is_file()
+    # bad inputs: data of another robot, unknown learned family
+    rc = main(["calibrate", "--robot", "z1", "--data", str(path), "--free", "chain:arm", "--out", str(tmp_path / "x")])
+    assert rc == 2
+    assert "robot 'panda'" in capsys.readouterr().err
+    with pytest.raises(ConfigError, match="family"):
+        load_learned_model(f"delan:{tmp_path / 'learned.json'}", panda)
