@@ -87,17 +87,20 @@ class DeLaNNetwork(nn.Module):
         prod = lambda x: torch.einsum("bij,bj->bi", L, torch.einsum("bij,bj->bi", Lt, x)) + self.diag_eps * x  # noqa: E731
         return prod(v), prod(a), out[..., -1]
 
-    def terms(self, q, v, a, *, create_graph: bool = False) -> dict[str, torch.Tensor]:
-        """Inertial, Coriolis, gravity and friction torques (B, n) and the energy terms (B,)."""
+    def terms(self, q, v, a, *, create_graph: bool = False, separate: bool = True) -> dict[str, torch.Tensor]:
+        """Inertial, Coriolis, gravity and friction torques (B, n) and the energy rate ``Ê`` (B,).
+
+        ``separate=False`` (training) merges ``∂V/∂q`` into ``coriolis`` (one reverse pass instead of two).
+        """
         t = lagrangian_terms(lambda x: (self._products(x, v, a), {}), q, v, a, n_base=0,
-                             create_graph=create_graph)
+                             create_graph=create_graph, separate=separate)
         friction = self.friction(v) if self.friction is not None else torch.zeros_like(v)
         return {"inertial": t.inertial, "coriolis": t.coriolis, "gravity": t.gravity, "friction": friction,
-                "energy_rate": t.kinetic_power + (v * t.gravity).sum(-1)}
+                "energy_rate": (v * (t.inertial + t.coriolis + t.gravity)).sum(-1)}
 
     def loss(self, batch: dict) -> tuple[torch.Tensor, dict]:
         q, v, a, tau = batch["q"], batch["v"], batch["a"], batch["tau"]
-        t = self.terms(q, v, a, create_graph=torch.is_grad_enabled())
+        t = self.terms(q, v, a, create_graph=torch.is_grad_enabled(), separate=False)
         pred = t["inertial"] + t["coriolis"] + t["gravity"] + t["friction"]
         scale = self.tau_scale.to(q.dtype)
         torque = (((pred - tau) / scale) ** 2).mean()

@@ -391,7 +391,7 @@ class FeLaNNetwork(nn.Module):
 
     # -------------------------------------------------------------------------------------- dynamics
     def terms(self, robot: str, q: torch.Tensor, v: torch.Tensor, a: torch.Tensor, *,
-              create_graph: bool = False) -> dict:
+              create_graph: bool = False, separate: bool = True) -> dict:
         """Inertial, Coriolis, gravity, friction (B, nv) of ``robot``; plus ``mass_aux`` and energy terms."""
         lay = self.layout(robot)
         qj = q[..., 7:lay.nq]
@@ -403,7 +403,7 @@ class FeLaNNetwork(nn.Module):
             aux = {"m": t["m"], "h": t["h"], "U": {k: d["U"] for k, d in t["chains"].items()}}
             return (self.products(robot, t, v), self.products(robot, t, a), P), aux
 
-        t = lagrangian_terms(fn, qj, v, a, n_base=6, create_graph=create_graph)
+        t = lagrangian_terms(fn, qj, v, a, n_base=6, create_graph=create_graph, separate=separate)
         m, h = t.aux["m"], t.aux["h"]
         g_rows = torch.cat([-m[:, None] * g_base, torch.linalg.cross(g_base, h)], -1)
         gravity = t.gravity + torch.cat([g_rows, torch.zeros_like(v[..., 6:])], -1)
@@ -412,7 +412,7 @@ class FeLaNNetwork(nn.Module):
         if part.friction is not None:
             friction = torch.cat([torch.zeros_like(v[..., :6]), part.friction(v[..., 6:])], -1)
         return {"inertial": t.inertial, "coriolis": t.coriolis, "gravity": gravity, "friction": friction,
-                "energy_rate": t.kinetic_power + (v * gravity).sum(-1), "U": t.aux["U"]}
+                "energy_rate": (v * (t.inertial + t.coriolis + gravity)).sum(-1), "U": t.aux["U"]}
 
     def mass_loss(self, U: dict) -> torch.Tensor:
         """Auxiliary chain-mass loss (eq. 20-21): ``Σ_k mean softplus(λ_max(U_k) − m_k)``."""
@@ -441,7 +441,7 @@ class FeLaNNetwork(nn.Module):
             v = batch["v"][rows][..., :lay.nv]
             a = batch["a"][rows][..., :lay.nv]
             tau = batch["tau"][rows][..., :lay.nv]
-            t = self.terms(name, q, v, a, create_graph=create)
+            t = self.terms(name, q, v, a, create_graph=create, separate=False)
             pred = t["inertial"] + t["coriolis"] + t["gravity"] + t["friction"]
             scale = self.robots[name].tau_scale.to(q.dtype)
             sse = sse + (((pred - tau) / scale) ** 2).sum()

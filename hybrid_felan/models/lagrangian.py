@@ -110,22 +110,21 @@ def tril_from_vector(x: torch.Tensor, n: int, *, diag: Callable | None = None, e
         d = diag(d) + eps
     out = torch.diag_embed(d)
     if n > 1:
-        out = out + (x[..., n:] @ _strict_lower_scatter(n, x.dtype)).reshape(x.shape[:-1] + (n, n))
+        flat = torch.zeros(x.shape[:-1] + (n * n,), dtype=x.dtype)
+        flat = flat.index_copy(-1, _strict_lower_flat_index(n), x[..., n:])
+        out = out + flat.reshape(x.shape[:-1] + (n, n))
     return out
 
 
-_SCATTER_CACHE: dict = {}
+_INDEX_CACHE: dict = {}
 
 
-def _strict_lower_scatter(n: int, dtype: torch.dtype) -> torch.Tensor:
-    """(n(n-1)/2, n·n) 0/1 matrix placing strict-lower entries (row by row) into a flattened n×n matrix."""
-    key = (n, dtype)
-    if key not in _SCATTER_CACHE:
+def _strict_lower_flat_index(n: int) -> torch.Tensor:
+    """Flat indices ``row·n + col`` of the strict lower triangle, row by row (``np.tril_indices(n, -1)``)."""
+    if n not in _INDEX_CACHE:
         rows, cols = np.tril_indices(n, -1)
-        e = torch.zeros(len(rows), n * n, dtype=dtype)
-        e[torch.arange(len(rows)), torch.as_tensor(rows * n + cols)] = 1.0
-        _SCATTER_CACHE[key] = e
-    return _SCATTER_CACHE[key]
+        _INDEX_CACHE[n] = torch.as_tensor(rows * n + cols, dtype=torch.int64)
+    return _INDEX_CACHE[n]
 
 
 def skew(x: torch.Tensor) -> torch.Tensor:
@@ -211,6 +210,7 @@ def lagrangian_terms(
     *,
     n_base: int,
     create_graph: bool,
+    separate: bool = True,
 ) -> LagrangianTerms:
     """Equation-of-motion terms of ``K = ½νᵀH(q)ν`` and a potential ``P(q)`` by one JVP and reverse passes.
 
@@ -227,6 +227,10 @@ def lagrangian_terms(
         Number of leading base velocity coordinates (6 for a floating base, 0 for a fixed one).
     create_graph : bool
         Keep the graph of the reverse pass (training: the loss is differentiated again).
+    separate : bool
+        Two reverse passes so that ``coriolis`` and ``gravity`` are separate (decomposition). With False
+        (training) one reverse pass of ``Σ(P − K)`` puts ``∂P/∂q − ½∂(νᵀHν)/∂q`` into ``coriolis`` and
+        leaves the joint rows of ``gravity`` zero: the sum, the loss and ``kinetic_power`` are unchanged.
 
     Notes
     -----
@@ -241,17 +245,22 @@ def lagrangian_terms(
         (Hv, Ha, P), (Hdot_v, _, _), aux = jvp(products, (qj,), (v[..., n_base:].detach().to(qj.dtype),),
                                                has_aux=True)
         kinetic = 0.5 * (v * Hv).sum()
-        dK, = torch.autograd.grad(kinetic, qj, create_graph=create_graph, retain_graph=True)
-        if P.requires_grad:
-            dP, = torch.autograd.grad(P.sum(), qj, create_graph=create_graph, retain_graph=create_graph)
+        if separate:
+            dK, = torch.autograd.grad(kinetic, qj, create_graph=create_graph, retain_graph=True)
+            if P.requires_grad:
+                dP, = torch.autograd.grad(P.sum(), qj, create_graph=create_graph, retain_graph=create_graph)
+            else:
+                dP = torch.zeros_like(qj)
         else:
-            dP = torch.zeros_like(qj)
+            neg, = torch.autograd.grad(P.sum() - kinetic, qj, create_graph=create_graph)
+            dK, dP = -neg, torch.zeros_like(qj)
     zeros = torch.zeros(v.shape[:-1] + (n_base,), dtype=v.dtype)
     coriolis = Hdot_v - torch.cat([zeros, dK], -1)
     if n_base:
         coriolis = coriolis + torch.cat([base_bias_force(v[..., :6], Hv[..., :6]),
                                          torch.zeros_like(v[..., 6:])], -1)
     gravity = torch.cat([zeros, dP], -1)
+    # q̇·∂(½νᵀHν)/∂q = ½νᵀḢν, so the kinetic power needs no separate ∂K/∂q
     kinetic_power = (v * Ha).sum(-1) + 0.5 * (v * Hdot_v).sum(-1)
     return LagrangianTerms(Ha, coriolis, gravity, kinetic_power, Hv, aux)
 
