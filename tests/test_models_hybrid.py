@@ -216,3 +216,21 @@ def test_registry_lists_families():
     assert model_family("hybrid") is HybridModel
     with pytest.raises(ConfigError, match="valid model families: .*hybrid"):
         model_family("gp-typo")
+
+
+def test_hybrid_chain_reuse_b1_to_b1_z1(robots, rng, tmp_path):
+    b1, b1_z1 = robots["b1"], robots["b1_z1"]
+    src = HybridModel(b1, seed=1, training=TrainingConfig(epochs=1, batch_size=64, seed=0))
+    src.fit(random_state_dataset(b1, 64, rng))
+    src.save(tmp_path / "b1")
+    legs = ("FL", "FR", "RL", "RR")
+    dst = HybridModel(b1_z1, seed=2, freeze_chains=legs, training=TrainingConfig(epochs=1, batch_size=64, seed=0))
+    dst.load_chains(tmp_path / "b1")
+    assert set(dst.loaded_chains_) == set(legs)
+    arm = dst.module_.nets["arm"].layers[0].weight.clone()
+    dst.fit(random_state_dataset(b1_z1, 64, rng))
+    for leg in legs:
+        for a, b in zip(src.module_.nets[leg].parameters(), dst.module_.nets[leg].parameters()):
+            assert torch.equal(a, b)
+        assert torch.equal(src.module_.mass_delta[leg], dst.module_.mass_delta[leg])
+    assert not torch.equal(arm, dst.module_.nets["arm"].layers[0].weight)

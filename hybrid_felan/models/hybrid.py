@@ -348,8 +348,9 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
     def __init__(self, cads, *, width: int = 16, depth: int = 2, activation: str = "softplus",
                  residual: bool = True, residual_scale: float = 0.1, friction: bool = True,
                  total_mass=None, m_min_fraction: float = 0.2, com_lo=None, com_hi=None,
-                 mass_weights=None, seed: int = 0, training=None):
+                 mass_weights=None, seed: int = 0, training=None, freeze_chains: Sequence[str] = ()):
         self.robots = (cads,) if hasattr(cads, "floating_base") else tuple(cads)
+        self.freeze_chains = tuple(freeze_chains)
         self.width, self.depth, self.activation = width, depth, activation
         self.residual, self.residual_scale, self.friction = residual, residual_scale, friction
         self.total_mass, self.m_min_fraction = total_mass, m_min_fraction
@@ -357,6 +358,44 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
         self.seed, self.training = seed, training
         self._chain_robots = {r.name: chain_prior_robots(r) for r in self.robots}
         self.module_ = self._build_module()
+        for name in self.freeze_chains:
+            if name not in self.module_.chain_names:
+                raise unknown_name_error("chain", name, self.module_.chain_names, ConfigError)
+            if self.module_.nets is not None:
+                for p in self.module_.nets[name].parameters():
+                    p.requires_grad_(False)
+            self.module_.mass_delta[name].requires_grad_(False)
+
+    def load_chains(self, source, chains: Sequence[str] | None = None) -> "HybridModel":
+        """Copy chain residual networks and mass corrections by name from another hybrid or a saved folder.
+
+        Parameters
+        ----------
+        source : HybridModel or path of a folder written by :meth:`save`
+        chains : names to copy (default: every chain both models have)
+        """
+        if isinstance(source, HybridModel):
+            state = source.module_.state_dict()
+        else:
+            from pathlib import Path
+
+            state = torch.load(Path(source) / "weights.pt", weights_only=True)
+        m = self.module_
+        copied = []
+        for name in (m.chain_names if chains is None else tuple(chains)):
+            key = f"mass_delta.{name}"
+            if key not in state:
+                if chains is not None:
+                    raise ConfigError(f"source has no chain {name!r}")
+                continue
+            with torch.no_grad():
+                m.mass_delta[name].copy_(state[key])
+            if m.nets is not None:
+                prefix = f"nets.{name}."
+                m.nets[name].load_state_dict({k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)})
+            copied.append(name)
+        self.loaded_chains_ = tuple(copied)
+        return self
 
     @property
     def robot(self):
@@ -375,7 +414,8 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
                 "activation": self.activation, "residual": self.residual, "residual_scale": self.residual_scale,
                 "friction": self.friction, "total_mass": clean(self.total_mass),
                 "m_min_fraction": self.m_min_fraction, "com_lo": clean(self.com_lo), "com_hi": clean(self.com_hi),
-                "mass_weights": clean(self.mass_weights), "seed": self.seed}
+                "mass_weights": clean(self.mass_weights), "seed": self.seed,
+                "freeze_chains": list(self.freeze_chains)}
 
     def _build_module(self) -> HybridNetwork:
         return HybridNetwork(self.robots, width=self.width, depth=self.depth, activation=self.activation,
