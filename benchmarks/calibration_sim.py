@@ -1,0 +1,154 @@
+"""Calibration on simulated data: Panda payload, b1_z1 arm on a quadruped, all of b1_z1; LMI vs log-Cholesky.
+
+Data are exact: Fourier excitation (analytic q, v, a), ``TrueRobot.generalized_forces`` plus Gaussian noise.
+On b1_z1 the base rows are the wrench of the prescribed base motion (a real robot gets it from measured contact
+forces). Usage: ``python benchmarks/calibration_sim.py [--quick]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks._common import machine_notes, write_results  # noqa: E402
+from calibration import (  # noqa: E402
+    SolverSettings, design_excitation, identify, parse_free, sample_dataset,
+)
+from calibration.identifiability import analyse  # noqa: E402
+from calibration.regressor import build_regressor  # noqa: E402
+from hybrid_felan.conventions import mass_com_inertia_from_parameters  # noqa: E402
+from hybrid_felan.robots import Payload, PerturbationBounds, RobotModel, make_true_robot  # noqa: E402
+
+METHODS = ("lmi", "log_cholesky")
+
+
+def panda_payload(quick: bool, seed: int) -> dict:
+    panda = RobotModel.from_name("panda")
+    payload = Payload("panda_link8", 1.5, (0.03, -0.02, 0.05), ((3e-3, 0, 0), (0, 4e-3, 0), (0, 0, 2.5e-3)))
+    true = make_true_robot(panda, seed=seed, bounds=PerturbationBounds(0, 0, 0), payload=payload, coulomb=0.3,
+                           viscous=0.1)
+    free = parse_free(panda, "payload", payload_frame="panda_link8")
+    traj, cond = design_excitation(panda, free, seed=seed, n_candidates=8 if quick else 32,
+                                   max_evaluations=0 if quick else 300)
+    noise = 0.01
+    data = sample_dataset(true, traj, duration=10.0 if quick else 30.0, rate=100.0, noise=noise, seed=seed)
+    rows = {}
+    for method in METHODS:
+        res = identify(panda, data, free, settings=SolverSettings(method=method))
+        m, c, _ = mass_com_inertia_from_parameters(res.payload)
+        rows[method] = {
+            "mass": m, "mass_error_percent": 100 * abs(m - payload.mass) / payload.mass,
+            "com": c.tolist(), "com_error_mm": 1e3 * float(np.linalg.norm(c - np.asarray(payload.com))),
+            "consistent": res.certificate.consistent, "min_eigenvalue": res.certificate.min_eigenvalue,
+            "status": res.certificate.status, "time_s": res.timings["total"], "objective": res.certificate.objective,
+            "identified_payload_mass": res.flag("payload.mass")["identified"],
+        }
+    return {"robot": "panda", "payload": {"mass": payload.mass, "com": list(payload.com)}, "noise_Nm": noise,
+            "samples": len(data), "excitation_condition": cond, "methods": rows}
+
+
+def b1_z1_arm(quick: bool, seed: int) -> dict:
+    robot = RobotModel.from_name("b1_z1")
+    arm = robot.chain("arm").joint_names
+    # legs unperturbed: they stand for the earlier b1 calibration held fixed (= truth); trunk + arm perturbed
+    true = make_true_robot(robot, seed=seed, perturb_bodies=("root_joint",) + arm, coulomb=0.2, viscous=0.05)
+    free = parse_free(robot, ["chain:arm", "bodies:root_joint"])
+    traj, cond = design_excitation(robot, free, seed=seed, n_candidates=4 if quick else 16, base_frequency=0.2,
+                                   max_evaluations=0 if quick else 150)
+    noise = np.r_[np.full(3, 0.5), np.full(3, 0.1), np.full(18, 0.01)]
+    duration = 5.0 if quick else 20.0
+    data = sample_dataset(true, traj, duration=duration, rate=100.0, noise=noise, seed=seed)
+    val = sample_dataset(true, traj, duration=5.0, rate=100.0, noise=noise, seed=seed + 1, t0=duration + 1.234)
+    rows = {}
+    for method in METHODS:
+        res = identify(robot, data, free, weights=1.0 / noise, settings=SolverSettings(method=method))
+        reg = build_regressor(robot, data, free, res.prior, weights=1.0 / noise)
+        ident = analyse(reg.A, reg.names)
+        theta_true = res.layout.full_vector(true.true_parameters(), None, true.coulomb, true.viscous)
+        arm_cols = np.array([i for i, n in enumerate(reg.names) if n.split(".")[0] in arm or n.startswith("root_joint")])
+        beta_t = ident.base(theta_true[res.free_indices])
+        beta_i = ident.base(res.theta[res.free_indices])
+        inertial = np.array([not (n.startswith("coulomb") or n.startswith("viscous") or n.startswith("offset"))
+                             for n in ident.base.names])
+        rel = np.abs(beta_i - beta_t)[inertial] / np.maximum(np.abs(beta_t[inertial]), 1e-12)
+        pred = res.predict(robot, val.q, val.v, val.a)
+        rmse = np.sqrt(np.mean((pred - val.tau) ** 2, axis=0))
+        ratio = rmse / noise
+        rows[method] = {
+            "base_parameters": int(inertial.sum()), "base_rel_error_norm": float(
+                np.linalg.norm((beta_i - beta_t)[inertial]) / np.linalg.norm(beta_t[inertial])),
+            "base_rel_error_median": float(np.median(rel)), "base_rel_error_max": float(rel.max()),
+            "validation_rmse_over_noise_max": float(ratio.max()), "validation_rmse_over_noise_mean": float(ratio.mean()),
+            "consistent": res.certificate.consistent, "status": res.certificate.status,
+            "time_s": res.timings["total"], "objective": res.certificate.objective,
+            "total_mass_identified": res.flag("total_mass")["identified"],
+            "arm_mass_identified": res.flag("chain:arm.mass")["identified"],
+            "trunk_mass_identified": res.flag("root_joint.mass")["identified"],
+        }
+        del arm_cols
+    return {"robot": "b1_z1", "free": "chain:arm + trunk (mount)", "samples": len(data), "excitation_condition": cond,
+            "methods": rows}
+
+
+def b1_z1_all(quick: bool, seed: int) -> dict:
+    robot = RobotModel.from_name("b1_z1")
+    true = make_true_robot(robot, seed=seed, coulomb=0.2, viscous=0.05)
+    free = parse_free(robot, "all")
+    traj, cond = design_excitation(robot, free, seed=seed, n_candidates=2, base_frequency=0.2)
+    noise = np.r_[np.full(3, 0.5), np.full(3, 0.1), np.full(18, 0.01)]
+    data = sample_dataset(true, traj, duration=5.0 if quick else 10.0, rate=100.0, noise=noise, seed=seed)
+    rows = {}
+    for method in METHODS:
+        t0 = time.perf_counter()
+        res = identify(robot, data, free, weights=1.0 / noise, settings=SolverSettings(method=method))
+        rows[method] = {"time_s": time.perf_counter() - t0, "timings": res.timings,
+                        "consistent": res.certificate.consistent, "status": res.certificate.status,
+                        "objective": res.certificate.objective, "n_free": int(res.free_indices.size),
+                        "rank": res.identifiability["rank"]}
+    return {"robot": "b1_z1", "free": "all bodies + friction + offsets", "samples": len(data), "methods": rows}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    t0 = time.perf_counter()
+    out = {"config": {"quick": args.quick, "seed": args.seed}, "machine": machine_notes()}
+    out["panda_payload"] = p = panda_payload(args.quick, args.seed)
+    print(f"(1) Panda payload {p['payload']['mass']} kg, noise {p['noise_Nm']} Nm, {p['samples']} samples")
+    print(f"    {'method':<13} {'mass err %':>10} {'CoM err mm':>10} {'consistent':>10} {'time s':>7} {'objective':>12}")
+    for m, r in p["methods"].items():
+        print(f"    {m:<13} {r['mass_error_percent']:>10.4f} {r['com_error_mm']:>10.4f} {str(r['consistent']):>10} "
+              f"{r['time_s']:>7.3f} {r['objective']:>12.6g}")
+    out["b1_z1_arm"] = a = b1_z1_arm(args.quick, args.seed)
+    print(f"(2) b1_z1 arm + mount, {a['samples']} samples")
+    print(f"    {'method':<13} {'#base':>5} {'base err norm':>13} {'median':>9} {'max':>9} {'val RMSE/noise max':>18} "
+          f"{'mean':>6} {'consistent':>10} {'time s':>7}")
+    for m, r in a["methods"].items():
+        print(f"    {m:<13} {r['base_parameters']:>5} {r['base_rel_error_norm']:>13.2e} {r['base_rel_error_median']:>9.2e} "
+              f"{r['base_rel_error_max']:>9.2e} {r['validation_rmse_over_noise_max']:>18.3f} "
+              f"{r['validation_rmse_over_noise_mean']:>6.3f} {str(r['consistent']):>10} {r['time_s']:>7.3f}")
+    r = a["methods"]["lmi"]
+    print(f"    flags: total mass identified {r['total_mass_identified']}, arm chain mass {r['arm_mass_identified']}, "
+          f"trunk mass {r['trunk_mass_identified']}")
+    out["b1_z1_all"] = b = b1_z1_all(args.quick, args.seed)
+    print(f"(3) all of b1_z1: {b['methods']['lmi']['n_free']} free parameters, {b['samples']} samples")
+    for m, r in b["methods"].items():
+        print(f"    {m:<13} time {r['time_s']:.3f} s (solve {r['timings']['solve']:.3f} s) consistent {r['consistent']} "
+              f"objective {r['objective']:.8g} rank {r['rank']}  [{r['status']}]")
+    out["wall_time_s"] = time.perf_counter() - t0
+    name = "calibration_sim_quick" if args.quick else "calibration_sim"
+    path = write_results(Path(__file__).resolve().parent / "results" / f"{name}.json", out)
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

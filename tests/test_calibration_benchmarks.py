@@ -1,0 +1,22 @@
+"""Smoke test: the calibration benchmark's --quick run meets the issue's targets on simulated data."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_calibration_sim_quick():
+    sys.path.insert(0, str(ROOT))
+    from benchmarks import calibration_sim
+
+    assert calibration_sim.main(["--quick"]) == 0
+    out = json.loads((ROOT / "benchmarks" / "results" / "calibration_sim_quick.json").read_text())
+    lmi = out["panda_payload"]["methods"]["lmi"]
+    assert lmi["mass_error_percent"] <= 0.5 and lmi["com_error_mm"] <= 3.0 and lmi["consistent"]
+    arm = out["b1_z1_arm"]["methods"]["lmi"]
+    assert arm["base_rel_error_norm"] <= 0.01 and arm["validation_rmse_over_noise_max"] <= 1.2 and arm["consistent"]
+    assert not arm["arm_mass_identified"] and arm["total_mass_identified"]
