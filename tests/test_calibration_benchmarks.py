@@ -20,3 +20,23 @@ def test_calibration_sim_quick():
     arm = out["b1_z1_arm"]["methods"]["lmi"]
     assert arm["base_rel_error_norm"] <= 0.01 and arm["validation_rmse_over_noise_max"] <= 1.2 and arm["consistent"]
     assert not arm["arm_mass_identified"] and arm["total_mass_identified"]
+
+
+def test_calibration_panda_real_quick():
+    import pytest
+
+    sys.path.insert(0, str(ROOT))
+    from tests.conftest import shared_data_dir
+
+    data = shared_data_dir()
+    if data is None or not (data / "panda_gaz2019").is_dir():
+        pytest.skip("shared data folder panda_gaz2019 absent")
+    from benchmarks import calibration_panda_real
+
+    assert calibration_panda_real.main(["--quick", "--folder", str(data / "panda_gaz2019")]) == 0
+    out = json.loads((ROOT / "benchmarks" / "results" / "calibration_panda_real_quick.json").read_text())
+    r = out["results"]
+    # the identified model explains the test part better than CAD and CAD + friction, and is consistent
+    assert r["identified (lmi)"]["nmse_mean"] < r["cad+friction"]["nmse_mean"] < r["cad"]["nmse_mean"]
+    assert r["identified (lmi)"]["consistent"]
+    assert {"panda_joint1", "panda_joint2"} <= set(out["cad_consistency"]["inconsistent_bodies"])

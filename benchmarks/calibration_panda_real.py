@@ -1,0 +1,83 @@
+"""Real Panda (Gaz et al. 2019): nMSE per joint of CAD, CAD + friction, and the consistent identification.
+
+Train on the first part of the excitation log, test on the later part (``split_by_time``). Accelerations:
+``hybrid_felan.data.loaders.load_panda_gaz2019`` (uniform resampling, zero-phase Butterworth on the velocity,
+central differences). nMSE_j = MSE_j / Var(τ_j) on the test part. Usage:
+``python benchmarks/calibration_panda_real.py [--quick] [--folder PATH]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks._common import machine_notes, write_results  # noqa: E402
+from calibration import SolverSettings, collision_boxes, identify, parse_free  # noqa: E402
+from hybrid_felan.data.loaders import load_panda_gaz2019  # noqa: E402
+from hybrid_felan.robots import RobotModel  # noqa: E402
+
+DEFAULT_FOLDER = Path(__file__).resolve().parents[2] / "shared" / "data" / "panda_gaz2019"
+
+
+def nmse(pred, tau):
+    return np.mean((pred - tau) ** 2, axis=0) / np.var(tau, axis=0)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--folder", default=str(DEFAULT_FOLDER))
+    parser.add_argument("--train-fraction", type=float, default=0.6)
+    args = parser.parse_args(argv)
+    folder = Path(args.folder)
+    if not folder.is_dir():
+        print(f"data folder {folder} not found: nothing to do")
+        return 0
+    t0 = time.perf_counter()
+    panda = RobotModel.from_name("panda")
+    data = load_panda_gaz2019(folder)
+    step = 20 if args.quick else 5
+    data = data.select(np.arange(0, len(data), step))
+    train, test = data.split_by_time(args.train_fraction)
+    boxes = collision_boxes(panda, margin=0.02)
+    models = {"cad": None}
+    fr = identify(panda, train, parse_free(panda, "friction"), boxes=boxes)
+    models["cad+friction"] = fr
+    results = {}
+    for method in ("lmi", "log_cholesky"):
+        models[f"identified ({method})"] = identify(panda, train, parse_free(panda, "all"), boxes=boxes, weights="auto",
+                                                    settings=SolverSettings(method=method, regularization=1e-4))
+    for name, res in models.items():
+        pred = panda.rnea(test.q, test.v, test.a) if res is None else res.predict(panda, test.q, test.v, test.a)
+        e = nmse(pred, test.tau)
+        row = {"nmse_per_joint": e.tolist(), "nmse_mean": float(e.mean())}
+        if res is not None:
+            row.update(consistent=res.certificate.consistent, status=res.certificate.status,
+                       time_s=res.timings["total"], rank=res.identifiability["rank"],
+                       n_free=int(res.free_indices.size))
+        results[name] = row
+    cad_report = models["cad+friction"].cad_consistency
+    print(f"real Panda: train {len(train)} / test {len(test)} samples (every {step}th of 1 kHz), "
+          f"CAD inconsistent bodies: {', '.join(cad_report['inconsistent_bodies'])}")
+    print(f"  {'model':<26} " + " ".join(f"{'j' + str(k + 1):>7}" for k in range(7)) + f" {'mean':>7}  consistent")
+    for name, r in results.items():
+        print(f"  {name:<26} " + " ".join(f"{v:>7.4f}" for v in r["nmse_per_joint"]) + f" {r['nmse_mean']:>7.4f}  "
+              f"{r.get('consistent', '—')}")
+    out = {"config": {"quick": args.quick, "train_fraction": args.train_fraction, "step": step,
+                      "box_margin_m": 0.02, "regularization": 1e-4, "weights": "auto"},
+           "machine": machine_notes(), "robot": "panda", "train_samples": len(train), "test_samples": len(test),
+           "cad_consistency": cad_report, "results": results, "wall_time_s": time.perf_counter() - t0}
+    name = "calibration_panda_real_quick" if args.quick else "calibration_panda_real"
+    path = write_results(Path(__file__).resolve().parent / "results" / f"{name}.json", out)
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
