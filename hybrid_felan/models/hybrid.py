@@ -6,14 +6,16 @@ Generalised forces (floating or fixed base)::
         + ΔH(q) ν̇ + ΔC(q, ν) ν                                    (residual inertia, Lagrangian)
         + f_c tanh(q̇/v_s) + f_v q̇                                 (friction per joint)
 
-* ``rnea_k`` is the rigid-body dynamics of chain ``k``'s CAD bodies alone (every other body massless):
-  rigid-body dynamics are linear in the inertial parameters, so scaling chain ``k``'s bodies by
-  ``s_k = m̂_k / m_k^CAD`` adds exactly ``(s_k − 1)·rnea_k``. The corrected chain is a physically consistent
+* ``k`` runs over the mass groups: the floating base (its trunk body) and each chain. ``rnea_k`` is the
+  rigid-body dynamics of group ``k``'s CAD bodies alone (every other body massless): rigid-body dynamics
+  are linear in the inertial parameters, so scaling group ``k``'s bodies by ``s_k = m̂_k / m_k^CAD`` adds
+  exactly ``(s_k − 1)·rnea_k``. The corrected chain is a physically consistent
   rigid-body chain (a scaled consistent body is consistent) with mass ``m̂_k`` and first moment
   ``s_k·h_k^CAD(q_k)``; its contribution ``s_k·H_k(q)`` to the mass matrix is PSD and branch-sparse.
   The raw corrected masses ``m_k^CAD(1 + δ_k)`` and first moments go through
-  :class:`~hybrid_felan.models.consistency.ChainConsistencyProjection` (``m_k ≥ m_min_k``, the known total
-  mass, optional CoM boxes), which passes exact gradients to ``δ_k``.
+  :class:`~hybrid_felan.models.consistency.ChainConsistencyProjection` (groups = base + chains,
+  ``m_k ≥ m_min_k``, ``Σ_k m_k = M`` when the total mass is known, optional CoM boxes), which passes
+  exact gradients to ``δ_k``.
 * ``ΔH = ΔLᵀΔL`` with the factor ``ΔL`` branch-sparse like FeLaN's: chain ``k``'s rows
   ``[0 (n_k×3), ΔA_k (n_k×3), …, ΔL_k, …]`` from chain ``k``'s network on ``q_k`` only; the base rows
   ``[0, ΔL_B]`` on the angular block (a constant 3×3 lower-triangular factor). The linear columns are zero,
@@ -24,8 +26,8 @@ Generalised forces (floating or fixed base)::
 
 With ``residual=False`` (and ``δ = 0``, no friction) the model is Pinocchio's CAD model exactly.
 One model can hold several robots (a quadruped with and without an arm): the residual networks and the
-relative mass corrections ``δ_k`` are shared by chain name (modular FeLaN's reuse), the CAD prior, the
-projection (total and base mass), the base factor and the friction are per robot.
+relative mass corrections ``δ_k`` are shared by chain name (modular FeLaN's reuse); the CAD prior, the
+base mass correction, the projection (total mass), the base factor and the friction are per robot.
 The prior terms are computed by Pinocchio in NumPy and fed to torch as data (they carry no gradient with
 respect to the weights); :meth:`HybridModel.export` bakes ``s_k`` into one scaled Pinocchio model for the
 NumPy evaluator (``export``).
@@ -57,7 +59,7 @@ __all__ = ["HybridNetwork", "HybridModel", "chain_prior_robots", "residual_layou
 
 
 def chain_prior_robots(cad) -> dict:
-    """Per chain, the CAD robot with every body outside the chain massless and no armature.
+    """Per chain (and the floating base), the CAD robot with every other body massless and no armature.
 
     (Built on a copy of the Pinocchio model with ``pin.Inertia.Zero()``: ``Inertia.FromDynamicParameters``
     of a zero mass gives a NaN centre of mass.)
@@ -67,7 +69,7 @@ def chain_prior_robots(cad) -> dict:
     from ..robots.robot_model import RobotModel
 
     out = {}
-    for c in cad.chains:
+    for c in cad.all_chains:
         model = cad.model.copy()
         keep = set(c.joint_ids)
         for j in range(1, model.njoints):
@@ -108,15 +110,16 @@ class _HybridRobot(nn.Module):
         self.n_base = 6 if self.floating else 0
         self.layout = residual_layout(cad)
         self.chain_names = tuple(d["name"] for d in self.layout)
+        # mass groups: the floating base (a per-robot correction) and the chains (shared by name)
+        self.group_names = (("base",) if self.floating else ()) + self.chain_names
         ci = cad.chain_inertia(cad.neutral())
-        m_cad = np.array([float(ci[n].mass) for n in self.chain_names])
-        h_cad = np.array([ci[n].first_moment for n in self.chain_names])
+        m_cad = np.array([float(ci[n].mass) for n in self.group_names])
+        h_cad = np.array([ci[n].first_moment for n in self.group_names])
         self.register_buffer("m_cad", torch.as_tensor(m_cad, dtype=torch.float64))
         self.register_buffer("h_cad_neutral", torch.as_tensor(h_cad, dtype=torch.float64))
-        self.base_mass = float(ci["base"].mass) if "base" in ci else 0.0
+        self.base_delta = nn.Parameter(torch.zeros((), dtype=torch.float64)) if self.floating else None
         self.projection = ChainConsistencyProjection(
-            self.chain_names, m_min_fraction * m_cad, total_mass=total_mass, base_mass=self.base_mass,
-            weights=mass_weights)
+            self.group_names, m_min_fraction * m_cad, total_mass=total_mass, base_mass=0.0, weights=mass_weights)
         self.com_lo = None if com_lo is None else torch.as_tensor(np.asarray(com_lo, float))
         self.com_hi = None if com_hi is None else torch.as_tensor(np.asarray(com_hi, float))
         if residual and self.floating:
@@ -158,10 +161,10 @@ class HybridNetwork(nn.Module):
     total_mass : float, dict robot -> float, or None
         Known total mass (kg), a constraint of the projection.
     m_min_fraction : float
-        Lower bound of each chain mass as a fraction of its CAD mass.
-    com_lo, com_hi : (K, 3) (or dict robot -> (K, 3)) or None
-        CoM boxes (m, base frame, at the neutral configuration) per chain for the projection.
-    mass_weights : (K,) (or dict) or None
+        Lower bound of each group mass (base, chains) as a fraction of its CAD mass.
+    com_lo, com_hi : (G, 3) (or dict robot -> (G, 3)) or None
+        CoM boxes (m, base frame, at the neutral configuration) per group (base first) for the projection.
+    mass_weights : (G,) (or dict) or None
         Projection weights of the masses.
     seed : int
     """
@@ -218,16 +221,19 @@ class HybridNetwork(nn.Module):
 
     # -------------------------------------------------------------------------------------- masses
     def corrected_masses(self, robot: str) -> tuple[torch.Tensor, torch.Tensor]:
-        """Projected chain masses ``m̂`` (K,) kg and first moments at the neutral configuration (K, 3)."""
+        """Projected group masses ``m̂`` (G,) kg and first moments at the neutral configuration (G, 3).
+
+        Groups: ``"base"`` (floating base) then the chains, in the robot's order (``part(robot).group_names``).
+        """
         p = self.part(robot)
-        delta = torch.stack([self.mass_delta[n] for n in p.chain_names])
+        delta = torch.stack(([p.base_delta] if p.floating else []) + [self.mass_delta[n] for n in p.chain_names])
         m_raw = p.m_cad * (1.0 + delta)
         h_raw = (1.0 + delta)[:, None] * p.h_cad_neutral
         m, h = p.projection(m_raw[None], h_raw[None], lo=p.com_lo, hi=p.com_hi)
         return m[0], h[0]
 
     def mass_scales(self, robot: str) -> torch.Tensor:
-        """(K,) ``s_k = m̂_k / m_k^CAD`` in the robot's chain order."""
+        """(G,) ``s_k = m̂_k / m_k^CAD`` in the robot's group order (base first on a floating base)."""
         return self.corrected_masses(robot)[0] / self.part(robot).m_cad
 
     # -------------------------------------------------------------------------------------- residual
@@ -286,8 +292,8 @@ class HybridNetwork(nn.Module):
         """Inertial / Coriolis / gravity / friction (B, nv) of ``robot`` from a batch with the prior tensors.
 
         The batch holds ``q, v, a`` and, per prior term ``x ∈ {inertial, coriolis, gravity}``,
-        ``cad_x`` (B, nv) (the CAD robot) and ``chain_x`` (B, K, nv) (each chain's bodies alone, in the
-        robot's chain order).
+        ``cad_x`` (B, nv) (the CAD robot) and ``chain_x`` (B, G, nv) (each mass group's bodies alone, in
+        the robot's group order: base, then chains).
         """
         s = self.mass_scales(robot).to(batch["q"].dtype)
         out = {}
@@ -312,7 +318,7 @@ class HybridNetwork(nn.Module):
             v = batch["v"][rows][..., :p.nv]
             a = batch["a"][rows][..., :p.nv]
             tau = batch["tau"][rows][..., :p.nv]
-            K = len(p.chain_names)
+            K = len(p.group_names)
             s = self.mass_scales(name).to(q.dtype)
             rigid = batch["cad_rnea"][rows][..., :p.nv] + torch.einsum(
                 "k,bkn->bn", s - 1.0, batch["chain_rnea"][rows][:, :K, :p.nv])
@@ -350,7 +356,7 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
                  total_mass=None, m_min_fraction: float = 0.2, com_lo=None, com_hi=None,
                  mass_weights=None, seed: int = 0, training=None, freeze_chains: Sequence[str] = ()):
         self.robots = (cads,) if hasattr(cads, "floating_base") else tuple(cads)
-        self.freeze_chains = tuple(freeze_chains)
+        self.freeze_chains = tuple(freeze_chains or ())
         self.width, self.depth, self.activation = width, depth, activation
         self.residual, self.residual_scale, self.friction = residual, residual_scale, friction
         self.total_mass, self.m_min_fraction = total_mass, m_min_fraction
@@ -444,7 +450,7 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
         """
         cad = self._cad(robot)
         p = self.module_.part(robot)
-        robots = [cad] + [self._chain_robots[robot][n] for n in p.chain_names]
+        robots = [cad] + [self._chain_robots[robot][n] for n in p.group_names]
         out = {}
         if split:
             parts = {"inertial": [], "coriolis": [], "gravity": []}
@@ -472,7 +478,7 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
         parts = data.parts if isinstance(data, DatasetCollection) else (data,)
         nq = max(r.nq for r in self.robots)
         nv = max(r.nv for r in self.robots)
-        K = max(len(r.chains) for r in self.robots)
+        K = max(len(r.all_chains) for r in self.robots)
         cols = {k: [] for k in ("q", "v", "a", "tau", "cad_rnea", "chain_rnea", "robot", "trajectory")}
         offset = 0
         names = [r.name for r in self.robots]
@@ -545,7 +551,7 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
         with torch.no_grad():
             s = m.mass_scales(cad.name).detach().numpy()
             H = cad.mass_matrix(q)
-            for k, name in enumerate(p.chain_names):
+            for k, name in enumerate(p.group_names):
                 H = H + (s[k] - 1.0) * self._chain_robots[cad.name][name].mass_matrix(q)
             if m.residual:
                 qj = torch.as_tensor(q[:, (7 if cad.floating_base else 0):])
@@ -557,22 +563,21 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
         return self._mass_matrix(q, robot)
 
     def chain_masses(self, robot: str | None = None) -> dict[str, float]:
-        """Corrected (projected) chain masses, kg (and the CAD base mass under ``"base"``)."""
+        """Corrected (projected) masses of the base and the chains, kg."""
         self._check_fitted()
         cad = self._cad(robot, self.robots[0].nq if robot is None and len(self.robots) == 1 else None)
         p = self.module_.part(cad.name)
         with torch.no_grad():
             m = self.module_.corrected_masses(cad.name)[0].detach().numpy()
-        out = {"base": p.base_mass} if cad.floating_base else {}
-        out.update({n: float(m[k]) for k, n in enumerate(p.chain_names)})
+        out = {n: float(m[k]) for k, n in enumerate(p.group_names)}
         return out
 
     def chain_inertia(self, q, robot: str | None = None) -> dict:
         """Per-chain composite inertia (base frame) of the corrected model.
 
         Chain ``k``: mass ``m̂_k``, first moment ``s_k h_k^CAD(q)``, rotational inertia
-        ``s_k I_k^CAD(q) + ΔA_kᵀΔA_k`` (the residual's angular block of that chain); base: the CAD base
-        plus ``ΔL_BᵀΔL_B``.
+        ``s_k I_k^CAD(q) + ΔA_kᵀΔA_k`` (the residual's angular block of that chain); base: the scaled CAD
+        base plus ``ΔL_BᵀΔL_B``.
         """
         self._check_fitted()
         r = self._cad(robot, np.shape(q)[-1])
@@ -594,7 +599,7 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
                 extra["base"] = np.einsum("bni,bnj->bij", B, B)
         out = {}
         for name, ci in cad.items():
-            sk = s[p.chain_names.index(name)] if name in p.chain_names else 1.0
+            sk = s[p.group_names.index(name)]
             inertia = sk * ci.rotational_inertia + extra.get(name, 0.0)
             mass, h = sk * ci.mass, sk * ci.first_moment
             out[name] = (ChainInertia(mass[0], h[0], inertia[0]) if single
@@ -612,8 +617,8 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
         with torch.no_grad():
             s = m.mass_scales(r.name).detach().numpy()
             params = r.inertial_parameters().copy()
-            for c in r.chains:
-                params[list(c.body_indices)] *= s[p.chain_names.index(c.name)]
+            for c in r.all_chains:
+                params[list(c.body_indices)] *= s[p.group_names.index(c.name)]
             nets = {}
             if m.residual:
                 for name in p.chain_names:
