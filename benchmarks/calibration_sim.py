@@ -104,7 +104,7 @@ def b1_z1_all(quick: bool, seed: int) -> dict:
     noise = np.r_[np.full(3, 0.5), np.full(3, 0.1), np.full(18, 0.01)]
     data = sample_dataset(true, traj, duration=5.0 if quick else 10.0, rate=100.0, noise=noise, seed=seed)
     rows = {}
-    for method in METHODS:
+    for method in (("lmi",) if quick else METHODS):  # log-Cholesky takes ~10 s here: full run only
         t0 = time.perf_counter()
         res = identify(robot, data, free, weights=1.0 / noise, settings=SolverSettings(method=method))
         rows[method] = {"time_s": time.perf_counter() - t0, "timings": res.timings,
