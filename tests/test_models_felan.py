@@ -17,9 +17,9 @@ from hybrid_felan.models.lagrangian import base_bias_force
 from hybrid_felan.models.training import TrainingConfig
 
 
-def _network(robot, modular, seed=0):
+def _network(robot, modular, seed=0, diag_eps=1e-4):
     return FeLaNNetwork([robot_layout(robot)], modular=modular, width=16, depth=2, w_m=1e-3, seed=seed,
-                        total_mass_guess=robot.total_mass)
+                        total_mass_guess=robot.total_mass, diag_eps=diag_eps)
 
 
 def _chain_of_index(robot):
@@ -112,10 +112,10 @@ def _simulate_free_motion(accel, q0, v0, model, dt, steps):
 def test_energy_balance_along_free_motion(robots, rng):
     """d/dt(½νᵀHν) + dP/dt = νᵀ(Sᵀτ − friction) (τ = 0: free motion with friction), by central differences."""
     robot = robots["b1"]
-    net = _network(robot, True, seed=5)
+    net = _network(robot, True, seed=5, diag_eps=0.05)  # well-conditioned H: a non-stiff free motion
     with torch.no_grad():  # viscous friction only: Coulomb's tanh(q̇/0.01) is too stiff for this step
         net.robots["b1"].friction.raw_coulomb.fill_(-40.0)
-        net.robots["b1"].friction.raw_viscous.fill_(0.0)
+        net.robots["b1"].friction.raw_viscous.fill_(-2.0)
     name = "b1"
 
     cache = {}
@@ -135,8 +135,8 @@ def test_energy_balance_along_free_motion(robots, rng):
         return np.linalg.solve(t["H"], -(t["coriolis"] + t["gravity"] + t["friction"]))
 
     q0 = robot.random_configurations(1, rng)[0]
-    v0 = 0.5 * rng.standard_normal(robot.nv)
-    dt = 1e-3
+    v0 = 0.3 * rng.standard_normal(robot.nv)
+    dt = 1e-4
     qs, vs = _simulate_free_motion(accel, q0, v0, robot.model, dt, 40)
     with torch.no_grad():
         potential = net.potential(name, torch.as_tensor(qs)).numpy()

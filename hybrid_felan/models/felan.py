@@ -205,6 +205,9 @@ class FeLaNNetwork(nn.Module):
         self.chain_nets = nn.ModuleDict({
             name: MLP(n, _chain_out_dim(n, modular), width=width, depth=depth, activation=activation, generator=gen)
             for name, n in chain_dims.items()})
+        with torch.no_grad():  # start the joint-space blocks at a plausible scale: diag(L_k) ≈ 0.3 (√(kg·m²))
+            for name, n in chain_dims.items():
+                self.chain_nets[name].layers[-1].bias[:n] = inv_softplus(0.3)
         n_chains_max = max(len(lay.chains) for lay in layouts)
         if modular:
             m0 = 0.5 * total_mass_guess / n_chains_max
@@ -494,7 +497,7 @@ class _FeLaNBase(TorchInverseDynamicsModel, InverseDynamicsModel):
         self.width, self.depth, self.activation = width, depth, activation
         self.w_m, self.friction, self.diag_eps, self.energy_loss = w_m, friction, diag_eps, energy_loss
         self.total_mass_guess, self.seed, self.training = total_mass_guess, seed, training
-        self.freeze_chains = tuple(freeze_chains)
+        self.freeze_chains = tuple(freeze_chains or ())
         self.module_ = self._build_module()
         for name in self.freeze_chains:
             if name not in self.module_.chain_names:
