@@ -146,10 +146,12 @@ def analyse(A: np.ndarray, names, *, rss: float | None = None, n_rows: int | Non
     """
     A = np.asarray(A, dtype=float)
     n = A.shape[1]
+    if A.shape[0] > n:
+        A = np.linalg.qr(A, mode="r")  # same singular values, null space and pivoting, (n, n)
     norms = np.linalg.norm(A, axis=0)
     scale = np.where(norms > 0, 1.0 / np.where(norms > 0, norms, 1.0), 0.0)
     As = A * scale[None, :]
-    _, s, vt = np.linalg.svd(As, full_matrices=True)
+    _, s, vt = np.linalg.svd(As, full_matrices=As.shape[0] < n)  # V complete; U never larger than (n, n)
     s_full = np.zeros(n)
     s_full[: s.size] = s
     smax = s_full.max(initial=0.0)
