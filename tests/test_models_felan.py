@@ -223,3 +223,10 @@ def test_save_load_roundtrip(robots, rng, tmp_path):
     other = FeLaN(robot, seed=99).load_weights(tmp_path / "m")
     q = robot.random_configurations(3, rng)
     np.testing.assert_array_equal(model.mass_matrix(q), other.mass_matrix(q))
+    again = FeLaN.load(tmp_path / "m", robot)
+    assert again.seed == 2 and again.is_fitted
+    np.testing.assert_array_equal(model.mass_matrix(q), again.mass_matrix(q))
+    with pytest.raises(ConfigError, match="saved for robots"):
+        FeLaN.load(tmp_path / "m", robots["b1_z1"])
+    with pytest.raises(ConfigError, match="not a ModularFeLaN"):
+        ModularFeLaN.load(tmp_path / "m", robot)

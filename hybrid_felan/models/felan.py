@@ -698,6 +698,11 @@ class FeLaN(_FeLaNBase):
                          diag_eps=diag_eps, energy_loss=energy_loss, total_mass_guess=total_mass_guess,
                          seed=seed, training=training, freeze_chains=())
 
+    def _settings(self) -> dict:
+        out = super()._settings()
+        del out["w_m"], out["freeze_chains"]
+        return out
+
 
 class ModularFeLaN(_FeLaNBase):
     """Modular FeLaN of one or several floating-base robots (chain networks shared by name).

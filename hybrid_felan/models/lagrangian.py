@@ -361,6 +361,35 @@ class TorchInverseDynamicsModel:
 
             raise NotFittedError(f"{type(self).__name__} has no module yet: call fit(data) first")
 
+    @classmethod
+    def load(cls, folder, robots=None) -> "TorchInverseDynamicsModel":
+        """Rebuild a model written by :meth:`save`: its class from ``model.json``'s family, its settings, its
+        weights. ``robots``: the RobotModel(s) it was built for (DeLaN: optional)."""
+        import json
+        from pathlib import Path
+
+        from . import model_family
+
+        path = Path(folder) / "model.json"
+        if not path.is_file():
+            raise ConfigError(f"no model file {path}")
+        meta = json.loads(path.read_text())
+        family = model_family(meta["family"])
+        if cls is not TorchInverseDynamicsModel and not issubclass(family, cls):
+            raise ConfigError(f"{path} holds a {meta['family']!r} model, not a {cls.__name__}")
+        settings = dict(meta["settings"])
+        names = settings.pop("robots", None) or settings.pop("robot", None)
+        if isinstance(names, str):
+            names = [names]
+        given = () if robots is None else ((robots,) if hasattr(robots, "floating_base") else tuple(robots))
+        if names and [r.name for r in given] != list(names) and (given or meta["family"] != "delan"):
+            raise ConfigError(f"{path} was saved for robots {names}, got {[r.name for r in given]}")
+        if meta["family"] == "delan":
+            model = family(given[0] if given else None, **settings)
+        else:
+            model = family(given if len(given) > 1 else given[0], **settings)
+        return model.load_weights(folder)
+
     def load_weights(self, folder, *, strict: bool = True) -> "TorchInverseDynamicsModel":
         """Load ``weights.pt`` of a model saved with the same settings; marks the model fitted."""
         from pathlib import Path
