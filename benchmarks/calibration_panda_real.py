@@ -9,7 +9,12 @@ central differences). nMSE_j = MSE_j / Var(τ_j) on the test part. Usage:
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+
+# one BLAS thread: on this shared 2-core machine multi-threaded BLAS was ~5x slower under load
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 import time
 from pathlib import Path
 

@@ -16,6 +16,7 @@ Every linear constraint is a row ``c·π ≤ d`` with a name, so certificates re
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
@@ -114,6 +115,17 @@ def collision_boxes(robot: RobotModel, *, margin: float = 0.0, urdf_path=None) -
     path = urdf_path or robot.urdf_path
     if path is None:
         raise RobotModelError(f"{robot.name} has no URDF: give the boxes explicitly")
+    key = (str(Path(path).resolve()), Path(path).stat().st_mtime_ns if Path(path).exists() else 0, float(margin),
+           robot.body_names, tuple(robot.locked_joints))
+    if key not in _BOX_CACHE:
+        _BOX_CACHE[key] = _collision_boxes(robot, path, margin)
+    return dict(_BOX_CACHE[key])
+
+
+_BOX_CACHE: dict = {}  # boxes are immutable; reading meshes costs ~0.4 s per robot
+
+
+def _collision_boxes(robot: RobotModel, path, margin: float) -> dict[str, Box]:
     try:
         geom = pin.buildGeomFromUrdf(robot.model, str(path), pin.GeometryType.COLLISION,
                                      package_dirs=RobotModel.package_dirs())

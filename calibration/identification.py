@@ -307,6 +307,7 @@ def identify(
     data.check_robot(robot)
     layout = ParameterLayout(robot.name, robot.body_names, robot.joint_names, free.payload)
     theta_prior = _prior_theta(robot, layout, prior)
+    t_boxes = time.perf_counter()
     if isinstance(boxes, str):
         if boxes != "collision":
             raise ConfigError(f"boxes must be 'collision', a dict or None, got {boxes!r}")
@@ -319,6 +320,7 @@ def identify(
     auto = isinstance(weights, str)
     if auto and weights != "auto":
         raise ConfigError(f"weights must be an array, 'auto' or None, got {weights!r}")
+    t_box_done = time.perf_counter()
     reg = build_regressor(robot, data, free, theta_prior, weights=None if auto else weights)
     t_reg = time.perf_counter()
     if auto:
@@ -384,7 +386,7 @@ def identify(
     rmse = np.sqrt(np.mean(res ** 2, axis=0)) / np.where(w > 0, w, 1.0)
     rmse[w == 0] = np.nan
     cad_report = check_parameters(robot.body_names, theta_prior[layout.inertial], boxes, mass_min=0.0)
-    timings = {"regressor": t_reg - t0, "qr": t_qr - t_reg, "solve": t_solve - t_qr,
+    timings = {"setup": t_boxes - t0, "boxes": t_box_done - t_boxes, "regressor": t_reg - t_box_done, "qr": t_qr - t_reg, "solve": t_solve - t_qr,
                "identifiability": t_ident - t_solve, "total": time.perf_counter() - t0}
     return CalibrationResult(
         robot=robot.name, layout=layout, free=free, theta=theta, prior=theta_prior, free_indices=idx,

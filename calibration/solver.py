@@ -45,6 +45,7 @@ PSD_METHODS = ("lmi", "log_cholesky")
 _INF = 1e20
 _DEBUG = False
 _WARM = False
+_TR_ROWS = False
 
 
 class IdentificationError(HybridFelanError, RuntimeError):
@@ -437,16 +438,19 @@ class ConsistentLeastSquares:
             raise IdentificationError(f"no consistent solution after {it} QPs ({status})")
         return _Outcome(best, f"{status}; {it} QPs, DD on {len(active)} of {len(self.blocks)} blocks", it, qp_iters)
 
-    def _polish(self, x: np.ndarray) -> np.ndarray:
-        """Remove QP-tolerance violations of J ⪰ 0: move a block towards its strictly consistent centre by the
-        smallest step (bisection) that makes its pseudo-inertia PSD; the linear constraints, convex and strictly
-        satisfied at the centre, stay satisfied."""
+    def _blockwise_towards_centres(self, x: np.ndarray, tol: float) -> np.ndarray:
+        """Move each block that violates ``J ⪰ 0`` or one of its linear constraints (beyond ``tol``) towards its
+        strictly consistent centre by the smallest step that fixes it (bisection on the convex combination:
+        both sets are convex and the centre is strictly inside them); friction clipped at zero."""
         x = x.copy()
         for blk in self.blocks:
-            pi, c = x[blk.indices], blk.centre
+            pi, c = x[blk.indices].copy(), blk.centre
 
             def ok(t):
-                return np.linalg.eigvalsh(pseudo_inertia((1 - t) * pi + t * c)).min() >= 0.0
+                p = (1 - t) * pi + t * c
+                if np.linalg.eigvalsh(pseudo_inertia(p)).min() < 0.0:
+                    return False
+                return all(con.coefficients @ p - con.bound <= tol for con in blk.constraints)
 
             if ok(0.0):
                 continue
@@ -455,7 +459,14 @@ class ConsistentLeastSquares:
                 mid = 0.5 * (lo + hi)
                 lo, hi = (lo, mid) if ok(mid) else (mid, hi)
             x[blk.indices] = (1 - hi) * pi + hi * c
+        if self.nonnegative.size:
+            x[self.nonnegative] = np.maximum(x[self.nonnegative], 0.0)
         return x
+
+    def _polish(self, x: np.ndarray) -> np.ndarray:
+        """Remove QP-tolerance violations of ``J ⪰ 0`` (and of a block's linear constraints beyond half the
+        feasibility tolerance) by the smallest move of the block towards its centre."""
+        return self._blockwise_towards_centres(x, 0.5 * self.settings.feasibility_tolerance)
 
     def _gn_start(self) -> np.ndarray:
         """Start of Gauss-Newton: the unconstrained solution with each block's pseudo-inertia clipped to be
@@ -467,10 +478,20 @@ class ConsistentLeastSquares:
             x[blk.indices] = pseudo_inertia_to_parameters((u * np.maximum(w, floor)) @ u.T)
         if self.nonnegative.size:
             x[self.nonnegative] = np.maximum(x[self.nonnegative], 0.0)
-        if max(self.residuals(x).values(), default=0.0) > self.settings.feasibility_tolerance:
-            projected = self._project(x)
-            x = projected if projected is not None else self.centre()
-        return x
+        if max(self.residuals(x).values(), default=0.0) <= self.settings.feasibility_tolerance:
+            return x
+        projected = self._project(x)
+        if projected is not None:
+            return projected
+        # shortest common move towards the strictly feasible centre that satisfies every linear constraint
+        # (convex; measured: a better start than moving each violating block on its own)
+        centre = self.centre()
+        lo, hi = 0.0, 1.0
+        for _ in range(50):
+            mid = 0.5 * (lo + hi)
+            trial = (1 - mid) * x + mid * centre
+            lo, hi = (lo, mid) if max(self.residuals(trial).values(), default=0.0) <= 0.0 else (mid, hi)
+        return (1 - hi) * x + hi * centre
 
     def _project(self, x0: np.ndarray) -> np.ndarray | None:
         """H-metric projection of x0 onto the linear constraints; None unless every block stays J ≻ 0."""
@@ -519,6 +540,7 @@ class ConsistentLeastSquares:
         x = assemble(thetas, z_lin)
         fx = self.objective(x)
         qp_iters, status, it, accepted = 0, "not run", 0, 0
+        # iterates may violate the (curved in θ) linear constraints slightly; the final polish removes it
         tol_feas = self.settings.feasibility_tolerance
         mu = 0.0
         for it in range(1, self.settings.gn_iterations + 1):
@@ -538,7 +560,14 @@ class ConsistentLeastSquares:
                 Ex = np.array([c for c, _ in self.equalities])
                 E = Ex @ G
                 f = np.array([v for _, v in self.equalities]) - Ex @ x
-            sol = solve_qp(Hy, gy, C=C, u=u, E=E, f=f, l_box=-radius, u_box=radius, settings=self.settings)
+            if _TR_ROWS:  # trust region as inequality rows
+                tr_rows = np.eye(self.n)[in_block[order]]
+                tr_rad = radius[in_block[order]]
+                C = np.concatenate([C, tr_rows, -tr_rows]) if C is not None else np.concatenate([tr_rows, -tr_rows])
+                u = np.concatenate([u, tr_rad, tr_rad]) if u is not None else np.concatenate([tr_rad, tr_rad])
+                sol = solve_qp(Hy, gy, C=C, u=u, E=E, f=f, settings=self.settings)
+            else:  # box QP (bounds by keyword)
+                sol = solve_qp(Hy, gy, C=C, u=u, E=E, f=f, l_box=-radius, u_box=radius, settings=self.settings)
             qp_iters += sol.iterations
             status = sol.status
             if not sol.solved:
