@@ -26,7 +26,9 @@ def _perturbed(robot, seed=0, residual=True, friction=True, **kw):
     model = HybridModel(robot, residual=residual, friction=friction, residual_scale=0.5, seed=seed, **kw)
     g = torch.Generator().manual_seed(seed)
     with torch.no_grad():
-        for name, p in model.module_.mass_delta.items():
+        deltas = list(model.module_.mass_delta.values())
+        deltas += [p for part in model.module_.robots.values() for p in part.own_delta.values()]
+        for p in deltas:
             p.copy_(0.3 * (torch.rand((), generator=g, dtype=torch.float64) - 0.5))
         for part in model.module_.robots.values():
             if part.friction is not None:
@@ -35,10 +37,10 @@ def _perturbed(robot, seed=0, residual=True, friction=True, **kw):
     return model
 
 
-@pytest.mark.parametrize("name", ["b1_z1", "panda"])
-def test_zero_residual_is_pinocchio(robots, rng, name):
+@pytest.mark.parametrize("name, grouping", [("b1_z1", "chain"), ("b1_z1", "body"), ("panda", "chain")])
+def test_zero_residual_is_pinocchio(robots, rng, name, grouping):
     robot = robots[name]
-    model = HybridModel(robot, residual=False, friction=False)
+    model = HybridModel(robot, residual=False, friction=False, mass_grouping=grouping)
     model.fitted_ = True
     q = robot.random_configurations(50, rng)
     v, a = rng.standard_normal((50, robot.nv)), rng.standard_normal((50, robot.nv))
@@ -90,10 +92,10 @@ def test_residual_coriolis_jvp_equals_full_jacobian(robots, rng):
         torch.testing.assert_close(out["coriolis"][b].detach(), cor.detach(), atol=1e-10, rtol=0)
 
 
-@pytest.mark.parametrize("name", ["b1_z1", "panda"])
-def test_numpy_evaluator_equals_torch_model(robots, rng, tmp_path, name):
+@pytest.mark.parametrize("name, grouping", [("b1_z1", "chain"), ("b1_z1", "body"), ("panda", "chain")])
+def test_numpy_evaluator_equals_torch_model(robots, rng, tmp_path, name, grouping):
     robot = robots[name]
-    model = _perturbed(robot, seed=3)
+    model = _perturbed(robot, seed=3, mass_grouping=grouping)
     q = robot.random_configurations(5, rng)
     v, a = rng.standard_normal((5, robot.nv)), rng.standard_normal((5, robot.nv))
     dec = model.decompose(q, v, a)
@@ -172,6 +174,7 @@ def test_projection_enforces_total_mass_and_passes_gradients(robots, rng):
     model = HybridModel(robot, total_mass=total, friction=False)
     model.fitted_ = True
     masses = model.chain_masses()
+    assert set(masses) == {"base", *[c.name for c in robot.chains]}
     assert abs(sum(masses.values()) - total) < 1e-9
     assert all(masses[c.name] >= 0.2 * float(robot.chain_inertia(robot.neutral())[c.name].mass) for c in robot.chains)
     # the gradient of the loss reaches the mass corrections through the QP
@@ -234,3 +237,17 @@ def test_hybrid_chain_reuse_b1_to_b1_z1(robots, rng, tmp_path):
             assert torch.equal(a, b)
         assert torch.equal(src.module_.mass_delta[leg], dst.module_.mass_delta[leg])
     assert not torch.equal(arm, dst.module_.nets["arm"].layers[0].weight)
+
+
+def test_body_grouping_chain_masses_are_sums_of_bodies(robots):
+    robot = robots["b1_z1"]
+    model = _perturbed(robot, seed=6, mass_grouping="body")
+    bodies = model.group_masses()
+    chains = model.chain_masses()
+    assert len(bodies) == sum(1 for j in range(1, robot.model.njoints) if robot.model.inertias[j].mass > 0)
+    for c in robot.all_chains:
+        names = [robot.model.names[j] for j in c.joint_ids if robot.model.inertias[j].mass > 0]
+        assert abs(chains[c.name] - sum(bodies[n] for n in names)) < 1e-12
+    ci = model.chain_inertia(robot.neutral())
+    for c in robot.all_chains:
+        assert abs(float(ci[c.name].mass) - chains[c.name]) < 1e-9

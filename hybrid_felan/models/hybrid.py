@@ -6,7 +6,8 @@ Generalised forces (floating or fixed base)::
         + ΔH(q) ν̇ + ΔC(q, ν) ν                                    (residual inertia, Lagrangian)
         + f_c tanh(q̇/v_s) + f_v q̇                                 (friction per joint)
 
-* ``k`` runs over the mass groups: the floating base (its trunk body) and each chain. ``rnea_k`` is the
+* ``k`` runs over the mass groups: the floating base (its trunk body) and each chain (or, with
+  ``mass_grouping="body"``, every body). ``rnea_k`` is the
   rigid-body dynamics of group ``k``'s CAD bodies alone (every other body massless): rigid-body dynamics
   are linear in the inertial parameters, so scaling group ``k``'s bodies by ``s_k = m̂_k / m_k^CAD`` adds
   exactly ``(s_k − 1)·rnea_k``. The corrected chain is a physically consistent
@@ -55,11 +56,36 @@ from .lagrangian import (
     tril_from_vector,
 )
 
-__all__ = ["HybridNetwork", "HybridModel", "chain_prior_robots", "residual_layout"]
+__all__ = ["HybridNetwork", "HybridModel", "MASS_GROUPS", "mass_groups", "chain_prior_robots",
+           "group_prior_robots", "scaled_robot", "residual_layout"]
 
 
-def chain_prior_robots(cad) -> dict:
-    """Per chain (and the floating base), the CAD robot with every other body massless and no armature.
+MASS_GROUPS = ("chain", "body")
+
+
+def mass_groups(cad, kind: str) -> list[dict]:
+    """The groups of bodies whose masses the hybrid corrects (one scale each).
+
+    ``kind="chain"``: the floating base's trunk and each chain; ``kind="body"``: every body of positive
+    CAD mass. Each group: ``name``, ``joint_ids`` (Pinocchio joints = bodies), ``chain`` (the chain it
+    belongs to, ``"base"`` for the trunk), ``shared`` (False for the trunk: a per-robot correction).
+    """
+    if kind not in MASS_GROUPS:
+        raise unknown_name_error("mass grouping", kind, MASS_GROUPS, ConfigError)
+    model = cad.model
+    out = []
+    for c in cad.all_chains:
+        if kind == "chain":
+            out.append({"name": c.name, "joint_ids": tuple(c.joint_ids), "chain": c.name, "shared": c.name != "base"})
+            continue
+        for j in c.joint_ids:
+            if model.inertias[j].mass > 0:
+                out.append({"name": model.names[j], "joint_ids": (j,), "chain": c.name, "shared": c.name != "base"})
+    return out
+
+
+def _massless_except(cad, keep: set):
+    """The CAD robot with every body outside ``keep`` massless and no armature.
 
     (Built on a copy of the Pinocchio model with ``pin.Inertia.Zero()``: ``Inertia.FromDynamicParameters``
     of a zero mass gives a NaN centre of mass.)
@@ -68,18 +94,53 @@ def chain_prior_robots(cad) -> dict:
 
     from ..robots.robot_model import RobotModel
 
-    out = {}
-    for c in cad.all_chains:
-        model = cad.model.copy()
-        keep = set(c.joint_ids)
-        for j in range(1, model.njoints):
-            if j not in keep:
-                model.inertias[j] = pin.Inertia.Zero()
-        model.armature = np.zeros(model.nv)
-        out[c.name] = RobotModel(model, name=cad.name, floating_base=cad.floating_base,
-                                 contact_frames=cad.contact_frames, end_effector=cad.end_effector,
-                                 urdf_path=cad.urdf_path, locked_joints=cad.locked_joints)
-    return out
+    model = cad.model.copy()
+    for j in range(1, model.njoints):
+        if j not in keep:
+            model.inertias[j] = pin.Inertia.Zero()
+    model.armature = np.zeros(model.nv)
+    return RobotModel(model, name=cad.name, floating_base=cad.floating_base, contact_frames=cad.contact_frames,
+                      end_effector=cad.end_effector, urdf_path=cad.urdf_path, locked_joints=cad.locked_joints)
+
+
+def group_prior_robots(cad, groups: list[dict]) -> dict:
+    """Per mass group, the CAD robot with only that group's bodies (massless elsewhere, no armature)."""
+    return {g["name"]: _massless_except(cad, set(g["joint_ids"])) for g in groups}
+
+
+def chain_prior_robots(cad) -> dict:
+    """Per chain (and the floating base), the CAD robot with every other body massless and no armature."""
+    return group_prior_robots(cad, mass_groups(cad, "chain"))
+
+
+def scaled_robot(cad, scales: Mapping[int, float]):
+    """The CAD robot with body ``j``'s inertial parameters multiplied by ``scales[j]`` (armature kept)."""
+    import pinocchio as pin
+
+    from ..robots.robot_model import RobotModel
+
+    model = cad.model.copy()
+    for j, sj in scales.items():
+        inertia = model.inertias[j]
+        model.inertias[j] = pin.Inertia(sj * inertia.mass, inertia.lever, sj * inertia.inertia)
+    return RobotModel(model, name=cad.name, floating_base=cad.floating_base, contact_frames=cad.contact_frames,
+                      end_effector=cad.end_effector, urdf_path=cad.urdf_path, locked_joints=cad.locked_joints)
+
+
+def _group_neutral_moments(cad, groups: list[dict]) -> tuple[np.ndarray, np.ndarray]:
+    """CAD mass (G,) kg and first moment at the neutral configuration (G, 3) kg·m (base frame) per group."""
+    import pinocchio as pin
+
+    model, data = cad.model, cad.new_data()
+    pin.forwardKinematics(model, data, cad.neutral())
+    m = np.zeros(len(groups))
+    h = np.zeros((len(groups), 3))
+    for k, g in enumerate(groups):
+        for j in g["joint_ids"]:
+            body = data.oMi[j].act(model.inertias[j])
+            m[k] += body.mass
+            h[k] += body.mass * body.lever
+    return m, h
 
 
 def residual_layout(cad) -> list[dict]:
@@ -100,7 +161,7 @@ class _HybridRobot(nn.Module):
     """Per-robot part of the hybrid: CAD chain masses, projection, base residual factor, friction."""
 
     def __init__(self, cad, *, residual: bool, residual_scale: float, friction: bool, total_mass,
-                 m_min_fraction: float, com_lo, com_hi, mass_weights, gen: torch.Generator):
+                 m_min_fraction: float, com_lo, com_hi, mass_weights, grouping: str, gen: torch.Generator):
         super().__init__()
         from .consistency import ChainConsistencyProjection  # lazy: proxsuite
 
@@ -110,14 +171,15 @@ class _HybridRobot(nn.Module):
         self.n_base = 6 if self.floating else 0
         self.layout = residual_layout(cad)
         self.chain_names = tuple(d["name"] for d in self.layout)
-        # mass groups: the floating base (a per-robot correction) and the chains (shared by name)
-        self.group_names = (("base",) if self.floating else ()) + self.chain_names
-        ci = cad.chain_inertia(cad.neutral())
-        m_cad = np.array([float(ci[n].mass) for n in self.group_names])
-        h_cad = np.array([ci[n].first_moment for n in self.group_names])
+        # mass groups: the trunk (a per-robot correction) and the chains or bodies (shared by name)
+        self.groups = mass_groups(cad, grouping)
+        self.group_names = tuple(g["name"] for g in self.groups)
+        m_cad, h_cad = _group_neutral_moments(cad, self.groups)
         self.register_buffer("m_cad", torch.as_tensor(m_cad, dtype=torch.float64))
         self.register_buffer("h_cad_neutral", torch.as_tensor(h_cad, dtype=torch.float64))
-        self.base_delta = nn.Parameter(torch.zeros((), dtype=torch.float64)) if self.floating else None
+        self.own_names = tuple(g["name"] for g in self.groups if not g["shared"])
+        self.own_delta = nn.ParameterDict({
+            _key(n): nn.Parameter(torch.zeros((), dtype=torch.float64)) for n in self.own_names})
         self.projection = ChainConsistencyProjection(
             self.group_names, m_min_fraction * m_cad, total_mass=total_mass, base_mass=0.0, weights=mass_weights)
         self.com_lo = None if com_lo is None else torch.as_tensor(np.asarray(com_lo, float))
@@ -130,6 +192,11 @@ class _HybridRobot(nn.Module):
             self.base_factor = None
         self.friction = JointFriction(cad.n_actuated) if friction else None
         self.register_buffer("tau_scale", torch.ones(cad.nv, dtype=torch.float64))
+
+
+def _key(name: str) -> str:
+    """A ParameterDict key for a group name (no dots)."""
+    return name.replace(".", "_")
 
 
 def _per_robot(value, cads, what: str):
@@ -166,13 +233,15 @@ class HybridNetwork(nn.Module):
         CoM boxes (m, base frame, at the neutral configuration) per group (base first) for the projection.
     mass_weights : (G,) (or dict) or None
         Projection weights of the masses.
+    mass_grouping : {"chain", "body"}
+        One mass scale per chain (and the trunk), or one per body (see :func:`mass_groups`).
     seed : int
     """
 
     def __init__(self, cads, *, width: int = 16, depth: int = 2, activation: str = "softplus",
                  residual: bool = True, residual_scale: float = 0.1, friction: bool = True,
                  total_mass=None, m_min_fraction: float = 0.2, com_lo=None, com_hi=None, mass_weights=None,
-                 seed: int = 0):
+                 mass_grouping: str = "chain", seed: int = 0):
         super().__init__()
         cads = tuple(cads)
         if not cads:
@@ -202,8 +271,10 @@ class HybridNetwork(nn.Module):
                           out_scale=residual_scale) for name, n in dims.items()})
         else:
             self.nets = None
+        self.mass_grouping = mass_grouping
+        shared = dict.fromkeys(g["name"] for cad in cads for g in mass_groups(cad, mass_grouping) if g["shared"])
         self.mass_delta = nn.ParameterDict({
-            name: nn.Parameter(torch.zeros((), dtype=torch.float64)) for name in dims})
+            _key(name): nn.Parameter(torch.zeros((), dtype=torch.float64)) for name in shared})
         tm = _per_robot(total_mass, cads, "total_mass")
         lo = _per_robot(com_lo, cads, "com_lo")
         hi = _per_robot(com_hi, cads, "com_hi")
@@ -211,7 +282,7 @@ class HybridNetwork(nn.Module):
         self.robots = nn.ModuleDict({
             c.name: _HybridRobot(c, residual=self.residual, residual_scale=residual_scale, friction=friction,
                                  total_mass=tm[c.name], m_min_fraction=m_min_fraction, com_lo=lo[c.name],
-                                 com_hi=hi[c.name], mass_weights=mw[c.name], gen=gen)
+                                 com_hi=hi[c.name], mass_weights=mw[c.name], grouping=mass_grouping, gen=gen)
             for c in cads})
 
     def part(self, robot: str) -> _HybridRobot:
@@ -223,10 +294,11 @@ class HybridNetwork(nn.Module):
     def corrected_masses(self, robot: str) -> tuple[torch.Tensor, torch.Tensor]:
         """Projected group masses ``m̂`` (G,) kg and first moments at the neutral configuration (G, 3).
 
-        Groups: ``"base"`` (floating base) then the chains, in the robot's order (``part(robot).group_names``).
+        Groups: ``part(robot).group_names`` (:func:`mass_groups`: the trunk first on a floating base).
         """
         p = self.part(robot)
-        delta = torch.stack(([p.base_delta] if p.floating else []) + [self.mass_delta[n] for n in p.chain_names])
+        delta = torch.stack([self.mass_delta[_key(g["name"])] if g["shared"] else p.own_delta[_key(g["name"])]
+                             for g in p.groups])
         m_raw = p.m_cad * (1.0 + delta)
         h_raw = (1.0 + delta)[:, None] * p.h_cad_neutral
         m, h = p.projection(m_raw[None], h_raw[None], lo=p.com_lo, hi=p.com_hi)
@@ -354,23 +426,42 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
     def __init__(self, cads, *, width: int = 16, depth: int = 2, activation: str = "softplus",
                  residual: bool = True, residual_scale: float = 0.1, friction: bool = True,
                  total_mass=None, m_min_fraction: float = 0.2, com_lo=None, com_hi=None,
-                 mass_weights=None, seed: int = 0, training=None, freeze_chains: Sequence[str] = ()):
+                 mass_weights=None, mass_grouping: str = "chain", seed: int = 0, training=None,
+                 freeze_chains: Sequence[str] = ()):
         self.robots = (cads,) if hasattr(cads, "floating_base") else tuple(cads)
         self.freeze_chains = tuple(freeze_chains or ())
+        self.mass_grouping = mass_grouping
         self.width, self.depth, self.activation = width, depth, activation
         self.residual, self.residual_scale, self.friction = residual, residual_scale, friction
         self.total_mass, self.m_min_fraction = total_mass, m_min_fraction
         self.com_lo, self.com_hi, self.mass_weights = com_lo, com_hi, mass_weights
         self.seed, self.training = seed, training
-        self._chain_robots = {r.name: chain_prior_robots(r) for r in self.robots}
         self.module_ = self._build_module()
+        self._group_robots = {r.name: group_prior_robots(r, self.module_.part(r.name).groups) for r in self.robots}
         for name in self.freeze_chains:
             if name not in self.module_.chain_names:
                 raise unknown_name_error("chain", name, self.module_.chain_names, ConfigError)
             if self.module_.nets is not None:
                 for p in self.module_.nets[name].parameters():
                     p.requires_grad_(False)
-            self.module_.mass_delta[name].requires_grad_(False)
+            for key in self._shared_keys(name):
+                self.module_.mass_delta[key].requires_grad_(False)
+
+    def _shared_keys(self, chain: str) -> list[str]:
+        """``mass_delta`` keys of the shared mass groups that belong to ``chain``."""
+        keys = []
+        for part in self.module_.robots.values():
+            for g in part.groups:
+                if g["shared"] and g["chain"] == chain and _key(g["name"]) not in keys:
+                    keys.append(_key(g["name"]))
+        return keys
+
+    def _joint_scales(self, robot: str) -> dict[int, float]:
+        """Pinocchio joint (body) id -> mass scale ``s`` of its group."""
+        p = self.module_.part(robot)
+        with torch.no_grad():
+            s = self.module_.mass_scales(robot).detach().numpy()
+        return {j: float(s[k]) for k, g in enumerate(p.groups) for j in g["joint_ids"]}
 
     def load_chains(self, source, chains: Sequence[str] | None = None) -> "HybridModel":
         """Copy chain residual networks and mass corrections by name from another hybrid or a saved folder.
@@ -389,13 +480,14 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
         m = self.module_
         copied = []
         for name in (m.chain_names if chains is None else tuple(chains)):
-            key = f"mass_delta.{name}"
-            if key not in state:
+            keys = self._shared_keys(name)
+            if not keys or any(f"mass_delta.{k}" not in state for k in keys):
                 if chains is not None:
-                    raise ConfigError(f"source has no chain {name!r}")
+                    raise ConfigError(f"source has no chain {name!r} (with the same mass groups)")
                 continue
             with torch.no_grad():
-                m.mass_delta[name].copy_(state[key])
+                for k in keys:
+                    m.mass_delta[k].copy_(state[f"mass_delta.{k}"])
             if m.nets is not None:
                 prefix = f"nets.{name}."
                 m.nets[name].load_state_dict({k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)})
@@ -420,14 +512,15 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
                 "activation": self.activation, "residual": self.residual, "residual_scale": self.residual_scale,
                 "friction": self.friction, "total_mass": clean(self.total_mass),
                 "m_min_fraction": self.m_min_fraction, "com_lo": clean(self.com_lo), "com_hi": clean(self.com_hi),
-                "mass_weights": clean(self.mass_weights), "seed": self.seed,
+                "mass_weights": clean(self.mass_weights), "mass_grouping": self.mass_grouping, "seed": self.seed,
                 "freeze_chains": list(self.freeze_chains)}
 
     def _build_module(self) -> HybridNetwork:
         return HybridNetwork(self.robots, width=self.width, depth=self.depth, activation=self.activation,
                              residual=self.residual, residual_scale=self.residual_scale, friction=self.friction,
                              total_mass=self.total_mass, m_min_fraction=self.m_min_fraction, com_lo=self.com_lo,
-                             com_hi=self.com_hi, mass_weights=self.mass_weights, seed=self.seed)
+                             com_hi=self.com_hi, mass_weights=self.mass_weights,
+                             mass_grouping=self.mass_grouping, seed=self.seed)
 
     def _cad(self, robot: str | None, nq: int | None = None):
         if robot is not None:
@@ -450,7 +543,7 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
         """
         cad = self._cad(robot)
         p = self.module_.part(robot)
-        robots = [cad] + [self._chain_robots[robot][n] for n in p.group_names]
+        robots = [cad] + [self._group_robots[robot][n] for n in p.group_names]
         out = {}
         if split:
             parts = {"inertial": [], "coriolis": [], "gravity": []}
@@ -547,13 +640,10 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
         cad = self._cad(robot, np.shape(q)[-1])
         q = as_batch(q, cad.nq, "q")
         m = self.module_
-        p = m.part(cad.name)
-        with torch.no_grad():
-            s = m.mass_scales(cad.name).detach().numpy()
-            H = cad.mass_matrix(q)
-            for k, name in enumerate(p.group_names):
-                H = H + (s[k] - 1.0) * self._chain_robots[cad.name][name].mass_matrix(q)
-            if m.residual:
+        # rigid-body dynamics are linear in the inertial parameters: H_CAD + Σ(s−1)H_g = H of the scaled robot
+        H = scaled_robot(cad, self._joint_scales(cad.name)).mass_matrix(q)
+        if m.residual:
+            with torch.no_grad():
                 qj = torch.as_tensor(q[:, (7 if cad.floating_base else 0):])
                 H = H + m.residual_mass_matrix(cad.name, qj).detach().numpy()
         return H
@@ -569,8 +659,19 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
         p = self.module_.part(cad.name)
         with torch.no_grad():
             m = self.module_.corrected_masses(cad.name)[0].detach().numpy()
-        out = {n: float(m[k]) for k, n in enumerate(p.group_names)}
+        out = {c.name: 0.0 for c in cad.all_chains}
+        for k, g in enumerate(p.groups):
+            out[g["chain"]] += float(m[k])
         return out
+
+    def group_masses(self, robot: str | None = None) -> dict[str, float]:
+        """Corrected (projected) mass of every mass group (chains, or bodies with ``mass_grouping="body"``)."""
+        self._check_fitted()
+        cad = self._cad(robot, self.robots[0].nq if robot is None and len(self.robots) == 1 else None)
+        p = self.module_.part(cad.name)
+        with torch.no_grad():
+            m = self.module_.corrected_masses(cad.name)[0].detach().numpy()
+        return {n: float(m[k]) for k, n in enumerate(p.group_names)}
 
     def chain_inertia(self, q, robot: str | None = None) -> dict:
         """Per-chain composite inertia (base frame) of the corrected model.
@@ -583,11 +684,10 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
         r = self._cad(robot, np.shape(q)[-1])
         qb = as_batch(q, r.nq, "q")
         single = np.ndim(q) == 1
-        cad = r.chain_inertia(qb)
+        cad = scaled_robot(r, self._joint_scales(r.name)).chain_inertia(qb)
         m = self.module_
         p = m.part(r.name)
         with torch.no_grad():
-            s = m.mass_scales(r.name).detach().numpy()
             extra = {}
             if m.residual and r.floating_base:
                 R = m.residual_factor(r.name, torch.as_tensor(qb[:, 7:])).detach().numpy()
@@ -599,11 +699,9 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
                 extra["base"] = np.einsum("bni,bnj->bij", B, B)
         out = {}
         for name, ci in cad.items():
-            sk = s[p.group_names.index(name)]
-            inertia = sk * ci.rotational_inertia + extra.get(name, 0.0)
-            mass, h = sk * ci.mass, sk * ci.first_moment
-            out[name] = (ChainInertia(mass[0], h[0], inertia[0]) if single
-                         else ChainInertia(mass, h, inertia))
+            inertia = ci.rotational_inertia + extra.get(name, 0.0)
+            out[name] = (ChainInertia(ci.mass[0], ci.first_moment[0], inertia[0]) if single
+                         else ChainInertia(ci.mass, ci.first_moment, inertia))
         return out
 
     def export(self, robot: str | None = None):
@@ -614,11 +712,11 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
         r = self._cad(robot, self.robots[0].nq if robot is None and len(self.robots) == 1 else None)
         m = self.module_
         p = m.part(r.name)
+        scales = self._joint_scales(r.name)
         with torch.no_grad():
-            s = m.mass_scales(r.name).detach().numpy()
             params = r.inertial_parameters().copy()
-            for c in r.all_chains:
-                params[list(c.body_indices)] *= s[p.group_names.index(c.name)]
+            for j, sj in scales.items():
+                params[j - 1] *= sj
             nets = {}
             if m.residual:
                 for name in p.chain_names:
