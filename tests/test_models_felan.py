@@ -61,7 +61,8 @@ def test_jvp_coriolis_equals_full_jacobian(robots, rng, modular):
     out = net.terms("b1_z1", q, v, a)
     for b in range(3):
         Hfun = lambda x: net.composite_terms("b1_z1", x[None])["H"][0]  # noqa: E731
-        dH = jacobian(Hfun, q[b, 7:], vectorize=True, strategy="forward-mode")  # (nv, nv, n_j): never built by the models
+        # (nv, nv, n_j): the tensor the models never build
+        dH = jacobian(Hfun, q[b, 7:], vectorize=True, strategy="forward-mode")
         H = Hfun(q[b, 7:])
         cor = torch.einsum("ijk,k,j->i", dH, v[b, 6:], v[b])
         cor[6:] -= 0.5 * torch.einsum("i,ijk,j->k", v[b], dH, v[b])

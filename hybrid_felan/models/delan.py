@@ -84,7 +84,10 @@ class DeLaNNetwork(nn.Module):
         out = self.net(q)
         L = tril_from_vector(out[..., :-1], self.n_dof, diag=nn.functional.softplus)
         Lt = L.transpose(-1, -2)
-        prod = lambda x: torch.einsum("bij,bj->bi", L, torch.einsum("bij,bj->bi", Lt, x)) + self.diag_eps * x  # noqa: E731
+
+        def prod(x):
+            return torch.einsum("bij,bj->bi", L, torch.einsum("bij,bj->bi", Lt, x)) + self.diag_eps * x
+
         return prod(v), prod(a), out[..., -1]
 
     def terms(self, q, v, a, *, create_graph: bool = False, separate: bool = True) -> dict[str, torch.Tensor]:

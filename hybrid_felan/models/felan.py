@@ -31,7 +31,6 @@ Gravity follows from ``m`` and ``h``: ``P = −gᵀ(m p_B + R_B h(q))``, so the 
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -281,7 +280,6 @@ class FeLaNNetwork(nn.Module):
         part = self.robots[robot]
         B = qj.shape[0]
         dt = qj.dtype
-        eye3 = torch.eye(3, dtype=dt)
         outs = self._chain_outputs(lay, qj)
         chains = {}
         if self.modular:

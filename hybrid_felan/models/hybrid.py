@@ -148,7 +148,8 @@ def residual_layout(cad) -> list[dict]:
     nb = 6 if cad.floating_base else 0
     nq0 = 7 if cad.floating_base else 0
     if cad.nq - nq0 != cad.nv - nb:
-        raise ConfigError(f"the hybrid needs one position coordinate per joint; {cad.name} has nq={cad.nq}, nv={cad.nv}")
+        raise ConfigError(f"the hybrid needs one position coordinate per joint; {cad.name} has nq={cad.nq}, "
+                          f"nv={cad.nv}")
     out = []
     for c in cad.chains:
         js = slice(c.v_slice.start - nb, c.v_slice.stop - nb)
@@ -725,6 +726,7 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
             base_factor = None if p.base_factor is None else p.base_factor.detach().numpy().copy()
             coulomb = viscous = None
             if p.friction is not None:
-                coulomb, viscous = p.friction.coulomb.detach().numpy().copy(), p.friction.viscous.detach().numpy().copy()
+                coulomb = p.friction.coulomb.detach().numpy().copy()
+                viscous = p.friction.viscous.detach().numpy().copy()
         return HybridEvaluator(r, inertial_parameters=params, networks=nets, activation=self.activation,
                                base_factor=base_factor, coulomb=coulomb, viscous=viscous)
