@@ -13,8 +13,8 @@ from .excitation_design import (
     ExcitationLimits, FourierTrajectory, design_excitation, regressor_condition, sample_dataset, trajectory_states,
 )
 from .identifiability import BaseParameters, Identifiability, QuantityFlag, analyse, flag_quantity
-from .identification import DEFAULT_PAYLOAD_BOX, CalibrationResult, identify
-from .jobs import calibrate_arm_on_quadruped, calibrate_payload
+from .identification import DEFAULT_PAYLOAD_BOX, CalibrationResult, InconsistentPriorWarning, identify
+from .jobs import calibrate_arm_on_quadruped, calibrate_payload, transfer_bodies
 from .regressor import FreeSpec, ParameterLayout, StackedRegressor, build_regressor, parse_free, payload_map, predict_torque
 from .report import LEARNED_LOADERS, compare, load_learned_model, register_learned_loader
 from .solver import PSD_METHODS, Certificate, ConsistentLeastSquares, IdentificationError, SolverSettings
@@ -24,7 +24,8 @@ __all__ = [
     "Box", "ConsistencyReport", "LinearConstraint", "body_constraints", "check_parameters", "collision_boxes",
     "ExcitationLimits", "FourierTrajectory", "design_excitation", "regressor_condition", "sample_dataset",
     "trajectory_states", "BaseParameters", "Identifiability", "QuantityFlag", "analyse", "flag_quantity",
-    "DEFAULT_PAYLOAD_BOX", "CalibrationResult", "identify", "calibrate_arm_on_quadruped", "calibrate_payload",
+    "DEFAULT_PAYLOAD_BOX", "CalibrationResult", "InconsistentPriorWarning", "identify", "calibrate_arm_on_quadruped",
+    "calibrate_payload", "transfer_bodies",
     "FreeSpec", "ParameterLayout", "StackedRegressor", "build_regressor", "parse_free", "payload_map",
     "predict_torque", "LEARNED_LOADERS", "compare", "load_learned_model", "register_learned_loader", "PSD_METHODS",
     "Certificate", "ConsistentLeastSquares", "IdentificationError", "SolverSettings", "read_link_inertials",

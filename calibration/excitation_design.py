@@ -182,8 +182,12 @@ def _scaled(a, b, q0, freq, amp, vmax, amax, t_eval):
     return FourierTrajectory(freq, q0, a * s[:, None], b * s[:, None])
 
 
-def regressor_condition(robot: RobotModel, free: FreeSpec, q, v, a) -> float:
-    """Condition number of the column-normalised regressor of the free columns at samples (q, v, a)."""
+def regressor_condition(robot: RobotModel, free: FreeSpec, q, v, a, *, rank_revealing: bool = True) -> float:
+    """Condition number of the column-normalised regressor of the free columns at samples (q, v, a).
+
+    With ``rank_revealing`` the ratio is over the singular values above ``1e-9·σ_max`` (the base parameters),
+    so free sets with structurally unidentifiable combinations still get a finite figure.
+    """
     layout = ParameterLayout(robot.name, robot.body_names, robot.joint_names, free.payload)
     idx = layout.free_indices(free)
     attach = payload_attachment(robot, free.payload) if free.payload else None
@@ -192,6 +196,8 @@ def regressor_condition(robot: RobotModel, free: FreeSpec, q, v, a) -> float:
     if np.any(norms == 0):
         return np.inf
     s = np.linalg.svd(y / norms, compute_uv=False)
+    if rank_revealing:
+        s = s[s > 1e-9 * s[0]]  # structurally unidentifiable directions (regrouped parameters) excluded
     return float(s[0] / s[-1]) if s[-1] > 0 else np.inf
 
 

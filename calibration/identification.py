@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import time
+import warnings
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -25,7 +26,12 @@ from .identifiability import Identifiability, analyse, flag_quantity
 from .regressor import FreeSpec, ParameterLayout, build_regressor, payload_attachment, payload_map, predict_torque
 from .solver import Block, Certificate, ConsistentLeastSquares, SolverSettings
 
-__all__ = ["CalibrationResult", "identify", "DEFAULT_PAYLOAD_BOX", "RESULT_FORMAT"]
+__all__ = ["CalibrationResult", "identify", "DEFAULT_PAYLOAD_BOX", "RESULT_FORMAT", "InconsistentPriorWarning"]
+
+
+class InconsistentPriorWarning(UserWarning):
+    """The prior (CAD) has bodies whose inertia is not realisable inside their geometry (reported in the
+    result's ``cad_consistency`` as well)."""
 
 RESULT_FORMAT = "hybrid_felan.calibration/1"
 DEFAULT_PAYLOAD_BOX = Box((-0.25, -0.25, -0.25), (0.25, 0.25, 0.25))
@@ -386,6 +392,9 @@ def identify(
     rmse = np.sqrt(np.mean(res ** 2, axis=0)) / np.where(w > 0, w, 1.0)
     rmse[w == 0] = np.nan
     cad_report = check_parameters(robot.body_names, theta_prior[layout.inertial], boxes, mass_min=0.0)
+    if not cad_report.consistent:
+        warnings.warn(f"{robot.name}: prior (CAD) inertial parameters not physically consistent with their "
+                      f"geometry: {cad_report.summary()}", InconsistentPriorWarning, stacklevel=2)
     timings = {"setup": t_boxes - t0, "boxes": t_box_done - t_boxes, "regressor": t_reg - t_box_done, "qr": t_qr - t_reg, "solve": t_solve - t_qr,
                "identifiability": t_ident - t_solve, "total": time.perf_counter() - t0}
     return CalibrationResult(

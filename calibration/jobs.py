@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import numpy as np
+
+from hybrid_felan.errors import ConfigError
 from hybrid_felan.robots import RobotModel
 
 from .constraints import Box
@@ -9,7 +12,37 @@ from .identification import CalibrationResult, identify
 from .regressor import parse_free
 from .solver import SolverSettings
 
-__all__ = ["calibrate_payload", "calibrate_arm_on_quadruped"]
+__all__ = ["calibrate_payload", "calibrate_arm_on_quadruped", "transfer_bodies"]
+
+
+def transfer_bodies(earlier: CalibrationResult, robot: RobotModel, *, bodies=None) -> np.ndarray:
+    """(n_bodies, 10) prior of ``robot``: its CAD bodies, with the bodies of an earlier calibration (of this or
+    another robot, e.g. ``b1`` for ``b1_z1``) matched by joint name.
+
+    Parameters
+    ----------
+    earlier : CalibrationResult
+    robot : RobotModel
+    bodies : iterable of str, optional
+        Bodies to take (default: every body of the earlier calibration's chains except the floating base,
+        whose trunk differs between the robots).
+
+    Raises
+    ------
+    ConfigError
+        A requested body is missing from either robot.
+    """
+    params = robot.inertial_parameters()
+    earlier_params = earlier.merged_parameters()
+    names = list(earlier.layout.body_names)
+    if bodies is None:
+        base = robot.base.joint_names[0] if robot.base is not None else None
+        bodies = [b for b in names if b in robot.body_names and b != base]
+    for b in bodies:
+        if b not in names or b not in robot.body_names:
+            raise ConfigError(f"body {b!r} is not in both {earlier.robot!r} and {robot.name!r}")
+        params[robot.body_names.index(b)] = earlier_params[names.index(b)]
+    return params
 
 
 def calibrate_payload(robot: RobotModel, data, frame: str, *, prior: CalibrationResult | None = None,
@@ -51,9 +84,10 @@ def calibrate_arm_on_quadruped(robot: RobotModel, data, *, arm: str = "arm", leg
     arm : str
         The arm chain's name.
     legs_from : CalibrationResult, optional
-        An earlier calibration of the legs (same robot layout: e.g. a ``b1`` calibration transferred to
-        ``b1_z1`` bodies); default the CAD legs.
+        An earlier calibration of the legs — of this robot or of the quadruped alone (``b1`` for ``b1_z1``):
+        its non-base bodies are matched by joint name (:func:`transfer_bodies`); default the CAD legs.
     """
     tokens = [f"chain:{arm}"] + (["bodies:" + robot.base.joint_names[0]] if include_mount and robot.base else [])
     free = parse_free(robot, tokens)
-    return identify(robot, data, free, prior=legs_from, weights=weights, settings=settings, total_mass=total_mass)
+    prior = None if legs_from is None else transfer_bodies(legs_from, robot)
+    return identify(robot, data, free, prior=prior, weights=weights, settings=settings, total_mass=total_mass)

@@ -91,3 +91,31 @@ def test_calibrate_and_compare_commands(panda_case, tmp_path, capsys):
     assert "robot 'panda'" in capsys.readouterr().err
     with pytest.raises(ConfigError, match="family"):
         load_learned_model(f"delan:{tmp_path / 'learned.json'}", panda)
+
+
+def test_arm_on_quadruped_with_legs_from_b1_calibration():
+    from calibration import calibrate_arm_on_quadruped, transfer_bodies
+
+    b1, b1_z1 = RobotModel.from_name("b1"), RobotModel.from_name("b1_z1")
+    true_b1 = make_true_robot(b1, seed=11, coulomb=0.1, viscous=0.02)
+    free_b1 = parse_free(b1, "all")
+    traj, _ = design_excitation(b1, free_b1, seed=2, n_candidates=1, base_frequency=0.2)
+    legs = identify(b1, sample_dataset(true_b1, traj, duration=4.0, rate=25.0, noise=0.0, seed=0), free_b1)
+    prior = transfer_bodies(legs, b1_z1)
+    leg_rows = [b1_z1.body_names.index(n) for n in b1.body_names[1:]]
+    np.testing.assert_array_equal(prior[leg_rows], legs.merged_parameters()[1:])
+    np.testing.assert_array_equal(prior[0], b1_z1.inertial_parameters()[0])  # trunk stays CAD (mount differs)
+    true = make_true_robot(b1_z1, seed=12, perturb_bodies=("root_joint",) + b1_z1.chain("arm").joint_names)
+    traj2, _ = design_excitation(b1_z1, parse_free(b1_z1, "chain:arm"), seed=3, n_candidates=1, base_frequency=0.2)
+    data = sample_dataset(true, traj2, duration=3.0, rate=25.0, noise=0.01, seed=1)
+    res = calibrate_arm_on_quadruped(b1_z1, data, legs_from=legs)
+    assert np.array_equal(res.parameters[leg_rows], prior[leg_rows])  # legs held bit-exactly
+    assert res.certificate.consistent and not res.flag("chain:arm.mass")["identified"]
+
+
+def test_inconsistent_prior_warns(panda_case):
+    from calibration import InconsistentPriorWarning
+
+    panda, _, free, data = panda_case
+    with pytest.warns(InconsistentPriorWarning, match="panda_joint1"):
+        identify(panda, data, free)
