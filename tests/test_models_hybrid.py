@@ -195,10 +195,11 @@ def test_fit_recovers_scaled_chain_masses(robots, rng):
     truth = robot.with_inertial_parameters(params)
     data = random_state_dataset(robot, 512, rng, truth=truth, v_scale=0.5)
     cfg = TrainingConfig(epochs=40, batch_size=256, lr=1e-2, seed=0)
-    model = HybridModel(robot, residual=False, friction=False, training=cfg).fit(data)
     m_cad = float(robot.chain_inertia(robot.neutral())["arm"].mass)
-    assert abs(model.chain_masses()["arm"] / m_cad - 1.3) < 0.05
-    assert model.history_.train_loss[-1] < 0.1 * model.history_.train_loss[0]
+    for grouping in ("chain", "body"):
+        model = HybridModel(robot, residual=False, friction=False, mass_grouping=grouping, training=cfg).fit(data)
+        assert abs(model.chain_masses()["arm"] / m_cad - 1.3) < 0.05, grouping
+        assert model.history_.train_loss[-1] < 0.1 * model.history_.train_loss[0]
 
 
 def test_multi_robot_hybrid_shares_chain_residuals(robots, rng):

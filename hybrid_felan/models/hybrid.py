@@ -572,7 +572,7 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
         parts = data.parts if isinstance(data, DatasetCollection) else (data,)
         nq = max(r.nq for r in self.robots)
         nv = max(r.nv for r in self.robots)
-        K = max(len(r.all_chains) for r in self.robots)
+        K = max(len(p.groups) for p in self.module_.robots.values())
         cols = {k: [] for k in ("q", "v", "a", "tau", "cad_rnea", "chain_rnea", "robot", "trajectory")}
         offset = 0
         names = [r.name for r in self.robots]
