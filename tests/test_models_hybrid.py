@@ -252,3 +252,17 @@ def test_body_grouping_chain_masses_are_sums_of_bodies(robots):
     ci = model.chain_inertia(robot.neutral())
     for c in robot.all_chains:
         assert abs(float(ci[c.name].mass) - chains[c.name]) < 1e-9
+
+
+def test_mass_prior_term(robots, rng):
+    robot = robots["b1"]
+    data = random_state_dataset(robot, 16, rng)
+    losses = []
+    for weight in (0.0, 2.0):
+        model = _perturbed(robot, seed=7, mass_grouping="body", mass_prior=weight)
+        loss, logs = model.module_.loss(model.tensors(data))
+        losses.append(float(loss))
+    deltas = [float(p) for p in model.module_.mass_delta.values()]
+    deltas += [float(p) for part in model.module_.robots.values() for p in part.own_delta.values()]
+    assert logs["mass_prior"] == pytest.approx(np.mean(np.square(deltas)), rel=1e-12)
+    assert losses[1] - losses[0] == pytest.approx(2.0 * np.mean(np.square(deltas)), rel=1e-9)

@@ -236,14 +236,21 @@ class HybridNetwork(nn.Module):
         Projection weights of the masses.
     mass_grouping : {"chain", "body"}
         One mass scale per chain (and the trunk), or one per body (see :func:`mass_groups`).
+    mass_prior : float
+        Weight of ``mean_k δ_k²`` in the loss: pulls the relative mass corrections towards the CAD masses,
+        which fixes the directions the torques cannot identify (e.g. mass moved between the trunk and a
+        chain's first body) and barely moves the identifiable ones.
     seed : int
     """
 
     def __init__(self, cads, *, width: int = 16, depth: int = 2, activation: str = "softplus",
                  residual: bool = True, residual_scale: float = 0.1, friction: bool = True,
                  total_mass=None, m_min_fraction: float = 0.2, com_lo=None, com_hi=None, mass_weights=None,
-                 mass_grouping: str = "chain", seed: int = 0):
+                 mass_grouping: str = "chain", mass_prior: float = 0.0, seed: int = 0):
         super().__init__()
+        if not mass_prior >= 0:
+            raise ConfigError(f"mass_prior must be >= 0, got {mass_prior!r}")
+        self.mass_prior = float(mass_prior)
         cads = tuple(cads)
         if not cads:
             raise ConfigError("the hybrid model needs at least one CAD robot")
@@ -401,7 +408,13 @@ class HybridNetwork(nn.Module):
             sse = sse + (((pred - tau) / scale) ** 2).sum()
             count += q.shape[0] * p.nv
         torque = sse / count
-        return torque, {"torque": float(torque.detach())}
+        logs = {"torque": float(torque.detach())}
+        if self.mass_prior > 0:
+            deltas = list(self.mass_delta.values()) + [d for p in self.robots.values() for d in p.own_delta.values()]
+            prior = torch.stack(deltas).pow(2).mean().to(torque.dtype)
+            logs["mass_prior"] = float(prior.detach())
+            return torque + self.mass_prior * prior, logs
+        return torque, logs
 
     @staticmethod
     def loss_fn(module: "HybridNetwork", batch: dict):
@@ -427,11 +440,11 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
     def __init__(self, cads, *, width: int = 16, depth: int = 2, activation: str = "softplus",
                  residual: bool = True, residual_scale: float = 0.1, friction: bool = True,
                  total_mass=None, m_min_fraction: float = 0.2, com_lo=None, com_hi=None,
-                 mass_weights=None, mass_grouping: str = "chain", seed: int = 0, training=None,
-                 freeze_chains: Sequence[str] = ()):
+                 mass_weights=None, mass_grouping: str = "chain", mass_prior: float = 0.0, seed: int = 0,
+                 training=None, freeze_chains: Sequence[str] = ()):
         self.robots = (cads,) if hasattr(cads, "floating_base") else tuple(cads)
         self.freeze_chains = tuple(freeze_chains or ())
-        self.mass_grouping = mass_grouping
+        self.mass_grouping, self.mass_prior = mass_grouping, mass_prior
         self.width, self.depth, self.activation = width, depth, activation
         self.residual, self.residual_scale, self.friction = residual, residual_scale, friction
         self.total_mass, self.m_min_fraction = total_mass, m_min_fraction
@@ -513,7 +526,8 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
                 "activation": self.activation, "residual": self.residual, "residual_scale": self.residual_scale,
                 "friction": self.friction, "total_mass": clean(self.total_mass),
                 "m_min_fraction": self.m_min_fraction, "com_lo": clean(self.com_lo), "com_hi": clean(self.com_hi),
-                "mass_weights": clean(self.mass_weights), "mass_grouping": self.mass_grouping, "seed": self.seed,
+                "mass_weights": clean(self.mass_weights), "mass_grouping": self.mass_grouping,
+                "mass_prior": self.mass_prior, "seed": self.seed,
                 "freeze_chains": list(self.freeze_chains)}
 
     def _build_module(self) -> HybridNetwork:
@@ -521,7 +535,7 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
                              residual=self.residual, residual_scale=self.residual_scale, friction=self.friction,
                              total_mass=self.total_mass, m_min_fraction=self.m_min_fraction, com_lo=self.com_lo,
                              com_hi=self.com_hi, mass_weights=self.mass_weights,
-                             mass_grouping=self.mass_grouping, seed=self.seed)
+                             mass_grouping=self.mass_grouping, mass_prior=self.mass_prior, seed=self.seed)
 
     def _cad(self, robot: str | None, nq: int | None = None):
         if robot is not None:
