@@ -281,6 +281,8 @@ def main(argv=None) -> int:
     parser.add_argument("--progress", action="store_true")
     parser.add_argument("--merge", action="store_true",
                         help="keep the rows already in --output that succeeded with the same config (run rows in parts)")
+    parser.add_argument("--merge-from", type=Path, nargs="*", default=(),
+                        help="also keep the successful rows of these results files (same config and seed)")
     parser.add_argument("--output", type=Path, default=RESULTS_JSON)
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
@@ -301,10 +303,13 @@ def main(argv=None) -> int:
         print(f"  identifiability {k} (null-space component of each chain mass, 0 = identified): {named}")
     rows = {"CAD model (reference)": cad_score(trues, tests)}
     previous = {}
-    if args.merge and args.output.exists():
-        old = json.loads(args.output.read_text())
+    sources = ([args.output] if args.merge and args.output.exists() else []) + list(args.merge_from)
+    for source in sources:
+        old = json.loads(Path(source).read_text())
         if old.get("config") == cfg and old.get("seed") == args.seed:
-            previous = {k: v for k, v in old["rows"].items() if "error" not in v}
+            previous.update({k: v for k, v in old["rows"].items() if "error" not in v and k != "CAD model (reference)"})
+        else:
+            print(f"  {source}: other config or seed, not merged", flush=True)
     for name, (factory, which) in build_models(trues, cfg, args.seed, args.budget, args.progress).items():
         if name in previous and not (args.rows and any(s in name for s in args.rows)):
             rows[name] = previous[name]
