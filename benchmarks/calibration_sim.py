@@ -76,7 +76,6 @@ def b1_z1_arm(quick: bool, seed: int) -> dict:
         reg = build_regressor(robot, data, free, res.prior, weights=1.0 / noise)
         ident = analyse(reg.A, reg.names)
         theta_true = res.layout.full_vector(true.true_parameters(), None, true.coulomb, true.viscous)
-        arm_cols = np.array([i for i, n in enumerate(reg.names) if n.split(".")[0] in arm or n.startswith("root_joint")])
         beta_t = ident.base(theta_true[res.free_indices])
         beta_i = ident.base(res.theta[res.free_indices])
         inertial = np.array([not (n.startswith("coulomb") or n.startswith("viscous") or n.startswith("offset"))
@@ -89,6 +88,9 @@ def b1_z1_arm(quick: bool, seed: int) -> dict:
             "base_parameters": int(inertial.sum()), "base_rel_error_norm": float(
                 np.linalg.norm((beta_i - beta_t)[inertial]) / np.linalg.norm(beta_t[inertial])),
             "base_rel_error_median": float(np.median(rel)), "base_rel_error_max": float(rel.max()),
+            "base_within_1pct_fraction": float(np.mean(rel <= 0.01)),
+            # per base parameter, error relative to the largest base parameter of its body (scale-aware)
+            "base_error_over_body_scale_max": float(_body_scaled_max(ident.base.names, beta_i, beta_t, inertial)),
             "validation_rmse_over_noise_max": float(ratio.max()), "validation_rmse_over_noise_mean": float(ratio.mean()),
             "consistent": res.certificate.consistent, "status": res.certificate.status,
             "time_s": res.timings["total"], "objective": res.certificate.objective,
@@ -96,9 +98,17 @@ def b1_z1_arm(quick: bool, seed: int) -> dict:
             "arm_mass_identified": res.flag("chain:arm.mass")["identified"],
             "trunk_mass_identified": res.flag("root_joint.mass")["identified"],
         }
-        del arm_cols
     return {"robot": "b1_z1", "free": "chain:arm + trunk (mount)", "samples": len(data), "excitation_condition": cond,
             "methods": rows}
+
+
+def _body_scaled_max(names, beta_i, beta_t, inertial) -> float:
+    body = np.array([n.split(".")[0] for n in names])
+    worst = 0.0
+    for b in np.unique(body[inertial]):
+        sel = inertial & (body == b)
+        worst = max(worst, float(np.abs(beta_i - beta_t)[sel].max() / np.abs(beta_t[sel]).max()))
+    return worst
 
 
 def b1_z1_all(quick: bool, seed: int) -> dict:
@@ -134,11 +144,12 @@ def main(argv=None) -> int:
               f"{r['time_s']:>7.3f} {r['objective']:>12.6g}")
     out["b1_z1_arm"] = a = b1_z1_arm(args.quick, args.seed)
     print(f"(2) b1_z1 arm + mount, {a['samples']} samples")
-    print(f"    {'method':<13} {'#base':>5} {'base err norm':>13} {'median':>9} {'max':>9} {'val RMSE/noise max':>18} "
-          f"{'mean':>6} {'consistent':>10} {'time s':>7}")
+    print(f"    {'method':<13} {'#base':>5} {'base err norm':>13} {'median':>9} {'max':>9} {'<=1%':>6} {'body-scaled':>11} "
+          f"{'val RMSE/noise max':>18} {'mean':>6} {'consistent':>10} {'time s':>7}")
     for m, r in a["methods"].items():
         print(f"    {m:<13} {r['base_parameters']:>5} {r['base_rel_error_norm']:>13.2e} {r['base_rel_error_median']:>9.2e} "
-              f"{r['base_rel_error_max']:>9.2e} {r['validation_rmse_over_noise_max']:>18.3f} "
+              f"{r['base_rel_error_max']:>9.2e} {r['base_within_1pct_fraction']:>6.2f} "
+              f"{r['base_error_over_body_scale_max']:>11.2e} {r['validation_rmse_over_noise_max']:>18.3f} "
               f"{r['validation_rmse_over_noise_mean']:>6.3f} {str(r['consistent']):>10} {r['time_s']:>7.3f}")
     r = a["methods"]["lmi"]
     print(f"    flags: total mass identified {r['total_mass_identified']}, arm chain mass {r['arm_mass_identified']}, "

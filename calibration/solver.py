@@ -2,7 +2,7 @@
 
 Problem (x the free columns of θ, see ``regressor``)::
 
-    min_x  ½‖A x − b‖² + ½ Σ_i ρ_i (x_i − x_prior,i)²,   ρ_i = λ·(AᵀA)_ii   (scale-free ridge towards CAD)
+    min_x  ½‖A x − b‖² + ½ Σ_i ρ_i (x_i − x_prior,i)²,   ρ_i = λ·max((AᵀA)_ii, 1e-6·mean)  (ridge towards CAD)
     s.t.   c_k · π_block ≤ d_k         (mass, CoM in box, mass in box: ``constraints``)
            Σ masses = M                (optional known total mass)
            f_c, f_v ≥ 0                (friction)
@@ -10,23 +10,32 @@ Problem (x the free columns of θ, see ``regressor``)::
 
 The semidefinite constraint is carried by QPs in one of two ways (``method``):
 
-``"lmi"``
+``"lmi"`` (default)
     Inner linear approximation re-centred: with ``L Lᵀ = J_c`` the current centre, require
     ``M = L⁻¹ J(π) L⁻ᵀ`` diagonally dominant (``M_ii ≥ Σ_j |M_ij|``, 32 linear rows per body without extra
     variables). DD ⊂ PSD, so every iterate is consistent; the DD cone around the last solution contains it,
-    so the objective does not increase when re-centring.
+    so re-centring does not increase the objective. The rows are added only to blocks that are not PSD at
+    a solution (the first QP has the linear constraints only), then re-centred at each solution until the
+    objective changes by less than ``tolerance`` (relative).
 ``"log_cholesky"``
     Gauss-Newton on log-Cholesky parameters θ (``J = U Uᵀ``, consistent by construction; Pinocchio's
-    ``LogCholeskyParameters``): each step a QP in Δθ with a box trust region, linear constraints linearised;
-    a step is accepted when it decreases the objective and keeps the linear constraints within tolerance.
+    ``LogCholeskyParameters``), started from the unconstrained solution with its pseudo-inertias clipped and
+    its linear constraints restored: each step a box QP in Δθ (the trust region), linear constraints
+    linearised; a step is accepted when it decreases the objective and keeps the linear constraints within
+    ``feasibility_tolerance`` (after a projection onto them when needed).
 
-proxsuite is used as DESIGN.md says: box bounds by keyword, warm start only through its own options,
-``max_iter_in`` capped, infeasibility tolerances 1e-9.
+Both finish with a polish: a block left slightly outside ``J ⪰ 0`` by the QP tolerance is moved towards its
+strictly consistent centre by the smallest step that makes it PSD. On the benchmarks (see
+``benchmarks/calibration_sim.py``) the two agree when the constraints are inactive; with active constraints
+the LMI method reaches an equal or lower objective several times faster, so it is the default.
+
+proxsuite is used as DESIGN.md says: box bounds by keyword, no explicit warm start, ``max_iter_in`` capped,
+infeasibility tolerances 1e-9; ``rho = 1e-7`` (its default 1e-5 needed ~30x more iterations here).
 """
 
 from __future__ import annotations
 
-import time
+import logging
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -43,9 +52,7 @@ __all__ = ["SolverSettings", "Block", "ConsistentLeastSquares", "Certificate", "
 
 PSD_METHODS = ("lmi", "log_cholesky")
 _INF = 1e20
-_DEBUG = False
-_WARM = False
-_TR_ROWS = False
+_LOG = logging.getLogger(__name__)
 
 
 class IdentificationError(HybridFelanError, RuntimeError):
@@ -418,9 +425,7 @@ class ConsistentLeastSquares:
                 break
             x = S * sol.x
             fx = self.objective(x)
-            if _DEBUG:
-                print(f"LMI {it}: f {fx:.10g} {sol.status} {sol.iterations} it, DD on {len(active)} blocks, "
-                      f"max row violation {(C @ sol.x - u).max() if C is not None else 0:.3g}")
+            _LOG.debug("LMI %d: f %.10g %s %d it, DD on %d blocks", it, fx, sol.status, sol.iterations, len(active))
             newly = [k for k, blk in enumerate(self.blocks) if k not in active
                      and np.linalg.eigvalsh(pseudo_inertia(x[blk.indices])).min() < 0.0]
             if newly:
@@ -560,19 +565,12 @@ class ConsistentLeastSquares:
                 Ex = np.array([c for c, _ in self.equalities])
                 E = Ex @ G
                 f = np.array([v for _, v in self.equalities]) - Ex @ x
-            if _TR_ROWS:  # trust region as inequality rows
-                tr_rows = np.eye(self.n)[in_block[order]]
-                tr_rad = radius[in_block[order]]
-                C = np.concatenate([C, tr_rows, -tr_rows]) if C is not None else np.concatenate([tr_rows, -tr_rows])
-                u = np.concatenate([u, tr_rad, tr_rad]) if u is not None else np.concatenate([tr_rad, tr_rad])
-                sol = solve_qp(Hy, gy, C=C, u=u, E=E, f=f, settings=self.settings)
-            else:  # box QP (bounds by keyword)
-                sol = solve_qp(Hy, gy, C=C, u=u, E=E, f=f, l_box=-radius, u_box=radius, settings=self.settings)
+            # box QP: the trust region (bounds by keyword); as inequality rows it was measured no better
+            sol = solve_qp(Hy, gy, C=C, u=u, E=E, f=f, l_box=-radius, u_box=radius, settings=self.settings)
             qp_iters += sol.iterations
             status = sol.status
             if not sol.solved:
-                if _DEBUG:
-                    print(f"GN {it}: QP {sol.status}")
+                _LOG.debug("GN %d: QP %s", it, sol.status)
                 radius = np.where(in_block[order], radius * 0.25, radius)
                 if radius[in_block[order]].max(initial=0.0) < 1e-12:
                     break
@@ -593,9 +591,8 @@ class ConsistentLeastSquares:
                     viol = max(self.residuals(x_new).values(), default=0.0)
             f_new = self.objective(x_new)
             ratio = (fx - f_new) / predicted if predicted > 0 else -1.0
-            if _DEBUG:
-                print(f"GN {it}: f {fx:.6g} -> {f_new:.6g} predicted {predicted:.3g} viol {viol:.3g} "
-                      f"radius {radius[in_block[order]].max(initial=0):.3g} {sol.status}")
+            _LOG.debug("GN %d: f %.6g -> %.6g predicted %.3g viol %.3g radius %.3g", it, fx, f_new, predicted, viol,
+                       radius[in_block[order]].max(initial=0))
             in_region = bool(np.all(np.abs(delta[: len(self.blocks) * N_INERTIAL]) < 0.99 * radius[: len(self.blocks) * N_INERTIAL]))
             small = predicted <= self.settings.tolerance * max(abs(fx), 1e-300)
             if f_new <= fx and viol <= tol_feas:
