@@ -236,7 +236,10 @@ def test_hybrid_chain_reuse_b1_to_b1_z1(robots, rng, tmp_path):
     for leg in legs:
         for a, b in zip(src.module_.nets[leg].parameters(), dst.module_.nets[leg].parameters()):
             assert torch.equal(a, b)
-        assert torch.equal(src.module_.mass_delta[leg], dst.module_.mass_delta[leg])
+        keys = dst._shared_keys(leg)
+        assert len(keys) == 3  # one mass group per leg body
+        for k in keys:
+            assert torch.equal(src.module_.mass_delta[k], dst.module_.mass_delta[k])
     assert not torch.equal(arm, dst.module_.nets["arm"].layers[0].weight)
 
 

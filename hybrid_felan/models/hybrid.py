@@ -234,8 +234,10 @@ class HybridNetwork(nn.Module):
         CoM boxes (m, base frame, at the neutral configuration) per group (base first) for the projection.
     mass_weights : (G,) (or dict) or None
         Projection weights of the masses.
-    mass_grouping : {"chain", "body"}
-        One mass scale per chain (and the trunk), or one per body (see :func:`mass_groups`).
+    mass_grouping : {"body", "chain"}
+        One mass scale per body (default) or one per chain and the trunk (see :func:`mass_groups`). On
+        b1_z1 random-state data (4096 samples, 60 epochs) ``"body"`` with ``mass_prior=1e-2`` gave the lower
+        torque error and the total mass to 0.1 %; ``"chain"`` kept the leg-chain masses closer to CAD.
     mass_prior : float
         Weight of ``mean_k δ_k²`` in the loss: pulls the relative mass corrections towards the CAD masses,
         which fixes the directions the torques cannot identify (e.g. mass moved between the trunk and a
@@ -246,7 +248,7 @@ class HybridNetwork(nn.Module):
     def __init__(self, cads, *, width: int = 16, depth: int = 2, activation: str = "softplus",
                  residual: bool = True, residual_scale: float = 0.1, friction: bool = True,
                  total_mass=None, m_min_fraction: float = 0.2, com_lo=None, com_hi=None, mass_weights=None,
-                 mass_grouping: str = "chain", mass_prior: float = 0.0, seed: int = 0):
+                 mass_grouping: str = "body", mass_prior: float = 1e-2, seed: int = 0):
         super().__init__()
         if not mass_prior >= 0:
             raise ConfigError(f"mass_prior must be >= 0, got {mass_prior!r}")
@@ -440,7 +442,7 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
     def __init__(self, cads, *, width: int = 16, depth: int = 2, activation: str = "softplus",
                  residual: bool = True, residual_scale: float = 0.1, friction: bool = True,
                  total_mass=None, m_min_fraction: float = 0.2, com_lo=None, com_hi=None,
-                 mass_weights=None, mass_grouping: str = "chain", mass_prior: float = 0.0, seed: int = 0,
+                 mass_weights=None, mass_grouping: str = "body", mass_prior: float = 1e-2, seed: int = 0,
                  training=None, freeze_chains: Sequence[str] = ()):
         self.robots = (cads,) if hasattr(cads, "floating_base") else tuple(cads)
         self.freeze_chains = tuple(freeze_chains or ())
