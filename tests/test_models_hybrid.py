@@ -264,8 +264,8 @@ def test_mass_prior_term(robots, rng):
     for weight in (0.0, 2.0):
         model = _perturbed(robot, seed=7, mass_grouping="body", mass_prior=weight)
         loss, logs = model.module_.loss(model.tensors(data))
-        losses.append(float(loss))
-    deltas = [float(p) for p in model.module_.mass_delta.values()]
-    deltas += [float(p) for part in model.module_.robots.values() for p in part.own_delta.values()]
+        losses.append(float(loss.detach()))
+    deltas = [float(p.detach()) for p in model.module_.mass_delta.values()]
+    deltas += [float(p.detach()) for part in model.module_.robots.values() for p in part.own_delta.values()]
     assert logs["mass_prior"] == pytest.approx(np.mean(np.square(deltas)), rel=1e-12)
     assert losses[1] - losses[0] == pytest.approx(2.0 * np.mean(np.square(deltas)), rel=1e-9)
