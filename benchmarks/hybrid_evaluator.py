@@ -1,6 +1,7 @@
 """One-sample cost of the exported hybrid evaluator against Pinocchio's ``crba + nonLinearEffects`` (b1_z1).
 
-Side by side in one process, on the same configurations (repeats interleaved, medians reported):
+Side by side in one process, on the same configurations (many short blocks of 50 calls, interleaved
+path by path; medians and minima over the blocks reported):
 
 * ``pinocchio`` — ``pin.crba`` + ``pin.nonLinearEffects`` on the CAD model (the cost the online EKF would
   pay with the nominal model);
@@ -87,7 +88,9 @@ def run(quick: bool, robot_name: str, width: int, depth: int, seed: int) -> dict
         ev._residual(qi, vi, True)
 
     paths = {"pinocchio": pinocchio, "evaluator": evaluator, "evaluator_residual": residual}
-    repeats, calls = (5, 200) if quick else (25, 1000)
+    # many short interleaved blocks: on a shared machine a long block is often pre-empted, and the
+    # longer path (the evaluator) more often than Pinocchio; short blocks treat both alike
+    repeats, calls = (40, 50) if quick else (400, 50)
     times = {k: [] for k in paths}
     for fn in paths.values():
         _time_block(fn, samples, 50)  # warm up
@@ -103,6 +106,7 @@ def run(quick: bool, robot_name: str, width: int, depth: int, seed: int) -> dict
     return {
         "quick": quick,
         "config": {"robot": robot_name, "nv": cad.nv, "chains": [c.name for c in cad.chains], "width": width,
+                   "mass_grouping": model.mass_grouping,
                    "depth": depth, "activation": model.activation, "seed": seed, "samples": n_samples,
                    "repeats": repeats, "calls_per_repeat": calls, "torch_threads": 1},
         "rows": rows,
