@@ -53,6 +53,7 @@ from .lagrangian import (
     seeded_generator,
     skew,
     spatial_inertia,
+    stacked_forward,
     tril_from_vector,
 )
 
@@ -240,17 +241,7 @@ class FeLaNNetwork(nn.Module):
     def _group_forward(self, chains: tuple[ChainLayout, ...], qj: torch.Tensor) -> torch.Tensor:
         """Outputs (G, B, n_out) of the networks of same-size chains, by batched matrix products."""
         nets = [self.chain_nets[c.name] for c in chains]
-        if len(nets) == 1:
-            return nets[0](qj[..., chains[0].j_slice])[None]
-        x = torch.stack([qj[..., c.j_slice] for c in chains])
-        n_layers = len(nets[0].layers)
-        for k in range(n_layers):
-            W = torch.stack([net.layers[k].weight for net in nets]).to(x.dtype)
-            b = torch.stack([net.layers[k].bias for net in nets]).to(x.dtype)
-            x = torch.baddbmm(b[:, None, :], x, W.transpose(1, 2))
-            if k < n_layers - 1:
-                x = nets[0].act(x)
-        return x
+        return stacked_forward(nets, torch.stack([qj[..., c.j_slice] for c in chains]))
 
     def _chain_outputs(self, lay: RobotLayout, qj: torch.Tensor) -> list[dict]:
         """Per group of same-size chains: ``chains``, ``L`` (G, B, n, n), ``A_raw`` (G, B, n, 6) and, modular,

@@ -53,6 +53,7 @@ from .lagrangian import (
     lagrangian_terms,
     n_tril,
     seeded_generator,
+    stacked_forward,
     tril_from_vector,
 )
 
@@ -324,10 +325,20 @@ class HybridNetwork(nn.Module):
         p = self.part(robot)
         B = qj.shape[0]
         dt = qj.dtype
+        # same-size chains through one batched network pass
+        outputs = {}
+        groups: dict[int, list[dict]] = {}
+        for d in p.layout:
+            groups.setdefault(d["nv"], []).append(d)
+        for group in groups.values():
+            y = stacked_forward([self.nets[d["name"]] for d in group],
+                                torch.stack([qj[..., d["j_slice"]] for d in group]))
+            for g, d in enumerate(group):
+                outputs[d["name"]] = y[g]
         rows = []
         for d in p.layout:
             n = d["nv"]
-            y = self.nets[d["name"]](qj[..., d["j_slice"]])
+            y = outputs[d["name"]]
             Lk = tril_from_vector(y[..., :n_tril(n)], n)
             blocks = []
             if p.floating:

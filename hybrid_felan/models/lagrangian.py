@@ -29,6 +29,7 @@ from ..robots.true_robot import COULOMB_VELOCITY_SCALE
 __all__ = [
     "ACTIVATIONS",
     "MLP",
+    "stacked_forward",
     "seeded_generator",
     "tril_from_vector",
     "n_tril",
@@ -92,6 +93,23 @@ class MLP(nn.Module):
         for layer in self.layers[:-1]:
             x = self.act(layer(x))
         return self.layers[-1](x)
+
+
+def stacked_forward(nets, x: torch.Tensor) -> torch.Tensor:
+    """Outputs (G, B, out) of G MLPs of the same shape on inputs x (G, B, in), by batched matrix products.
+
+    Equal to ``torch.stack([net(x[g]) for g, net in enumerate(nets)])`` (one call per layer instead of G).
+    """
+    if len(nets) == 1:
+        return nets[0](x[0])[None]
+    n_layers = len(nets[0].layers)
+    for k in range(n_layers):
+        W = torch.stack([net.layers[k].weight for net in nets]).to(x.dtype)
+        b = torch.stack([net.layers[k].bias for net in nets]).to(x.dtype)
+        x = torch.baddbmm(b[:, None, :], x, W.transpose(1, 2))
+        if k < n_layers - 1:
+            x = nets[0].act(x)
+    return x
 
 
 def n_tril(n: int) -> int:
