@@ -36,7 +36,7 @@ infeasibility tolerances 1e-9; ``rho = 1e-7`` (its default 1e-5 needed ~30x more
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import pinocchio as pin
@@ -216,10 +216,21 @@ def _solution(qp) -> QPSolution:
 
 def solve_qp(H, g, *, C=None, u=None, E=None, f=None, l_box=None, u_box=None,
              settings: SolverSettings = SolverSettings()) -> QPSolution:
-    """``min ½xᵀHx + gᵀx`` s.t. ``Cx ≤ u``, ``Ex = f``, ``l_box ≤ x ≤ u_box`` with proxsuite's dense solver."""
-    qp = _make_qp(H, g, C, u, E, f, settings, l_box, u_box)
-    qp.solve()
-    return _solution(qp)
+    """``min ½xᵀHx + gᵀx`` s.t. ``Cx ≤ u``, ``Ex = f``, ``l_box ≤ x ≤ u_box`` with proxsuite's dense solver.
+
+    A run that ends primal or dual infeasible is retried with larger proximal parameters
+    (rho 1e-6, then proxsuite's 1e-5): proxsuite 0.8 was seen, rarely and not reproducibly, to declare a
+    feasible identification QP primal infeasible.
+    """
+    iterations = 0
+    for rho in dict.fromkeys((settings.rho, 1e-6, 1e-5)):
+        qp = _make_qp(H, g, C, u, E, f, replace(settings, rho=rho), l_box, u_box)
+        qp.solve()
+        sol = _solution(qp)
+        iterations += sol.iterations
+        if not sol.status.endswith("INFEASIBLE"):
+            break
+    return replace(sol, iterations=iterations)
 
 
 def _dd_rows(centre_pi: np.ndarray) -> np.ndarray:
