@@ -1,11 +1,12 @@
 """NumPy evaluator of a trained hybrid model, for the online path (no torch import).
 
 ``H(q) = crba_scaled(q) + ΔLᵀΔL`` and ``nle(q, ν) = nle_scaled(q, ν) + ΔḢν − ½∂(νᵀΔHν)/∂q (+ V ×* (ΔHν)_B)``
-where ``*_scaled`` is Pinocchio on the CAD model with each chain's bodies scaled by the learned mass factor
+where ``*_scaled`` is Pinocchio on the CAD model with each mass group's bodies scaled by its learned factor
 (exactly the hybrid's corrected rigid-body part, by linearity in the inertial parameters) and ``ΔL`` the
-residual factor of the chain networks (see ``hybrid``). The chain networks are evaluated with their
-Jacobian with respect to the joints in one pass: the per-chain networks are stacked into one
-block-diagonal network, so the cost does not grow with the number of chains' Python calls.
+residual factor of the chain networks (see ``hybrid``). The per-chain networks are stacked into one
+block-diagonal network (the Python call count does not grow with the number of chains) and evaluated
+with one forward-mode tangent (``ΔL̇``) and one reverse pass (``∂(½|ΔLν|²)/∂q``); the networks' Jacobian
+is never formed.
 
 Files: :meth:`HybridEvaluator.save` writes one ``.npz`` (arrays + a JSON header with the robot's URDF,
 locked joints, chain layout and activation); :meth:`HybridEvaluator.load` rebuilds the evaluator from it.
