@@ -57,4 +57,5 @@ def unknown_name_error(kind: str, name: str, valid, cls: type[HybridFelanError] 
         The exception class to instantiate.
     """
     listed = ", ".join(sorted(str(v) for v in valid))
-    return cls(f"unknown {kind} {name!r}; valid {kind}s: {listed}")
+    plural = kind[:-1] + "ies" if kind.endswith("y") and kind[-2:-1] not in "aeiou" else kind + "s"
+    return cls(f"unknown {kind} {name!r}; valid {plural}: {listed}")

@@ -174,3 +174,20 @@ def test_random_configurations_are_finite_and_in_limits(robots, rng):
     np.testing.assert_allclose(np.linalg.norm(q[:, 3:7], axis=1), 1.0)
     lo, hi = robot.model.lowerPositionLimit[7:], robot.model.upperPositionLimit[7:]
     assert np.all(q[:, 7:] >= lo) and np.all(q[:, 7:] <= hi)
+
+
+def test_massless_body_parameters_stay_finite(robots, rng):
+    robot = robots["panda"]
+    params = robot.inertial_parameters()
+    params[-1] = 0.0
+    light = robot.with_inertial_parameters(params)
+    np.testing.assert_array_equal(light.inertial_parameters()[-1], 0.0)
+    q = robot.random_configurations(2, rng)
+    assert np.all(np.isfinite(light.rnea(q, np.ones((2, 7)), np.ones((2, 7)))))
+
+
+def test_unknown_name_error_plural():
+    from hybrid_felan.errors import unknown_name_error
+
+    assert "valid families: a, b" in str(unknown_name_error("family", "x", ["b", "a"]))
+    assert "valid robots:" in str(unknown_name_error("robot", "x", ["a"]))

@@ -449,7 +449,9 @@ class RobotModel:
             raise RobotModelError(f"{self.name}: parameters contain non-finite values")
         model = self._model.copy()
         for j in range(1, model.njoints):
-            model.inertias[j] = pin.Inertia.FromDynamicParameters(params[j - 1])
+            # a massless body (a dummy link) has no centre of mass: Pinocchio would divide by zero
+            massless = params[j - 1, 0] == 0.0 and not params[j - 1].any()
+            model.inertias[j] = pin.Inertia.Zero() if massless else pin.Inertia.FromDynamicParameters(params[j - 1])
         return self._derived(model, name)
 
     def with_armature(self, armature: np.ndarray, *, name: str | None = None) -> "RobotModel":
