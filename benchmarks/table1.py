@@ -247,7 +247,7 @@ def _cell(values: list, fmt: str) -> str:
 
 def table(rows: dict) -> tuple[str, list]:
     header = ["Method", "Test b1 nMSE %", "Test b1_z1 nMSE %", "|Δm| total", "|Δm| base", "|Δm| arm",
-              "|Δm| legs", "# parameters"]
+              "|Δm| legs", "# parameters", "train samples", "epochs (stop)", "train s"]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     records = []
     for name, r in rows.items():
@@ -263,8 +263,11 @@ def table(rows: dict) -> tuple[str, list]:
             return _cell([None if pr[k]["chain_mass"] is None else pr[k]["chain_mass"][key] for k in ROBOTS if k in pr],
                          ".2f")
 
+        trained = "epochs_run" in r
         cells = [name, nmse("b1"), nmse("b1_z1"), mass("total"), mass("base"), mass("arm"), mass("legs"),
-                 str(r["parameter_count"])]
+                 str(r["parameter_count"]), str(r.get("n_train", "—")),
+                 f"{r['epochs_run']} ({r['stopped_reason']})" if trained else "—",
+                 f"{r['wall_time_s']:.0f}" if trained else "—"]
         lines.append("| " + " | ".join(cells) + " |")
         records.append(dict(zip(header, cells)))
     return "\n".join(lines), records
