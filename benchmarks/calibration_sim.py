@@ -58,6 +58,29 @@ def panda_payload(quick: bool, seed: int) -> dict:
             "samples": len(data), "excitation_condition": cond, "methods": rows}
 
 
+def other_payloads(quick: bool, seed: int) -> dict:
+    """The payload job on the Z1 gripper and on the B1 trunk (floating base: base-wrench rows included)."""
+    rows = {}
+    cases = (("z1", "gripperStator", Payload("gripperStator", 0.8, (0.05, 0.0, 0.02))),
+             ("b1", "trunk", Payload("trunk", 5.0, (-0.05, 0.02, 0.12), ((0.02, 0, 0), (0, 0.03, 0), (0, 0, 0.04)))))
+    for name, frame, payload in cases:
+        robot = RobotModel.from_name(name)
+        true = make_true_robot(robot, seed=seed, bounds=PerturbationBounds(0, 0, 0), payload=payload, coulomb=0.2,
+                               viscous=0.05)
+        free = parse_free(robot, "payload", payload_frame=frame)
+        traj, cond = design_excitation(robot, free, seed=seed, n_candidates=4 if quick else 16, base_frequency=0.2)
+        noise = np.r_[np.full(3, 0.5), np.full(3, 0.1), np.full(robot.n_actuated, 0.01)] if robot.floating_base \
+            else 0.01
+        data = sample_dataset(true, traj, duration=10.0 if quick else 30.0, rate=50.0, noise=noise, seed=seed)
+        res = identify(robot, data, free, weights=1.0 / np.broadcast_to(noise, (robot.nv,)))
+        m, c, _ = mass_com_inertia_from_parameters(res.payload)
+        rows[name] = {"frame": frame, "mass": m, "mass_error_percent": 100 * abs(m - payload.mass) / payload.mass,
+                      "com_error_mm": 1e3 * float(np.linalg.norm(c - np.asarray(payload.com))),
+                      "consistent": res.certificate.consistent, "samples": len(data), "time_s": res.timings["total"],
+                      "payload_mass_identified": res.flag("payload.mass")["identified"]}
+    return rows
+
+
 def b1_z1_arm(quick: bool, seed: int) -> dict:
     robot = RobotModel.from_name("b1_z1")
     arm = robot.chain("arm").joint_names
@@ -142,6 +165,10 @@ def main(argv=None) -> int:
     for m, r in p["methods"].items():
         print(f"    {m:<13} {r['mass_error_percent']:>10.4f} {r['com_error_mm']:>10.4f} {str(r['consistent']):>10} "
               f"{r['time_s']:>7.3f} {r['objective']:>12.6g}")
+    out["other_payloads"] = o = other_payloads(args.quick, args.seed)
+    for name, r in o.items():
+        print(f"    {name:<6} payload on {r['frame']:<14} mass err {r['mass_error_percent']:.4f} %  CoM err "
+              f"{r['com_error_mm']:.4f} mm  consistent {r['consistent']}  ({r['samples']} samples, {r['time_s']:.3f} s)")
     out["b1_z1_arm"] = a = b1_z1_arm(args.quick, args.seed)
     print(f"(2) b1_z1 arm + mount, {a['samples']} samples")
     print(f"    {'method':<13} {'#base':>5} {'base err norm':>13} {'median':>9} {'max':>9} {'<=1%':>6} {'body-scaled':>11} "
