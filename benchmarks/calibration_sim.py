@@ -71,7 +71,7 @@ def other_payloads(quick: bool, seed: int) -> dict:
         traj, cond = design_excitation(robot, free, seed=seed, n_candidates=4 if quick else 16, base_frequency=0.2)
         noise = np.r_[np.full(3, 0.5), np.full(3, 0.1), np.full(robot.n_actuated, 0.01)] if robot.floating_base \
             else 0.01
-        data = sample_dataset(true, traj, duration=10.0 if quick else 30.0, rate=50.0, noise=noise, seed=seed)
+        data = sample_dataset(true, traj, duration=6.0 if quick else 30.0, rate=50.0, noise=noise, seed=seed)
         res = identify(robot, data, free, weights=1.0 / np.broadcast_to(noise, (robot.nv,)))
         m, c, _ = mass_com_inertia_from_parameters(res.payload)
         rows[name] = {"frame": frame, "mass": m, "mass_error_percent": 100 * abs(m - payload.mass) / payload.mass,
@@ -140,7 +140,7 @@ def b1_z1_all(quick: bool, seed: int) -> dict:
     free = parse_free(robot, "all")
     traj, cond = design_excitation(robot, free, seed=seed, n_candidates=2, base_frequency=0.2)
     noise = np.r_[np.full(3, 0.5), np.full(3, 0.1), np.full(18, 0.01)]
-    data = sample_dataset(true, traj, duration=5.0 if quick else 10.0, rate=100.0, noise=noise, seed=seed)
+    data = sample_dataset(true, traj, duration=3.0 if quick else 10.0, rate=100.0, noise=noise, seed=seed)
     rows = {}
     for method in (("lmi",) if quick else METHODS):  # log-Cholesky takes ~10 s here: full run only
         t0 = time.perf_counter()
