@@ -104,6 +104,10 @@ def b1_z1_arm(quick: bool, seed: int) -> dict:
         inertial = np.array([not (n.startswith("coulomb") or n.startswith("viscous") or n.startswith("offset"))
                              for n in ident.base.names])
         rel = np.abs(beta_i - beta_t)[inertial] / np.maximum(np.abs(beta_t[inertial]), 1e-12)
+        ab = reg.A[:, ident.base.independent]
+        sd = np.sqrt(np.diag(np.linalg.inv(ab.T @ ab)))[inertial]
+        z = (beta_i - beta_t)[inertial] / sd
+        sd_rel = sd / np.maximum(np.abs(beta_t[inertial]), 1e-12)
         pred = res.predict(robot, val.q, val.v, val.a)
         rmse = np.sqrt(np.mean((pred - val.tau) ** 2, axis=0))
         ratio = rmse / noise
@@ -112,6 +116,9 @@ def b1_z1_arm(quick: bool, seed: int) -> dict:
                 np.linalg.norm((beta_i - beta_t)[inertial]) / np.linalg.norm(beta_t[inertial])),
             "base_rel_error_median": float(np.median(rel)), "base_rel_error_max": float(rel.max()),
             "base_within_1pct_fraction": float(np.mean(rel <= 0.01)),
+            # errors in units of each base parameter's standard deviation from the noise (base regressor)
+            "base_error_z_max": float(np.abs(z).max()), "base_error_z_rms": float(np.sqrt(np.mean(z ** 2))),
+            "base_within_1pct_where_sd_below_0.3pct": float(np.mean((rel <= 0.01)[sd_rel < 3e-3])),
             # per base parameter, error relative to the largest base parameter of its body (scale-aware)
             "base_error_over_body_scale_max": float(_body_scaled_max(ident.base.names, beta_i, beta_t, inertial)),
             "validation_rmse_over_noise_max": float(ratio.max()), "validation_rmse_over_noise_mean": float(ratio.mean()),
@@ -178,6 +185,10 @@ def main(argv=None) -> int:
               f"{r['base_rel_error_max']:>9.2e} {r['base_within_1pct_fraction']:>6.2f} "
               f"{r['base_error_over_body_scale_max']:>11.2e} {r['validation_rmse_over_noise_max']:>18.3f} "
               f"{r['validation_rmse_over_noise_mean']:>6.3f} {str(r['consistent']):>10} {r['time_s']:>7.3f}")
+    for m, r in a["methods"].items():
+        print(f"    {m:<13} base errors / their noise std: max |z| {r['base_error_z_max']:.2f}, rms "
+              f"{r['base_error_z_rms']:.2f}; within 1% where the std is below 0.3%: "
+              f"{r['base_within_1pct_where_sd_below_0.3pct']:.2f}")
     r = a["methods"]["lmi"]
     print(f"    flags: total mass identified {r['total_mass_identified']}, arm chain mass {r['arm_mass_identified']}, "
           f"trunk mass {r['trunk_mass_identified']}")
