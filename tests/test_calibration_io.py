@@ -119,3 +119,30 @@ def test_inconsistent_prior_warns(panda_case):
     panda, _, free, data = panda_case
     with pytest.warns(InconsistentPriorWarning, match="panda_joint1"):
         identify(panda, data, free)
+
+
+def test_auto_weights_and_fit_rmse_match_the_noise():
+    b1 = RobotModel.from_name("b1")
+    payload = Payload("trunk", 4.0, (0.0, 0.02, 0.1))
+    true = make_true_robot(b1, seed=5, bounds=PerturbationBounds(0, 0, 0), payload=payload)
+    free = parse_free(b1, "payload", payload_frame="trunk")
+    traj, _ = design_excitation(b1, free, seed=5, n_candidates=2, base_frequency=0.2)
+    noise = np.r_[np.full(3, 0.5), np.full(3, 0.1), np.full(12, 0.01)]
+    data = sample_dataset(true, traj, duration=8.0, rate=50.0, noise=noise, seed=5)
+    res = identify(b1, data, free, weights="auto")
+    np.testing.assert_allclose(res.fit_rmse, noise, rtol=0.2)  # the residual is the injected noise
+    assert abs(res.payload[0] - payload.mass) < 0.01 * payload.mass
+    assert res.flag("payload.mass")["identified"] and res.certificate.consistent
+
+
+def test_calibrate_command_with_an_earlier_calibration_as_prior(panda_case, tmp_path):
+    panda, _, _, data = panda_case
+    path = data.save(tmp_path / "data.npz")
+    assert main(["calibrate", "--robot", "panda", "--data", str(path), "--free", "payload",
+                 "--out", str(tmp_path / "first")]) == 0
+    assert main(["calibrate", "--robot", "panda", "--data", str(path), "--free", "bodies:panda_joint6",
+                 "--prior", str(tmp_path / "first" / "calibration.json"), "--out", str(tmp_path / "second")]) == 0
+    second = json.loads((tmp_path / "second" / "calibration.json").read_text())
+    first = json.loads((tmp_path / "first" / "calibration.json").read_text())
+    # the payload of the first calibration is merged into the prior of body 7, held exactly
+    assert second["bodies"][6]["parameters"] == first["bodies"][6]["merged_parameters"]
