@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 import time
 import warnings
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -18,10 +18,10 @@ import pinocchio as pin
 
 from hybrid_felan.conventions import N_INERTIAL, mass_com_inertia_from_parameters, parameters_from_mass_com_inertia, \
     pseudo_inertia
-from hybrid_felan.errors import ConfigError, DatasetError
+from hybrid_felan.errors import ConfigError
 from hybrid_felan.robots import RobotModel
 
-from .constraints import Box, ConsistencyReport, body_constraints, check_parameters, collision_boxes
+from .constraints import Box, body_constraints, check_parameters, collision_boxes
 from .identifiability import Identifiability, analyse, flag_quantity
 from .regressor import FreeSpec, ParameterLayout, build_regressor, payload_attachment, payload_map, predict_torque
 from .solver import Block, Certificate, ConsistentLeastSquares, SolverSettings

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from calibration import (
-    SolverSettings, compare, design_excitation, identify, load_learned_model, parse_free, sample_dataset,
+    compare, design_excitation, identify, load_learned_model, parse_free, sample_dataset,
     write_calibrated_urdf,
 )
 from hybrid_felan.errors import ConfigError
