@@ -28,34 +28,20 @@ from __future__ import annotations
 
 import argparse
 import inspect
-import json
-import os
-import platform
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import machine_notes, write_results  # noqa: E402
 import pinocchio as pin
 
 from hybrid_felan.robots import RobotModel
 
 RESULTS = Path(__file__).resolve().parent / "results" / "batched_dynamics.json"
 TARGET = 0.70
-
-
-def machine_notes() -> dict:
-    import importlib.metadata as md
-
-    versions = {}
-    for pkg in ("pin", "numpy", "hybrid-felan"):
-        try:
-            versions[pkg] = md.version(pkg)
-        except md.PackageNotFoundError:
-            versions[pkg] = None
-    return {"platform": platform.platform(), "python": platform.python_version(), "cpu_count": os.cpu_count(),
-            "processor": platform.processor() or platform.machine(), "load_average": list(os.getloadavg()),
-            "versions": versions}
 
 
 def make_ops(robot: RobotModel, q: np.ndarray, v: np.ndarray, a: np.ndarray) -> dict:
@@ -189,8 +175,7 @@ def main(argv=None) -> int:
     out = {"benchmark": "batched_dynamics", "quick": args.quick, "config": config, "machine": machine_notes(),
            "note": "ratio = batched throughput / bare-loop throughput; random configurations, v, a ~ N(0, 1)",
            **result}
-    args.output.parent.mkdir(parents=True, exist_ok=True)
-    args.output.write_text(json.dumps(out, indent=2))
+    write_results(args.output, out)
     print(f"wrote {args.output}")
     return 0
 

@@ -30,35 +30,20 @@ Run: ``python benchmarks/consistency_qp.py [--quick] [--output PATH]``; writes
 from __future__ import annotations
 
 import argparse
+import sys
 import gc
-import json
-import os
-import platform
 import statistics
 import time
 import warnings
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import machine_notes, write_results  # noqa: E402
 import torch
 
 RESULTS = Path(__file__).resolve().parent / "results" / "consistency_qp.json"
-
-
-def machine_notes() -> dict:
-    import importlib.metadata as md
-
-    versions = {}
-    for pkg in ("torch", "numpy", "pin", "proxsuite", "scipy"):
-        try:
-            versions[pkg] = md.version(pkg)
-        except md.PackageNotFoundError:
-            versions[pkg] = None
-    return {"platform": platform.platform(), "python": platform.python_version(), "cpu_count": os.cpu_count(),
-            "processor": platform.processor() or platform.machine(), "torch_threads": torch.get_num_threads(),
-            "load_average_1_5_15min": list(os.getloadavg()),
-            "note": "2 cores shared with other engineers' jobs; compare methods within one run (interleaved)",
-            "versions": versions}
 
 
 def cad_problem(robot_name: str, rng: np.random.Generator, batch: int):
@@ -260,8 +245,7 @@ def main(argv=None) -> int:
         "results": results,
         "machine": machine_notes(),
     }
-    args.output.parent.mkdir(parents=True, exist_ok=True)
-    args.output.write_text(json.dumps(payload, indent=2))
+    write_results(args.output, payload)
     print(f"wrote {args.output}")
     return 0
 
