@@ -37,6 +37,8 @@ def nmse(pred, tau):
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--output", type=Path, default=None,
+                        help="results JSON (default benchmarks/results/calibration_panda_real[_quick].json)")
     parser.add_argument("--folder", default=str(DEFAULT_FOLDER))
     parser.add_argument("--train-fraction", type=float, default=0.6)
     args = parser.parse_args(argv)
@@ -79,7 +81,7 @@ def main(argv=None) -> int:
            "machine": machine_notes(), "robot": "panda", "train_samples": len(train), "test_samples": len(test),
            "cad_consistency": cad_report, "results": results, "wall_time_s": time.perf_counter() - t0}
     name = "calibration_panda_real_quick" if args.quick else "calibration_panda_real"
-    path = write_results(Path(__file__).resolve().parent / "results" / f"{name}.json", out)
+    path = write_results(args.output or Path(__file__).resolve().parent / "results" / f"{name}.json", out)
     print(f"wrote {path}")
     return 0
 

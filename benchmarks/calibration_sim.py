@@ -162,6 +162,8 @@ def b1_z1_all(quick: bool, seed: int) -> dict:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--output", type=Path, default=None,
+                        help="results JSON (default benchmarks/results/calibration_sim[_quick].json)")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     t0 = time.perf_counter()
@@ -199,7 +201,7 @@ def main(argv=None) -> int:
               f"objective {r['objective']:.8g} rank {r['rank']}  [{r['status']}]")
     out["wall_time_s"] = time.perf_counter() - t0
     name = "calibration_sim_quick" if args.quick else "calibration_sim"
-    path = write_results(Path(__file__).resolve().parent / "results" / f"{name}.json", out)
+    path = write_results(args.output or Path(__file__).resolve().parent / "results" / f"{name}.json", out)
     print(f"wrote {path}")
     return 0
 

@@ -11,18 +11,18 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _run_quick(script: str, *args: str) -> None:
+def _run_quick(script: str, output: Path, *args: str) -> dict:
     """Run a benchmark's --quick in a subprocess (one BLAS thread, as the script sets: in-process the
     multi-threaded BLAS of the test runner made it ~3x slower on the shared machine)."""
     env = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")}
-    done = subprocess.run([sys.executable, str(ROOT / "benchmarks" / script), "--quick", *args], cwd=ROOT, env=env,
+    done = subprocess.run([sys.executable, str(ROOT / "benchmarks" / script), "--quick", "--output", str(output), *args], cwd=ROOT, env=env,
                           capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
+    return json.loads(output.read_text())
 
 
-def test_calibration_sim_quick():
-    _run_quick("calibration_sim.py")
-    out = json.loads((ROOT / "benchmarks" / "results" / "calibration_sim_quick.json").read_text())
+def test_calibration_sim_quick(tmp_path):
+    out = _run_quick("calibration_sim.py", tmp_path / "calibration_sim_quick.json")
     lmi = out["panda_payload"]["methods"]["lmi"]
     assert lmi["mass_error_percent"] <= 0.5 and lmi["com_error_mm"] <= 3.0 and lmi["consistent"]
     arm = out["b1_z1_arm"]["methods"]["lmi"]
@@ -31,7 +31,7 @@ def test_calibration_sim_quick():
     assert arm["base_error_z_max"] < 5.0  # errors consistent with the noise: the estimate is efficient
 
 
-def test_calibration_panda_real_quick():
+def test_calibration_panda_real_quick(tmp_path):
     import pytest
 
     sys.path.insert(0, str(ROOT))
@@ -40,8 +40,8 @@ def test_calibration_panda_real_quick():
     data = shared_data_dir()
     if data is None or not (data / "panda_gaz2019").is_dir():
         pytest.skip("shared data folder panda_gaz2019 absent")
-    _run_quick("calibration_panda_real.py", "--folder", str(data / "panda_gaz2019"))
-    out = json.loads((ROOT / "benchmarks" / "results" / "calibration_panda_real_quick.json").read_text())
+    out = _run_quick("calibration_panda_real.py", tmp_path / "calibration_panda_real_quick.json",
+                     "--folder", str(data / "panda_gaz2019"))
     r = out["results"]
     # the identified model explains the test part better than CAD and CAD + friction, and is consistent
     assert r["identified (lmi)"]["nmse_mean"] < r["cad+friction"]["nmse_mean"] < r["cad"]["nmse_mean"]
