@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+import warnings
 
 from hybrid_felan.errors import HybridFelanError
 
@@ -35,7 +36,12 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _format_warning(message, category, filename, lineno, line=None) -> str:
+    return f"hybrid-felan: {category.__name__}: {message}\n"
+
+
 def main(argv: list[str] | None = None) -> int:
+    warnings.formatwarning = _format_warning  # the command line speaks to people: no source lines
     args = build_parser().parse_args(argv)
     try:
         return int(args._run(args) or 0)
