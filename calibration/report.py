@@ -109,6 +109,8 @@ def compare(cad: RobotModel, result, *, truth: np.ndarray | None = None, learned
     ident = result.robot_model(cad)
     cad_p, id_p = cad.inertial_parameters(), ident.inertial_parameters()
     flags = {q["name"]: q for q in result.identifiability["quantities"]}
+    payload_body = result.payload_body if result.payload is not None else None
+    payload_source = flags["payload.mass"]["source"] if "payload.mass" in flags else "data"
     bodies = []
     for k, name in enumerate(cad.body_names):
         free = name in result.free.bodies
@@ -118,6 +120,8 @@ def compare(cad: RobotModel, result, *, truth: np.ndarray | None = None, learned
                "true_com": None if truth is None else (truth[k, 1:4] / truth[k, 0]).tolist()}
         f = flags.get(f"{name}.mass")
         row["mass_source"] = "frozen (prior)" if not free else (f["source"] if f else "data")
+        if k == payload_body:
+            row["mass_source"] += f" + payload ({payload_source})"
         fc = flags.get(f"{name}.com")
         row["com_source"] = "frozen (prior)" if not free else (fc["source"] if fc else "data")
         ref = row["true_mass"]
@@ -142,6 +146,8 @@ def compare(cad: RobotModel, result, *, truth: np.ndarray | None = None, learned
                 row[f"{key}_{q}_rel_error"] = _rel(row[key][q], row[ref_key][q])
         f = flags.get(f"chain:{chain.name}.mass")
         row["mass_source"] = f["source"] if f else "frozen (prior)"
+        if payload_body is not None and payload_body in chain.body_indices:
+            row["mass_source"] += f" + payload ({payload_source})"
         row["error_reference"] = ref_key
         chains.append(row)
     report = {"robot": cad.name, "q_ref": q_ref.tolist(), "bodies": bodies, "chains": chains,

@@ -64,6 +64,10 @@ def test_compare_report_with_truth_and_learned_stand_in(panda_case, tmp_path):
     assert arm["truth"]["mass"] == pytest.approx(true.true_parameters()[:, 0].sum(), rel=1e-12)
     assert arm["identified_mass_rel_error"] < 5e-3
     assert "learned_mass_rel_error" in arm
+    # the payload's carrier is not "frozen" alone: the data fixed its payload part
+    assert res.payload is not None
+    assert rep["bodies"][res.payload_body]["mass_source"].endswith("+ payload (data)")
+    assert arm["mass_source"].endswith("+ payload (data)")
     for name in ("comparison.md", "comparison.json", "bodies.png", "chains.png"):
         assert (tmp_path / name).stat().st_size > 0
 
