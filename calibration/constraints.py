@@ -169,6 +169,13 @@ def body_constraints(label: str, box: Box | None, *, mass_min: float = 0.0) -> l
     return out
 
 
+def _residual_unit(name: str) -> str:
+    """Unit of a constraint's residual: second moment in the box, first moment, or mass."""
+    if ":mass_in_box_" in name:
+        return "kg·m²"
+    return "kg·m" if ":com_" in name else "kg"
+
+
 @dataclass(frozen=True)
 class BodyCheck:
     """Consistency of one body's parameters.
@@ -218,7 +225,7 @@ class ConsistencyReport:
         lines = []
         for b in self.bodies:
             if not b.consistent:
-                what = ", ".join(f"{k} (by {v:.3g})" for k, v in b.violations.items())
+                what = ", ".join(f"{k} (by {v:.3g} {_residual_unit(k)})" for k, v in b.violations.items())
                 if b.min_eigenvalue < 0:
                     what = f"pseudo-inertia not PSD (min eigenvalue {b.min_eigenvalue:.3g})" + (f"; {what}" if what else "")
                 lines.append(f"{b.body}: {what}")
