@@ -88,3 +88,15 @@ def test_floating_base_friction_only_on_joints(robots, rng):
     diff = true.generalized_forces(q, v, a) - true.robot.rnea(q, v, a)
     np.testing.assert_array_equal(diff[:, :6], 0.0)
     np.testing.assert_allclose(diff[:, 6:], 0.5 * np.tanh(v[:, 6:] / 1e-2) + 0.2 * v[:, 6:])
+
+
+def test_as_true_robot(robots):
+    from hybrid_felan.robots import as_true_robot
+
+    cad = robots["go2"]
+    exact = as_true_robot(cad)
+    np.testing.assert_allclose(exact.true_parameters(), cad.inertial_parameters(), rtol=1e-12, atol=1e-14)
+    assert not exact.coulomb.any() and not exact.robot.armature.any()
+    assert as_true_robot(exact) is exact
+    with pytest.raises(RobotModelError, match="expected a TrueRobot or RobotModel"):
+        as_true_robot("go2")

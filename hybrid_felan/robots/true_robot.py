@@ -16,7 +16,7 @@ from ..errors import RobotModelError
 from .robot_model import RobotModel
 
 __all__ = ["Payload", "PerturbationBounds", "TrueRobot", "make_true_robot", "add_payload", "friction_torque",
-           "COULOMB_VELOCITY_SCALE"]
+           "COULOMB_VELOCITY_SCALE", "as_true_robot"]
 
 COULOMB_VELOCITY_SCALE = 1e-2
 """rad/s. Coulomb friction is ``f_c · tanh(q̇ / COULOMB_VELOCITY_SCALE)``: smooth, so simulators and the
@@ -209,3 +209,18 @@ def make_true_robot(
         robot=robot, cad=cad, coulomb=per_joint(coulomb, "coulomb"), viscous=per_joint(viscous, "viscous"),
         payload=payload, seed=seed, bounds=bounds,
     )
+
+
+def as_true_robot(robot: "TrueRobot | RobotModel") -> TrueRobot:
+    """A TrueRobot as is; a RobotModel as its own exact "true robot" (CAD bodies, no friction, no armature).
+
+    Raises
+    ------
+    RobotModelError
+        For anything else.
+    """
+    if isinstance(robot, TrueRobot):
+        return robot
+    if isinstance(robot, RobotModel):
+        return make_true_robot(robot, seed=0, bounds=PerturbationBounds(0.0, 0.0, 0.0))
+    raise RobotModelError(f"expected a TrueRobot or RobotModel, got {type(robot).__name__}")

@@ -47,7 +47,7 @@ from ..conventions import GRAVITY
 from ..data.dataset import TrajectoryDataset
 from ..errors import ConfigError, SimulationError, unknown_name_error
 from ..robots.robot_model import RobotModel
-from ..robots.true_robot import PerturbationBounds, TrueRobot, friction_torque, make_true_robot
+from ..robots.true_robot import as_true_robot, friction_torque
 from .mujoco_model import MujocoRobot, build_mujoco_model, foot_geometries, quat_xyzw_to_matrix
 
 __all__ = [
@@ -363,14 +363,6 @@ def _push_schedule(config: ContactSimConfig, t: np.ndarray, t0: float, magnitude
 
 
 # ---------------------------------------------------------------------- the simulator
-def _as_true_robot(robot) -> TrueRobot:
-    if isinstance(robot, TrueRobot):
-        return robot
-    if isinstance(robot, RobotModel):
-        return make_true_robot(robot, seed=0, bounds=PerturbationBounds(0.0, 0.0, 0.0))
-    raise SimulationError(f"expected a TrueRobot or RobotModel, got {type(robot).__name__}")
-
-
 def _frame_origins(robot: RobotModel, q: np.ndarray, frames: list[str]) -> np.ndarray:
     """(N, n_frames, 3) world positions of frames, one forward-kinematics pass per sample."""
     model, data = robot.model, robot.new_data()
@@ -434,7 +426,7 @@ def simulate_contact(true_robot, config: ContactSimConfig | None = None, *,
         floating-base robot has no contact frames.
     """
     config = config or ContactSimConfig()
-    true = _as_true_robot(true_robot)
+    true = as_true_robot(true_robot)
     robot, cad = true.robot, true.cad
     if robot.floating_base and not robot.contact_frames:
         raise SimulationError(

@@ -46,7 +46,7 @@ import numpy as np
 from ..data.dataset import TrajectoryDataset
 from ..errors import ConfigError, SimulationError, unknown_name_error
 from ..robots.robot_model import RobotModel
-from ..robots.true_robot import PerturbationBounds, TrueRobot, make_true_robot
+from ..robots.true_robot import TrueRobot, as_true_robot
 
 __all__ = [
     "ExcitationConfig",
@@ -315,14 +315,6 @@ def _per_joint(value, n: int, name: str) -> np.ndarray:
     return arr
 
 
-def _as_true_robot(robot) -> TrueRobot:
-    if isinstance(robot, TrueRobot):
-        return robot
-    if isinstance(robot, RobotModel):
-        return make_true_robot(robot, seed=0, bounds=PerturbationBounds(0.0, 0.0, 0.0))
-    raise SimulationError(f"expected a TrueRobot or RobotModel, got {type(robot).__name__}")
-
-
 def decomposition_truth(true_robot: TrueRobot, q: np.ndarray, v: np.ndarray, a: np.ndarray) -> dict[str, np.ndarray]:
     """Ground-truth split of the true robot's generalised forces, each (N, nv).
 
@@ -378,7 +370,7 @@ def simulate_excitation(true_robot, config: ExcitationConfig | None = None, *,
         Robots with continuous or multi-DOF joints.
     """
     config = config or ExcitationConfig()
-    true = _as_true_robot(true_robot)
+    true = as_true_robot(true_robot)
     robot = true.robot
     n = robot.n_actuated
     k = n if config.active_joints is None else config.active_joints

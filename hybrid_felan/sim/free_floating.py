@@ -34,8 +34,9 @@ import pinocchio as pin
 
 from ..data.dataset import TrajectoryDataset
 from ..errors import ConfigError, SimulationError
+from ..robots.true_robot import as_true_robot
 from .excitation import (
-    MultisineTrajectory, _as_true_robot, _check, _is_int, config_from_dict, decomposition_truth, draw_multisine,
+    MultisineTrajectory, _check, _is_int, config_from_dict, decomposition_truth, draw_multisine,
     joint_limits,
 )
 
@@ -174,7 +175,7 @@ def simulate_free_floating(true_robot, config: FreeFloatingConfig | None = None,
         A fixed-base robot, or a state that stops being finite (the integration diverged).
     """
     config = config or FreeFloatingConfig()
-    true = _as_true_robot(true_robot)
+    true = as_true_robot(true_robot)
     robot = true.robot
     if not robot.floating_base:
         raise SimulationError(f"{robot.name} has a fixed base: use the 'excitation' scenario")
