@@ -269,3 +269,187 @@ def test_mass_prior_term(robots, rng):
     deltas += [float(p.detach()) for part in model.module_.robots.values() for p in part.own_delta.values()]
     assert logs["mass_prior"] == pytest.approx(np.mean(np.square(deltas)), rel=1e-12)
     assert losses[1] - losses[0] == pytest.approx(2.0 * np.mean(np.square(deltas)), rel=1e-9)
+
+
+# ------------------------------------------------------------------ correction="parameters"
+from hybrid_felan.conventions import pseudo_inertia  # noqa: E402
+from hybrid_felan.models.hybrid import body_parameters, parameters_from_pseudo_inertia  # noqa: E402
+from hybrid_felan.models.metrics import nmse_per_joint  # noqa: E402
+from hybrid_felan.robots.true_robot import PerturbationBounds, friction_torque, make_true_robot  # noqa: E402
+
+
+def _perturbed_params(robot, seed=0, residual=True, friction=True, scale=0.1, **kw):
+    """A parameter-correcting hybrid with random body coordinates θ and armature (untrained)."""
+    model = HybridModel(robot, correction="parameters", residual=residual, friction=friction, residual_scale=0.5,
+                        seed=seed, **kw)
+    g = torch.Generator().manual_seed(seed)
+    m = model.module_
+    with torch.no_grad():
+        thetas = list(m.body_theta.values()) + [t for p in m.robots.values() for t in p.own_theta.values()]
+        for t in thetas:
+            t.copy_(scale * (2 * torch.rand(10, generator=g, dtype=torch.float64) - 1))
+        for p in m.robots.values():
+            if p.armature_raw is not None:
+                p.armature_raw.copy_(torch.rand(p.armature_raw.shape, generator=g, dtype=torch.float64) - 4.0)
+            if p.friction is not None:
+                p.friction.raw_coulomb.fill_(-1.0)
+    model.fitted_ = True
+    return model
+
+
+def test_body_parameters_are_consistent_and_cad_at_zero(robots):
+    robot = robots["b1_z1"]
+    model = HybridModel(robot, correction="parameters")
+    p = model.module_.part("b1_z1")
+    pi0 = body_parameters(torch.zeros(len(p.bodies), 10, dtype=torch.float64), p.sqrt_cad).numpy()
+    np.testing.assert_allclose(pi0, p.pi_cad.numpy(), rtol=0, atol=1e-12 * np.abs(p.pi_cad.numpy()).max())
+    theta = torch.randn(len(p.bodies), 10, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    pi = body_parameters(theta, p.sqrt_cad).numpy()
+    for b in range(len(p.bodies)):
+        J = pseudo_inertia(pi[b])
+        assert np.linalg.eigvalsh(J).min() >= -1e-12 * np.abs(J).max()
+        # the parameter map inverts Pinocchio's own pseudo-inertia
+        back = pin.PseudoInertia.FromMatrix(J).toDynamicParameters()
+        np.testing.assert_allclose(back, pi[b], atol=1e-12, rtol=0)
+        Jt = torch.as_tensor(J)
+        np.testing.assert_allclose(parameters_from_pseudo_inertia(Jt).numpy(), pi[b], atol=1e-13, rtol=0)
+    # Pinocchio's log-Cholesky parameters give pseudo-inertias the map reads back the same way
+    lc = pin.LogCholeskyParameters(np.random.default_rng(0).standard_normal(10))
+    np.testing.assert_allclose(parameters_from_pseudo_inertia(torch.as_tensor(lc.toPseudoInertia().toMatrix())).numpy(),
+                               lc.toDynamicParameters(), atol=1e-10, rtol=1e-12)
+
+
+@pytest.mark.parametrize("name", ["b1_z1", "panda"])
+def test_parameter_correction_at_cad_is_pinocchio(robots, rng, name):
+    robot = robots[name]
+    q = robot.random_configurations(40, rng)
+    v, a = rng.standard_normal((40, robot.nv)), rng.standard_normal((40, robot.nv))
+    for armature in (False, True):
+        model = HybridModel(robot, correction="parameters", residual=False, friction=False, armature=armature,
+                            armature_init=0.02)
+        model.fitted_ = True
+        ref = robot.with_armature(robot.armature + 0.02) if armature else robot
+        dec = model.decompose(q, v, a)
+        np.testing.assert_allclose(dec.total, ref.rnea(q, v, a), atol=1e-8, rtol=0)
+        np.testing.assert_allclose(dec.gravity, ref.gravity(q), atol=1e-8, rtol=0)
+        np.testing.assert_allclose(model.mass_matrix(q), ref.mass_matrix(q), atol=1e-8, rtol=0)
+        # the training path (CAD rnea + regressor · Δπ + Δa·q̈) too
+        batch = model.tensors(random_state_dataset(robot, 16, rng))
+        pred = model.module_.rigid_parameter_forces(name, batch["cad_rnea"], batch["Y"], batch["a"])
+        ds_q = batch["q"].numpy()
+        np.testing.assert_allclose(pred.detach().numpy(), ref.rnea(ds_q, batch["v"].numpy(), batch["a"].numpy()),
+                                   atol=1e-8, rtol=0)
+        H, nle = model.export().evaluate(q[0], v[0])
+        np.testing.assert_allclose(H, ref.mass_matrix(q[0]), atol=1e-8, rtol=0)
+        np.testing.assert_allclose(nle, ref.nonlinear_effects(q[0], v[0]), atol=1e-8, rtol=0)
+
+
+def test_parameter_hybrid_spd_branch_sparse_and_consistent(robots, rng):
+    robot = robots["b1_z1"]
+    model = _perturbed_params(robot, seed=11, scale=0.3)
+    q = robot.random_configurations(1000, rng)
+    H = model.mass_matrix(q)
+    assert np.abs(H - H.transpose(0, 2, 1)).max() < 1e-12
+    assert np.linalg.eigvalsh(H).min() > 0
+    owner = np.full(robot.nv, -1)
+    for k, c in enumerate(robot.chains):
+        owner[c.v_slice] = k
+    off = (owner[:, None] >= 0) & (owner[None, :] >= 0) & (owner[:, None] != owner[None, :])
+    assert np.count_nonzero(H[:, off]) == 0
+    corrected = model.corrected_robot().inertial_parameters()
+    assert np.abs(corrected - robot.inertial_parameters()).max() > 1e-3  # really moved
+    for pi in corrected:
+        if pi[0] > 0:
+            J = pseudo_inertia(pi)
+            assert np.linalg.eigvalsh(J).min() >= -1e-12 * np.abs(J).max()
+
+
+@pytest.mark.parametrize("name", ["b1_z1", "panda"])
+def test_parameter_hybrid_evaluator_equals_torch(robots, rng, tmp_path, name):
+    robot = robots[name]
+    model = _perturbed_params(robot, seed=12)
+    q = robot.random_configurations(5, rng)
+    v, a = rng.standard_normal((5, robot.nv)), rng.standard_normal((5, robot.nv))
+    dec = model.decompose(q, v, a)
+    H = model.mass_matrix(q)
+    ci = model.chain_inertia(q)
+    masses = model.chain_masses()
+    ev = HybridEvaluator.load(model.export().save(tmp_path / "hybrid.npz"))
+    for i in range(5):
+        Hn, nle = ev.evaluate(q[i], v[i])
+        np.testing.assert_allclose(Hn, H[i], atol=1e-10, rtol=0)
+        np.testing.assert_allclose(nle, dec.coriolis[i] + dec.gravity[i], atol=1e-10, rtol=0)
+        np.testing.assert_allclose(ev.rnea(q[i], v[i], a[i]), dec.total[i], atol=1e-10, rtol=0)
+        cn = ev.chain_inertia(q[i])
+        for k in ci:
+            np.testing.assert_allclose(cn[k].mass, ci[k].mass[i], rtol=1e-12)
+            np.testing.assert_allclose(cn[k].first_moment, ci[k].first_moment[i], atol=1e-10)
+            np.testing.assert_allclose(cn[k].rotational_inertia, ci[k].rotational_inertia[i], atol=1e-10)
+            np.testing.assert_allclose(float(ci[k].mass[i]), masses[k], rtol=1e-10)
+    # the training path (regressor, float64 here) equals the evaluated rigid part + armature
+    Y = torch.as_tensor(robot.regressor(q, v, a)[..., np.concatenate(
+        [np.arange(10 * (b["joint_id"] - 1), 10 * b["joint_id"]) for b in model.module_.part(name).bodies])])
+    rigid = model.module_.rigid_parameter_forces(name, torch.as_tensor(robot.rnea(q, v, a)), Y, torch.as_tensor(a))
+    np.testing.assert_allclose(rigid.detach().numpy(), model.corrected_robot().rnea(q, v, a), atol=1e-9, rtol=0)
+
+
+def test_parameter_projection_gradient_matches_finite_differences(robots, rng):
+    robot = robots["b1_z1"]
+    total = robot.total_mass * 1.05
+    model = _perturbed_params(robot, seed=13, total_mass=total, friction=False)
+    m = model.module_
+    masses = model.chain_masses()
+    assert abs(sum(masses.values()) - total) < 1e-9
+    assert abs(model.corrected_robot().inertial_parameters()[:, 0].sum() - total) < 1e-9
+    theta = m.body_theta["arm_joint1"] if "arm_joint1" in m.body_theta else next(iter(m.body_theta.values()))
+    w = torch.as_tensor(rng.standard_normal((len(m.part("b1_z1").bodies), 10)))
+
+    def f():
+        return (m.corrected_parameters("b1_z1")[0] * w).sum()
+
+    out = f()
+    g, = torch.autograd.grad(out, theta)
+    fd = np.zeros(10)
+    with torch.no_grad():
+        for i in range(10):
+            e = 1e-6
+            theta[i] += e
+            up = float(f())
+            theta[i] -= 2 * e
+            down = float(f())
+            theta[i] += e
+            fd[i] = (up - down) / (2 * e)
+    np.testing.assert_allclose(g.numpy(), fd, rtol=1e-5, atol=1e-7 * np.abs(fd).max())
+    # and the training loss reaches every body's θ
+    loss, _ = m.loss(model.tensors(random_state_dataset(robot, 32, rng)))
+    loss.backward()
+    assert all(t.grad is not None and float(t.grad.abs().max()) > 0 for t in m.body_theta.values())
+
+
+def test_parameter_hybrid_fit_recovers_true_robot(robots, rng):
+    """Data of a perturbed true robot (masses, CoMs, inertias, armature, friction): the parameter hybrid
+    predicts held-out data far better than CAD and better than the mass-scale hybrid (same data, same
+    training), keeps every body consistent, and gets the total mass to 0.5 % when it is given."""
+    robot = robots["b1_z1"]
+    true = make_true_robot(robot, seed=101, bounds=PerturbationBounds(mass=0.1, com=0.01, inertia=0.1),
+                           armature=0.01, coulomb=0.3, viscous=0.05)
+    fr = lambda vj: friction_torque(vj, true.coulomb, true.viscous)  # noqa: E731
+    train = random_state_dataset(robot, 1024, rng, truth=true.robot, friction=fr, v_scale=0.5)
+    test = random_state_dataset(robot, 512, rng, truth=true.robot, friction=fr, v_scale=0.5)
+    total = float(true.robot.inertial_parameters()[:, 0].sum())
+    cfg = TrainingConfig(epochs=25, batch_size=128, lr=1e-2, seed=0)
+    nmse = lambda pred: float(np.nanmean(nmse_per_joint(test.tau, pred)))  # noqa: E731
+    cad_err = nmse(robot.rnea(test.q, test.v, test.a))
+    mass = HybridModel(robot, residual=False, training=cfg).fit(train)
+    params = HybridModel(robot, residual=False, correction="parameters", total_mass=total, training=cfg).fit(train)
+    mass_err = nmse(mass.predict(test.q, test.v, test.a))
+    params_err = nmse(params.predict(test.q, test.v, test.a))
+    assert params_err < 0.05 * cad_err
+    assert params_err < 0.5 * mass_err
+    assert abs(sum(params.chain_masses().values()) / total - 1) < 5e-3
+    for pi in params.corrected_robot().inertial_parameters():
+        if pi[0] > 0:
+            J = pseudo_inertia(pi)
+            assert np.linalg.eigvalsh(J).min() >= -1e-12 * np.abs(J).max()
+    arm = params.corrected_robot().armature
+    assert np.all(arm >= 0) and arm.mean() > 2e-3  # moved from 1e-3 towards the true 1e-2

@@ -42,6 +42,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from ..conventions import pseudo_inertia
 from ..errors import ConfigError, DatasetError, unknown_name_error
 from ..robots.robot_model import ChainInertia
 from .base import InverseDynamicsModel, TorqueDecomposition, as_batch
@@ -58,7 +59,8 @@ from .lagrangian import (
 )
 
 __all__ = ["HybridNetwork", "HybridModel", "MASS_GROUPS", "mass_groups", "chain_prior_robots",
-           "group_prior_robots", "scaled_robot", "residual_layout"]
+           "group_prior_robots", "scaled_robot", "residual_layout", "CORRECTIONS", "body_parameters",
+           "parameters_from_pseudo_inertia"]
 
 
 MASS_GROUPS = ("chain", "body")
@@ -159,11 +161,60 @@ def residual_layout(cad) -> list[dict]:
     return out
 
 
+CORRECTIONS = ("mass", "parameters")
+
+
+def _sqrt_psd(J: np.ndarray) -> np.ndarray:
+    """Symmetric square root ``C`` (..., 4, 4) of PSD pseudo-inertias: ``C C = J`` (negative roundoff clipped)."""
+    w, u = np.linalg.eigh(0.5 * (J + np.swapaxes(J, -1, -2)))
+    return (u * np.sqrt(np.maximum(w, 0.0))[..., None, :]) @ np.swapaxes(u, -1, -2)
+
+
+def parameters_from_pseudo_inertia(J: torch.Tensor) -> torch.Tensor:
+    """(..., 4, 4) pseudo-inertia -> (..., 10) parameters in Pinocchio's order (torch, differentiable).
+
+    ``J = [[Σ, h], [hᵀ, m]]``, ``Ī = tr(Σ)·1 − Σ`` (the inverse of ``conventions.pseudo_inertia``).
+    """
+    S = J[..., :3, :3]
+    tr = S.diagonal(dim1=-2, dim2=-1).sum(-1)
+    inertia = tr[..., None, None] * torch.eye(3, dtype=J.dtype) - S
+    return torch.stack([J[..., 3, 3], J[..., 0, 3], J[..., 1, 3], J[..., 2, 3], inertia[..., 0, 0],
+                        inertia[..., 0, 1], inertia[..., 1, 1], inertia[..., 0, 2], inertia[..., 1, 2],
+                        inertia[..., 2, 2]], -1)
+
+
+def body_parameters(theta: torch.Tensor, sqrt_cad: torch.Tensor) -> torch.Tensor:
+    """Consistent body parameters from relative log-Cholesky coordinates.
+
+    ``J(θ) = C L(θ) L(θ)ᵀ C`` with ``C = J_CAD^{1/2}`` and ``L`` lower triangular (4×4), diagonal
+    ``exp(θ[:4])``, strict lower triangle ``θ[4:]``. ``J(θ) ⪰ 0`` for every θ (consistent by construction)
+    and ``θ = 0`` gives the CAD body (``J = C² = J_CAD``); the coordinates are dimensionless, so one
+    learning rate and one ridge weight fit bodies of very different size.
+
+    Parameters
+    ----------
+    theta : (..., 10)
+    sqrt_cad : (..., 4, 4) symmetric square roots of the CAD pseudo-inertias
+
+    Returns
+    -------
+    (..., 10) parameters ``[m, mcx, mcy, mcz, Ixx, Ixy, Iyy, Ixz, Iyz, Izz]`` (body frame).
+    """
+    L = tril_from_vector(theta, 4, diag=torch.exp)
+    CL = sqrt_cad.to(theta.dtype) @ L
+    return parameters_from_pseudo_inertia(CL @ CL.transpose(-1, -2))
+
+
+def _inv_softplus(x: float) -> float:
+    return float(np.log(np.expm1(x)))
+
+
 class _HybridRobot(nn.Module):
     """Per-robot part of the hybrid: CAD chain masses, projection, base residual factor, friction."""
 
     def __init__(self, cad, *, residual: bool, residual_scale: float, friction: bool, total_mass,
-                 m_min_fraction: float, com_lo, com_hi, mass_weights, grouping: str, gen: torch.Generator):
+                 m_min_fraction: float, com_lo, com_hi, mass_weights, grouping: str, gen: torch.Generator,
+                 correction: str = "mass", armature: bool = False, armature_init: float = 1e-3):
         super().__init__()
         from .consistency import ChainConsistencyProjection  # lazy: proxsuite
 
@@ -174,9 +225,16 @@ class _HybridRobot(nn.Module):
         self.layout = residual_layout(cad)
         self.chain_names = tuple(d["name"] for d in self.layout)
         # mass groups: the trunk (a per-robot correction) and the chains or bodies (shared by name)
-        self.groups = mass_groups(cad, grouping)
+        self.correction = correction
+        self.groups = mass_groups(cad, "chain" if correction == "parameters" else grouping)
         self.group_names = tuple(g["name"] for g in self.groups)
         m_cad, h_cad = _group_neutral_moments(cad, self.groups)
+        self.bodies: list[dict] = []
+        self.own_theta = nn.ParameterDict()
+        if correction == "parameters":
+            self._init_parameter_correction(cad)
+        self.armature_raw = (nn.Parameter(torch.full((cad.n_actuated,), _inv_softplus(armature_init),
+                                                     dtype=torch.float64)) if armature else None)
         self.register_buffer("m_cad", torch.as_tensor(m_cad, dtype=torch.float64))
         self.register_buffer("h_cad_neutral", torch.as_tensor(h_cad, dtype=torch.float64))
         self.own_names = tuple(g["name"] for g in self.groups if not g["shared"])
@@ -194,6 +252,36 @@ class _HybridRobot(nn.Module):
             self.base_factor = None
         self.friction = JointFriction(cad.n_actuated) if friction else None
         self.register_buffer("tau_scale", torch.ones(cad.nv, dtype=torch.float64))
+
+    def _init_parameter_correction(self, cad) -> None:
+        """Bodies of positive CAD mass: CAD parameters, pseudo-inertia square roots, neutral placements."""
+        import pinocchio as pin
+
+        model, data = cad.model, cad.new_data()
+        pin.forwardKinematics(model, data, cad.neutral())
+        for k, g in enumerate(self.groups):
+            for j in g["joint_ids"]:
+                if model.inertias[j].mass > 0:
+                    self.bodies.append({"name": model.names[j], "joint_id": j, "group": k, "chain": g["chain"],
+                                        "shared": g["shared"]})
+        if not self.bodies:
+            raise ConfigError(f"{cad.name}: no body of positive mass to correct")
+        params = cad.inertial_parameters()[[b["joint_id"] - 1 for b in self.bodies]]
+        self.register_buffer("pi_cad", torch.as_tensor(params, dtype=torch.float64))
+        self.register_buffer("sqrt_cad", torch.as_tensor(_sqrt_psd(pseudo_inertia(params)), dtype=torch.float64))
+        rot = np.stack([data.oMi[b["joint_id"]].rotation for b in self.bodies])
+        pos = np.stack([data.oMi[b["joint_id"]].translation for b in self.bodies])
+        self.register_buffer("rot_neutral", torch.as_tensor(rot, dtype=torch.float64))
+        self.register_buffer("pos_neutral", torch.as_tensor(pos, dtype=torch.float64))
+        self.register_buffer("body_group", torch.as_tensor([b["group"] for b in self.bodies], dtype=torch.int64))
+        for b in self.bodies:
+            if not b["shared"]:
+                self.own_theta[_key(b["name"])] = nn.Parameter(torch.zeros(10, dtype=torch.float64))
+
+    @property
+    def armature(self) -> torch.Tensor | None:
+        """(n_actuated,) learned armature (kg·m², ≥ 0, added to the CAD's), or None."""
+        return None if self.armature_raw is None else nn.functional.softplus(self.armature_raw)
 
 
 def _key(name: str) -> str:
@@ -249,8 +337,19 @@ class HybridNetwork(nn.Module):
     def __init__(self, cads, *, width: int = 16, depth: int = 2, activation: str = "softplus",
                  residual: bool = True, residual_scale: float = 0.1, friction: bool = True,
                  total_mass=None, m_min_fraction: float = 0.2, com_lo=None, com_hi=None, mass_weights=None,
-                 mass_grouping: str = "body", mass_prior: float = 1e-2, seed: int = 0):
+                 mass_grouping: str = "body", mass_prior: float = 1e-2, seed: int = 0,
+                 correction: str = "mass", parameter_prior: float = 1e-3, armature=None,
+                 armature_init: float = 1e-3):
         super().__init__()
+        if correction not in CORRECTIONS:
+            raise unknown_name_error("correction", correction, CORRECTIONS, ConfigError)
+        if not parameter_prior >= 0:
+            raise ConfigError(f"parameter_prior must be >= 0, got {parameter_prior!r}")
+        if not armature_init > 0:
+            raise ConfigError(f"armature_init must be > 0, got {armature_init!r}")
+        self.correction = correction
+        self.parameter_prior = float(parameter_prior)
+        learn_armature = (correction == "parameters") if armature is None else bool(armature)
         if not mass_prior >= 0:
             raise ConfigError(f"mass_prior must be >= 0, got {mass_prior!r}")
         self.mass_prior = float(mass_prior)
@@ -284,6 +383,8 @@ class HybridNetwork(nn.Module):
             self.nets = None
         self.mass_grouping = mass_grouping
         shared = dict.fromkeys(g["name"] for cad in cads for g in mass_groups(cad, mass_grouping) if g["shared"])
+        if correction == "parameters":
+            shared = {}
         self.mass_delta = nn.ParameterDict({
             _key(name): nn.Parameter(torch.zeros((), dtype=torch.float64)) for name in shared})
         tm = _per_robot(total_mass, cads, "total_mass")
@@ -293,8 +394,15 @@ class HybridNetwork(nn.Module):
         self.robots = nn.ModuleDict({
             c.name: _HybridRobot(c, residual=self.residual, residual_scale=residual_scale, friction=friction,
                                  total_mass=tm[c.name], m_min_fraction=m_min_fraction, com_lo=lo[c.name],
-                                 com_hi=hi[c.name], mass_weights=mw[c.name], grouping=mass_grouping, gen=gen)
+                                 com_hi=hi[c.name], mass_weights=mw[c.name], grouping=mass_grouping, gen=gen,
+                                 correction=correction, armature=learn_armature, armature_init=armature_init)
             for c in cads})
+        # body corrections shared by name (chain bodies); the trunk's are per robot (``own_theta``)
+        self.body_theta = nn.ParameterDict()
+        for part in self.robots.values():
+            for b in part.bodies:
+                if b["shared"] and _key(b["name"]) not in self.body_theta:
+                    self.body_theta[_key(b["name"])] = nn.Parameter(torch.zeros(10, dtype=torch.float64))
 
     def part(self, robot: str) -> _HybridRobot:
         if robot not in self.robots:
@@ -308,12 +416,40 @@ class HybridNetwork(nn.Module):
         Groups: ``part(robot).group_names`` (:func:`mass_groups`: the trunk first on a floating base).
         """
         p = self.part(robot)
+        if self.correction == "parameters":
+            _, m, h = self.corrected_parameters(robot)
+            return m, h
         delta = torch.stack([self.mass_delta[_key(g["name"])] if g["shared"] else p.own_delta[_key(g["name"])]
                              for g in p.groups])
         m_raw = p.m_cad * (1.0 + delta)
         h_raw = (1.0 + delta)[:, None] * p.h_cad_neutral
         m, h = p.projection(m_raw[None], h_raw[None], lo=p.com_lo, hi=p.com_hi)
         return m[0], h[0]
+
+    def body_theta_of(self, robot: str) -> torch.Tensor:
+        """(n_b, 10) relative log-Cholesky coordinates of ``robot``'s corrected bodies (0 = CAD)."""
+        p = self.part(robot)
+        return torch.stack([self.body_theta[_key(b["name"])] if b["shared"] else p.own_theta[_key(b["name"])]
+                            for b in p.bodies])
+
+    def corrected_parameters(self, robot: str) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Corrected body parameters ``π̂`` (n_b, 10), projected group masses (G,) and neutral first moments.
+
+        ``π_b(θ_b)`` (:func:`body_parameters`, consistent) are summed per group (trunk, chains) into a mass
+        and a first moment at the neutral configuration (base frame), projected by the consistency QP, and
+        each group's bodies are scaled by ``m̂_k / m_k(θ)`` (a scaled consistent body stays consistent).
+        Gradients flow through the QP to ``θ``. Bodies: ``part(robot).bodies`` (positive CAD mass).
+        """
+        p = self.part(robot)
+        pi = body_parameters(self.body_theta_of(robot), p.sqrt_cad)
+        m_b, h_b = pi[:, 0], pi[:, 1:4]
+        h_world = torch.einsum("bij,bj->bi", p.rot_neutral, h_b) + p.pos_neutral * m_b[:, None]
+        G = len(p.groups)
+        m_raw = torch.zeros(G, dtype=pi.dtype).index_add(0, p.body_group, m_b)
+        h_raw = torch.zeros(G, 3, dtype=pi.dtype).index_add(0, p.body_group, h_world)
+        m, h = p.projection(m_raw[None], h_raw[None], lo=p.com_lo, hi=p.com_hi)
+        scale = m[0] / m_raw
+        return scale[p.body_group][:, None] * pi, m[0], h[0]
 
     def mass_scales(self, robot: str) -> torch.Tensor:
         """(G,) ``s_k = m̂_k / m_k^CAD`` in the robot's group order (base first on a floating base)."""
@@ -411,10 +547,14 @@ class HybridNetwork(nn.Module):
             v = batch["v"][rows][..., :p.nv]
             a = batch["a"][rows][..., :p.nv]
             tau = batch["tau"][rows][..., :p.nv]
-            K = len(p.group_names)
-            s = self.mass_scales(name).to(q.dtype)
-            rigid = batch["cad_rnea"][rows][..., :p.nv] + torch.einsum(
-                "k,bkn->bn", s - 1.0, batch["chain_rnea"][rows][:, :K, :p.nv])
+            if self.correction == "parameters":
+                rigid = self.rigid_parameter_forces(name, batch["cad_rnea"][rows][..., :p.nv],
+                                                    batch["Y"][rows], a)
+            else:
+                K = len(p.group_names)
+                s = self.mass_scales(name).to(q.dtype)
+                rigid = batch["cad_rnea"][rows][..., :p.nv] + torch.einsum(
+                    "k,bkn->bn", s - 1.0, batch["chain_rnea"][rows][:, :K, :p.nv])
             res = self.residual_terms(name, q, v, a, create_graph=create)
             pred = rigid + res["inertial"] + res["coriolis"] + self.joint_friction(name, v)
             scale = p.tau_scale.to(pred.dtype)
@@ -422,12 +562,32 @@ class HybridNetwork(nn.Module):
             count += q.shape[0] * p.nv
         torque = sse / count
         logs = {"torque": float(torque.detach())}
+        if self.correction == "parameters":
+            thetas = list(self.body_theta.values()) + [t for p in self.robots.values() for t in p.own_theta.values()]
+            prior = torch.stack(thetas).pow(2).mean().to(torque.dtype)
+            logs["parameter_prior"] = float(prior.detach())
+            return torque + self.parameter_prior * prior, logs
         if self.mass_prior > 0:
             deltas = list(self.mass_delta.values()) + [d for p in self.robots.values() for d in p.own_delta.values()]
             prior = torch.stack(deltas).pow(2).mean().to(torque.dtype)
             logs["mass_prior"] = float(prior.detach())
             return torque + self.mass_prior * prior, logs
         return torque, logs
+
+    def rigid_parameter_forces(self, robot: str, cad_rnea: torch.Tensor, Y: torch.Tensor,
+                               a: torch.Tensor) -> torch.Tensor:
+        """``rnea_CAD + Y (π̂ − π_CAD) + Δa·q̈`` (B, nv): the corrected rigid-body forces (+ learned armature).
+
+        ``Y`` (B, nv', ≥10·n_b) is the regressor restricted to the corrected bodies (padded rows/columns
+        allowed); by linearity ``rnea_CAD + Y(π̂ − π_CAD)`` is the RNEA of the corrected robot.
+        """
+        p = self.part(robot)
+        dpi = (self.corrected_parameters(robot)[0] - p.pi_cad).reshape(-1).to(cad_rnea.dtype)
+        out = cad_rnea + torch.einsum("bnp,p->bn", Y[:, :p.nv, :dpi.numel()].to(cad_rnea.dtype), dpi)
+        if p.armature_raw is not None:
+            arm = p.armature.to(a.dtype) * a[..., p.n_base:]
+            out = out + torch.cat([torch.zeros_like(a[..., :p.n_base]), arm], -1)
+        return out
 
     @staticmethod
     def loss_fn(module: "HybridNetwork", batch: dict):
@@ -454,8 +614,11 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
                  residual: bool = True, residual_scale: float = 0.1, friction: bool = True,
                  total_mass=None, m_min_fraction: float = 0.2, com_lo=None, com_hi=None,
                  mass_weights=None, mass_grouping: str = "body", mass_prior: float = 1e-2, seed: int = 0,
-                 training=None, freeze_chains: Sequence[str] = ()):
+                 training=None, freeze_chains: Sequence[str] = (), correction: str = "mass",
+                 parameter_prior: float = 1e-3, armature=None, armature_init: float = 1e-3):
         self.robots = (cads,) if hasattr(cads, "floating_base") else tuple(cads)
+        self.correction, self.parameter_prior = correction, parameter_prior
+        self.armature, self.armature_init = armature, armature_init
         self.freeze_chains = tuple(freeze_chains or ())
         self.mass_grouping, self.mass_prior = mass_grouping, mass_prior
         self.width, self.depth, self.activation = width, depth, activation
@@ -464,7 +627,8 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
         self.com_lo, self.com_hi, self.mass_weights = com_lo, com_hi, mass_weights
         self.seed, self.training = seed, training
         self.module_ = self._build_module()
-        self._group_robots = {r.name: group_prior_robots(r, self.module_.part(r.name).groups) for r in self.robots}
+        self._group_robots = ({} if correction == "parameters" else
+                              {r.name: group_prior_robots(r, self.module_.part(r.name).groups) for r in self.robots})
         for name in self.freeze_chains:
             if name not in self.module_.chain_names:
                 raise unknown_name_error("chain", name, self.module_.chain_names, ConfigError)
@@ -472,13 +636,20 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
                 for p in self.module_.nets[name].parameters():
                     p.requires_grad_(False)
             for key in self._shared_keys(name):
-                self.module_.mass_delta[key].requires_grad_(False)
+                self._shared_dict()[1][key].requires_grad_(False)
+
+    def _shared_dict(self):
+        """(state-dict prefix, ParameterDict) of the chain corrections shared by name."""
+        if self.module_.correction == "parameters":
+            return "body_theta", self.module_.body_theta
+        return "mass_delta", self.module_.mass_delta
 
     def _shared_keys(self, chain: str) -> list[str]:
-        """``mass_delta`` keys of the shared mass groups that belong to ``chain``."""
+        """Keys of the shared corrections (mass groups, or bodies with ``correction="parameters"``) of ``chain``."""
         keys = []
         for part in self.module_.robots.values():
-            for g in part.groups:
+            items = part.bodies if self.module_.correction == "parameters" else part.groups
+            for g in items:
                 if g["shared"] and g["chain"] == chain and _key(g["name"]) not in keys:
                     keys.append(_key(g["name"]))
         return keys
@@ -505,16 +676,17 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
 
             state = torch.load(Path(source) / "weights.pt", weights_only=True)
         m = self.module_
+        prefix_c, shared = self._shared_dict()
         copied = []
         for name in (m.chain_names if chains is None else tuple(chains)):
             keys = self._shared_keys(name)
-            if not keys or any(f"mass_delta.{k}" not in state for k in keys):
+            if not keys or any(f"{prefix_c}.{k}" not in state for k in keys):
                 if chains is not None:
                     raise ConfigError(f"source has no chain {name!r} (with the same mass groups)")
                 continue
             with torch.no_grad():
                 for k in keys:
-                    m.mass_delta[k].copy_(state[f"mass_delta.{k}"])
+                    shared[k].copy_(state[f"{prefix_c}.{k}"])
             if m.nets is not None:
                 prefix = f"nets.{name}."
                 m.nets[name].load_state_dict({k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)})
@@ -541,14 +713,18 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
                 "m_min_fraction": self.m_min_fraction, "com_lo": clean(self.com_lo), "com_hi": clean(self.com_hi),
                 "mass_weights": clean(self.mass_weights), "mass_grouping": self.mass_grouping,
                 "mass_prior": self.mass_prior, "seed": self.seed,
-                "freeze_chains": list(self.freeze_chains)}
+                "freeze_chains": list(self.freeze_chains), "correction": self.correction,
+                "parameter_prior": self.parameter_prior, "armature": self.armature,
+                "armature_init": self.armature_init}
 
     def _build_module(self) -> HybridNetwork:
         return HybridNetwork(self.robots, width=self.width, depth=self.depth, activation=self.activation,
                              residual=self.residual, residual_scale=self.residual_scale, friction=self.friction,
                              total_mass=self.total_mass, m_min_fraction=self.m_min_fraction, com_lo=self.com_lo,
                              com_hi=self.com_hi, mass_weights=self.mass_weights,
-                             mass_grouping=self.mass_grouping, mass_prior=self.mass_prior, seed=self.seed)
+                             mass_grouping=self.mass_grouping, mass_prior=self.mass_prior, seed=self.seed,
+                             correction=self.correction, parameter_prior=self.parameter_prior,
+                             armature=self.armature, armature_init=self.armature_init)
 
     def _cad(self, robot: str | None, nq: int | None = None):
         if robot is not None:
@@ -571,6 +747,8 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
         """
         cad = self._cad(robot)
         p = self.module_.part(robot)
+        if self.module_.correction == "parameters":
+            return self._parameter_prior_terms(cad, q, v, a, split=split)
         robots = [cad] + [self._group_robots[robot][n] for n in p.group_names]
         out = {}
         if split:
@@ -590,6 +768,46 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
             out["chain_rnea"] = torch.as_tensor(np.stack(arrs[1:], 1))
         return out
 
+    def _parameter_prior_terms(self, cad, q, v, a, *, split: bool) -> dict:
+        """``correction="parameters"``: the corrected robot's split terms, or ``cad_rnea`` and the regressor
+        ``Y`` (N, nv, 10·n_b) of the corrected bodies (float32: it multiplies the small correction only)."""
+        if split:
+            r = self.corrected_robot(cad.name)
+            g = r.gravity(q)
+            nle = r.nonlinear_effects(q, v)
+            return {"inertial": torch.as_tensor(r.rnea(q, v, a) - nle), "coriolis": torch.as_tensor(nle - g),
+                    "gravity": torch.as_tensor(g)}
+        cols = np.concatenate([np.arange(10 * (b["joint_id"] - 1), 10 * b["joint_id"])
+                               for b in self.module_.part(cad.name).bodies])
+        n = len(q)
+        Y = np.empty((n, cad.nv, cols.size), dtype=np.float32)
+        for s in range(0, n, 2048):
+            Y[s:s + 2048] = cad.regressor(q[s:s + 2048], v[s:s + 2048], a[s:s + 2048])[..., cols]
+        return {"cad_rnea": torch.as_tensor(cad.rnea(q, v, a)), "Y": torch.as_tensor(Y)}
+
+    def corrected_robot(self, robot: str | None = None):
+        """The CAD robot with the corrected (projected) body parameters and the learned armature baked in.
+
+        ``correction="parameters"``: ``π̂`` of every corrected body; ``"mass"``: each group's bodies scaled.
+        The armature is the CAD's plus the learned one (when learned).
+        """
+        cad = self._cad(robot, self.robots[0].nq if robot is None and len(self.robots) == 1 else None)
+        m = self.module_
+        p = m.part(cad.name)
+        if m.correction == "parameters":
+            with torch.no_grad():
+                pi = m.corrected_parameters(cad.name)[0].detach().numpy()
+            params = cad.inertial_parameters()
+            params[[b["joint_id"] - 1 for b in p.bodies]] = pi
+            r = cad.with_inertial_parameters(params, name=cad.name)
+        else:
+            r = scaled_robot(cad, self._joint_scales(cad.name))
+        if p.armature_raw is not None:
+            with torch.no_grad():
+                arm = p.armature.detach().numpy()
+            r = r.with_armature(cad.armature + arm, name=cad.name)
+        return r
+
     def tensors(self, data) -> dict:
         """Training tensors (padded to the largest robot): ``q, v, a``, the generalised-force target
         ``tau``, the prior ``cad_rnea`` (N, nv) and ``chain_rnea`` (N, K, nv), ``robot`` and ``trajectory``."""
@@ -600,7 +818,10 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
         nq = max(r.nq for r in self.robots)
         nv = max(r.nv for r in self.robots)
         K = max(len(p.groups) for p in self.module_.robots.values())
-        cols = {k: [] for k in ("q", "v", "a", "tau", "cad_rnea", "chain_rnea", "robot", "trajectory")}
+        P = max(10 * len(p.bodies) for p in self.module_.robots.values())
+        by_params = self.module_.correction == "parameters"
+        cols = {k: [] for k in ("q", "v", "a", "tau", "cad_rnea", "robot", "trajectory")}
+        cols["Y" if by_params else "chain_rnea"] = []
         offset = 0
         names = [r.name for r in self.robots]
         for part in parts:
@@ -616,14 +837,20 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
             cols["a"].append(pad(part.a, nv))
             cols["tau"].append(pad(target, nv))
             cols["cad_rnea"].append(pad(prior["cad_rnea"].detach().numpy(), nv))
-            cr = prior["chain_rnea"].detach().numpy()
-            cols["chain_rnea"].append(np.pad(cr, ((0, 0), (0, K - cr.shape[1]), (0, nv - cr.shape[2]))))
+            if by_params:
+                Y = prior["Y"].numpy()
+                cols["Y"].append(np.pad(Y, ((0, 0), (0, nv - Y.shape[1]), (0, P - Y.shape[2]))))
+            else:
+                cr = prior["chain_rnea"].detach().numpy()
+                cols["chain_rnea"].append(np.pad(cr, ((0, 0), (0, K - cr.shape[1]), (0, nv - cr.shape[2]))))
             cols["robot"].append(np.full(len(part), names.index(part.robot)))
             traj = np.asarray(part.trajectory, dtype=np.int64)
             cols["trajectory"].append(traj + offset)
             offset += int(traj.max()) + 1
         out = {k: torch.as_tensor(np.concatenate(v), dtype=torch.float64) for k, v in cols.items()
-               if k not in ("robot", "trajectory")}
+               if k not in ("robot", "trajectory", "Y")}
+        if by_params:
+            out["Y"] = torch.as_tensor(np.concatenate(cols["Y"]))
         out["robot"] = torch.as_tensor(np.concatenate(cols["robot"]), dtype=torch.int64)
         out["trajectory"] = torch.as_tensor(np.concatenate(cols["trajectory"]), dtype=torch.int64)
         return out
@@ -656,6 +883,13 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
         return TorqueDecomposition(out["inertial"], out["coriolis"], out["gravity"], out["friction"])
 
     def _eval_batch(self, q, v, a):
+        if self.module_.correction == "parameters":
+            out = self._parameter_prior_terms(self._cad(self._eval_robot), q, v, a, split=True)
+            res = self.module_.residual_terms(self._eval_robot, torch.as_tensor(q), torch.as_tensor(v),
+                                              torch.as_tensor(a), create_graph=False)
+            return {"inertial": out["inertial"] + res["inertial"], "coriolis": out["coriolis"] + res["coriolis"],
+                    "gravity": out["gravity"],
+                    "friction": self.module_.joint_friction(self._eval_robot, torch.as_tensor(v))}
         batch = {"q": torch.as_tensor(q), "v": torch.as_tensor(v), "a": torch.as_tensor(a)}
         batch.update(self.prior_terms(self._eval_robot, q, v, a, split=True))
         out = self.module_.terms(self._eval_robot, batch, create_graph=False)
@@ -669,7 +903,7 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
         q = as_batch(q, cad.nq, "q")
         m = self.module_
         # rigid-body dynamics are linear in the inertial parameters: H_CAD + Σ(s−1)H_g = H of the scaled robot
-        H = scaled_robot(cad, self._joint_scales(cad.name)).mass_matrix(q)
+        H = self.corrected_robot(cad.name).mass_matrix(q)
         if m.residual:
             with torch.no_grad():
                 qj = torch.as_tensor(q[:, (7 if cad.floating_base else 0):])
@@ -712,7 +946,7 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
         r = self._cad(robot, np.shape(q)[-1])
         qb = as_batch(q, r.nq, "q")
         single = np.ndim(q) == 1
-        cad = scaled_robot(r, self._joint_scales(r.name)).chain_inertia(qb)
+        cad = self.corrected_robot(r.name).chain_inertia(qb)
         m = self.module_
         p = m.part(r.name)
         with torch.no_grad():
@@ -740,11 +974,11 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
         r = self._cad(robot, self.robots[0].nq if robot is None and len(self.robots) == 1 else None)
         m = self.module_
         p = m.part(r.name)
-        scales = self._joint_scales(r.name)
+        corrected = self.corrected_robot(r.name)
+        params = corrected.inertial_parameters()
+        if p.armature_raw is not None:  # the evaluator keeps its robot's armature (and saves it)
+            r = r.with_armature(corrected.armature, name=r.name)
         with torch.no_grad():
-            params = r.inertial_parameters().copy()
-            for j, sj in scales.items():
-                params[j - 1] *= sj
             nets = {}
             if m.residual:
                 for name in p.chain_names:
