@@ -23,6 +23,7 @@ from hybrid_felan.errors import ConfigError
 
 def _perturbed(robot, seed=0, residual=True, friction=True, **kw):
     """A hybrid with random residual weights and non-zero mass corrections (untrained is enough here)."""
+    kw.setdefault("correction", "mass")
     model = HybridModel(robot, residual=residual, friction=friction, residual_scale=0.5, seed=seed, **kw)
     g = torch.Generator().manual_seed(seed)
     with torch.no_grad():
@@ -40,7 +41,7 @@ def _perturbed(robot, seed=0, residual=True, friction=True, **kw):
 @pytest.mark.parametrize("name, grouping", [("b1_z1", "chain"), ("b1_z1", "body"), ("panda", "chain")])
 def test_zero_residual_is_pinocchio(robots, rng, name, grouping):
     robot = robots[name]
-    model = HybridModel(robot, residual=False, friction=False, mass_grouping=grouping)
+    model = HybridModel(robot, residual=False, friction=False, mass_grouping=grouping, correction="mass")
     model.fitted_ = True
     q = robot.random_configurations(50, rng)
     v, a = rng.standard_normal((50, robot.nv)), rng.standard_normal((50, robot.nv))
@@ -171,7 +172,7 @@ def test_energy_balance_of_the_evaluator_along_free_motion(robots, rng):
 def test_projection_enforces_total_mass_and_passes_gradients(robots, rng):
     robot = robots["b1_z1"]
     total = robot.total_mass + 2.0
-    model = HybridModel(robot, total_mass=total, friction=False)
+    model = HybridModel(robot, total_mass=total, friction=False, correction="mass")
     model.fitted_ = True
     masses = model.chain_masses()
     assert set(masses) == {"base", *[c.name for c in robot.chains]}
@@ -197,7 +198,8 @@ def test_fit_recovers_scaled_chain_masses(robots, rng):
     cfg = TrainingConfig(epochs=40, batch_size=256, lr=1e-2, seed=0)
     m_cad = float(robot.chain_inertia(robot.neutral())["arm"].mass)
     for grouping in ("chain", "body"):
-        model = HybridModel(robot, residual=False, friction=False, mass_grouping=grouping, training=cfg).fit(data)
+        model = HybridModel(robot, residual=False, friction=False, mass_grouping=grouping, correction="mass",
+                            training=cfg).fit(data)
         assert abs(model.chain_masses()["arm"] / m_cad - 1.3) < 0.05, grouping
         assert model.history_.train_loss[-1] < 0.1 * model.history_.train_loss[0]
 
@@ -222,13 +224,15 @@ def test_registry_lists_families():
         model_family("gp-typo")
 
 
-def test_hybrid_chain_reuse_b1_to_b1_z1(robots, rng, tmp_path):
+@pytest.mark.parametrize("correction", ["mass", "parameters"])
+def test_hybrid_chain_reuse_b1_to_b1_z1(robots, rng, tmp_path, correction):
     b1, b1_z1 = robots["b1"], robots["b1_z1"]
-    src = HybridModel(b1, seed=1, training=TrainingConfig(epochs=1, batch_size=64, seed=0))
+    src = HybridModel(b1, seed=1, correction=correction, training=TrainingConfig(epochs=1, batch_size=64, seed=0))
     src.fit(random_state_dataset(b1, 64, rng))
     src.save(tmp_path / "b1")
     legs = ("FL", "FR", "RL", "RR")
-    dst = HybridModel(b1_z1, seed=2, freeze_chains=legs, training=TrainingConfig(epochs=1, batch_size=64, seed=0))
+    dst = HybridModel(b1_z1, seed=2, freeze_chains=legs, correction=correction,
+                      training=TrainingConfig(epochs=1, batch_size=64, seed=0))
     dst.load_chains(tmp_path / "b1")
     assert set(dst.loaded_chains_) == set(legs)
     arm = dst.module_.nets["arm"].layers[0].weight.clone()
@@ -237,9 +241,9 @@ def test_hybrid_chain_reuse_b1_to_b1_z1(robots, rng, tmp_path):
         for a, b in zip(src.module_.nets[leg].parameters(), dst.module_.nets[leg].parameters()):
             assert torch.equal(a, b)
         keys = dst._shared_keys(leg)
-        assert len(keys) == 3  # one mass group per leg body
+        assert len(keys) == 3  # one mass group (or parameter set) per leg body
         for k in keys:
-            assert torch.equal(src.module_.mass_delta[k], dst.module_.mass_delta[k])
+            assert torch.equal(src._shared_dict()[1][k], dst._shared_dict()[1][k])
     assert not torch.equal(arm, dst.module_.nets["arm"].layers[0].weight)
 
 
@@ -440,7 +444,7 @@ def test_parameter_hybrid_fit_recovers_true_robot(robots, rng):
     cfg = TrainingConfig(epochs=25, batch_size=128, lr=1e-2, seed=0)
     nmse = lambda pred: float(np.nanmean(nmse_per_joint(test.tau, pred)))  # noqa: E731
     cad_err = nmse(robot.rnea(test.q, test.v, test.a))
-    mass = HybridModel(robot, residual=False, training=cfg).fit(train)
+    mass = HybridModel(robot, residual=False, correction="mass", training=cfg).fit(train)
     params = HybridModel(robot, residual=False, correction="parameters", total_mass=total, training=cfg).fit(train)
     mass_err = nmse(mass.predict(test.q, test.v, test.a))
     params_err = nmse(params.predict(test.q, test.v, test.a))

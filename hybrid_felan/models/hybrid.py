@@ -1,6 +1,29 @@
 """The hybrid model: Pinocchio's CAD dynamics as the prior, modular-FeLaN chain residuals, a consistency QP.
 
-Generalised forces (floating or fixed base)::
+Two ways to correct the CAD rigid body (``correction=``):
+
+``"parameters"`` (default) — every body of positive CAD mass gets consistent inertial parameters::
+
+    τ̂ = rnea_CAD(q, ν, ν̇) + Y(q, ν, ν̇)(π̂ − π_CAD) + Δa·q̈              (corrected rigid body + armature)
+        + ΔH(q) ν̇ + ΔC(q, ν) ν + f_c tanh(q̇/v_s) + f_v q̇                (residual inertia, friction)
+
+* ``π_b(θ_b)`` from the pseudo-inertia ``J_b = C_b L(θ_b) L(θ_b)ᵀ C_b`` (``C_b = J_b,CAD^{1/2}``, ``L`` lower
+  triangular with diagonal ``exp θ``; :func:`body_parameters`): consistent by construction, ``θ = 0`` is
+  the CAD body, ten dimensionless coordinates per body; masses, centres of mass and rotational inertias
+  (hence gravity torques of CoM errors) are all learnable. ``Y`` is ``RobotModel.regressor`` restricted to
+  those bodies, precomputed per sample as data (float32; it multiplies only the correction), so the prior
+  term is linear in ``π̂``. A ridge ``parameter_prior · mean θ²`` keeps what torques cannot identify (e.g. the
+  trunk/chain mass split) near CAD.
+* The bodies' masses and neutral first moments, summed per group (the trunk, each chain), go through
+  :class:`~hybrid_felan.models.consistency.ChainConsistencyProjection` (positive masses, the total mass when
+  given, CoM boxes optional); each group's bodies are scaled by ``m̂_k / m_k(θ)`` (a scaled consistent body
+  stays consistent), so the gradients pass the QP.
+* ``Δa = softplus(·) ≥ 0`` per actuated joint (added to the CAD armature; starts at ``armature_init``).
+* Evaluation (:meth:`HybridModel.decompose`, ``mass_matrix``, ``chain_inertia``, ``export``) runs Pinocchio
+  on :meth:`HybridModel.corrected_robot` (``π̂`` and the armature baked in), which equals the training
+  expression by linearity.
+
+``"mass"`` — one mass scale per group (the original hybrid). Generalised forces (floating or fixed base)::
 
     τ̂ = rnea_CAD(q, ν, ν̇) + Σ_k (s_k − 1) · rnea_k(q, ν, ν̇)      (mass / first-moment correction)
         + ΔH(q) ν̇ + ΔC(q, ν) ν                                    (residual inertia, Lagrangian)
@@ -214,7 +237,7 @@ class _HybridRobot(nn.Module):
 
     def __init__(self, cad, *, residual: bool, residual_scale: float, friction: bool, total_mass,
                  m_min_fraction: float, com_lo, com_hi, mass_weights, grouping: str, gen: torch.Generator,
-                 correction: str = "mass", armature: bool = False, armature_init: float = 1e-3):
+                 correction: str = "parameters", armature: bool = False, armature_init: float = 1e-3):
         super().__init__()
         from .consistency import ChainConsistencyProjection  # lazy: proxsuite
 
@@ -332,13 +355,24 @@ class HybridNetwork(nn.Module):
         which fixes the directions the torques cannot identify (e.g. mass moved between the trunk and a
         chain's first body) and barely moves the identifiable ones.
     seed : int
+    correction : {"parameters", "mass"}
+        Per-body consistent parameter corrections (default; ``mass_grouping`` is then unused: the
+        projection groups are the trunk and the chains) or one mass scale per group. On b1_z1 data of a
+        perturbed true robot (4096 random states, 80 epochs): held-out nMSE 0.0006 % against 0.35 % for
+        ``"mass"`` and 6.8 % for CAD.
+    parameter_prior : float
+        Weight of ``mean θ²`` (``correction="parameters"``).
+    armature : bool or None
+        Learn a per-joint armature (None: with ``correction="parameters"`` only).
+    armature_init : float, kg·m²
+        Initial learned armature (added to the CAD's).
     """
 
     def __init__(self, cads, *, width: int = 16, depth: int = 2, activation: str = "softplus",
                  residual: bool = True, residual_scale: float = 0.1, friction: bool = True,
                  total_mass=None, m_min_fraction: float = 0.2, com_lo=None, com_hi=None, mass_weights=None,
                  mass_grouping: str = "body", mass_prior: float = 1e-2, seed: int = 0,
-                 correction: str = "mass", parameter_prior: float = 1e-3, armature=None,
+                 correction: str = "parameters", parameter_prior: float = 1e-3, armature=None,
                  armature_init: float = 1e-3):
         super().__init__()
         if correction not in CORRECTIONS:
@@ -603,7 +637,7 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
     cads : RobotModel or sequence of RobotModel
         The CAD (nominal) robot(s).
     width, depth, activation, residual, residual_scale, friction, total_mass, m_min_fraction, com_lo,
-    com_hi, mass_weights, seed
+    com_hi, mass_weights, mass_grouping, mass_prior, seed, correction, parameter_prior, armature, armature_init
         See :class:`HybridNetwork`.
     training : TrainingConfig, optional
     """
@@ -614,7 +648,7 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
                  residual: bool = True, residual_scale: float = 0.1, friction: bool = True,
                  total_mass=None, m_min_fraction: float = 0.2, com_lo=None, com_hi=None,
                  mass_weights=None, mass_grouping: str = "body", mass_prior: float = 1e-2, seed: int = 0,
-                 training=None, freeze_chains: Sequence[str] = (), correction: str = "mass",
+                 training=None, freeze_chains: Sequence[str] = (), correction: str = "parameters",
                  parameter_prior: float = 1e-3, armature=None, armature_init: float = 1e-3):
         self.robots = (cads,) if hasattr(cads, "floating_base") else tuple(cads)
         self.correction, self.parameter_prior = correction, parameter_prior
