@@ -457,3 +457,38 @@ def test_parameter_hybrid_fit_recovers_true_robot(robots, rng):
             assert np.linalg.eigvalsh(J).min() >= -1e-12 * np.abs(J).max()
     arm = params.corrected_robot().armature
     assert np.all(arm >= 0) and arm.mean() > 2e-3  # moved from 1e-3 towards the true 1e-2
+
+
+def test_parameter_priors_and_warm_start(robots, rng):
+    """The loss adds ``parameter_prior·mean θ²`` and ``chain_mass_prior·mean((m̂−m_CAD)/m_CAD)²``; the
+    Levenberg–Marquardt warm start lowers the loss monotonically and leaves the model at its last value."""
+    robot = robots["b1"]
+    data = random_state_dataset(robot, 16, rng)
+    model = _perturbed_params(robot, seed=14, parameter_prior=0.0, chain_mass_prior=0.0)
+    base, _ = model.module_.loss(model.tensors(data))
+    model = _perturbed_params(robot, seed=14, parameter_prior=2.0, chain_mass_prior=3.0)
+    loss, logs = model.module_.loss(model.tensors(data))
+    m = model.module_
+    theta = torch.cat([t.detach().reshape(-1) for t in m.body_theta.values()]
+                      + [t.detach().reshape(-1) for p in m.robots.values() for t in p.own_theta.values()])
+    masses = model.chain_masses()
+    cad = {c: float(ci.mass) for c, ci in robot.chain_inertia(robot.neutral()).items()}
+    rel = np.mean([((masses[c] - cad[c]) / cad[c]) ** 2 for c in masses])
+    assert logs["parameter_prior"] == pytest.approx(float(theta.pow(2).mean()), rel=1e-12)
+    assert logs["chain_mass_prior"] == pytest.approx(rel, rel=1e-9)
+    assert float(loss - base) == pytest.approx(2.0 * float(theta.pow(2).mean()) + 3.0 * rel, rel=1e-9)
+    # warm start on data of a perturbed robot
+    from hybrid_felan.models._hybrid_warm_start import warm_start_rigid
+
+    true = make_true_robot(robot, seed=3, armature=0.01, coulomb=0.2, viscous=0.05)
+    fr = lambda vj: friction_torque(vj, true.coulomb, true.viscous)  # noqa: E731
+    train = random_state_dataset(robot, 256, rng, truth=true.robot, friction=fr, v_scale=0.5)
+    model = HybridModel(robot, residual=False)
+    tensors = model.tensors(train)
+    model.module_.robots["b1"].tau_scale.copy_(tensors["tau"].std(0))
+    before = float(model.module_.loss(tensors)[0])
+    out = warm_start_rigid(model.module_, tensors, iterations=6)
+    losses = out["loss"]
+    assert losses[0] == pytest.approx(before, rel=1e-9)
+    assert all(b < a for a, b in zip(losses[:-1], losses[1:])) and losses[-1] < 0.05 * losses[0]
+    assert float(model.module_.loss(tensors)[0]) == pytest.approx(losses[-1], rel=1e-6)

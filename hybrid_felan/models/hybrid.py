@@ -366,6 +366,10 @@ class HybridNetwork(nn.Module):
         Learn a per-joint armature (None: with ``correction="parameters"`` only).
     armature_init : float, kg·m²
         Initial learned armature (added to the CAD's).
+    chain_mass_prior : float
+        Weight of ``Σ_robots mean_k ((m̂_k − m_k^CAD)/m_k^CAD)²`` over the projection groups (trunk, chains)
+        (``correction="parameters"``): relative, so mass the torques cannot place (trunk versus a chain's
+        first body at its joint) goes to the heavy trunk rather than into the chains.
     """
 
     def __init__(self, cads, *, width: int = 16, depth: int = 2, activation: str = "softplus",
@@ -373,8 +377,11 @@ class HybridNetwork(nn.Module):
                  total_mass=None, m_min_fraction: float = 0.2, com_lo=None, com_hi=None, mass_weights=None,
                  mass_grouping: str = "body", mass_prior: float = 1e-2, seed: int = 0,
                  correction: str = "parameters", parameter_prior: float = 1e-3, armature=None,
-                 armature_init: float = 1e-3):
+                 armature_init: float = 1e-3, chain_mass_prior: float = 1e-3):
         super().__init__()
+        if not chain_mass_prior >= 0:
+            raise ConfigError(f"chain_mass_prior must be >= 0, got {chain_mass_prior!r}")
+        self.chain_mass_prior = float(chain_mass_prior)
         if correction not in CORRECTIONS:
             raise unknown_name_error("correction", correction, CORRECTIONS, ConfigError)
         if not parameter_prior >= 0:
@@ -466,16 +473,18 @@ class HybridNetwork(nn.Module):
         return torch.stack([self.body_theta[_key(b["name"])] if b["shared"] else p.own_theta[_key(b["name"])]
                             for b in p.bodies])
 
-    def corrected_parameters(self, robot: str) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def corrected_parameters(self, robot: str, theta: torch.Tensor | None = None
+                             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Corrected body parameters ``π̂`` (n_b, 10), projected group masses (G,) and neutral first moments.
 
         ``π_b(θ_b)`` (:func:`body_parameters`, consistent) are summed per group (trunk, chains) into a mass
         and a first moment at the neutral configuration (base frame), projected by the consistency QP, and
         each group's bodies are scaled by ``m̂_k / m_k(θ)`` (a scaled consistent body stays consistent).
         Gradients flow through the QP to ``θ``. Bodies: ``part(robot).bodies`` (positive CAD mass).
+        ``theta`` (n_b, 10) replaces the module's own coordinates (for Jacobians).
         """
         p = self.part(robot)
-        pi = body_parameters(self.body_theta_of(robot), p.sqrt_cad)
+        pi = body_parameters(self.body_theta_of(robot) if theta is None else theta, p.sqrt_cad)
         m_b, h_b = pi[:, 0], pi[:, 1:4]
         h_world = torch.einsum("bij,bj->bi", p.rot_neutral, h_b) + p.pos_neutral * m_b[:, None]
         G = len(p.groups)
@@ -600,7 +609,13 @@ class HybridNetwork(nn.Module):
             thetas = list(self.body_theta.values()) + [t for p in self.robots.values() for t in p.own_theta.values()]
             prior = torch.stack(thetas).pow(2).mean().to(torque.dtype)
             logs["parameter_prior"] = float(prior.detach())
-            return torque + self.parameter_prior * prior, logs
+            total = torque + self.parameter_prior * prior
+            if self.chain_mass_prior > 0:
+                mp = sum(((self.corrected_parameters(n)[1] - p.m_cad) / p.m_cad).pow(2).mean()
+                         for n, p in self.robots.items()).to(torque.dtype)
+                logs["chain_mass_prior"] = float(mp.detach())
+                total = total + self.chain_mass_prior * mp
+            return total, logs
         if self.mass_prior > 0:
             deltas = list(self.mass_delta.values()) + [d for p in self.robots.values() for d in p.own_delta.values()]
             prior = torch.stack(deltas).pow(2).mean().to(torque.dtype)
@@ -639,6 +654,9 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
     width, depth, activation, residual, residual_scale, friction, total_mass, m_min_fraction, com_lo,
     com_hi, mass_weights, mass_grouping, mass_prior, seed, correction, parameter_prior, armature, armature_init
         See :class:`HybridNetwork`.
+    warm_start : bool
+        With ``correction="parameters"``: fit the rigid-body corrections, armature and friction by a few
+        Levenberg–Marquardt steps before training (``_hybrid_warm_start``); its losses are ``warm_start_``.
     training : TrainingConfig, optional
     """
 
@@ -649,8 +667,11 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
                  total_mass=None, m_min_fraction: float = 0.2, com_lo=None, com_hi=None,
                  mass_weights=None, mass_grouping: str = "body", mass_prior: float = 1e-2, seed: int = 0,
                  training=None, freeze_chains: Sequence[str] = (), correction: str = "parameters",
-                 parameter_prior: float = 1e-3, armature=None, armature_init: float = 1e-3):
+                 parameter_prior: float = 1e-3, armature=None, armature_init: float = 1e-3,
+                 warm_start: bool = True, chain_mass_prior: float = 1e-3):
         self.robots = (cads,) if hasattr(cads, "floating_base") else tuple(cads)
+        self.chain_mass_prior = chain_mass_prior
+        self.warm_start = bool(warm_start)
         self.correction, self.parameter_prior = correction, parameter_prior
         self.armature, self.armature_init = armature, armature_init
         self.freeze_chains = tuple(freeze_chains or ())
@@ -749,7 +770,8 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
                 "mass_prior": self.mass_prior, "seed": self.seed,
                 "freeze_chains": list(self.freeze_chains), "correction": self.correction,
                 "parameter_prior": self.parameter_prior, "armature": self.armature,
-                "armature_init": self.armature_init}
+                "armature_init": self.armature_init, "warm_start": self.warm_start,
+                "chain_mass_prior": self.chain_mass_prior}
 
     def _build_module(self) -> HybridNetwork:
         return HybridNetwork(self.robots, width=self.width, depth=self.depth, activation=self.activation,
@@ -758,7 +780,8 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
                              com_hi=self.com_hi, mass_weights=self.mass_weights,
                              mass_grouping=self.mass_grouping, mass_prior=self.mass_prior, seed=self.seed,
                              correction=self.correction, parameter_prior=self.parameter_prior,
-                             armature=self.armature, armature_init=self.armature_init)
+                             armature=self.armature, armature_init=self.armature_init,
+                             chain_mass_prior=self.chain_mass_prior)
 
     def _cad(self, robot: str | None, nq: int | None = None):
         if robot is not None:
@@ -898,6 +921,16 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
             if sel.any():
                 nv = m.robots[name].nv
                 m.robots[name].tau_scale.copy_(_row_scale(train_data["tau"][sel][:, :nv]))
+        self.warm_start_ = None
+        if self.warm_start and m.correction == "parameters":
+            from ._hybrid_warm_start import warm_start_rigid
+            from .training import TrainingConfig, split_tensors_by_trajectory
+
+            config = self.training if self.training is not None else TrainingConfig()
+            if val is None and getattr(config, "val_fraction", 0) > 0:
+                # the split train() would make (same function, same seed): the warm start sees no validation row
+                train_data, val = split_tensors_by_trajectory(train_data, config.val_fraction, seed=config.seed)
+            self.warm_start_ = warm_start_rigid(m, train_data, seed=self.seed)
         self._train_module(train_data, val)
 
     def fit(self, data, val_data=None) -> "HybridModel":
