@@ -327,7 +327,7 @@ def main(argv=None) -> int:
             model = factory().fit(fit_data)
             r = score(model, tests, trues)
             h = getattr(model, "history_", None)
-            r.update(wall_time_s=time.perf_counter() - t0, n_train=len(fit_data),
+            r.update(wall_time_s=time.perf_counter() - t0, n_train=len(fit_data), budget_s=args.budget,
                      epochs_run=getattr(h, "epochs_run", None), best_epoch=getattr(h, "best_epoch", None),
                      stopped_reason=getattr(h, "stopped_reason", None), best_val_loss=getattr(h, "best_val_loss", None))
         except Exception:  # noqa: BLE001 - a failing row is reported, the others still run
@@ -366,7 +366,8 @@ def _write(args, cfg, trues, ident, rows, t_start, *, partial: bool):
         "(the generalised-force target includes the contact forces and moments). |Δm| in kg against the true "
         "robot; `x \\| y` = b1 \\| b1_z1. FeLaN has no per-chain masses (total only).\n\n"
         "Identifiability of the chain masses from these data (0 = identified):\n\n" + "\n".join(ident_lines) + "\n\n"
-        f"Config: `{json.dumps(cfg)}`, seed {args.seed}, budget per model {args.budget} s.\n")
+        f"Config: `{json.dumps(cfg)}`, seed {args.seed}; wall-time budget per model: "
+        + ", ".join(f"{k} {v.get('budget_s')} s" for k, v in rows.items() if "budget_s" in v) + ".\n")
     print(md if not partial else "", flush=True)
 
 
