@@ -12,8 +12,11 @@ Two ways to correct the CAD rigid body (``correction=``):
   the CAD body, ten dimensionless coordinates per body; masses, centres of mass and rotational inertias
   (hence gravity torques of CoM errors) are all learnable. ``Y`` is ``RobotModel.regressor`` restricted to
   those bodies, precomputed per sample as data (float32; it multiplies only the correction), so the prior
-  term is linear in ``π̂``. A ridge ``parameter_prior · mean θ²`` keeps what torques cannot identify (e.g. the
-  trunk/chain mass split) near CAD.
+  term is linear in ``π̂``. A ridge ``parameter_prior · mean θ²`` keeps what torques cannot identify near
+  CAD, and ``chain_mass_prior · mean_k((m̂_k − m_k^CAD)/m_k^CAD)²`` decides the one split they cannot see
+  (mass between the trunk and a chain's first body at its joint) in favour of the heavy trunk. Before the
+  networks train, :func:`~hybrid_felan.models._hybrid_warm_start.warm_start_rigid` fits θ, armature and
+  friction by Levenberg–Marquardt (``warm_start=True``), which Adam alone reaches slowly and less exactly.
 * The bodies' masses and neutral first moments, summed per group (the trunk, each chain), go through
   :class:`~hybrid_felan.models.consistency.ChainConsistencyProjection` (positive masses, the total mass when
   given, CoM boxes optional); each group's bodies are scaled by ``m̂_k / m_k(θ)`` (a scaled consistent body
