@@ -1,8 +1,9 @@
 """NumPy evaluator of a trained hybrid model, for the online path (no torch import).
 
-``H(q) = crba_scaled(q) + ΔLᵀΔL`` and ``nle(q, ν) = nle_scaled(q, ν) + ΔḢν − ½∂(νᵀΔHν)/∂q (+ V ×* (ΔHν)_B)``
-where ``*_scaled`` is Pinocchio on the CAD model with each mass group's bodies scaled by its learned factor
-(exactly the hybrid's corrected rigid-body part, by linearity in the inertial parameters) and ``ΔL`` the
+``H(q) = crba_corr(q) + ΔLᵀΔL`` and ``nle(q, ν) = nle_corr(q, ν) + ΔḢν − ½∂(νᵀΔHν)/∂q (+ V ×* (ΔHν)_B)``
+where ``*_corr`` is Pinocchio on the corrected model — the hybrid's corrected body parameters (per-body
+consistent parameters, or each mass group's bodies scaled) and its learned armature baked in, exactly the
+hybrid's rigid-body part by linearity in the inertial parameters — and ``ΔL`` the
 residual factor of the chain networks (see ``hybrid``). The per-chain networks are stacked into one
 block-diagonal network (the Python call count does not grow with the number of chains) and evaluated
 with one forward-mode tangent (``ΔL̇``) and one reverse pass (``∂(½|ΔLν|²)/∂q``); the networks' Jacobian
@@ -106,9 +107,9 @@ class HybridEvaluator:
     Parameters
     ----------
     cad : RobotModel
-        The CAD robot (its URDF, locked joints and armature are kept).
+        The CAD robot (its URDF and locked joints are kept) with the corrected armature.
     inertial_parameters : (n_bodies, 10)
-        The corrected (chain-scaled) parameters.
+        The corrected parameters (``HybridModel.corrected_robot().inertial_parameters()``).
     networks : dict chain -> list of (W (out, in), b (out,))
         Residual networks (empty: no residual).
     activation : str
