@@ -57,9 +57,10 @@ def run(quick: bool, robot_name: str, width: int, depth: int, seed: int) -> dict
     torch.set_num_threads(1)
     cad = RobotModel.from_name(robot_name)
     model = HybridModel(cad, width=width, depth=depth, residual=True, friction=True, residual_scale=0.5, seed=seed)
-    with torch.no_grad():  # non-trivial mass corrections (the projection is evaluated at export time)
-        for k, p in enumerate(model.module_.mass_delta.values()):
-            p.fill_(0.05 * (k + 1))
+    with torch.no_grad():  # non-trivial body corrections (the projection is evaluated at export time)
+        gen = torch.Generator().manual_seed(seed)
+        for p in model.module_.body_theta.values():
+            p.copy_(0.05 * torch.randn(p.shape, generator=gen, dtype=p.dtype))
     model.fitted_ = True
     ev = model.export()
     rng = np.random.default_rng(seed)
