@@ -32,6 +32,7 @@ import dataclasses
 import json
 import os
 import platform
+import re
 import sys
 import time
 import traceback
@@ -280,7 +281,7 @@ def main(argv=None) -> int:
                         help="cache of the simulated data sets (outside the repository)")
     parser.add_argument("--budget", type=float, default=None, help="wall-time budget per model, s")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--rows", nargs="*", default=None, help="train only these rows (substring match)")
+    parser.add_argument("--rows", nargs="*", default=None, help="train only these rows (regular expressions searched in the row names)")
     parser.add_argument("--progress", action="store_true")
     parser.add_argument("--merge", action="store_true",
                         help="keep the rows already in --output that succeeded with the same config (run rows in parts)")
@@ -314,11 +315,11 @@ def main(argv=None) -> int:
         else:
             print(f"  {source}: other config or seed, not merged", flush=True)
     for name, (factory, which) in build_models(trues, cfg, args.seed, args.budget, args.progress).items():
-        if name in previous and not (args.rows and any(s in name for s in args.rows)):
+        if name in previous and not (args.rows and any(re.search(s, name) for s in args.rows)):
             rows[name] = previous[name]
             print(f"  {name}: kept from {args.output}", flush=True)
             continue
-        if args.rows and not any(s in name for s in args.rows):
+        if args.rows and not any(re.search(s, name) for s in args.rows):
             continue
         fit_data = combined if which == "combined" else train_sets[which]
         print(f"training {name} on {len(fit_data)} samples ...", flush=True)
