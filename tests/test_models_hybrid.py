@@ -492,3 +492,24 @@ def test_parameter_priors_and_warm_start(robots, rng):
     assert losses[0] == pytest.approx(before, rel=1e-9)
     assert all(b < a for a, b in zip(losses[:-1], losses[1:])) and losses[-1] < 0.05 * losses[0]
     assert float(model.module_.loss(tensors)[0]) == pytest.approx(losses[-1], rel=1e-6)
+
+
+def test_per_robot_body_corrections_fit_two_different_robots(robots, rng):
+    """Two physically different quadrupeds (independently perturbed legs): one body correction per robot
+    (``share_bodies=False``) fits both far better than corrections shared by body name, which must average
+    the two robots' legs; the residual networks stay shared either way."""
+    b1, b1_z1 = robots["b1"], robots["b1_z1"]
+    bounds = PerturbationBounds(mass=0.15, com=0.01, inertia=0.1)
+    trues = {"b1": make_true_robot(b1, seed=101, bounds=bounds), "b1_z1": make_true_robot(b1_z1, seed=202, bounds=bounds)}
+    cads = {"b1": b1, "b1_z1": b1_z1}
+    train = DatasetCollection(tuple(random_state_dataset(cads[k], 256, rng, truth=t.robot, v_scale=0.5)
+                                    for k, t in trues.items()))
+    test = {k: random_state_dataset(cads[k], 256, rng, truth=t.robot, v_scale=0.5) for k, t in trues.items()}
+    cfg = TrainingConfig(epochs=8, batch_size=128, lr=1e-2, seed=0)
+    errors = {}
+    for share in (True, False):
+        model = HybridModel([b1, b1_z1], residual=False, friction=False, share_bodies=share, training=cfg).fit(train)
+        assert (len(model.module_.body_theta) > 0) == share  # shared leg bodies, or none shared
+        errors[share] = max(float(np.nanmean(nmse_per_joint(d.tau, model.decompose_robot(k, d.q, d.v, d.a).total)))
+                            for k, d in test.items())
+    assert errors[False] < 0.2 * errors[True], errors

@@ -240,8 +240,10 @@ class _HybridRobot(nn.Module):
 
     def __init__(self, cad, *, residual: bool, residual_scale: float, friction: bool, total_mass,
                  m_min_fraction: float, com_lo, com_hi, mass_weights, grouping: str, gen: torch.Generator,
-                 correction: str = "parameters", armature: bool = False, armature_init: float = 1e-3):
+                 correction: str = "parameters", armature: bool = False, armature_init: float = 1e-3,
+                 share_bodies: bool = True):
         super().__init__()
+        self.share_bodies = bool(share_bodies)
         from .consistency import ChainConsistencyProjection  # lazy: proxsuite
 
         self.name = cad.name
@@ -289,7 +291,7 @@ class _HybridRobot(nn.Module):
             for j in g["joint_ids"]:
                 if model.inertias[j].mass > 0:
                     self.bodies.append({"name": model.names[j], "joint_id": j, "group": k, "chain": g["chain"],
-                                        "shared": g["shared"]})
+                                        "shared": g["shared"] and self.share_bodies})
         if not self.bodies:
             raise ConfigError(f"{cad.name}: no body of positive mass to correct")
         params = cad.inertial_parameters()[[b["joint_id"] - 1 for b in self.bodies]]
@@ -373,6 +375,10 @@ class HybridNetwork(nn.Module):
         Weight of ``Σ_robots mean_k ((m̂_k − m_k^CAD)/m_k^CAD)²`` over the projection groups (trunk, chains)
         (``correction="parameters"``): relative, so mass the torques cannot place (trunk versus a chain's
         first body at its joint) goes to the heavy trunk rather than into the chains.
+    share_bodies : bool
+        With several robots and ``correction="parameters"``: one body correction per chain body name for
+        all robots (True: the robots' chains are the same hardware) or one per robot (False: physically
+        different robots of one model, e.g. two quadrupeds, only the residual networks shared).
     """
 
     def __init__(self, cads, *, width: int = 16, depth: int = 2, activation: str = "softplus",
@@ -380,7 +386,7 @@ class HybridNetwork(nn.Module):
                  total_mass=None, m_min_fraction: float = 0.2, com_lo=None, com_hi=None, mass_weights=None,
                  mass_grouping: str = "body", mass_prior: float = 1e-2, seed: int = 0,
                  correction: str = "parameters", parameter_prior: float = 1e-3, armature=None,
-                 armature_init: float = 1e-3, chain_mass_prior: float = 1e-3):
+                 armature_init: float = 1e-3, chain_mass_prior: float = 1e-3, share_bodies: bool = True):
         super().__init__()
         if not chain_mass_prior >= 0:
             raise ConfigError(f"chain_mass_prior must be >= 0, got {chain_mass_prior!r}")
@@ -439,7 +445,8 @@ class HybridNetwork(nn.Module):
             c.name: _HybridRobot(c, residual=self.residual, residual_scale=residual_scale, friction=friction,
                                  total_mass=tm[c.name], m_min_fraction=m_min_fraction, com_lo=lo[c.name],
                                  com_hi=hi[c.name], mass_weights=mw[c.name], grouping=mass_grouping, gen=gen,
-                                 correction=correction, armature=learn_armature, armature_init=armature_init)
+                                 correction=correction, armature=learn_armature, armature_init=armature_init,
+                                 share_bodies=share_bodies)
             for c in cads})
         # body corrections shared by name (chain bodies); the trunk's are per robot (``own_theta``)
         self.body_theta = nn.ParameterDict()
@@ -671,8 +678,9 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
                  mass_weights=None, mass_grouping: str = "body", mass_prior: float = 1e-2, seed: int = 0,
                  training=None, freeze_chains: Sequence[str] = (), correction: str = "parameters",
                  parameter_prior: float = 1e-3, armature=None, armature_init: float = 1e-3,
-                 warm_start: bool = True, chain_mass_prior: float = 1e-3):
+                 warm_start: bool = True, chain_mass_prior: float = 1e-3, share_bodies: bool = True):
         self.robots = (cads,) if hasattr(cads, "floating_base") else tuple(cads)
+        self.share_bodies = bool(share_bodies)
         self.chain_mass_prior = chain_mass_prior
         self.warm_start = bool(warm_start)
         self.correction, self.parameter_prior = correction, parameter_prior
@@ -774,6 +782,7 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
                 "freeze_chains": list(self.freeze_chains), "correction": self.correction,
                 "parameter_prior": self.parameter_prior, "armature": self.armature,
                 "armature_init": self.armature_init, "warm_start": self.warm_start,
+                "share_bodies": self.share_bodies,
                 "chain_mass_prior": self.chain_mass_prior}
 
     def _build_module(self) -> HybridNetwork:
@@ -784,7 +793,7 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
                              mass_grouping=self.mass_grouping, mass_prior=self.mass_prior, seed=self.seed,
                              correction=self.correction, parameter_prior=self.parameter_prior,
                              armature=self.armature, armature_init=self.armature_init,
-                             chain_mass_prior=self.chain_mass_prior)
+                             chain_mass_prior=self.chain_mass_prior, share_bodies=self.share_bodies)
 
     def _cad(self, robot: str | None, nq: int | None = None):
         if robot is not None:
