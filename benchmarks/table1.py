@@ -209,7 +209,8 @@ def _hybrid_factory(cads: dict, common: dict):
         from hybrid_felan.models.hybrid import HybridModel
     except ImportError:
         return None
-    return lambda: HybridModel([cads["b1"], cads["b1_z1"]], total_mass=None, **common)
+    # the two true robots are different machines: per-robot body corrections, shared residual networks
+    return lambda: HybridModel([cads["b1"], cads["b1_z1"]], total_mass=None, share_bodies=False, **common)
 
 
 def score(model, tests: dict, trues: dict) -> dict:
