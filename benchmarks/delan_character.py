@@ -20,16 +20,16 @@ Run: ``python benchmarks/delan_character.py [--quick] [--tune] [--data PATH]``; 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
-import os
-import platform
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import machine_notes  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "results" / "delan_character.json"
@@ -43,24 +43,6 @@ TEST_CHARACTERS = ("e", "q", "v")
 DEFAULT = {"width": 64, "depth": 2, "activation": "softplus", "diag_eps": 1e-3, "lr": 3e-3, "batch_size": 128,
            "epochs": 1000, "lr_schedule": "cosine", "lr_min_ratio": 0.01, "dtype": "float64", "weight_decay": 0.0,
            "max_seconds": 150.0, "patience": None}
-
-
-def machine_notes() -> dict:
-    import importlib.metadata as md
-
-    versions = {}
-    for pkg in ("torch", "numpy"):
-        try:
-            versions[pkg] = md.version(pkg)
-        except md.PackageNotFoundError:
-            versions[pkg] = None
-    try:
-        load = os.getloadavg()
-    except OSError:
-        load = None
-    return {"platform": platform.platform(), "python": platform.python_version(), "cpu_count": os.cpu_count(),
-            "processor": platform.processor() or platform.machine(), "torch_threads": torch.get_num_threads(),
-            "load_average_at_end": load, "versions": versions}
 
 
 def load_data(path: Path):

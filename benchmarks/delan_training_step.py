@@ -24,8 +24,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import statistics
 import sys
 import time
@@ -34,21 +32,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import machine_notes  # noqa: E402
+
 RESULTS = Path(__file__).resolve().parent / "results" / "delan_training_step.json"
-
-
-def machine_notes() -> dict:
-    import importlib.metadata as md
-
-    versions = {}
-    for pkg in ("torch", "numpy", "pin", "mujoco", "proxsuite"):
-        try:
-            versions[pkg] = md.version(pkg)
-        except md.PackageNotFoundError:
-            versions[pkg] = None
-    return {"platform": platform.platform(), "python": platform.python_version(), "cpu_count": os.cpu_count(),
-            "processor": platform.processor() or platform.machine(), "torch_threads": torch.get_num_threads(),
-            "versions": versions}
 
 
 def _softplus_layers(layers, x):

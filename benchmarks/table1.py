@@ -31,7 +31,6 @@ import argparse
 import dataclasses
 import json
 import os
-import platform
 import re
 import sys
 import time
@@ -40,6 +39,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import machine_notes  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 RESULTS_JSON = HERE / "results" / "table1.json"
@@ -57,24 +59,6 @@ FULL = {"trajectory_duration": 10.0, "decimation": 10, "n_train_traj": 24, "n_te
         "patience": 40, "val_fraction": 0.17, "width": 16, "depth": 2, "identifiability_samples": 1500}
 QUICK = dict(FULL, trajectory_duration=1.0, n_train_traj=2, n_test_traj=1, n_modular_traj=1, epochs=2,
              patience=None, val_fraction=0.34, identifiability_samples=100)
-
-
-def machine_notes() -> dict:
-    import importlib.metadata as md
-
-    versions = {}
-    for pkg in ("torch", "numpy", "pin", "mujoco", "proxsuite"):
-        try:
-            versions[pkg] = md.version(pkg)
-        except md.PackageNotFoundError:
-            versions[pkg] = None
-    try:
-        load = os.getloadavg()
-    except OSError:
-        load = None
-    return {"platform": platform.platform(), "python": platform.python_version(), "cpu_count": os.cpu_count(),
-            "processor": platform.processor() or platform.machine(), "torch_threads": torch.get_num_threads(),
-            "load_average_at_end": load, "versions": versions}
 
 
 # ---------------------------------------------------------------------------------------------- robots, data
