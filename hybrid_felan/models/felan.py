@@ -640,12 +640,7 @@ class _FeLaNBase(TorchInverseDynamicsModel, InverseDynamicsModel):
         source : ModularFeLaN or path of a folder written by :meth:`save`
         chains : names to copy (default: every chain both models have)
         """
-        if isinstance(source, _FeLaNBase):
-            state = source.module_.state_dict()
-        else:
-            from pathlib import Path
-
-            state = torch.load(Path(source) / "weights.pt", weights_only=True)
+        state = self._source_state(source, _FeLaNBase)
         m = self.module_
         names = self.module_.chain_names if chains is None else tuple(chains)
         copied = []

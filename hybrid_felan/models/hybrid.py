@@ -735,12 +735,7 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
         source : HybridModel or path of a folder written by :meth:`save`
         chains : names to copy (default: every chain both models have)
         """
-        if isinstance(source, HybridModel):
-            state = source.module_.state_dict()
-        else:
-            from pathlib import Path
-
-            state = torch.load(Path(source) / "weights.pt", weights_only=True)
+        state = self._source_state(source, HybridModel)
         m = self.module_
         prefix_c, shared = self._shared_dict()
         copied = []

@@ -373,6 +373,18 @@ class TorchInverseDynamicsModel:
         (folder / "model.json").write_text(json.dumps(meta, indent=2, sort_keys=True))
         return folder
 
+    @staticmethod
+    def _source_state(source, cls: type) -> dict:
+        """The state_dict of ``source``: a model of class ``cls``, or a folder written by :meth:`save`."""
+        if isinstance(source, cls):
+            return source.module_.state_dict()
+        from pathlib import Path
+
+        path = Path(source) / "weights.pt"
+        if not path.is_file():
+            raise ConfigError(f"no weights file {path} (expected a {cls.__name__} or a folder written by save)")
+        return torch.load(path, weights_only=True)
+
     def _check_fitted_or_built(self):
         if getattr(self, "module_", None) is None:
             from ..errors import NotFittedError
