@@ -1,8 +1,10 @@
 """Table I of the first seed (modular FeLaN), reproduced in simulation with b1 / b1_z1 in MuJoCo contact.
 
 Stand-ins for the seed's "Spot" and "Spot with arm": two true robots made from the CAD models ``b1`` and
-``b1_z1`` (perturbed links, joint friction, armature; different seeds, so their shared legs and trunks
-differ from each other as the seed's two Spots do), standing on the floor in MuJoCo under PD control with
+``b1_z1`` (perturbed links, joint friction, armature). They are two units of one design, as the seed's two
+Spots are: the same design error on the bodies they share (legs, trunk; ±15 % mass, ±1 cm CoM, ±10 %
+inertia, drawn per body name from one ``design_seed``), then a unit error of their own (±2 %, ±2 mm, ±2 %)
+and their own friction and armature; the arm exists only on ``b1_z1``. They stand on the floor in MuJoCo under PD control with
 joint excitation and base pushes (``hybrid_felan.sim.contact.simulate_contact``).
 
 Data: 24k training samples per robot (24 trajectories × 1k, 10 s at 100 Hz), 6k test samples per robot
@@ -48,10 +50,12 @@ RESULTS_JSON = HERE / "results" / "table1.json"
 RESULTS_MD = HERE / "results" / "table1.md"
 
 ROBOTS = ("b1", "b1_z1")
-TRUE_ROBOTS = {  # make_true_robot arguments: the two robots differ from CAD and from each other
-    "b1": {"seed": 101, "bounds": {"mass": 0.15, "com": 0.01, "inertia": 0.1}, "armature": 0.01,
+TRUE_ROBOTS = {  # make_true_robot arguments: two units of one design (shared design error, own unit error)
+    "b1": {"seed": 101, "design_seed": 7, "bounds": {"mass": 0.15, "com": 0.01, "inertia": 0.1},
+           "unit_bounds": {"mass": 0.02, "com": 0.002, "inertia": 0.02}, "armature": 0.01,
            "coulomb": 0.3, "viscous": 0.05},
-    "b1_z1": {"seed": 202, "bounds": {"mass": 0.15, "com": 0.01, "inertia": 0.1}, "armature": 0.015,
+    "b1_z1": {"seed": 202, "design_seed": 7, "bounds": {"mass": 0.15, "com": 0.01, "inertia": 0.1},
+              "unit_bounds": {"mass": 0.02, "com": 0.002, "inertia": 0.02}, "armature": 0.015,
               "coulomb": 0.4, "viscous": 0.08},
 }
 FULL = {"trajectory_duration": 10.0, "decimation": 10, "n_train_traj": 24, "n_test_traj": 6, "n_modular_traj": 12,
@@ -69,8 +73,9 @@ def true_robots() -> dict:
     out = {}
     for name in ROBOTS:
         spec = TRUE_ROBOTS[name]
-        out[name] = make_true_robot(RobotModel.from_name(name), seed=spec["seed"],
-                                    bounds=PerturbationBounds(**spec["bounds"]), armature=spec["armature"],
+        out[name] = make_true_robot(RobotModel.from_name(name), seed=spec["seed"], design_seed=spec["design_seed"],
+                                    bounds=PerturbationBounds(**spec["bounds"]),
+                                    unit_bounds=PerturbationBounds(**spec["unit_bounds"]), armature=spec["armature"],
                                     coulomb=spec["coulomb"], viscous=spec["viscous"])
     return out
 
@@ -94,7 +99,7 @@ def simulate(trues: dict, cfg: dict, data_dir: Path, seed: int, progress: bool) 
                 sim_seed = seed * 100_000 + 10_000 * r_index + 100 * attempt + k
                 sim_cfg = ContactSimConfig(duration=cfg["trajectory_duration"], decimation=cfg["decimation"],
                                            seed=sim_seed)
-                tag = (f"{name}_seed{TRUE_ROBOTS[name]['seed']}_sim{sim_seed}_{cfg['trajectory_duration']:g}s"
+                tag = (f"{name}_seed{TRUE_ROBOTS[name]['seed']}_design{TRUE_ROBOTS[name]['design_seed']}_sim{sim_seed}_{cfg['trajectory_duration']:g}s"
                        f"_dec{cfg['decimation']}")
                 path = data_dir / f"{tag}.npz"
                 if path.exists():

@@ -100,3 +100,36 @@ def test_as_true_robot(robots):
     assert as_true_robot(exact) is exact
     with pytest.raises(RobotModelError, match="expected a TrueRobot or RobotModel"):
         as_true_robot("go2")
+
+
+def test_design_and_unit_error_shared_by_sibling_robots(robots):
+    """Two units of one design (b1 and b1_z1): the shared bodies get the same design error, each unit a
+    small error of its own within ``unit_bounds``; the arm (only on b1_z1) gets a design error."""
+    bounds, unit = PerturbationBounds(0.15, 0.01, 0.1), PerturbationBounds(0.02, 0.002, 0.02)
+    b1 = make_true_robot(robots["b1"], seed=1, design_seed=7, bounds=bounds, unit_bounds=unit)
+    b1z1 = make_true_robot(robots["b1_z1"], seed=2, design_seed=7, bounds=bounds, unit_bounds=unit)
+    assert b1z1.design_seed == 7
+    p1, p2 = dict(zip(b1.robot.body_names, b1.true_parameters())), dict(zip(b1z1.robot.body_names,
+                                                                           b1z1.true_parameters()))
+    cad1 = dict(zip(robots["b1"].body_names, robots["b1"].inertial_parameters()))
+    cad2 = dict(zip(robots["b1_z1"].body_names, robots["b1_z1"].inertial_parameters()))
+    design_share, unit_share = [], []
+    for name in robots["b1"].body_names:
+        r1, r2 = p1[name][0] / cad1[name][0], p2[name][0] / cad2[name][0]
+        # mass ratios: design ±15 %, then unit ±2 % of that, so the units differ by at most ~4.3 %
+        assert abs(r1 / r2 - 1) <= (1.02 / 0.98 - 1) + 1e-12
+        design_share.append(abs(r1 - 1))
+        unit_share.append(abs(r1 / r2 - 1))
+        _, c1, _ = mass_com_inertia_from_parameters(p1[name])
+        _, c2, _ = mass_com_inertia_from_parameters(p2[name])
+        if np.allclose(cad1[name], cad2[name]):  # same CAD body: CoMs within two unit errors of each other
+            assert np.all(np.abs(c1 - c2) <= 2 * 0.002 + 1e-12)
+    assert max(design_share) > 0.05 and max(unit_share) > 0.002
+    for name in robots["b1_z1"].body_names:
+        if name not in cad1 and cad2[name][0] > 1e-3:
+            assert np.linalg.eigvalsh(pseudo_inertia(p2[name][None])).min() > 0
+    # the design draw is keyed by body name, not by order: the same seeds repeat exactly
+    again = make_true_robot(robots["b1"], seed=1, design_seed=7, bounds=bounds, unit_bounds=unit)
+    np.testing.assert_array_equal(again.true_parameters(), b1.true_parameters())
+    with pytest.raises(RobotModelError, match="design_seed"):
+        make_true_robot(robots["b1"], seed=1, unit_bounds=unit)

@@ -6,6 +6,7 @@ model and are scored against its ``robot``.
 
 from __future__ import annotations
 
+import zlib
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -101,6 +102,9 @@ class TrueRobot:
     coulomb, viscous : (n_actuated,) joint friction (see :func:`friction_torque`).
     payload : Payload or None
     seed : int
+    bounds : PerturbationBounds
+    design_seed : int or None
+        Seed of the shared design error, if the error was split into design and unit parts.
     """
 
     robot: RobotModel
@@ -110,6 +114,7 @@ class TrueRobot:
     payload: Payload | None = None
     seed: int = 0
     bounds: PerturbationBounds = field(default_factory=PerturbationBounds)
+    design_seed: int | None = None
 
     def friction(self, v: np.ndarray) -> np.ndarray:
         """(…, n_actuated) friction torque at generalised velocities ``v`` (…, nv)."""
@@ -166,8 +171,16 @@ def make_true_robot(
     coulomb: float | np.ndarray = 0.0,
     viscous: float | np.ndarray = 0.0,
     perturb_bodies: tuple[str, ...] | None = None,
+    design_seed: int | None = None,
+    unit_bounds: PerturbationBounds | None = None,
 ) -> TrueRobot:
     """Make a physically consistent "true robot" from a CAD model (deterministic for a seed).
+
+    Two kinds of error can be modelled. By default every body gets one draw within ``bounds``, in body order
+    from ``seed``. With ``design_seed``, the error is split as it is between two units of one product: a
+    *design* error within ``bounds`` whose draw is keyed by ``design_seed`` and the body's joint name (so two
+    robots that share bodies, e.g. ``b1`` and ``b1_z1``'s legs and trunk, get the same relative change on
+    them), followed by a small *unit* error within ``unit_bounds`` drawn from ``seed``.
 
     Parameters
     ----------
@@ -180,8 +193,15 @@ def make_true_robot(
         Rotor armature (kg·m²), Coulomb (N·m) and viscous (N·m·s/rad) friction per actuated joint.
     perturb_bodies : tuple of str, optional
         Joint names whose bodies are perturbed (default: all).
+    design_seed : int, optional
+        Seed of the design error shared by robots with the same body names (see above).
+    unit_bounds : PerturbationBounds, optional
+        Bounds of the unit error, used with ``design_seed`` (default 2 % mass, 2 mm CoM, 2 % inertia).
     """
     bounds = bounds or PerturbationBounds()
+    if unit_bounds is not None and design_seed is None:
+        raise RobotModelError("unit_bounds needs design_seed (the unit error is drawn around a design error)")
+    unit_bounds = unit_bounds or PerturbationBounds(mass=0.02, com=0.002, inertia=0.02)
     rng = np.random.default_rng(seed)
     params = cad.inertial_parameters()
     names = cad.body_names
@@ -190,7 +210,13 @@ def make_true_robot(
         if unknown:
             raise RobotModelError(f"unknown bodies to perturb {sorted(unknown)}; valid: {', '.join(names)}")
     for k, name in enumerate(names):
-        draw = _perturb_body(params[k], rng, bounds) if params[k, 0] > 0 else params[k]
+        if params[k, 0] <= 0:
+            draw = params[k]
+        elif design_seed is None:
+            draw = _perturb_body(params[k], rng, bounds)
+        else:
+            design_rng = np.random.default_rng([design_seed, zlib.crc32(name.encode())])
+            draw = _perturb_body(_perturb_body(params[k], design_rng, bounds), rng, unit_bounds)
         if perturb_bodies is None or name in perturb_bodies:
             params[k] = draw
     robot = cad.with_inertial_parameters(params, name=cad.name)
@@ -207,7 +233,7 @@ def make_true_robot(
     robot = robot.with_armature(per_joint(armature, "armature"))
     return TrueRobot(
         robot=robot, cad=cad, coulomb=per_joint(coulomb, "coulomb"), viscous=per_joint(viscous, "viscous"),
-        payload=payload, seed=seed, bounds=bounds,
+        payload=payload, seed=seed, bounds=bounds, design_seed=design_seed,
     )
 
 
