@@ -102,14 +102,19 @@ def simulate(trues: dict, cfg: dict, data_dir: Path, seed: int, progress: bool) 
                 tag = (f"{name}_seed{TRUE_ROBOTS[name]['seed']}_design{TRUE_ROBOTS[name]['design_seed']}_sim{sim_seed}_{cfg['trajectory_duration']:g}s"
                        f"_dec{cfg['decimation']}")
                 path = data_dir / f"{tag}.npz"
+                failed = data_dir / f"{tag}.diverged.txt"  # a cached failure: go straight to the next seed
                 if path.exists():
                     ds = TrajectoryDataset.load(path)
                     break
+                if failed.exists():
+                    SKIPPED.append({"robot": name, "sim_seed": sim_seed, "error": failed.read_text()})
+                    continue
                 try:
                     ds = simulate_contact(trues[name], sim_cfg, progress=progress)
                 except SimulationError as err:
                     print(f"  {name} trajectory {k}: {err}; another seed", flush=True)
                     SKIPPED.append({"robot": name, "sim_seed": sim_seed, "error": str(err)})
+                    failed.write_text(str(err))
                     continue
                 ds.save(path)
                 break

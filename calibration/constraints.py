@@ -16,14 +16,11 @@ Every linear constraint is a row ``c·π ≤ d`` with a name, so certificates re
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
-import pinocchio as pin
 
 from hybrid_felan.conventions import N_INERTIAL, pseudo_inertia
-from hybrid_felan.errors import RobotModelError
-from hybrid_felan.robots import RobotModel
+from hybrid_felan.robots.geometry import Box, collision_boxes
 
 __all__ = [
     "Box", "LinearConstraint", "body_constraints", "collision_boxes", "BodyCheck", "ConsistencyReport",
@@ -31,32 +28,6 @@ __all__ = [
 ]
 
 _AXES = "xyz"
-
-
-@dataclass(frozen=True)
-class Box:
-    """Axis-aligned box in a body frame, m.
-
-    Attributes
-    ----------
-    lower, upper : (3,) tuples, ``lower < upper`` componentwise
-    """
-
-    lower: tuple[float, float, float]
-    upper: tuple[float, float, float]
-
-    def __post_init__(self):
-        lo, hi = np.asarray(self.lower, float), np.asarray(self.upper, float)
-        if lo.shape != (3,) or hi.shape != (3,) or not np.all(lo < hi):
-            raise RobotModelError(f"box needs lower < upper (3,) each, got {self.lower}, {self.upper}")
-        object.__setattr__(self, "lower", tuple(float(x) for x in lo))
-        object.__setattr__(self, "upper", tuple(float(x) for x in hi))
-
-    def grown(self, margin: float) -> "Box":
-        return Box(tuple(x - margin for x in self.lower), tuple(x + margin for x in self.upper))
-
-    def union(self, other: "Box") -> "Box":
-        return Box(tuple(np.minimum(self.lower, other.lower)), tuple(np.maximum(self.upper, other.upper)))
 
 
 @dataclass(frozen=True)
@@ -77,69 +48,6 @@ class LinearConstraint:
 def pseudo_inertia_basis() -> np.ndarray:
     """(10, 4, 4) matrices ``E_k = J(e_k)`` with ``J(π) = Σ π_k E_k``."""
     return pseudo_inertia(np.eye(N_INERTIAL))
-
-
-def _geometry_box(geom_object) -> Box:
-    geo = geom_object.geometry
-    placement = geom_object.placement
-    if hasattr(geo, "num_vertices") and geo.num_vertices > 0:
-        pts = np.asarray(geo.vertices(), dtype=float).reshape(-1, 3)
-    else:
-        geo.computeLocalAABB()
-        lo, hi = np.asarray(geo.aabb_local.min_), np.asarray(geo.aabb_local.max_)
-        pts = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-    world = pts @ placement.rotation.T + placement.translation
-    return Box(tuple(world.min(axis=0)), tuple(world.max(axis=0)))
-
-
-def collision_boxes(robot: RobotModel, *, margin: float = 0.0, urdf_path=None) -> dict[str, Box]:
-    """Axis-aligned bounding boxes of each body's collision geometry, in the body (joint) frame.
-
-    Built with Pinocchio's ``buildGeomFromUrdf`` (coal shapes and meshes, ``RobotModel.package_dirs()``);
-    several geometries on one body (fixed links merged into it) give the union of their boxes. Bodies without
-    collision geometry are absent from the result.
-
-    Parameters
-    ----------
-    robot : RobotModel
-    margin : float, m
-        Grown by this on every side.
-    urdf_path : path, optional
-        Default ``robot.urdf_path``.
-
-    Raises
-    ------
-    RobotModelError
-        The robot has no URDF or Pinocchio / coal cannot read its collision geometry.
-    """
-    path = urdf_path or robot.urdf_path
-    if path is None:
-        raise RobotModelError(f"{robot.name} has no URDF: give the boxes explicitly")
-    key = (str(Path(path).resolve()), Path(path).stat().st_mtime_ns if Path(path).exists() else 0, float(margin),
-           robot.body_names, tuple(robot.locked_joints))
-    if key not in _BOX_CACHE:
-        _BOX_CACHE[key] = _collision_boxes(robot, path, margin)
-    return dict(_BOX_CACHE[key])
-
-
-_BOX_CACHE: dict = {}  # boxes are immutable; reading meshes costs ~0.4 s per robot
-
-
-def _collision_boxes(robot: RobotModel, path, margin: float) -> dict[str, Box]:
-    try:
-        geom = pin.buildGeomFromUrdf(robot.model, str(path), pin.GeometryType.COLLISION,
-                                     package_dirs=RobotModel.package_dirs())
-    except (RuntimeError, ValueError) as err:
-        raise RobotModelError(f"cannot read the collision geometry of {path}: {err}") from err
-    boxes: dict[str, Box] = {}
-    for go in geom.geometryObjects:
-        j = int(go.parentJoint)
-        if j == 0:
-            continue
-        name = robot.body_names[j - 1]
-        box = _geometry_box(go)
-        boxes[name] = box if name not in boxes else boxes[name].union(box)
-    return {k: v.grown(margin) if margin else v for k, v in boxes.items()}
 
 
 def body_constraints(label: str, box: Box | None, *, mass_min: float = 0.0) -> list[LinearConstraint]:

@@ -513,3 +513,64 @@ def test_per_robot_body_corrections_fit_two_different_robots(robots, rng):
         errors[share] = max(float(np.nanmean(nmse_per_joint(d.tau, model.decompose_robot(k, d.q, d.v, d.a).total)))
                             for k, d in test.items())
     assert errors[False] < 0.2 * errors[True], errors
+
+
+def test_geometry_com_boxes_hold_the_cad_and_bound_the_corrected_chains(robots, rng):
+    """Default CoM boxes come from the link geometry and contain the CAD CoMs; a correction that moves a
+    chain's CoM out of its box is projected back (bodies moved with it, still consistent), with exact
+    gradients through the shift."""
+    from hybrid_felan.models.hybrid import mass_groups, _group_neutral_moments
+    from hybrid_felan.robots.geometry import group_com_boxes
+
+    robot = robots["b1_z1"]
+    groups = mass_groups(robot, "chain")
+    lo, hi = group_com_boxes(robot, [g["joint_ids"] for g in groups], margin=0.0)
+    m_cad, h_cad = _group_neutral_moments(robot, groups)
+    c_cad = h_cad / m_cad[:, None]
+    assert np.all(lo < c_cad) and np.all(c_cad < hi)
+    assert np.all(hi - lo < 1.0) and np.all(hi - lo > 0.05)  # metres: link-sized boxes
+    default = HybridModel(robot, residual=False)
+    np.testing.assert_allclose(default.module_.part("b1_z1").com_hi.numpy(), hi + 0.02, atol=1e-12)
+    # tight boxes (±1 mm about the CAD CoM) and a correction that moves the arm's CoM by centimetres
+    tight = HybridModel(robot, residual=False, com_lo=c_cad - 1e-3, com_hi=c_cad + 1e-3)
+    m = tight.module_
+    part = m.part("b1_z1")
+    arm = [k for k, b in enumerate(part.bodies) if b["chain"] == "arm"]
+    with torch.no_grad():
+        for k in arm:
+            key = part.bodies[k]["name"].replace(".", "_")
+            theta = m.body_theta[key] if key in m.body_theta else part.own_theta[key]
+            theta.copy_(torch.as_tensor(0.3 * rng.standard_normal(10)))
+    pi, m_hat, h_hat = m.corrected_parameters("b1_z1")
+    c_hat = (h_hat / m_hat[:, None]).detach().numpy()
+    assert np.all(c_hat >= c_cad - 1e-3 - 1e-9) and np.all(c_hat <= c_cad + 1e-3 + 1e-9)
+    arm_group = [g["name"] for g in groups].index("arm")
+    assert np.abs(c_hat[arm_group] - c_cad[arm_group]).max() == pytest.approx(1e-3, abs=1e-9)  # on the box
+    corrected = tight.corrected_robot()
+    m_c, h_c = _group_neutral_moments(corrected, groups)
+    np.testing.assert_allclose(m_c, m_hat.detach().numpy(), rtol=1e-12)
+    np.testing.assert_allclose(h_c, h_hat.detach().numpy(), atol=1e-12)  # the bodies carry the projected CoM
+    from hybrid_felan.conventions import pseudo_inertia
+    heavy = corrected.inertial_parameters()[:, 0] > 0
+    assert np.linalg.eigvalsh(pseudo_inertia(corrected.inertial_parameters()[heavy])).min() > 0
+    # gradient through the projection and the shift against central differences
+    key = part.bodies[arm[0]]["name"].replace(".", "_")
+    theta = m.body_theta[key] if key in m.body_theta else part.own_theta[key]
+    w = torch.as_tensor(rng.standard_normal(pi.shape))
+
+    def f():
+        return (m.corrected_parameters("b1_z1")[0] * w).sum()
+
+    g, = torch.autograd.grad(f(), theta)
+    fd = np.zeros(10)
+    with torch.no_grad():
+        for i in range(10):
+            theta[i] += 1e-6
+            up = float(f())
+            theta[i] -= 2e-6
+            down = float(f())
+            theta[i] += 1e-6
+            fd[i] = (up - down) / 2e-6
+    np.testing.assert_allclose(g.numpy(), fd, rtol=1e-5, atol=1e-7 * np.abs(fd).max())
+    with pytest.raises(ConfigError, match="geometry"):
+        HybridModel(robot, com_lo="geometry", com_hi=None)

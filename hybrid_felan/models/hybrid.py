@@ -69,7 +69,7 @@ import torch
 from torch import nn
 
 from ..conventions import pseudo_inertia
-from ..errors import ConfigError, DatasetError, unknown_name_error
+from ..errors import ConfigError, DatasetError, RobotModelError, unknown_name_error
 from ..robots.robot_model import ChainInertia
 from .base import InverseDynamicsModel, TorqueDecomposition, as_batch
 from .lagrangian import (
@@ -235,13 +235,48 @@ def _inv_softplus(x: float) -> float:
     return float(np.log(np.expm1(x)))
 
 
+COM_BOXES = ("geometry",)
+
+
+def _geometry_com_boxes(cad, groups: list[dict], com_lo, com_hi, margin: float):
+    """``com_lo = com_hi = "geometry"``: each group's CoM box from its bodies' collision geometry and CAD CoMs
+    (:func:`~hybrid_felan.robots.geometry.group_com_boxes`, neutral configuration, base frame)."""
+    from ..robots.geometry import group_com_boxes
+
+    if com_lo != "geometry" or com_hi != "geometry":
+        raise ConfigError(f"com_lo and com_hi must both be 'geometry' (or arrays / None), got {com_lo!r}, {com_hi!r}")
+    if not margin >= 0:
+        raise ConfigError(f"com_margin must be >= 0, got {margin!r}")
+    try:
+        return group_com_boxes(cad, [g["joint_ids"] for g in groups], margin=margin)
+    except RobotModelError as err:
+        raise ConfigError(f"{cad.name}: no CoM boxes from the link geometry ({err}); pass com_lo=None, "
+                          "com_hi=None or explicit boxes") from err
+
+
+def _translate_bodies(pi: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
+    """Parameters (n, 10) of the same bodies with their centres of mass moved by ``d`` (n, 3), body frames.
+
+    Mass and rotational inertia about the CoM are kept, so a consistent body stays consistent.
+    """
+    m, h = pi[:, :1], pi[:, 1:4]
+    c = h / m
+    c2 = c + d
+    eye = torch.eye(3, dtype=pi.dtype)
+    delta = m[:, :, None] * ((c2 * c2).sum(-1)[:, None, None] * eye - c2[:, :, None] * c2[:, None, :]
+                             - (c * c).sum(-1)[:, None, None] * eye + c[:, :, None] * c[:, None, :])
+    rot = torch.stack([delta[:, 0, 0], delta[:, 0, 1], delta[:, 1, 1], delta[:, 0, 2], delta[:, 1, 2],
+                       delta[:, 2, 2]], -1)
+    return torch.cat([pi[:, :1], h + m * d, pi[:, 4:] + rot], -1)
+
+
 class _HybridRobot(nn.Module):
     """Per-robot part of the hybrid: CAD chain masses, projection, base residual factor, friction."""
 
     def __init__(self, cad, *, residual: bool, residual_scale: float, friction: bool, total_mass,
                  m_min_fraction: float, com_lo, com_hi, mass_weights, grouping: str, gen: torch.Generator,
                  correction: str = "parameters", armature: bool = False, armature_init: float = 1e-3,
-                 share_bodies: bool = True):
+                 share_bodies: bool = True, com_margin: float = 0.02):
         super().__init__()
         self.share_bodies = bool(share_bodies)
         from .consistency import ChainConsistencyProjection  # lazy: proxsuite
@@ -270,6 +305,8 @@ class _HybridRobot(nn.Module):
             _key(n): nn.Parameter(torch.zeros((), dtype=torch.float64)) for n in self.own_names})
         self.projection = ChainConsistencyProjection(
             self.group_names, m_min_fraction * m_cad, total_mass=total_mass, base_mass=0.0, weights=mass_weights)
+        if isinstance(com_lo, str) or isinstance(com_hi, str):
+            com_lo, com_hi = _geometry_com_boxes(cad, self.groups, com_lo, com_hi, com_margin)
         self.com_lo = None if com_lo is None else torch.as_tensor(np.asarray(com_lo, float))
         self.com_hi = None if com_hi is None else torch.as_tensor(np.asarray(com_hi, float))
         if residual and self.floating:
@@ -320,6 +357,8 @@ def _key(name: str) -> str:
 def _per_robot(value, cads, what: str):
     """A setting given once (one robot) or as a dict robot name -> value."""
     names = [c.name for c in cads]
+    if isinstance(value, str):  # a named rule (e.g. com_lo="geometry") applies to every robot
+        return {n: value for n in names}
     if isinstance(value, Mapping):
         unknown = sorted(set(value) - set(names))
         if unknown:
@@ -347,8 +386,14 @@ class HybridNetwork(nn.Module):
         Known total mass (kg), a constraint of the projection.
     m_min_fraction : float
         Lower bound of each group mass (base, chains) as a fraction of its CAD mass.
-    com_lo, com_hi : (G, 3) (or dict robot -> (G, 3)) or None
+    com_lo, com_hi : "geometry", (G, 3) (or dict robot -> (G, 3)) or None
         CoM boxes (m, base frame, at the neutral configuration) per group (base first) for the projection.
+        ``"geometry"`` (default): from the groups' link collision geometry and CAD CoMs, grown by
+        ``com_margin`` (:func:`~hybrid_felan.robots.geometry.group_com_boxes`). With
+        ``correction="parameters"`` a group whose CoM leaves its box has all its bodies moved back with the
+        projected CoM; with ``"mass"`` each group keeps its CAD CoM, which the box contains.
+    com_margin : float, m
+        Growth of the geometry boxes on every side.
     mass_weights : (G,) (or dict) or None
         Projection weights of the masses.
     mass_grouping : {"body", "chain"}
@@ -383,10 +428,11 @@ class HybridNetwork(nn.Module):
 
     def __init__(self, cads, *, width: int = 16, depth: int = 2, activation: str = "softplus",
                  residual: bool = True, residual_scale: float = 0.1, friction: bool = True,
-                 total_mass=None, m_min_fraction: float = 0.2, com_lo=None, com_hi=None, mass_weights=None,
+                 total_mass=None, m_min_fraction: float = 0.2, com_lo="geometry", com_hi="geometry", mass_weights=None,
                  mass_grouping: str = "body", mass_prior: float = 1e-2, seed: int = 0,
                  correction: str = "parameters", parameter_prior: float = 1e-3, armature=None,
-                 armature_init: float = 1e-3, chain_mass_prior: float = 1e-3, share_bodies: bool = True):
+                 armature_init: float = 1e-3, chain_mass_prior: float = 1e-3, share_bodies: bool = True,
+                 com_margin: float = 0.02):
         super().__init__()
         if not chain_mass_prior >= 0:
             raise ConfigError(f"chain_mass_prior must be >= 0, got {chain_mass_prior!r}")
@@ -446,7 +492,7 @@ class HybridNetwork(nn.Module):
                                  total_mass=tm[c.name], m_min_fraction=m_min_fraction, com_lo=lo[c.name],
                                  com_hi=hi[c.name], mass_weights=mw[c.name], grouping=mass_grouping, gen=gen,
                                  correction=correction, armature=learn_armature, armature_init=armature_init,
-                                 share_bodies=share_bodies)
+                                 share_bodies=share_bodies, com_margin=com_margin)
             for c in cads})
         # body corrections shared by name (chain bodies); the trunk's are per robot (``own_theta``)
         self.body_theta = nn.ParameterDict()
@@ -500,9 +546,20 @@ class HybridNetwork(nn.Module):
         G = len(p.groups)
         m_raw = torch.zeros(G, dtype=pi.dtype).index_add(0, p.body_group, m_b)
         h_raw = torch.zeros(G, 3, dtype=pi.dtype).index_add(0, p.body_group, h_world)
-        m, h = p.projection(m_raw[None], h_raw[None], lo=p.com_lo, hi=p.com_hi)
-        scale = m[0] / m_raw
-        return scale[p.body_group][:, None] * pi, m[0], h[0]
+        if p.com_lo is None and p.com_hi is None:
+            m, h = p.projection(m_raw[None], h_raw[None])
+            scale = m[0] / m_raw
+            return scale[p.body_group][:, None] * pi, m[0], h[0]
+        # masses first (scaling keeps each group's CoM), then the CoM boxes: the groups' bodies move with
+        # the projected group CoM, so the corrected bodies have exactly the projected masses and moments
+        m1, _ = p.projection(m_raw[None], h_raw[None])
+        m, h = p.projection(m1, (m1[0] / m_raw)[None, :, None] * h_raw[None], lo=p.com_lo, hi=p.com_hi)
+        m, h = m[0], h[0]
+        scaled = (m / m_raw)[p.body_group][:, None] * pi
+        shift = (h / m[:, None] - h_raw / m_raw[:, None])[p.body_group]  # base frame, neutral configuration
+        if not bool((shift != 0).any()):
+            return scaled, m, h
+        return _translate_bodies(scaled, torch.einsum("bji,bj->bi", p.rot_neutral, shift)), m, h
 
     def mass_scales(self, robot: str) -> torch.Tensor:
         """(G,) ``s_k = m̂_k / m_k^CAD`` in the robot's group order (base first on a floating base)."""
@@ -662,7 +719,8 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
     cads : RobotModel or sequence of RobotModel
         The CAD (nominal) robot(s).
     width, depth, activation, residual, residual_scale, friction, total_mass, m_min_fraction, com_lo,
-    com_hi, mass_weights, mass_grouping, mass_prior, seed, correction, parameter_prior, armature, armature_init
+    com_hi, com_margin, mass_weights, mass_grouping, mass_prior, seed, correction, parameter_prior, armature,
+    armature_init
         See :class:`HybridNetwork`.
     warm_start : bool
         With ``correction="parameters"``: fit the rigid-body corrections, armature and friction by a few
@@ -674,12 +732,14 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
 
     def __init__(self, cads, *, width: int = 16, depth: int = 2, activation: str = "softplus",
                  residual: bool = True, residual_scale: float = 0.1, friction: bool = True,
-                 total_mass=None, m_min_fraction: float = 0.2, com_lo=None, com_hi=None,
+                 total_mass=None, m_min_fraction: float = 0.2, com_lo="geometry", com_hi="geometry",
                  mass_weights=None, mass_grouping: str = "body", mass_prior: float = 1e-2, seed: int = 0,
                  training=None, freeze_chains: Sequence[str] = (), correction: str = "parameters",
                  parameter_prior: float = 1e-3, armature=None, armature_init: float = 1e-3,
-                 warm_start: bool = True, chain_mass_prior: float = 1e-3, share_bodies: bool = True):
+                 warm_start: bool = True, chain_mass_prior: float = 1e-3, share_bodies: bool = True,
+                 com_margin: float = 0.02):
         self.robots = (cads,) if hasattr(cads, "floating_base") else tuple(cads)
+        self.com_margin = com_margin
         self.share_bodies = bool(share_bodies)
         self.chain_mass_prior = chain_mass_prior
         self.warm_start = bool(warm_start)
@@ -762,7 +822,7 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
 
     def _settings(self) -> dict:
         def clean(x):
-            if x is None or isinstance(x, (int, float)):
+            if x is None or isinstance(x, (int, float, str)):
                 return x
             if isinstance(x, Mapping):
                 return {k: clean(v) for k, v in x.items()}
@@ -777,7 +837,7 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
                 "freeze_chains": list(self.freeze_chains), "correction": self.correction,
                 "parameter_prior": self.parameter_prior, "armature": self.armature,
                 "armature_init": self.armature_init, "warm_start": self.warm_start,
-                "share_bodies": self.share_bodies,
+                "share_bodies": self.share_bodies, "com_margin": self.com_margin,
                 "chain_mass_prior": self.chain_mass_prior}
 
     def _build_module(self) -> HybridNetwork:
@@ -788,7 +848,8 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
                              mass_grouping=self.mass_grouping, mass_prior=self.mass_prior, seed=self.seed,
                              correction=self.correction, parameter_prior=self.parameter_prior,
                              armature=self.armature, armature_init=self.armature_init,
-                             chain_mass_prior=self.chain_mass_prior, share_bodies=self.share_bodies)
+                             chain_mass_prior=self.chain_mass_prior, share_bodies=self.share_bodies,
+                             com_margin=self.com_margin)
 
     def _cad(self, robot: str | None, nq: int | None = None):
         if robot is not None:
