@@ -191,20 +191,23 @@ def build_models(trues: dict, cfg: dict, seed: int, budget: float | None, progre
         "Modular FeLaN (w_m = 1e-3)": (lambda: ModularFeLaN([cads["b1"], cads["b1_z1"]], w_m=1e-3,
                                                             total_mass_guess=combined_mass, **common), "combined"),
     }
-    hybrid = _hybrid_factory(cads, common)
-    if hybrid is not None:
-        rows["Hybrid (CAD prior + modular FeLaN residual + QP)"] = (hybrid, "combined")
+    for name, share in (("Hybrid (CAD prior + modular FeLaN residual + QP)", True),
+                        ("Hybrid, per-robot body corrections", False)):
+        hybrid = _hybrid_factory(cads, common, share)
+        if hybrid is not None:
+            rows[name] = (hybrid, "combined")
     return rows
 
 
-def _hybrid_factory(cads: dict, common: dict):
-    """The project's hybrid model on both robots (total mass learned, not given), when its module exists."""
+def _hybrid_factory(cads: dict, common: dict, share_bodies: bool):
+    """The project's hybrid model on both robots (total mass learned, not given; CoM boxes from the link
+    geometry), when its module exists. ``share_bodies``: one correction per shared body for both robots
+    (the design error) or one per robot (each unit its own); the residual networks are shared by chain."""
     try:
         from hybrid_felan.models.hybrid import HybridModel
     except ImportError:
         return None
-    # the two true robots are different machines: per-robot body corrections, shared residual networks
-    return lambda: HybridModel([cads["b1"], cads["b1_z1"]], total_mass=None, share_bodies=False, **common)
+    return lambda: HybridModel([cads["b1"], cads["b1_z1"]], total_mass=None, share_bodies=share_bodies, **common)
 
 
 def score(model, tests: dict, trues: dict) -> dict:

@@ -231,3 +231,62 @@ def test_save_load_roundtrip(robots, rng, tmp_path):
         FeLaN.load(tmp_path / "m", robots["b1_z1"])
     with pytest.raises(ConfigError, match="not a ModularFeLaN"):
         ModularFeLaN.load(tmp_path / "m", robot)
+
+
+def _rotational_schur(M: np.ndarray, AtA: np.ndarray) -> np.ndarray:
+    """Rotational Schur complement of ``M − AᵀA`` (6×6, ``[linear; angular]``)."""
+    S = M - AtA
+    return S[3:, 3:] - S[3:, :3] @ np.linalg.solve(S[:3, :3], S[:3, 3:])
+
+
+def _triangle_gap(P: np.ndarray) -> float:
+    """``min_i (p_j + p_k − p_i)`` over P's eigenvalues: ≥ 0 iff P is a rigid body's rotational inertia."""
+    p = np.linalg.eigvalsh(P)
+    return float(p.sum() - 2 * p.max())
+
+
+@pytest.mark.parametrize("form", ["cholesky", "inertia"])
+def test_chain_schur_complement_forms(robots, rng, form):
+    """Each chain's ``M_k − A_kᵀA_k`` is PSD with the chosen rotational Schur form; the true b1's legs need
+    the general (Cholesky) form: their articulated inertia seen from the base breaks the triangle inequality,
+    which the inertia form ``tr(Σ)·1 − Σ`` always satisfies."""
+    robot = robots["b1"]
+    q = robot.random_configurations(50, rng)
+    # independent truth: Pinocchio's composite chain inertias and mass matrix of the CAD b1
+    H = robot.mass_matrix(q)
+    ci = robot.chain_inertia(q)
+    gaps = []
+    for c in robot.chains:
+        s = c.v_slice
+        Hkb = H[:, s, :6]
+        AtA = np.einsum("bki,bkl,blj->bij", Hkb, np.linalg.inv(H[:, s, s]), Hkb)
+        M = np.zeros((len(q), 6, 6))
+        mk, hk, Ik = ci[c.name].mass, ci[c.name].first_moment, ci[c.name].rotational_inertia
+        hx = np.array([[[0, -h[2], h[1]], [h[2], 0, -h[0]], [-h[1], h[0], 0]] for h in hk])
+        M[:, :3, :3] = mk[:, None, None] * np.eye(3)
+        M[:, :3, 3:] = -hx
+        M[:, 3:, :3] = hx
+        M[:, 3:, 3:] = Ik
+        gaps += [_triangle_gap(_rotational_schur(M[b], AtA[b])) for b in range(len(q))]
+    assert min(gaps) < -1e-3  # kg·m²: not representable by the inertia form
+    # the model's chains: PSD Schur complements of the requested form
+    model = ModularFeLaN(robot, seed=1, total_mass_guess=robot.total_mass, schur_form=form)
+    model.fitted_ = True
+    with torch.no_grad():
+        t = model.module_.composite_terms("b1", torch.as_tensor(q[:, 7:]))
+    for name, d in t["chains"].items():
+        M = torch.stack([torch.as_tensor(_spatial(d["m"][b], d["h"][b], d["I"][b])) for b in range(len(q))])
+        AtA = (d["A"].transpose(-1, -2) @ d["A"]).numpy()
+        for b in range(len(q)):
+            P = _rotational_schur(M[b].numpy(), AtA[b])
+            assert np.linalg.eigvalsh(P).min() > -1e-10
+            if form == "inertia":
+                assert _triangle_gap(P) > -1e-10
+    with pytest.raises(ConfigError, match="schur_form"):
+        ModularFeLaN(robot, schur_form="diagonal")
+
+
+def _spatial(m, h, inertia):
+    from hybrid_felan.models.lagrangian import spatial_inertia
+
+    return spatial_inertia(torch.as_tensor(m), torch.as_tensor(h), torch.as_tensor(inertia)).numpy()

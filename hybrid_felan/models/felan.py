@@ -10,9 +10,9 @@ of the Schur complement ``S = M − Σ_k A_kᵀA_k``, which the parametrisation 
 
 * the linear columns of ``A_k`` are ``A_kL = √m_k·Ã_kL R⁻ᵀ`` with ``R Rᵀ = 1 + Ã_kLᵀÃ_kL``, so
   ``U_k = A_kLᵀA_kL = m_k(1 − R⁻¹R⁻ᵀ) ≺ m_k·1`` (the bound of eq. 19, here exact);
-* the rotational inertia is ``I = A_RᵀA_R + (XR)(XR)ᵀ/m + tr(Σ)·1 − Σ`` with ``X = [h]× − A_RᵀA_L`` and
-  ``Σ = L_ΣᵀL_Σ`` the mass-distribution covariance factor (eq. in section II), which makes the
-  rotational Schur complement of ``S`` equal to ``tr(Σ)·1 − Σ ⪰ 0``.
+* the rotational inertia is ``I = A_RᵀA_R + (XR)(XR)ᵀ/m + P`` with ``X = [h]× − A_RᵀA_L``, which makes the
+  rotational Schur complement of ``S`` equal to ``P ⪰ 0``: ``P = L_PᵀL_P`` from a Cholesky factor (the
+  default, ``schur_form="cholesky"``) or ``tr(Σ)·1 − Σ`` with ``Σ = L_ΣᵀL_Σ`` (``"inertia"``).
 
 **FeLaN** (the original): ``m`` is one trainable scalar; ``h(q)`` and ``L_Σ(q)`` come from one extra
 network on all joints; the ``U_k`` bound uses the total mass for all chains together.
@@ -132,6 +132,18 @@ def _trace_form(LS: torch.Tensor, eps: float) -> tuple[torch.Tensor, torch.Tenso
     return sigma, tr[..., None, None] * torch.eye(3, dtype=LS.dtype) - sigma
 
 
+SCHUR_FORMS = ("cholesky", "inertia")
+
+
+def _rotational_schur(LS: torch.Tensor, eps: float, form: str) -> torch.Tensor:
+    """The rotational Schur complement of ``M − Σ AᵀA`` from a 3×3 factor: ``L_SᵀL_S + eps·1`` (``"cholesky"``,
+    any PSD matrix, the seed's "rotational part from a Cholesky factor") or ``tr(Σ)·1 − Σ`` (``"inertia"``,
+    the inertia of a mass distribution, which also obeys the triangle inequality)."""
+    if form == "cholesky":
+        return LS.transpose(-1, -2) @ LS + eps * torch.eye(3, dtype=LS.dtype)
+    return _trace_form(LS, eps)[1]
+
+
 class _RobotPart(nn.Module):
     """Per-robot parameters: base constants (modular) or total mass + composite network (FeLaN), friction."""
 
@@ -175,12 +187,24 @@ class FeLaNNetwork(nn.Module):
     total_mass_guess : float
         kg; initial total mass (split half base, half chains in the modular model).
     seed : int
+    schur_form : {"cholesky", "inertia"}
+        Form of the rotational Schur complement of each chain's ``M_k − A_kᵀA_k`` (modular) or of the whole
+        ``M − Σ A_kᵀA_k`` (FeLaN): a general PSD matrix from a Cholesky factor (default, the seed's), or the
+        inertia form ``tr(Σ)·1 − Σ``. The trunk's constants (modular) always use the inertia form (a rigid
+        body). A chain's Schur complement is its articulated inertia seen from the base, which is not a rigid
+        body's: with the hip joint free, roll costs the leg almost nothing, so the triangle inequality of the
+        inertia form cannot hold and that form biases the base rows (measured on ``b1`` in
+        ``benchmarks/table1.py``).
     """
 
     def __init__(self, layouts: Sequence[RobotLayout], *, modular: bool, width: int = 16, depth: int = 2,
                  activation: str = "softplus", w_m: float = 0.0, friction: bool = True, diag_eps: float = 1e-4,
-                 energy_loss: float = 0.0, total_mass_guess: float = 10.0, seed: int = 0):
+                 energy_loss: float = 0.0, total_mass_guess: float = 10.0, seed: int = 0,
+                 schur_form: str = "cholesky"):
         super().__init__()
+        if schur_form not in SCHUR_FORMS:
+            raise unknown_name_error("schur_form", schur_form, SCHUR_FORMS, ConfigError)
+        self.schur_form = schur_form
         layouts = tuple(layouts)
         if not layouts:
             raise ConfigError("FeLaN needs at least one robot")
@@ -288,7 +312,7 @@ class FeLaNNetwork(nn.Module):
                 AR = d["A_raw"][..., 3:]
                 X = skew(d["h"]) - AR.transpose(-1, -2) @ AL
                 XR = X @ R.transpose(-1, -2)  # S_LL⁻¹ = RᵀR / m
-                _, Ik_c = _trace_form(d["LS"], 0.0)
+                Ik_c = _rotational_schur(d["LS"], 0.0, self.schur_form)
                 Ik = AR.transpose(-1, -2) @ AR + XR @ XR.transpose(-1, -2) / mk[..., None, None] + Ik_c
                 A = torch.cat([AL, AR], -1)
                 U = AL.transpose(-1, -2) @ AL
@@ -320,7 +344,7 @@ class FeLaNNetwork(nn.Module):
                     chains[c.name]["L"] = d["L"][g]
                 d["A"] = torch.stack([chains[c.name]["A"] for c in d["chains"]])
             XR = X @ R.transpose(-1, -2)  # S_LL⁻¹ = RᵀR / m
-            _, I_c = _trace_form(tril_from_vector(y[..., 3:], 3), self.diag_eps)
+            I_c = _rotational_schur(tril_from_vector(y[..., 3:], 3), self.diag_eps, self.schur_form)
             I_tot = I_tot + XR @ XR.transpose(-1, -2) / m_tot[:, None, None] + I_c
             M = spatial_inertia(m_tot, h_tot, I_tot)
             base = None
@@ -479,12 +503,13 @@ class _FeLaNBase(TorchInverseDynamicsModel, InverseDynamicsModel):
     _modular = False
 
     def __init__(self, robots, *, width, depth, activation, w_m, friction, diag_eps, energy_loss,
-                 total_mass_guess, seed, training, freeze_chains):
+                 total_mass_guess, seed, training, freeze_chains, schur_form="cholesky"):
         robots = (robots,) if hasattr(robots, "floating_base") else tuple(robots)
         self.robots = robots
         self.layouts = tuple(robot_layout(r) for r in robots)
         self.width, self.depth, self.activation = width, depth, activation
         self.w_m, self.friction, self.diag_eps, self.energy_loss = w_m, friction, diag_eps, energy_loss
+        self.schur_form = schur_form
         self.total_mass_guess, self.seed, self.training = total_mass_guess, seed, training
         self.freeze_chains = tuple(freeze_chains or ())
         self.module_ = self._build_module()
@@ -501,14 +526,14 @@ class _FeLaNBase(TorchInverseDynamicsModel, InverseDynamicsModel):
     def _settings(self) -> dict:
         return {"robots": [r.name for r in self.robots], "width": self.width, "depth": self.depth,
                 "activation": self.activation, "w_m": self.w_m, "friction": self.friction,
-                "diag_eps": self.diag_eps, "energy_loss": self.energy_loss,
+                "diag_eps": self.diag_eps, "energy_loss": self.energy_loss, "schur_form": self.schur_form,
                 "total_mass_guess": self.total_mass_guess, "seed": self.seed,
                 "freeze_chains": list(self.freeze_chains)}
 
     def _build_module(self) -> FeLaNNetwork:
         return FeLaNNetwork(self.layouts, modular=self._modular, width=self.width, depth=self.depth,
                             activation=self.activation, w_m=self.w_m, friction=self.friction,
-                            diag_eps=self.diag_eps, energy_loss=self.energy_loss,
+                            diag_eps=self.diag_eps, energy_loss=self.energy_loss, schur_form=self.schur_form,
                             total_mass_guess=self.total_mass_guess, seed=self.seed)
 
     def _apply_freeze(self):
@@ -670,6 +695,8 @@ class FeLaN(_FeLaNBase):
     width, depth, activation : network settings (default 2 × 16, softplus)
     friction : bool; diag_eps : float; energy_loss : float; total_mass_guess : float (kg); seed : int
     training : TrainingConfig, optional
+    schur_form : {"cholesky", "inertia"}
+        See :class:`FeLaNNetwork`.
     """
 
     family = "felan"
@@ -677,10 +704,10 @@ class FeLaN(_FeLaNBase):
 
     def __init__(self, robot, *, width: int = 16, depth: int = 2, activation: str = "softplus",
                  friction: bool = True, diag_eps: float = 1e-4, energy_loss: float = 0.0,
-                 total_mass_guess: float = 10.0, seed: int = 0, training=None):
+                 total_mass_guess: float = 10.0, seed: int = 0, training=None, schur_form: str = "cholesky"):
         super().__init__(robot, width=width, depth=depth, activation=activation, w_m=0.0, friction=friction,
                          diag_eps=diag_eps, energy_loss=energy_loss, total_mass_guess=total_mass_guess,
-                         seed=seed, training=training, freeze_chains=())
+                         seed=seed, training=training, freeze_chains=(), schur_form=schur_form)
 
     def _settings(self) -> dict:
         out = super()._settings()
@@ -701,6 +728,8 @@ class ModularFeLaN(_FeLaNBase):
     training : TrainingConfig, optional
     freeze_chains : sequence of str
         Chains whose networks and masses do not train (reused from another model, see :meth:`load_chains`).
+    schur_form : {"cholesky", "inertia"}
+        See :class:`FeLaNNetwork`.
     """
 
     family = "modular_felan"
@@ -708,7 +737,8 @@ class ModularFeLaN(_FeLaNBase):
 
     def __init__(self, robots, *, width: int = 16, depth: int = 2, activation: str = "softplus",
                  w_m: float = 0.0, friction: bool = True, diag_eps: float = 1e-4, energy_loss: float = 0.0,
-                 total_mass_guess: float = 10.0, seed: int = 0, training=None, freeze_chains: Sequence[str] = ()):
+                 total_mass_guess: float = 10.0, seed: int = 0, training=None, freeze_chains: Sequence[str] = (),
+                 schur_form: str = "cholesky"):
         super().__init__(robots, width=width, depth=depth, activation=activation, w_m=w_m, friction=friction,
                          diag_eps=diag_eps, energy_loss=energy_loss, total_mass_guess=total_mass_guess,
-                         seed=seed, training=training, freeze_chains=freeze_chains)
+                         seed=seed, training=training, freeze_chains=freeze_chains, schur_form=schur_form)
