@@ -190,6 +190,9 @@ def build_models(trues: dict, cfg: dict, seed: int, budget: float | None, progre
                                                          total_mass_guess=combined_mass, **common), "combined"),
         "Modular FeLaN (w_m = 1e-3)": (lambda: ModularFeLaN([cads["b1"], cads["b1_z1"]], w_m=1e-3,
                                                             total_mass_guess=combined_mass, **common), "combined"),
+        "Modular FeLaN (w_m = 0, CAD mass init)": (
+            lambda: ModularFeLaN([cads["b1"], cads["b1_z1"]], w_m=0.0, total_mass_guess=combined_mass,
+                                 mass_init="cad", **common), "combined"),
     }
     for name, share in (("Hybrid (CAD prior + modular FeLaN residual + QP)", True),
                         ("Hybrid, per-robot body corrections", False)):

@@ -133,6 +133,7 @@ def _trace_form(LS: torch.Tensor, eps: float) -> tuple[torch.Tensor, torch.Tenso
 
 
 SCHUR_FORMS = ("cholesky", "inertia")
+MASS_INITS = ("split", "cad")
 
 
 def _rotational_schur(LS: torch.Tensor, eps: float, form: str) -> torch.Tensor:
@@ -148,7 +149,7 @@ class _RobotPart(nn.Module):
     """Per-robot parameters: base constants (modular) or total mass + composite network (FeLaN), friction."""
 
     def __init__(self, layout: RobotLayout, *, modular: bool, width, depth, activation, friction: bool,
-                 base_mass: float, total_mass: float, gen: torch.Generator):
+                 base_mass: float, total_mass: float, gen: torch.Generator, out_scale: float = 1.0):
         super().__init__()
         if modular:
             self.raw_mass = nn.Parameter(torch.tensor(inv_softplus(base_mass), dtype=torch.float64))
@@ -158,7 +159,8 @@ class _RobotPart(nn.Module):
             self.composite = None
         else:
             self.raw_mass = nn.Parameter(torch.tensor(inv_softplus(total_mass), dtype=torch.float64))
-            self.composite = MLP(layout.n_joints, 9, width=width, depth=depth, activation=activation, generator=gen)
+            self.composite = MLP(layout.n_joints, 9, width=width, depth=depth, activation=activation, generator=gen,
+                                 out_scale=out_scale)
         self.friction = JointFriction(layout.n_joints) if friction else None
         self.register_buffer("tau_scale", torch.ones(layout.nv, dtype=torch.float64))
 
@@ -187,6 +189,14 @@ class FeLaNNetwork(nn.Module):
     total_mass_guess : float
         kg; initial total mass (split half base, half chains in the modular model).
     seed : int
+    init_scale : float
+        Scale of every network's initial output layer: small, so the model starts near its biases (the
+        joint blocks ``diag L_k ≈ 0.3``, no coupling, a moderate composite inertia) instead of at random
+        couplings, which at scale 1 start the base rotational inertia 4–20× too large and some joint
+        diagonals near zero (softplus saturated) on b1.
+    mass_init : dict, optional
+        Modular: ``{"chains": {chain: kg}, "base": {robot: kg}}`` initial masses (default: half of
+        ``total_mass_guess`` to each base, the other half split evenly over the chains).
     schur_form : {"cholesky", "inertia"}
         Form of the rotational Schur complement of each chain's ``M_k − A_kᵀA_k`` (modular) or of the whole
         ``M − Σ A_kᵀA_k`` (FeLaN): a general PSD matrix from a Cholesky factor (default, the seed's), or the
@@ -200,7 +210,7 @@ class FeLaNNetwork(nn.Module):
     def __init__(self, layouts: Sequence[RobotLayout], *, modular: bool, width: int = 16, depth: int = 2,
                  activation: str = "softplus", w_m: float = 0.0, friction: bool = True, diag_eps: float = 1e-4,
                  energy_loss: float = 0.0, total_mass_guess: float = 10.0, seed: int = 0,
-                 schur_form: str = "cholesky"):
+                 schur_form: str = "cholesky", mass_init: dict | None = None, init_scale: float = 0.1):
         super().__init__()
         if schur_form not in SCHUR_FORMS:
             raise unknown_name_error("schur_form", schur_form, SCHUR_FORMS, ConfigError)
@@ -210,6 +220,8 @@ class FeLaNNetwork(nn.Module):
             raise ConfigError("FeLaN needs at least one robot")
         if not modular and len(layouts) != 1:
             raise ConfigError("the original FeLaN has an all-joint network: one robot only (use modular=True)")
+        if not init_scale > 0:
+            raise ConfigError(f"init_scale must be > 0, got {init_scale!r}")
         if w_m < 0 or energy_loss < 0 or diag_eps <= 0 or total_mass_guess <= 0:
             raise ConfigError("w_m and energy_loss must be >= 0, diag_eps and total_mass_guess > 0")
         self.layouts = layouts
@@ -227,7 +239,8 @@ class FeLaNNetwork(nn.Module):
                                       f"in {lay.name}: chains shared by name must match")
         self.chain_names = tuple(chain_dims)
         self.chain_nets = nn.ModuleDict({
-            name: MLP(n, _chain_out_dim(n, modular), width=width, depth=depth, activation=activation, generator=gen)
+            name: MLP(n, _chain_out_dim(n, modular), width=width, depth=depth, activation=activation, generator=gen,
+                      out_scale=init_scale)
             for name, n in chain_dims.items()})
         with torch.no_grad():  # start the joint-space blocks at a plausible scale: diag(L_k) ≈ 0.3 (√(kg·m²))
             for name, n in chain_dims.items():
@@ -235,14 +248,22 @@ class FeLaNNetwork(nn.Module):
         n_chains_max = max(len(lay.chains) for lay in layouts)
         if modular:
             m0 = 0.5 * total_mass_guess / n_chains_max
+            chain_init = dict((mass_init or {}).get("chains", {}))
+            unknown = set(chain_init) - set(chain_dims)
+            if unknown:
+                raise ConfigError(f"initial masses of unknown chains {sorted(unknown)}; chains: {list(chain_dims)}")
             self.chain_raw_mass = nn.ParameterDict({
-                name: nn.Parameter(torch.tensor(inv_softplus(m0), dtype=torch.float64)) for name in chain_dims})
+                name: nn.Parameter(torch.tensor(inv_softplus(chain_init.get(name, m0)), dtype=torch.float64))
+                for name in chain_dims})
         else:
             self.chain_raw_mass = None
+        base_init = dict((mass_init or {}).get("base", {}))
+        if not all(v > 0 for v in base_init.values()) or set(base_init) - set(self.robot_names):
+            raise ConfigError(f"initial base masses must be > 0 kg for robots of this model, got {base_init}")
         self.robots = nn.ModuleDict({
             lay.name: _RobotPart(lay, modular=modular, width=width, depth=depth, activation=activation,
-                                 friction=friction, base_mass=0.5 * total_mass_guess, total_mass=total_mass_guess,
-                                 gen=gen)
+                                 friction=friction, base_mass=base_init.get(lay.name, 0.5 * total_mass_guess),
+                                 total_mass=total_mass_guess, gen=gen, out_scale=init_scale)
             for lay in layouts})
 
     # -------------------------------------------------------------------------------------- structure
@@ -503,13 +524,16 @@ class _FeLaNBase(TorchInverseDynamicsModel, InverseDynamicsModel):
     _modular = False
 
     def __init__(self, robots, *, width, depth, activation, w_m, friction, diag_eps, energy_loss,
-                 total_mass_guess, seed, training, freeze_chains, schur_form="cholesky"):
+                 total_mass_guess, seed, training, freeze_chains, schur_form="cholesky", mass_init="split"):
         robots = (robots,) if hasattr(robots, "floating_base") else tuple(robots)
         self.robots = robots
         self.layouts = tuple(robot_layout(r) for r in robots)
         self.width, self.depth, self.activation = width, depth, activation
         self.w_m, self.friction, self.diag_eps, self.energy_loss = w_m, friction, diag_eps, energy_loss
         self.schur_form = schur_form
+        if mass_init not in MASS_INITS:
+            raise unknown_name_error("mass_init", mass_init, MASS_INITS, ConfigError)
+        self.mass_init = mass_init
         self.total_mass_guess, self.seed, self.training = total_mass_guess, seed, training
         self.freeze_chains = tuple(freeze_chains or ())
         self.module_ = self._build_module()
@@ -527,6 +551,7 @@ class _FeLaNBase(TorchInverseDynamicsModel, InverseDynamicsModel):
         return {"robots": [r.name for r in self.robots], "width": self.width, "depth": self.depth,
                 "activation": self.activation, "w_m": self.w_m, "friction": self.friction,
                 "diag_eps": self.diag_eps, "energy_loss": self.energy_loss, "schur_form": self.schur_form,
+                "mass_init": self.mass_init,
                 "total_mass_guess": self.total_mass_guess, "seed": self.seed,
                 "freeze_chains": list(self.freeze_chains)}
 
@@ -534,7 +559,22 @@ class _FeLaNBase(TorchInverseDynamicsModel, InverseDynamicsModel):
         return FeLaNNetwork(self.layouts, modular=self._modular, width=self.width, depth=self.depth,
                             activation=self.activation, w_m=self.w_m, friction=self.friction,
                             diag_eps=self.diag_eps, energy_loss=self.energy_loss, schur_form=self.schur_form,
+                            mass_init=self._mass_init_values(),
                             total_mass_guess=self.total_mass_guess, seed=self.seed)
+
+    def _mass_init_values(self) -> dict | None:
+        """``mass_init="cad"``: the given robots' own chain and base masses (chains shared by name take the
+        mean over the robots); ``"split"``: None (the network's default split)."""
+        if self.mass_init == "split" or not self._modular:
+            return None
+        chains: dict[str, list[float]] = {}
+        base = {}
+        for r in self.robots:
+            masses = {k: float(np.ravel(v.mass)[0]) for k, v in r.chain_inertia(r.neutral()).items()}
+            base[r.name] = masses.pop("base")
+            for k, m in masses.items():
+                chains.setdefault(k, []).append(m)
+        return {"chains": {k: float(np.mean(v)) for k, v in chains.items()}, "base": base}
 
     def _apply_freeze(self):
         m = self.module_
@@ -711,7 +751,7 @@ class FeLaN(_FeLaNBase):
 
     def _settings(self) -> dict:
         out = super()._settings()
-        del out["w_m"], out["freeze_chains"]
+        del out["w_m"], out["freeze_chains"], out["mass_init"]
         return out
 
 
@@ -730,6 +770,11 @@ class ModularFeLaN(_FeLaNBase):
         Chains whose networks and masses do not train (reused from another model, see :meth:`load_chains`).
     schur_form : {"cholesky", "inertia"}
         See :class:`FeLaNNetwork`.
+    mass_init : {"split", "cad"}
+        Initial chain and base masses: half the total to the base and the rest split evenly over the chains
+        (default), or the given (CAD) robots' own masses. Torques cannot place mass between the trunk and a
+        chain's first body, so where that split starts matters; and a chain mass below the truth forces its
+        rotational inertia up (``I_k ⪰ [h_k]×ᵀ[h_k]×/m_k`` for the identified first moment ``h_k``).
     """
 
     family = "modular_felan"
@@ -738,7 +783,8 @@ class ModularFeLaN(_FeLaNBase):
     def __init__(self, robots, *, width: int = 16, depth: int = 2, activation: str = "softplus",
                  w_m: float = 0.0, friction: bool = True, diag_eps: float = 1e-4, energy_loss: float = 0.0,
                  total_mass_guess: float = 10.0, seed: int = 0, training=None, freeze_chains: Sequence[str] = (),
-                 schur_form: str = "cholesky"):
+                 schur_form: str = "cholesky", mass_init: str = "split"):
         super().__init__(robots, width=width, depth=depth, activation=activation, w_m=w_m, friction=friction,
                          diag_eps=diag_eps, energy_loss=energy_loss, total_mass_guess=total_mass_guess,
-                         seed=seed, training=training, freeze_chains=freeze_chains, schur_form=schur_form)
+                         seed=seed, training=training, freeze_chains=freeze_chains, schur_form=schur_form,
+                         mass_init=mass_init)
