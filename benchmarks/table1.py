@@ -275,6 +275,20 @@ def table(rows: dict) -> tuple[str, list]:
     return "\n".join(lines), records
 
 
+def chain_table(rows: dict) -> str:
+    """Per-chain |Δm| (kg) of every model with chain masses, one line per robot and model."""
+    chains = ("base", "FL", "FR", "RL", "RR", "arm")
+    lines = ["| Method | robot | " + " | ".join(chains) + " |", "|" + "---|" * (len(chains) + 2)]
+    for name, r in rows.items():
+        for robot, pr in r.get("per_robot", {}).items():
+            per = (pr.get("chain_mass") or {}).get("per_chain") or {}
+            if "base" not in per:
+                continue
+            lines.append(f"| {name} | {robot} | " + " | ".join(
+                format(per[c], ".3f") if c in per else "—" for c in chains) + " |")
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="small version (< 1 min) for the smoke test")
@@ -289,6 +303,7 @@ def main(argv=None) -> int:
     parser.add_argument("--merge-from", type=Path, nargs="*", default=(),
                         help="also keep the successful rows of these results files (same config and seed)")
     parser.add_argument("--output", type=Path, default=RESULTS_JSON)
+    parser.add_argument("--note", type=Path, default=None, help="Markdown appended to the table (provenance)")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     cfg = QUICK if args.quick else FULL
@@ -353,7 +368,8 @@ def _write(args, cfg, trues, ident, rows, t_start, *, partial: bool):
            "cad_masses": {k: {c.name: float(np.sum(t.cad.inertial_parameters()[list(c.body_indices), 0]))
                               for c in t.cad.all_chains} for k, t in trues.items()},
            "diverged_simulations": SKIPPED, "identifiability": ident, "table": records, "rows": rows,
-           "wall_time_s": time.perf_counter() - t_start, "machine": machine_notes()}
+           "wall_time_s": time.perf_counter() - t_start, "machine": machine_notes(),
+           "note": args.note.read_text() if args.note else None}
     args.output.parent.mkdir(parents=True, exist_ok=True)
     args.output.write_text(json.dumps(out, indent=2, default=float))
     md_path = args.output.with_suffix(".md")
@@ -367,9 +383,11 @@ def _write(args, cfg, trues, ident, rows, t_start, *, partial: bool):
         "nMSE: mean over the actuated joints of mean((τ−τ̂)²)/var(τ), in %, on 6k test samples per robot "
         "(the generalised-force target includes the contact forces and moments). |Δm| in kg against the true "
         "robot; `x \\| y` = b1 \\| b1_z1. FeLaN has no per-chain masses (total only).\n\n"
+        "Per-chain |Δm| (kg) against the true robot:\n\n" + chain_table(rows) + "\n\n"
         "Identifiability of the chain masses from these data (0 = identified):\n\n" + "\n".join(ident_lines) + "\n\n"
         f"Config: `{json.dumps(cfg)}`, seed {args.seed}; wall-time budget per model: "
-        + ", ".join(f"{k} {v.get('budget_s')} s" for k, v in rows.items() if "budget_s" in v) + ".\n")
+        + ", ".join(f"{k} {v.get('budget_s')} s" for k, v in rows.items() if "budget_s" in v) + ".\n"
+        + (f"\n{args.note.read_text().strip()}\n" if args.note else ""))
     print(md if not partial else "", flush=True)
 
 
