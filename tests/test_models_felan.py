@@ -18,8 +18,12 @@ from hybrid_felan.models.training import TrainingConfig
 
 
 def _network(robot, modular, seed=0, diag_eps=1e-4):
-    return FeLaNNetwork([robot_layout(robot)], modular=modular, width=16, depth=2, w_m=1e-3, seed=seed,
-                        total_mass_guess=robot.total_mass, diag_eps=diag_eps)
+    net = FeLaNNetwork([robot_layout(robot)], modular=modular, width=16, depth=2, w_m=1e-3, seed=seed,
+                       total_mass_guess=robot.total_mass, diag_eps=diag_eps, armature=modular)
+    if modular:  # a visible per-robot armature (the modular default), so the factor has to fold it in
+        with torch.no_grad():
+            net.robots[robot.name].armature_raw.fill_(-2.0)
+    return net
 
 
 def _chain_of_index(robot):
@@ -195,7 +199,10 @@ def test_chain_reuse_b1_to_b1_z1(robots, rng, tmp_path):
     q2 = b1_z1.random_configurations(3, rng)
     q2[:, 7:7 + 12] = q1[:, 7:]
     H1, H2 = src.mass_matrix(q1), dst.mass_matrix(q2)
-    np.testing.assert_array_equal(H1[:, 6:, 6:], H2[:, 6:18, 6:18])
+    # the leg networks' blocks are the same; each robot adds its own (learned) motor armature
+    a1 = np.diag(src.module_.robots["b1"].armature.detach().numpy())
+    a2 = np.diag(dst.module_.robots["b1_z1"].armature.detach().numpy()[:12])
+    np.testing.assert_allclose(H1[:, 6:, 6:] - a1, H2[:, 6:18, 6:18] - a2, rtol=0, atol=1e-15)
     with pytest.raises(ConfigError, match="valid chains"):
         ModularFeLaN(b1, freeze_chains=("tail",))
 

@@ -149,8 +149,12 @@ class _RobotPart(nn.Module):
     """Per-robot parameters: base constants (modular) or total mass + composite network (FeLaN), friction."""
 
     def __init__(self, layout: RobotLayout, *, modular: bool, width, depth, activation, friction: bool,
-                 base_mass: float, total_mass: float, gen: torch.Generator, out_scale: float = 1.0):
+                 base_mass: float, total_mass: float, gen: torch.Generator, out_scale: float = 1.0,
+                 armature: bool = False):
         super().__init__()
+        # per-robot rotor armature (kg·m², softplus): shared chain networks carry the links, not the motors
+        self.armature_raw = (nn.Parameter(torch.full((layout.n_joints,), inv_softplus(1e-3), dtype=torch.float64))
+                             if armature else None)
         if modular:
             self.raw_mass = nn.Parameter(torch.tensor(inv_softplus(base_mass), dtype=torch.float64))
             self.first_moment = nn.Parameter(torch.zeros(3, dtype=torch.float64))
@@ -167,6 +171,10 @@ class _RobotPart(nn.Module):
     @property
     def mass(self) -> torch.Tensor:
         return nn.functional.softplus(self.raw_mass)
+
+    @property
+    def armature(self) -> torch.Tensor | None:
+        return None if self.armature_raw is None else nn.functional.softplus(self.armature_raw)
 
 
 class FeLaNNetwork(nn.Module):
@@ -189,6 +197,10 @@ class FeLaNNetwork(nn.Module):
     total_mass_guess : float
         kg; initial total mass (split half base, half chains in the modular model).
     seed : int
+    armature : bool
+        Learn a rotor armature per joint and robot, added to the joint diagonal of ``H`` (so
+        ``H = LᵀL + diag(0, a)``, still SPD and branch-sparse). Several units of one design share the chain
+        networks by name; their motors and gearboxes need not match.
     init_scale : float
         Scale of every network's initial output layer: small, so the model starts near its biases (the
         joint blocks ``diag L_k ≈ 0.3``, no coupling, a moderate composite inertia) instead of at random
@@ -210,7 +222,8 @@ class FeLaNNetwork(nn.Module):
     def __init__(self, layouts: Sequence[RobotLayout], *, modular: bool, width: int = 16, depth: int = 2,
                  activation: str = "softplus", w_m: float = 0.0, friction: bool = True, diag_eps: float = 1e-4,
                  energy_loss: float = 0.0, total_mass_guess: float = 10.0, seed: int = 0,
-                 schur_form: str = "cholesky", mass_init: dict | None = None, init_scale: float = 0.1):
+                 schur_form: str = "cholesky", mass_init: dict | None = None, init_scale: float = 0.1,
+                 armature: bool = False):
         super().__init__()
         if schur_form not in SCHUR_FORMS:
             raise unknown_name_error("schur_form", schur_form, SCHUR_FORMS, ConfigError)
@@ -263,7 +276,7 @@ class FeLaNNetwork(nn.Module):
         self.robots = nn.ModuleDict({
             lay.name: _RobotPart(lay, modular=modular, width=width, depth=depth, activation=activation,
                                  friction=friction, base_mass=base_init.get(lay.name, 0.5 * total_mass_guess),
-                                 total_mass=total_mass_guess, gen=gen, out_scale=init_scale)
+                                 total_mass=total_mass_guess, gen=gen, out_scale=init_scale, armature=armature)
             for lay in layouts})
 
     # -------------------------------------------------------------------------------------- structure
@@ -389,6 +402,10 @@ class FeLaNNetwork(nn.Module):
             r = torch.einsum("gbji,gbj->gbi", L, torch.einsum("gbij,bj->gbi", A, xb) + Lx)
             for g, c in enumerate(grp["chains"]):
                 rows[c.name] = r[g]
+        arm = self.robots[robot].armature
+        if arm is not None:
+            for c in lay.chains:
+                rows[c.name] = rows[c.name] + arm[c.j_slice].to(x.dtype) * x[..., c.v_slice]
         return torch.cat([base] + [rows[c.name] for c in lay.chains], -1)
 
     def composite_terms(self, robot: str, qj: torch.Tensor) -> dict:
@@ -397,6 +414,7 @@ class FeLaNNetwork(nn.Module):
         lay = self.layout(robot)
         B, dt = qj.shape[0], qj.dtype
         chains, M = t["chains"], t["M"]
+        arm = self.robots[robot].armature
         # assemble H by blocks (branch-induced sparsity is structural: the off-chain blocks are zeros)
         row_base = [M]
         rows = []
@@ -404,6 +422,8 @@ class FeLaNNetwork(nn.Module):
             d = chains[c.name]
             HkB = d["L"].transpose(-1, -2) @ d["A"]  # (B, n_k, 6)
             Hkk = d["L"].transpose(-1, -2) @ d["L"]
+            if arm is not None:
+                Hkk = Hkk + torch.diag_embed(arm[c.j_slice].to(dt).expand(B, c.nv))
             row_base.append(HkB.transpose(-1, -2))
             blocks = [HkB]
             for c2 in lay.chains:
@@ -419,11 +439,19 @@ class FeLaNNetwork(nn.Module):
         lay = self.layout(robot)
         B = qj.shape[0]
         L = torch.zeros(B, lay.nv, lay.nv, dtype=qj.dtype)
-        L[:, :6, :6] = reversed_cholesky(t["S"])
+        S = t["S"]
+        arm = self.robots[robot].armature
         for c in lay.chains:
             d = t["chains"][c.name]
-            L[:, c.v_slice, :6] = d["A"]
-            L[:, c.v_slice, c.v_slice] = d["L"]
+            Lk, Ak = d["L"], d["A"]
+            if arm is not None:  # fold the armature in: L'ᵀL' = LᵀL + diag(a), A' = L'⁻ᵀLᵀA keeps H_kB
+                Lk2 = reversed_cholesky(t["H"][:, c.v_slice, c.v_slice])
+                Ak = torch.linalg.solve_triangular(Lk2.transpose(-1, -2), Lk.transpose(-1, -2) @ Ak, upper=True)
+                S = S + d["A"].transpose(-1, -2) @ d["A"] - Ak.transpose(-1, -2) @ Ak
+                Lk = Lk2
+            L[:, c.v_slice, :6] = Ak
+            L[:, c.v_slice, c.v_slice] = Lk
+        L[:, :6, :6] = reversed_cholesky(S)
         return L
 
     # -------------------------------------------------------------------------------------- dynamics
@@ -524,7 +552,8 @@ class _FeLaNBase(TorchInverseDynamicsModel, InverseDynamicsModel):
     _modular = False
 
     def __init__(self, robots, *, width, depth, activation, w_m, friction, diag_eps, energy_loss,
-                 total_mass_guess, seed, training, freeze_chains, schur_form="cholesky", mass_init="split"):
+                 total_mass_guess, seed, training, freeze_chains, schur_form="cholesky", mass_init="split",
+                 armature=False):
         robots = (robots,) if hasattr(robots, "floating_base") else tuple(robots)
         self.robots = robots
         self.layouts = tuple(robot_layout(r) for r in robots)
@@ -534,6 +563,7 @@ class _FeLaNBase(TorchInverseDynamicsModel, InverseDynamicsModel):
         if mass_init not in MASS_INITS:
             raise unknown_name_error("mass_init", mass_init, MASS_INITS, ConfigError)
         self.mass_init = mass_init
+        self.armature = bool(armature)
         self.total_mass_guess, self.seed, self.training = total_mass_guess, seed, training
         self.freeze_chains = tuple(freeze_chains or ())
         self.module_ = self._build_module()
@@ -551,7 +581,7 @@ class _FeLaNBase(TorchInverseDynamicsModel, InverseDynamicsModel):
         return {"robots": [r.name for r in self.robots], "width": self.width, "depth": self.depth,
                 "activation": self.activation, "w_m": self.w_m, "friction": self.friction,
                 "diag_eps": self.diag_eps, "energy_loss": self.energy_loss, "schur_form": self.schur_form,
-                "mass_init": self.mass_init,
+                "mass_init": self.mass_init, "armature": self.armature,
                 "total_mass_guess": self.total_mass_guess, "seed": self.seed,
                 "freeze_chains": list(self.freeze_chains)}
 
@@ -559,7 +589,7 @@ class _FeLaNBase(TorchInverseDynamicsModel, InverseDynamicsModel):
         return FeLaNNetwork(self.layouts, modular=self._modular, width=self.width, depth=self.depth,
                             activation=self.activation, w_m=self.w_m, friction=self.friction,
                             diag_eps=self.diag_eps, energy_loss=self.energy_loss, schur_form=self.schur_form,
-                            mass_init=self._mass_init_values(),
+                            mass_init=self._mass_init_values(), armature=self.armature,
                             total_mass_guess=self.total_mass_guess, seed=self.seed)
 
     def _mass_init_values(self) -> dict | None:
@@ -737,6 +767,8 @@ class FeLaN(_FeLaNBase):
     training : TrainingConfig, optional
     schur_form : {"cholesky", "inertia"}
         See :class:`FeLaNNetwork`.
+    armature : bool
+        Learn a per-joint armature (default False: one robot's networks already hold it).
     """
 
     family = "felan"
@@ -744,10 +776,11 @@ class FeLaN(_FeLaNBase):
 
     def __init__(self, robot, *, width: int = 16, depth: int = 2, activation: str = "softplus",
                  friction: bool = True, diag_eps: float = 1e-4, energy_loss: float = 0.0,
-                 total_mass_guess: float = 10.0, seed: int = 0, training=None, schur_form: str = "cholesky"):
+                 total_mass_guess: float = 10.0, seed: int = 0, training=None, schur_form: str = "cholesky",
+                 armature: bool = False):
         super().__init__(robot, width=width, depth=depth, activation=activation, w_m=0.0, friction=friction,
                          diag_eps=diag_eps, energy_loss=energy_loss, total_mass_guess=total_mass_guess,
-                         seed=seed, training=training, freeze_chains=(), schur_form=schur_form)
+                         seed=seed, training=training, freeze_chains=(), schur_form=schur_form, armature=armature)
 
     def _settings(self) -> dict:
         out = super()._settings()
@@ -770,6 +803,9 @@ class ModularFeLaN(_FeLaNBase):
         Chains whose networks and masses do not train (reused from another model, see :meth:`load_chains`).
     schur_form : {"cholesky", "inertia"}
         See :class:`FeLaNNetwork`.
+    armature : bool
+        Learn a per-joint armature per robot (default True): the chain networks are shared by name across
+        robots, the motors are not (``b1`` and ``b1_z1`` of Table I have 0.010 and 0.015 kg·m²).
     mass_init : {"split", "cad"}
         Initial chain and base masses: half the total to the base and the rest split evenly over the chains
         (default), or the given (CAD) robots' own masses. Torques cannot place mass between the trunk and a
@@ -783,8 +819,8 @@ class ModularFeLaN(_FeLaNBase):
     def __init__(self, robots, *, width: int = 16, depth: int = 2, activation: str = "softplus",
                  w_m: float = 0.0, friction: bool = True, diag_eps: float = 1e-4, energy_loss: float = 0.0,
                  total_mass_guess: float = 10.0, seed: int = 0, training=None, freeze_chains: Sequence[str] = (),
-                 schur_form: str = "cholesky", mass_init: str = "split"):
+                 schur_form: str = "cholesky", mass_init: str = "split", armature: bool = True):
         super().__init__(robots, width=width, depth=depth, activation=activation, w_m=w_m, friction=friction,
                          diag_eps=diag_eps, energy_loss=energy_loss, total_mass_guess=total_mass_guess,
                          seed=seed, training=training, freeze_chains=freeze_chains, schur_form=schur_form,
-                         mass_init=mass_init)
+                         mass_init=mass_init, armature=armature)
