@@ -19,8 +19,9 @@ Two ways to correct the CAD rigid body (``correction=``):
   friction by Levenberg–Marquardt (``warm_start=True``), which Adam alone reaches slowly and less exactly.
 * The bodies' masses and neutral first moments, summed per group (the trunk, each chain), go through
   :class:`~hybrid_felan.models.consistency.ChainConsistencyProjection` (positive masses, the total mass when
-  given, CoM boxes optional); each group's bodies are scaled by ``m̂_k / m_k(θ)`` (a scaled consistent body
-  stays consistent), so the gradients pass the QP.
+  given, then CoM boxes — by default from the link geometry, ``com_lo = com_hi = "geometry"``); each group's
+  bodies are scaled by ``m̂_k / m_k(θ)`` and, when its CoM left its box, moved with the projected CoM (a
+  scaled or moved consistent body stays consistent), so the gradients pass the QP.
 * ``Δa = softplus(·) ≥ 0`` per actuated joint (added to the CAD armature; starts at ``armature_init``).
 * Evaluation (:meth:`HybridModel.decompose`, ``mass_matrix``, ``chain_inertia``, ``export``) runs Pinocchio
   on :meth:`HybridModel.corrected_robot` (``π̂`` and the armature baked in), which equals the training
@@ -41,7 +42,7 @@ Two ways to correct the CAD rigid body (``correction=``):
   ``s_k·h_k^CAD(q_k)``; its contribution ``s_k·H_k(q)`` to the mass matrix is PSD and branch-sparse.
   The raw corrected masses ``m_k^CAD(1 + δ_k)`` and first moments go through
   :class:`~hybrid_felan.models.consistency.ChainConsistencyProjection` (groups = base + chains,
-  ``m_k ≥ m_min_k``, ``Σ_k m_k = M`` when the total mass is known, optional CoM boxes), which passes
+  ``m_k ≥ m_min_k``, ``Σ_k m_k = M`` when the total mass is known, CoM boxes), which passes
   exact gradients to ``δ_k``.
 * ``ΔH = ΔLᵀΔL`` with the factor ``ΔL`` branch-sparse like FeLaN's: chain ``k``'s rows
   ``[0 (n_k×3), ΔA_k (n_k×3), …, ΔL_k, …]`` from chain ``k``'s network on ``q_k`` only; the base rows
