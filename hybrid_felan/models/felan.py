@@ -204,7 +204,7 @@ class FeLaNNetwork(nn.Module):
     init_scale : float
         Scale of every network's initial output layer: small, so the model starts near its biases (the
         joint blocks ``diag L_k ≈ 0.3``, no coupling, a moderate composite inertia) instead of at random
-        couplings, which at scale 1 start the base rotational inertia 4–20× too large and some joint
+        couplings, which at scale 1 start the base rotational inertia 3–24× too large and some joint
         diagonals near zero (softplus saturated) on b1.
     mass_init : dict, optional
         Modular: ``{"chains": {chain: kg}, "base": {robot: kg}}`` initial masses (default: half of
