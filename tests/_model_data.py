@@ -37,3 +37,19 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
+
+
+def cross_chain_mask(robot) -> np.ndarray:
+    """(nv, nv) True where row and column belong to two different chains (the blocks that must be zero)."""
+    owner = np.full(robot.nv, -1)
+    for k, c in enumerate(robot.chains):
+        owner[c.v_slice] = k
+    return (owner[:, None] >= 0) & (owner[None, :] >= 0) & (owner[:, None] != owner[None, :])
+
+
+def assert_spd_and_branch_sparse(H: np.ndarray, robot) -> None:
+    """A batch of mass matrices (N, nv, nv): symmetric, positive definite, exactly zero between chains."""
+    assert np.abs(H - H.transpose(0, 2, 1)).max() < 1e-12
+    assert np.linalg.eigvalsh(H).min() > 0
+    off = cross_chain_mask(robot)
+    assert off.any() and np.count_nonzero(H[:, off]) == 0

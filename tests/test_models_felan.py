@@ -8,12 +8,12 @@ import pytest
 import torch
 from torch.autograd.functional import jacobian
 
-from _model_data import one_torch_thread, random_state_dataset  # noqa: F401 (autouse fixture)
+from _model_data import cross_chain_mask, one_torch_thread, random_state_dataset  # noqa: F401 (autouse fixture)
 from hybrid_felan.data import DatasetCollection
 from hybrid_felan.errors import ConfigError, NotFittedError
 from hybrid_felan.models import FeLaN, ModularFeLaN
 from hybrid_felan.models.felan import FeLaNNetwork, robot_layout
-from hybrid_felan.models.lagrangian import base_bias_force
+from hybrid_felan.models.lagrangian import base_bias_force, spatial_inertia
 from hybrid_felan.models.training import TrainingConfig
 
 
@@ -26,13 +26,6 @@ def _network(robot, modular, seed=0, diag_eps=1e-4):
     return net
 
 
-def _chain_of_index(robot):
-    owner = np.full(robot.nv, -1)
-    for k, c in enumerate(robot.chains):
-        owner[c.v_slice] = k
-    return owner
-
-
 @pytest.mark.parametrize("name", ["b1_z1", "anymal_kinova"])
 @pytest.mark.parametrize("modular", [True, False])
 def test_mass_matrix_spd_and_exactly_branch_sparse(robots, rng, name, modular):
@@ -43,8 +36,7 @@ def test_mass_matrix_spd_and_exactly_branch_sparse(robots, rng, name, modular):
         H = net.composite_terms(name, q[:, 7:])["H"]
     assert torch.equal(H, H.transpose(1, 2))
     assert torch.linalg.eigvalsh(H).min() > 0
-    owner = _chain_of_index(robot)
-    off = (owner[:, None] >= 0) & (owner[None, :] >= 0) & (owner[:, None] != owner[None, :])
+    off = cross_chain_mask(robot)
     assert off.any()
     assert torch.count_nonzero(H[:, torch.as_tensor(off)]) == 0  # exact zeros between chains
     # the reordered factor: lower triangular, LᵀL = H, same sparsity
@@ -294,6 +286,4 @@ def test_chain_schur_complement_forms(robots, rng, form):
 
 
 def _spatial(m, h, inertia):
-    from hybrid_felan.models.lagrangian import spatial_inertia
-
     return spatial_inertia(torch.as_tensor(m), torch.as_tensor(h), torch.as_tensor(inertia)).numpy()

@@ -12,7 +12,9 @@ import pytest
 import torch
 from torch.autograd.functional import jacobian
 
-from _model_data import one_torch_thread, random_state_dataset  # noqa: F401 (autouse fixture)
+from _model_data import (  # noqa: F401 (one_torch_thread: autouse fixture)
+    assert_spd_and_branch_sparse, cross_chain_mask, one_torch_thread, random_state_dataset,
+)
 from hybrid_felan.data import DatasetCollection
 from hybrid_felan.models import HybridModel, MODELS, model_family
 from hybrid_felan.models.export import HybridEvaluator
@@ -62,18 +64,12 @@ def test_mass_matrix_spd_and_branch_sparse(robots, rng, name):
     model = _perturbed(robot, seed=1)
     q = robot.random_configurations(1000, rng)
     H = model.mass_matrix(q)
-    assert np.abs(H - H.transpose(0, 2, 1)).max() < 1e-12
-    assert np.linalg.eigvalsh(H).min() > 0
-    owner = np.full(robot.nv, -1)
-    for k, c in enumerate(robot.chains):
-        owner[c.v_slice] = k
-    off = (owner[:, None] >= 0) & (owner[None, :] >= 0) & (owner[:, None] != owner[None, :])
-    assert np.count_nonzero(H[:, off]) == 0
+    assert_spd_and_branch_sparse(H, robot)
     # the residual alone is PSD with the same pattern, and changes no mass or first moment
     with torch.no_grad():
         dH = model.module_.residual_mass_matrix(name, torch.as_tensor(q[:50, 7:])).numpy()
     assert np.linalg.eigvalsh(dH).min() > -1e-12
-    assert np.count_nonzero(dH[:, off]) == 0
+    assert np.count_nonzero(dH[:, cross_chain_mask(robot)]) == 0
     assert np.count_nonzero(dH[:, :3, :]) == 0
 
 
@@ -353,13 +349,7 @@ def test_parameter_hybrid_spd_branch_sparse_and_consistent(robots, rng):
     model = _perturbed_params(robot, seed=11, scale=0.3)
     q = robot.random_configurations(1000, rng)
     H = model.mass_matrix(q)
-    assert np.abs(H - H.transpose(0, 2, 1)).max() < 1e-12
-    assert np.linalg.eigvalsh(H).min() > 0
-    owner = np.full(robot.nv, -1)
-    for k, c in enumerate(robot.chains):
-        owner[c.v_slice] = k
-    off = (owner[:, None] >= 0) & (owner[None, :] >= 0) & (owner[:, None] != owner[None, :])
-    assert np.count_nonzero(H[:, off]) == 0
+    assert_spd_and_branch_sparse(H, robot)
     corrected = model.corrected_robot().inertial_parameters()
     assert np.abs(corrected - robot.inertial_parameters()).max() > 1e-3  # really moved
     for pi in corrected:

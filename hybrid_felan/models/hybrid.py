@@ -236,9 +236,6 @@ def _inv_softplus(x: float) -> float:
     return float(np.log(np.expm1(x)))
 
 
-COM_BOXES = ("geometry",)
-
-
 def _geometry_com_boxes(cad, groups: list[dict], com_lo, com_hi, margin: float):
     """``com_lo = com_hi = "geometry"``: each group's CoM box from its bodies' collision geometry and CAD CoMs
     (:func:`~hybrid_felan.robots.geometry.group_com_boxes`, neutral configuration, base frame)."""
