@@ -2,7 +2,7 @@
 
 Typical use::
 
-    from calibration import parse_free, identify, write_calibrated_urdf
+    from hybrid_felan.calibration import parse_free, identify, write_calibrated_urdf
     free = parse_free(robot, "payload", payload_frame="panda_link8")
     result = identify(robot, data, free)            # CalibrationResult with certificate + identifiability
     write_calibrated_urdf(result, robot, "out/panda_calibrated.urdf")

@@ -26,7 +26,7 @@ The semidefinite constraint is carried by QPs in one of two ways (``method``):
 
 Both finish with a polish: a block left slightly outside ``J ⪰ 0`` by the QP tolerance is moved towards its
 strictly consistent centre by the smallest step that makes it PSD. On the benchmarks (see
-``benchmarks/calibration_sim.py``) the two agree when the constraints are inactive; with active constraints
+``tools/benchmarks/calibration_sim.py``) the two agree when the constraints are inactive; with active constraints
 the LMI method reaches an equal or lower objective several times faster, so it is the default.
 
 proxsuite is used as DESIGN.md says: box bounds by keyword, no explicit warm start, ``max_iter_in`` capped,

@@ -1,4 +1,4 @@
-"""Smoke test of ``benchmarks/hybrid_parameters.py --quick`` (and that its full results are committed)."""
+"""Smoke test of ``tools/benchmarks/hybrid_parameters.py --quick`` (and that its full results are committed)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+BENCHMARKS = Path(__file__).resolve().parents[1] / "tools" / "benchmarks"
 
 
 def test_hybrid_parameters_benchmark_quick(tmp_path):

@@ -1,7 +1,7 @@
 """Smoke test: every benchmark script runs its ``--quick`` version and writes valid JSON.
 
 Each benchmark must accept ``--quick`` and ``--output PATH`` (the quick run writes to a temporary file so
-that the committed full results in ``benchmarks/results/`` stay untouched). Add new scripts to ``SCRIPTS``.
+that the committed full results in ``tools/benchmarks/results/`` stay untouched). Add new scripts to ``SCRIPTS``.
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+BENCHMARKS = Path(__file__).resolve().parents[1] / "tools" / "benchmarks"
 
 SCRIPTS = [
     "batched_dynamics",

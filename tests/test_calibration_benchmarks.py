@@ -15,7 +15,7 @@ def _run_quick(script: str, output: Path, *args: str) -> dict:
     """Run a benchmark's --quick in a subprocess (one BLAS thread, as the script sets: in-process the
     multi-threaded BLAS of the test runner made it ~3x slower on the shared machine)."""
     env = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")}
-    done = subprocess.run([sys.executable, str(ROOT / "benchmarks" / script), "--quick", "--output", str(output), *args], cwd=ROOT, env=env,
+    done = subprocess.run([sys.executable, str(ROOT / "tools" / "benchmarks" / script), "--quick", "--output", str(output), *args], cwd=ROOT, env=env,
                           capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
     return json.loads(output.read_text())

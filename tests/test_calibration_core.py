@@ -6,13 +6,13 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from calibration import (
+from hybrid_felan.calibration import (
     Box, CalibrationResult, FreeSpec, SolverSettings, check_parameters, collision_boxes, design_excitation, identify,
     parse_free, payload_map, predict_torque, sample_dataset, trajectory_states,
 )
-from calibration.identifiability import analyse, flag_quantity
-from calibration.regressor import ParameterLayout
-from calibration.solver import _dd_rows, _log_cholesky_from_parameters
+from hybrid_felan.calibration.identifiability import analyse, flag_quantity
+from hybrid_felan.calibration.regressor import ParameterLayout
+from hybrid_felan.calibration.solver import _dd_rows, _log_cholesky_from_parameters
 from hybrid_felan.conventions import pseudo_inertia
 from hybrid_felan.errors import ConfigError, DatasetError
 from hybrid_felan.robots import Payload, PerturbationBounds, RobotModel, make_true_robot
@@ -90,7 +90,7 @@ def test_floating_base_arm_base_parameters_exact_and_mass_split_flagged(arm_case
     layout = res.layout
     theta_true = layout.full_vector(true.true_parameters(), None, true.coulomb, true.viscous)
     # base parameters of the truth through the same regrouping
-    from calibration.regressor import build_regressor
+    from hybrid_felan.calibration.regressor import build_regressor
     reg = build_regressor(b1_z1, data, free, res.prior)
     ident = analyse(reg.A, reg.names)
     beta_true = ident.base(theta_true[res.free_indices])

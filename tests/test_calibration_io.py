@@ -7,14 +7,14 @@ import json
 import numpy as np
 import pytest
 
-from calibration import (
+from hybrid_felan.calibration import (
     compare, design_excitation, identify, load_learned_model, parse_free, sample_dataset,
     write_calibrated_urdf,
 )
 from hybrid_felan.errors import ConfigError
 from hybrid_felan.models import NominalModel
 from hybrid_felan.robots import Payload, PerturbationBounds, RobotModel, make_true_robot
-from tools.cli import main
+from hybrid_felan.tools.cli import main
 
 PAYLOAD = Payload("panda_link8", 1.2, (0.01, 0.02, 0.05))
 
@@ -98,7 +98,7 @@ def test_calibrate_and_compare_commands(panda_case, tmp_path, capsys):
 
 
 def test_arm_on_quadruped_with_legs_from_b1_calibration():
-    from calibration import calibrate_arm_on_quadruped, transfer_bodies
+    from hybrid_felan.calibration import calibrate_arm_on_quadruped, transfer_bodies
 
     b1, b1_z1 = RobotModel.from_name("b1"), RobotModel.from_name("b1_z1")
     true_b1 = make_true_robot(b1, seed=11, coulomb=0.1, viscous=0.02)
@@ -118,7 +118,7 @@ def test_arm_on_quadruped_with_legs_from_b1_calibration():
 
 
 def test_inconsistent_prior_warns(panda_case):
-    from calibration import InconsistentPriorWarning
+    from hybrid_felan.calibration import InconsistentPriorWarning
 
     panda, _, free, data = panda_case
     with pytest.warns(InconsistentPriorWarning, match="panda_joint1"):

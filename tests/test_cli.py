@@ -9,7 +9,7 @@ import pytest
 
 from hybrid_felan.data import TrajectoryDataset
 from hybrid_felan.robots import PerturbationBounds, RobotModel, make_true_robot
-from tools.cli import main
+from hybrid_felan.tools.cli import main
 
 CHAIN_COUNTS = {"panda": 1, "z1": 1, "b1": 4, "b1_z1": 5, "go2": 4, "anymal": 4, "anymal_kinova": 5, "solo12": 4}
 

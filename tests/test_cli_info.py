@@ -1,6 +1,6 @@
 """``hybrid-felan info``: an unknown robot name lists the valid ones; a URDF path works."""
 
-from tools.cli import main
+from hybrid_felan.tools.cli import main
 
 
 def test_info_unknown_robot_lists_valid_names(capsys):

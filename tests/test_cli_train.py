@@ -16,7 +16,7 @@ from hybrid_felan.models.base import as_batch
 from hybrid_felan.models.training import TrainingConfig, dataset_tensors, train
 from hybrid_felan.robots import RobotModel
 from hybrid_felan.robots.true_robot import COULOMB_VELOCITY_SCALE, PerturbationBounds, make_true_robot
-from tools.cli import main
+from hybrid_felan.tools.cli import main
 
 ROBOT = "panda"
 
@@ -92,9 +92,9 @@ class LearnedFriction(InverseDynamicsModel):
 @pytest.fixture(autouse=True)
 def only_our_commands(monkeypatch):
     """The real ``hybrid-felan`` entry point with just these two subcommands (independent of the others')."""
-    import tools.cli
+    import hybrid_felan.tools.cli
 
-    monkeypatch.setattr(tools.cli, "COMMANDS", {k: tools.cli.COMMANDS[k] for k in ("train", "evaluate")})
+    monkeypatch.setattr(hybrid_felan.tools.cli, "COMMANDS", {k: hybrid_felan.tools.cli.COMMANDS[k] for k in ("train", "evaluate")})
 
 
 @pytest.fixture
@@ -234,7 +234,7 @@ def test_registered_delan_family_round_trip(tmp_path, true_panda):
     assert main(["train", "--config", str(write_config(tmp_path, cfg))]) == 0
     assert main(["evaluate", "--model", str(tmp_path / "delan"), "--data", str(test_file)]) == 0
     metrics = json.loads((tmp_path / "delan" / "metrics_test.json").read_text())
-    from tools.commands.evaluate import load_model
+    from hybrid_felan.tools.commands.evaluate import load_model
 
     model, _ = load_model(tmp_path / "delan")
     ds = TrajectoryDataset.load(test_file)

@@ -524,7 +524,7 @@ def _params(m, h, inertia, b, c):
 
 # ----------------------------------------------------------------------------- benchmark smoke test
 def test_benchmark_quick(tmp_path):
-    script = Path(__file__).resolve().parents[1] / "benchmarks" / "consistency_qp.py"
+    script = Path(__file__).resolve().parents[1] / "tools" / "benchmarks" / "consistency_qp.py"
     out = tmp_path / "consistency_qp.json"
     subprocess.run([sys.executable, str(script), "--quick", "--output", str(out)], check=True, timeout=120,
                    capture_output=True)

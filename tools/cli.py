@@ -16,12 +16,12 @@ from hybrid_felan.errors import HybridFelanError
 __all__ = ["COMMANDS", "main", "build_parser"]
 
 COMMANDS = {
-    "info": "tools.commands.info",
-    "simulate": "tools.commands.simulate",
-    "train": "tools.commands.train",
-    "evaluate": "tools.commands.evaluate",
-    "calibrate": "tools.commands.calibrate",
-    "compare": "tools.commands.compare",
+    "info": "hybrid_felan.tools.commands.info",
+    "simulate": "hybrid_felan.tools.commands.simulate",
+    "train": "hybrid_felan.tools.commands.train",
+    "evaluate": "hybrid_felan.tools.commands.evaluate",
+    "calibrate": "hybrid_felan.tools.commands.calibrate",
+    "compare": "hybrid_felan.tools.commands.compare",
 }
 
 

@@ -216,7 +216,7 @@ class FeLaNNetwork(nn.Module):
         body). A chain's Schur complement is its articulated inertia seen from the base, which is not a rigid
         body's: with the hip joint free, roll costs the leg almost nothing, so the triangle inequality of the
         inertia form cannot hold and that form biases the base rows (measured on ``b1`` in
-        ``benchmarks/table1.py``).
+        ``tools/benchmarks/table1.py``).
     """
 
     def __init__(self, layouts: Sequence[RobotLayout], *, modular: bool, width: int = 16, depth: int = 2,

@@ -406,7 +406,7 @@ class HybridNetwork(nn.Module):
     correction : {"parameters", "mass"}
         Per-body consistent parameter corrections (default; ``mass_grouping`` is then unused: the
         projection groups are the trunk and the chains) or one mass scale per group. On b1_z1 data of a
-        perturbed true robot (4096 random states, 80 epochs; ``benchmarks/hybrid_parameters.py``): held-out
+        perturbed true robot (4096 random states, 80 epochs; ``tools/benchmarks/hybrid_parameters.py``): held-out
         nMSE 0.00013 % against 0.36 % for ``"mass"``, 3.2 % for modular FeLaN and 6.8 % for CAD.
     parameter_prior : float
         Weight of ``mean θ²`` (``correction="parameters"``).

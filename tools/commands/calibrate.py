@@ -33,8 +33,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from calibration import Box, CalibrationResult, SolverSettings, identify, parse_free, write_calibrated_urdf
-    from tools.commands.info import load_robot
+    from hybrid_felan.calibration import Box, CalibrationResult, SolverSettings, identify, parse_free, write_calibrated_urdf
+    from hybrid_felan.tools.commands.info import load_robot
 
     robot = load_robot(args.robot, args.floating_base)
     data = TrajectoryDataset.load(args.data)

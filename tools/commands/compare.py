@@ -17,9 +17,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from calibration import CalibrationResult, compare, load_learned_model
-    from calibration.report import load_truth
-    from tools.commands.info import load_robot
+    from hybrid_felan.calibration import CalibrationResult, compare, load_learned_model
+    from hybrid_felan.calibration.report import load_truth
+    from hybrid_felan.tools.commands.info import load_robot
 
     robot = load_robot(args.robot, args.floating_base)
     result = CalibrationResult.load(args.calibration)

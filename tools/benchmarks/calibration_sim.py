@@ -2,7 +2,7 @@
 
 Data are exact: Fourier excitation (analytic q, v, a), ``TrueRobot.generalized_forces`` plus Gaussian noise.
 On b1_z1 the base rows are the wrench of the prescribed base motion (a real robot gets it from measured contact
-forces). Usage: ``python benchmarks/calibration_sim.py [--quick]``.
+forces). Usage: ``python tools/benchmarks/calibration_sim.py [--quick]``.
 """
 
 from __future__ import annotations
@@ -19,14 +19,13 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks._common import machine_notes, write_results  # noqa: E402
-from calibration import (  # noqa: E402
+from hybrid_felan.tools.benchmarks._common import machine_notes, write_results  # noqa: E402
+from hybrid_felan.calibration import (  # noqa: E402
     SolverSettings, design_excitation, identify, parse_free, sample_dataset,
 )
-from calibration.identifiability import analyse  # noqa: E402
-from calibration.regressor import build_regressor  # noqa: E402
+from hybrid_felan.calibration.identifiability import analyse  # noqa: E402
+from hybrid_felan.calibration.regressor import build_regressor  # noqa: E402
 from hybrid_felan.conventions import mass_com_inertia_from_parameters  # noqa: E402
 from hybrid_felan.robots import Payload, PerturbationBounds, RobotModel, make_true_robot  # noqa: E402
 
@@ -163,7 +162,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--output", type=Path, default=None,
-                        help="results JSON (default benchmarks/results/calibration_sim[_quick].json)")
+                        help="results JSON (default tools/benchmarks/results/calibration_sim[_quick].json)")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     t0 = time.perf_counter()

@@ -21,7 +21,7 @@ so wall-clock times are bimodal (measured: 8.6 µs/sample when not preempted, 29
 code). The primary figure is therefore the calling thread's CPU time (``time.thread_time``, user + system,
 so page faults of a fresh output count); the wall-clock medians are recorded beside it.
 
-Run: ``python benchmarks/batched_dynamics.py [--quick]``; writes ``benchmarks/results/batched_dynamics.json``.
+Run: ``python tools/benchmarks/batched_dynamics.py [--quick]``; writes ``tools/benchmarks/results/batched_dynamics.json``.
 """
 
 from __future__ import annotations
@@ -34,8 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import machine_notes, write_results  # noqa: E402
+from hybrid_felan.tools.benchmarks._common import machine_notes, write_results  # noqa: E402
 import pinocchio as pin
 
 from hybrid_felan.robots import RobotModel

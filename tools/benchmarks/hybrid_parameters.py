@@ -6,7 +6,7 @@ that differs from CAD by body masses (±10 %), centres of mass (±1 cm per axis)
 training settings and is scored on the same held-out states: nMSE (mean over the rows of
 ``mean((τ − τ̂)²)/var(τ)``, %), total-mass error (%) and per-chain mass errors (kg) against the true robot.
 
-Run: ``python benchmarks/hybrid_parameters.py [--quick] [--output PATH]``.
+Run: ``python tools/benchmarks/hybrid_parameters.py [--quick] [--output PATH]``.
 """
 
 from __future__ import annotations
@@ -19,8 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import machine_notes, write_results  # noqa: E402
+from hybrid_felan.tools.benchmarks._common import machine_notes, write_results  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results" / "hybrid_parameters.json"
 FULL = {"robot": "b1_z1", "n_train": 4096, "n_test": 2048, "n_traj": 8, "v_scale": 0.5, "epochs": 80,

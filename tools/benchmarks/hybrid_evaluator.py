@@ -17,8 +17,8 @@ The evaluator's output is checked against the torch model (max abs difference, f
 
 Target (issue 3): evaluator ≤ 10× Pinocchio.
 
-Run: ``python benchmarks/hybrid_evaluator.py [--quick] [--output PATH]``; writes
-``benchmarks/results/hybrid_evaluator.json`` by default.
+Run: ``python tools/benchmarks/hybrid_evaluator.py [--quick] [--output PATH]``; writes
+``tools/benchmarks/results/hybrid_evaluator.json`` by default.
 """
 
 from __future__ import annotations
@@ -31,8 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import machine_notes, write_results  # noqa: E402
+from hybrid_felan.tools.benchmarks._common import machine_notes, write_results  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results" / "hybrid_evaluator.json"
 TARGET_RATIO = 10.0

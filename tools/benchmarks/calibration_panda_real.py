@@ -3,7 +3,7 @@
 Train on the first part of the excitation log, test on the later part (``split_by_time``). Accelerations:
 ``hybrid_felan.data.loaders.load_panda_gaz2019`` (uniform resampling, zero-phase Butterworth on the velocity,
 central differences). nMSE_j = MSE_j / Var(τ_j) on the test part. Usage:
-``python benchmarks/calibration_panda_real.py [--quick] [--folder PATH]``.
+``python tools/benchmarks/calibration_panda_real.py [--quick] [--folder PATH]``.
 """
 
 from __future__ import annotations
@@ -20,14 +20,13 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks._common import machine_notes, write_results  # noqa: E402
-from calibration import SolverSettings, collision_boxes, identify, parse_free  # noqa: E402
+from hybrid_felan.tools.benchmarks._common import machine_notes, write_results  # noqa: E402
+from hybrid_felan.calibration import SolverSettings, collision_boxes, identify, parse_free  # noqa: E402
 from hybrid_felan.data.loaders import load_panda_gaz2019  # noqa: E402
 from hybrid_felan.robots import RobotModel  # noqa: E402
 
-DEFAULT_FOLDER = Path(__file__).resolve().parents[2] / "shared" / "data" / "panda_gaz2019"
+DEFAULT_FOLDER = Path(__file__).resolve().parents[3] / "shared" / "data" / "panda_gaz2019"
 
 
 def nmse(pred, tau):
@@ -38,7 +37,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--output", type=Path, default=None,
-                        help="results JSON (default benchmarks/results/calibration_panda_real[_quick].json)")
+                        help="results JSON (default tools/benchmarks/results/calibration_panda_real[_quick].json)")
     parser.add_argument("--folder", default=str(DEFAULT_FOLDER))
     parser.add_argument("--train-fraction", type=float, default=0.6)
     args = parser.parse_args(argv)

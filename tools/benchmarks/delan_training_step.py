@@ -17,7 +17,7 @@ the same weights:
 Repeats are interleaved (A, B, C, A, B, C, …) and medians reported; the JVP terms are checked against the
 full-Jacobian ones in float64.
 
-Run: ``python benchmarks/delan_training_step.py [--quick]``; writes ``benchmarks/results/delan_training_step.json``.
+Run: ``python tools/benchmarks/delan_training_step.py [--quick]``; writes ``tools/benchmarks/results/delan_training_step.json``.
 """
 
 from __future__ import annotations
@@ -32,8 +32,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import machine_notes  # noqa: E402
+from hybrid_felan.tools.benchmarks._common import machine_notes  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results" / "delan_training_step.json"
 

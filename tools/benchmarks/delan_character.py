@@ -13,8 +13,8 @@ exploratory runs (Adam 3e-3 vs 1e-2, batch 128 vs 256, float64 vs float32; float
 from the first two grid points (300 epochs, batch 128: validation loss 7.3e-3 at lr 1e-3, 3.2e-3 at 3e-3);
 the full grid did not fit in the time available on the shared machine.
 
-Run: ``python benchmarks/delan_character.py [--quick] [--tune] [--data PATH]``; writes
-``benchmarks/results/delan_character.json``.
+Run: ``python tools/benchmarks/delan_character.py [--quick] [--tune] [--data PATH]``; writes
+``tools/benchmarks/results/delan_character.json``.
 """
 
 from __future__ import annotations
@@ -28,13 +28,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import machine_notes  # noqa: E402
+from hybrid_felan.tools.benchmarks._common import machine_notes  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "results" / "delan_character.json"
 TUNE_RESULTS = HERE / "results" / "delan_character_tune.json"
-DEFAULT_DATA = HERE.parent.parent / "shared" / "data" / "delan_character"
+DEFAULT_DATA = HERE.parents[2] / "shared" / "data" / "delan_character"
 REFERENCE_TEST_MSE = 4.3e-4
 REFERENCE_MINUTES = (11.0, 15.0)
 TEST_CHARACTERS = ("e", "q", "v")

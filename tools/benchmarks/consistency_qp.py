@@ -23,8 +23,8 @@ Reported: median forward and backward wall time per batch (repeats interleaved),
 distance of each output to ``proj/proxsuite``'s, and the error of each gradient against central finite
 differences of the (exact) projection along random directions (a few samples).
 
-Run: ``python benchmarks/consistency_qp.py [--quick] [--output PATH]``; writes
-``benchmarks/results/consistency_qp.json``.
+Run: ``python tools/benchmarks/consistency_qp.py [--quick] [--output PATH]``; writes
+``tools/benchmarks/results/consistency_qp.json``.
 """
 
 from __future__ import annotations
@@ -39,8 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import machine_notes, write_results  # noqa: E402
+from hybrid_felan.tools.benchmarks._common import machine_notes, write_results  # noqa: E402
 import torch
 
 RESULTS = Path(__file__).resolve().parent / "results" / "consistency_qp.json"

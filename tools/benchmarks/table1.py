@@ -23,8 +23,8 @@ The script also reports which chain masses the data can identify: a chain's mass
 identifiable from the recorded generalised forces when its indicator is orthogonal to the null space of the
 stacked inertial-parameter regressor of the true robot on the training states.
 
-Run: ``python benchmarks/table1.py [--quick] [--data-dir DIR] [--budget SECONDS]``; writes
-``benchmarks/results/table1.json`` and ``benchmarks/results/table1.md``.
+Run: ``python tools/benchmarks/table1.py [--quick] [--data-dir DIR] [--budget SECONDS]``; writes
+``tools/benchmarks/results/table1.json`` and ``tools/benchmarks/results/table1.md``.
 """
 
 from __future__ import annotations
@@ -42,8 +42,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import machine_notes  # noqa: E402
+from hybrid_felan.tools.benchmarks._common import machine_notes  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 RESULTS_JSON = HERE / "results" / "table1.json"
