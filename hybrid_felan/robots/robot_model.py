@@ -365,6 +365,16 @@ class RobotModel:
             out[i] = pin.rnea(model, data, q[i], v[i], a[i])
         return out[0] if single else out
 
+    def inverse_dynamics(self, q: np.ndarray, v: np.ndarray, a: np.ndarray) -> np.ndarray:
+        """``rnea(q, v, a)`` (the CAD model has no friction): the ``Dynamics`` protocol's name for it."""
+        return self.rnea(q, v, a)
+
+    def friction(self, v: np.ndarray) -> np.ndarray:
+        """Zero joint friction (the CAD model knows none), (nv,) or (N, nv)."""
+        (v,), single = self._batch(v=v)
+        out = np.zeros_like(v)
+        return out[0] if single else out
+
     def regressor(self, q: np.ndarray, v: np.ndarray, a: np.ndarray) -> np.ndarray:
         """Joint-torque regressor ``Y`` with ``Y π = rnea`` (armature excluded).
 
