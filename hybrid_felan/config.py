@@ -1,0 +1,151 @@
+"""One home for configuration: frozen settings dataclasses that build from and write to plain dicts.
+
+Every settings and config class of the toolkit (model settings, training, true-robot and robot specs, CLI
+configs) derives from :class:`Config`: ``from_dict`` rejects unknown keys (listing the valid ones), fills
+nested ``Config`` fields from nested dicts and turns JSON lists into tuples where the field is a tuple;
+``to_dict`` gives JSON-able values that ``from_dict`` reads back to an equal object. Validation belongs in
+``__post_init__`` (raise :class:`hybrid_felan.errors.ConfigError` there).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import types
+import typing
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+from .errors import ConfigError
+
+__all__ = ["Config", "check_keys", "read_json", "to_jsonable"]
+
+
+def check_keys(d: Any, valid, where: str, *, required=()) -> dict:
+    """``dict(d)`` after checking it is a mapping with only ``valid`` keys and every ``required`` one.
+
+    Raises
+    ------
+    ConfigError
+        Not a mapping, an unknown key (the message lists the valid ones) or a missing required key.
+    """
+    if not isinstance(d, Mapping):
+        raise ConfigError(f"{where} must be a JSON object (mapping), got {type(d).__name__}")
+    valid = tuple(valid)
+    unknown = sorted(str(k) for k in set(d) - set(valid))
+    if unknown:
+        raise ConfigError(f"unknown keys {unknown} in {where}; valid keys: {', '.join(valid)}")
+    missing = [k for k in required if k not in d]
+    if missing:
+        raise ConfigError(f"missing keys {missing} in {where}")
+    return dict(d)
+
+
+def read_json(path, what: str) -> Any:
+    """The JSON content of ``path``; a ConfigError naming the file (and ``what`` it should be) otherwise."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as err:
+        raise ConfigError(f"cannot read {what} {path}: {err}") from err
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as err:
+        raise ConfigError(f"{what} {path} is not valid JSON: {err}") from err
+
+
+def to_jsonable(value: Any) -> Any:
+    """Plain JSON types of a value: Config -> dict, tuples / arrays -> lists, numpy scalars -> Python."""
+    if isinstance(value, Config):
+        return value.to_dict()
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: to_jsonable(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, Mapping):
+        return {str(k): to_jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [to_jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return to_jsonable(value.tolist())
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, Path):
+        return str(value)
+    return value
+
+
+def _config_type(tp) -> type | None:
+    """The Config subclass named by an annotation (``X``, ``X | None``, ``Optional[X]``), else None."""
+    if isinstance(tp, type) and issubclass(tp, Config):
+        return tp
+    if typing.get_origin(tp) in (typing.Union, types.UnionType):
+        for arg in typing.get_args(tp):
+            found = _config_type(arg)
+            if found is not None:
+                return found
+    return None
+
+
+def _is_tuple(tp) -> bool:
+    if tp is tuple or typing.get_origin(tp) is tuple:
+        return True
+    if typing.get_origin(tp) in (typing.Union, types.UnionType):
+        return any(_is_tuple(a) for a in typing.get_args(tp))
+    return False
+
+
+class Config:
+    """Mixin of frozen dataclasses: ``from_dict`` / ``to_dict`` / ``replace`` with strict keys.
+
+    A subclass is declared ``@dataclass(frozen=True) class S(Config): ...``. The name used in error messages
+    is the class's ``config_name`` (default: the class name).
+    """
+
+    config_name: typing.ClassVar[str | None] = None
+
+    @classmethod
+    def _where(cls) -> str:
+        return cls.config_name or cls.__name__
+
+    @classmethod
+    def field_names(cls) -> tuple[str, ...]:
+        return tuple(f.name for f in dataclasses.fields(cls))
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any] | None, *, where: str | None = None):
+        """Build from a mapping (None: the defaults); unknown keys raise a ConfigError listing the valid ones.
+
+        Nested Config fields accept a mapping; tuple fields accept lists.
+        """
+        where = where or cls._where()
+        if d is None:
+            d = {}
+        if isinstance(d, cls):
+            return d
+        required = [f.name for f in dataclasses.fields(cls)
+                    if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING]
+        d = check_keys(d, cls.field_names(), where, required=required)
+        hints = typing.get_type_hints(cls)
+        kwargs = {}
+        for name, value in d.items():
+            tp = hints.get(name)
+            sub = _config_type(tp)
+            if sub is not None and isinstance(value, Mapping):
+                value = sub.from_dict(value, where=f"{where}.{name}")
+            elif _is_tuple(tp) and isinstance(value, list):
+                value = tuple(tuple(v) if isinstance(v, list) else v for v in value)
+            kwargs[name] = value
+        try:
+            return cls(**kwargs)
+        except TypeError as err:  # a wrong value type the dataclass itself rejected
+            raise ConfigError(f"{where}: {err}") from err
+
+    def to_dict(self) -> dict:
+        """JSON-able dict that :meth:`from_dict` reads back to an equal object."""
+        return {f.name: to_jsonable(getattr(self, f.name)) for f in dataclasses.fields(self)}
+
+    def replace(self, **changes):
+        """A copy with ``changes`` (validated again); unknown names raise a ConfigError."""
+        check_keys(changes, self.field_names(), self._where())
+        return dataclasses.replace(self, **changes)
