@@ -1,5 +1,6 @@
 """Data sets: validated trajectory arrays, collections over robots, loaders of the reference sets."""
 
+from .decomposition import DECOMPOSITION_TERMS, TorqueDecomposition
 from .dataset import FORMAT_VERSION, DatasetCollection, TrajectoryDataset, concatenate
 from .loaders import (
     DELAN_TEST_CHARACTERS, PANDA_GAZ2019_DELAY, PANDA_GAZ2019_OMEGA_F, SARCOS_DT, delan_test_trajectories,
@@ -7,6 +8,7 @@ from .loaders import (
 )
 
 __all__ = [
+    "DECOMPOSITION_TERMS", "TorqueDecomposition",
     "FORMAT_VERSION", "DatasetCollection", "TrajectoryDataset", "concatenate",
     "DELAN_TEST_CHARACTERS", "PANDA_GAZ2019_DELAY", "PANDA_GAZ2019_OMEGA_F", "SARCOS_DT", "delan_test_trajectories",
     "fit_panda_gaz2019_delay", "load_delan_character", "load_panda_gaz2019", "load_sarcos", "panda_gaz2019_reference",

@@ -1,45 +1,34 @@
-"""One contract for every inverse-dynamics model.
+"""One contract for every inverse-dynamics model (scikit-learn's estimator habit).
 
-``fit(data) -> self``, ``predict(q, v, a) -> tau``, ``decompose(q, v, a)`` into inertial, Coriolis /
-centripetal, gravity and friction torques, ``mass_matrix(q)``; structured models also answer
-``chain_inertia(q)``. Settings are explicit keyword arguments of ``__init__``; learned state ends in ``_``;
-using an unfitted model raises :class:`NotFittedError`. Subclasses fill the hooks ``_fit`` and
-``_decompose`` (template methods); the public methods do the checks.
+* ``Model(robot, settings=None, *, training=None, warm_start=False)``: ``__init__`` only stores. ``robot`` is
+  always the first argument: one :class:`~hybrid_felan.robots.RobotModel`, a tuple of them for a family that
+  fits several robots at once, or None where a family allows it (DeLaN on a bare ``n_dof``). ``settings`` is
+  the family's frozen settings dataclass (``Model.Settings``, a :class:`hybrid_felan.config.Config`);
+  ``training`` a :class:`~hybrid_felan.models.training.TrainingConfig` for the families that train.
+* ``fit(data, *, val_data=None) -> self`` is final here: it checks the data against the robot(s), calls the
+  family's one hook ``_fit(data, val_data)`` and marks the model fitted. Learned state (names ending in
+  ``_``) is built in ``_fit`` from scratch unless ``warm_start`` is True and the model was fitted before.
+* Once fitted, a single-robot model meets :class:`hybrid_felan.dynamics.Dynamics` (``mass_matrix``,
+  ``nonlinear_effects``, ``gravity``, ``friction``, ``inverse_dynamics``, ``chain_inertia``) and answers
+  ``decompose`` / ``predict``; a multi-robot model gives each robot's view with ``for_robot(name)``. Every
+  method takes one sample or a batch and returns the matching shape.
+* Before ``fit`` every prediction raises :class:`~hybrid_felan.errors.NotFittedError`.
+
+Subclasses fill ``_fit``, ``_decompose`` (batched, (N, ·) arrays), ``_mass_matrix`` and ``_chain_inertia``;
+they may override ``_friction`` and ``_gravity`` / ``_nonlinear_effects`` where a cheaper path exists.
 """
 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from dataclasses import dataclass
+from typing import ClassVar, final
 
 import numpy as np
 
-from ..errors import DatasetError, NotFittedError
+from ..data.decomposition import TorqueDecomposition
+from ..errors import ConfigError, DatasetError, NotFittedError
 
-__all__ = ["TorqueDecomposition", "InverseDynamicsModel", "as_batch"]
-
-
-@dataclass(frozen=True)
-class TorqueDecomposition:
-    """Generalised forces split by origin, each (N, nv), N·m (N on base translations).
-
-    ``inertial = H(q) a``, ``coriolis = C(q, ν) ν``, ``gravity = g(q)``, ``friction`` = joint friction
-    (zero on the base); ``total`` is their sum, the model's prediction of ``Sᵀτ + Σ J_cᵀ f_c``.
-    """
-
-    inertial: np.ndarray
-    coriolis: np.ndarray
-    gravity: np.ndarray
-    friction: np.ndarray
-
-    def __post_init__(self):
-        shapes = {a.shape for a in (self.inertial, self.coriolis, self.gravity, self.friction)}
-        if len(shapes) != 1:
-            raise ValueError(f"decomposition terms have different shapes {sorted(shapes)}")
-
-    @property
-    def total(self) -> np.ndarray:
-        return self.inertial + self.coriolis + self.gravity + self.friction
+__all__ = ["TorqueDecomposition", "InverseDynamicsModel", "as_batch", "RobotView"]
 
 
 def as_batch(x: np.ndarray, width: int, name: str) -> np.ndarray:
@@ -48,16 +37,144 @@ def as_batch(x: np.ndarray, width: int, name: str) -> np.ndarray:
     if arr.ndim == 1:
         arr = arr[None, :]
     if arr.ndim != 2 or arr.shape[1] != width:
-        raise DatasetError(f"{name} must have shape (N, {width}), got {np.shape(x)}")
+        raise DatasetError(f"{name} must have shape (N, {width}) or ({width},), got {np.shape(x)}")
     return arr
 
 
-class InverseDynamicsModel(ABC):
-    """Base class of the inverse-dynamics models (nominal, DeLaN, FeLaN, modular FeLaN, hybrid, GP)."""
+def _unbatch(x: np.ndarray, single: bool) -> np.ndarray:
+    return x[0] if single else x
 
-    #: name under which the model family is registered (``hybrid_felan.models.MODELS``)
-    family: str = ""
 
+class _DynamicsMixin:
+    """The ``Dynamics`` methods of one robot, from batched hooks; ``single-sample in, single-sample out``."""
+
+    def _robot_hooks(self):  # (nq, nv, decompose(q, v, a), mass_matrix(q), friction(v), chain_inertia(q))
+        raise NotImplementedError
+
+    def decompose(self, q: np.ndarray, v: np.ndarray, a: np.ndarray) -> TorqueDecomposition:
+        """Inertial, Coriolis / centripetal, gravity and friction generalised forces, (N, nv) or (nv,) each."""
+        nq, nv, decompose, *_ = self._robot_hooks()
+        single = np.ndim(q) == 1
+        qb, vb, ab = as_batch(q, nq, "q"), as_batch(v, nv, "v"), as_batch(a, nv, "a")
+        if not (qb.shape[0] == vb.shape[0] == ab.shape[0]):
+            raise DatasetError(f"q, v, a have different numbers of samples: {qb.shape[0]}, {vb.shape[0]}, "
+                               f"{ab.shape[0]}")
+        d = decompose(qb, vb, ab)
+        return d.sample(0) if single else d
+
+    def predict(self, q: np.ndarray, v: np.ndarray, a: np.ndarray) -> np.ndarray:
+        """Predicted generalised forces ``H a + C ν + g + friction`` ((N, nv) or (nv,))."""
+        return self.decompose(q, v, a).total
+
+    def inverse_dynamics(self, q: np.ndarray, v: np.ndarray, a: np.ndarray) -> np.ndarray:
+        """Same as :meth:`predict` (the ``Dynamics`` protocol's name)."""
+        return self.predict(q, v, a)
+
+    def mass_matrix(self, q: np.ndarray) -> np.ndarray:
+        """Joint-space inertia ``H(q)``, (N, nv, nv) or (nv, nv)."""
+        nq, _, _, mass_matrix, *_ = self._robot_hooks()
+        return _unbatch(mass_matrix(as_batch(q, nq, "q")), np.ndim(q) == 1)
+
+    def nonlinear_effects(self, q: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """``C(q, ν)ν + g(q)`` (friction excluded), (N, nv) or (nv,)."""
+        d = self.decompose(q, v, np.zeros_like(np.asarray(v, dtype=float)))
+        return d.coriolis + d.gravity
+
+    def gravity(self, q: np.ndarray) -> np.ndarray:
+        """``g(q)``, (N, nv) or (nv,)."""
+        nq, nv, *_ = self._robot_hooks()
+        qb = as_batch(q, nq, "q")
+        zero = np.zeros((qb.shape[0], nv))
+        return _unbatch(self.decompose(qb, zero, zero).gravity, np.ndim(q) == 1)
+
+    def friction(self, v: np.ndarray) -> np.ndarray:
+        """Joint friction as a generalised force (zero on base rows), (N, nv) or (nv,)."""
+        _, nv, _, _, friction, _ = self._robot_hooks()
+        return _unbatch(friction(as_batch(v, nv, "v")), np.ndim(v) == 1)
+
+    def chain_inertia(self, q: np.ndarray) -> dict:
+        """Composite inertia per chain (``"base"`` and the chains; ``"total"`` without chain structure),
+        :class:`hybrid_felan.robots.ChainInertia` values in the base frame, arrays (N, ...) for a batch."""
+        nq, *_, chain_inertia = self._robot_hooks()
+        single = np.ndim(q) == 1
+        out = chain_inertia(as_batch(q, nq, "q"))
+        if not single:
+            return out
+        from ..robots import ChainInertia
+
+        return {k: ChainInertia(c.mass[0], c.first_moment[0], c.rotational_inertia[0]) for k, c in out.items()}
+
+
+class RobotView(_DynamicsMixin):
+    """One robot's ``Dynamics`` view of a fitted multi-robot model (``model.for_robot(name)``)."""
+
+    def __init__(self, model: "InverseDynamicsModel", robot):
+        self.model = model
+        self.robot = robot
+        self.nq, self.nv = robot.nq, robot.nv
+
+    def _robot_hooks(self):
+        m, name = self.model, self.robot.name
+        m._check_fitted()
+        return (self.nq, self.nv, lambda q, v, a: m._decompose(q, v, a, robot=name),
+                lambda q: m._mass_matrix(q, robot=name), lambda v: m._friction(v, robot=name),
+                lambda q: m._chain_inertia(q, robot=name))
+
+    def __repr__(self) -> str:
+        return f"RobotView({type(self.model).__name__}, {self.robot.name!r})"
+
+
+class InverseDynamicsModel(_DynamicsMixin, ABC):
+    """Base class of the inverse-dynamics models (nominal, DeLaN, FeLaN, modular FeLaN, hybrid, GP).
+
+    Class attributes
+    ----------------
+    family : str
+        Registered name (``hybrid_felan.models.MODELS``).
+    Settings : type
+        The family's frozen settings dataclass (a ``Config``).
+    multi_robot : bool
+        The family fits several robots at once (``robot`` is then a tuple).
+    """
+
+    family: ClassVar[str] = ""
+    Settings: ClassVar[type]
+    multi_robot: ClassVar[bool] = False
+
+    def __init__(self, robot, settings=None, *, training=None, warm_start: bool = False):
+        if settings is not None and not isinstance(settings, self.Settings):
+            raise ConfigError(f"{type(self).__name__} takes a {self.Settings.__name__} as settings, got "
+                              f"{type(settings).__name__}")
+        self.robot = robot
+        self.settings = self.Settings() if settings is None else settings
+        self.training = training
+        self.warm_start = bool(warm_start)
+
+    # -------------------------------------------------------------------------------------------- robots
+    @property
+    def robots(self) -> tuple:
+        """The robot(s) the model was built for, as a tuple (empty for a robot-free model)."""
+        if self.robot is None:
+            return ()
+        return tuple(self.robot) if isinstance(self.robot, (tuple, list)) else (self.robot,)
+
+    def for_robot(self, name: str | None = None) -> "_DynamicsMixin":
+        """The ``Dynamics`` view of one of the model's robots (the model itself for a single-robot model)."""
+        if not self.multi_robot:
+            if name is not None and self.robots and name != self.robots[0].name:
+                raise ConfigError(f"this {type(self).__name__} is of robot {self.robots[0].name!r}, not {name!r}")
+            return self
+        names = [r.name for r in self.robots]
+        if name is None:
+            if len(names) == 1:
+                name = names[0]
+            else:
+                raise ConfigError(f"this {type(self).__name__} has robots {names}: name one")
+        if name not in names:
+            raise ConfigError(f"robot {name!r} is not one of this model's robots {names}")
+        return RobotView(self, self.robots[names.index(name)])
+
+    # ---------------------------------------------------------------------------------------------- fit
     @property
     def is_fitted(self) -> bool:
         return getattr(self, "fitted_", False)
@@ -66,35 +183,69 @@ class InverseDynamicsModel(ABC):
         if not self.is_fitted:
             raise NotFittedError(f"{type(self).__name__} is not fitted: call fit(data) first")
 
-    def fit(self, data) -> "InverseDynamicsModel":
-        """Fit on a TrajectoryDataset (or a DatasetCollection for multi-robot models); return self."""
-        self._fit(data)
+    @final
+    def fit(self, data, *, val_data=None) -> "InverseDynamicsModel":
+        """Fit on a TrajectoryDataset (a DatasetCollection for multi-robot models); return self.
+
+        ``val_data`` (same kind) drives early stopping where the family trains. Learned state is rebuilt from
+        scratch unless the model was built with ``warm_start=True`` and is fitted already.
+        """
+        self._check_data(data)
+        if val_data is not None:
+            self._check_data(val_data)
+        self._fit(data, val_data)
         self.fitted_ = True
         return self
 
-    def decompose(self, q: np.ndarray, v: np.ndarray, a: np.ndarray) -> TorqueDecomposition:
-        """Split the predicted generalised forces into inertial, Coriolis, gravity and friction terms."""
+    def _check_data(self, data) -> None:
+        """Every data set of ``data`` is of one of the model's robots (shapes and name)."""
+        sets = [data[name] for name in data.robots] if hasattr(data, "robots") and hasattr(data, "__getitem__") \
+            else [data]
+        for d in sets:
+            if not self.robots:
+                continue
+            match = [r for r in self.robots if r.name == d.robot] or list(self.robots[:1])
+            d.check_robot(match[0])
+
+    # ----------------------------------------------------------------------------------------- Dynamics
+    def _robot_hooks(self):
+        if self.multi_robot:
+            if len(self.robots) != 1:
+                raise ConfigError(f"this {type(self).__name__} has robots {[r.name for r in self.robots]}: "
+                                  "use for_robot(name)")
+            return self.for_robot()._robot_hooks()
         self._check_fitted()
-        return self._decompose(q, v, a)
+        nq, nv = self._sizes()
+        return nq, nv, self._decompose, self._mass_matrix, self._friction, self._chain_inertia
 
-    def predict(self, q: np.ndarray, v: np.ndarray, a: np.ndarray) -> np.ndarray:
-        """(N, nv) predicted generalised forces ``H a + C ν + g + friction``."""
-        return self.decompose(q, v, a).total
+    @property
+    def nq(self) -> int:
+        return self._sizes()[0]
 
-    def mass_matrix(self, q: np.ndarray) -> np.ndarray:
-        """(N, nv, nv) joint-space inertia."""
-        self._check_fitted()
-        return self._mass_matrix(q)
+    @property
+    def nv(self) -> int:
+        return self._sizes()[1]
 
-    def chain_inertia(self, q: np.ndarray) -> dict:
-        """Per-chain composite inertia (mass, first moment, rotational inertia) for structured models."""
-        raise NotImplementedError(f"{type(self).__name__} has no per-chain inertial structure")
+    def _sizes(self) -> tuple[int, int]:
+        r = self.robots[0] if self.robots else None
+        if r is None:
+            raise NotImplementedError(f"{type(self).__name__} defines no robot: override _sizes")
+        return r.nq, r.nv
+
+    def _friction(self, v: np.ndarray, robot: str | None = None) -> np.ndarray:
+        """(N, nv) batched friction hook; default: the friction term of a zero-acceleration decomposition at
+        a neutral configuration is not defined in general, so families override this."""
+        raise NotImplementedError(f"{type(self).__name__} does not define _friction")
+
+    # ------------------------------------------------------------------------------------------- hooks
+    @abstractmethod
+    def _fit(self, data, val_data) -> None: ...
 
     @abstractmethod
-    def _fit(self, data) -> None: ...
+    def _decompose(self, q, v, a, robot: str | None = None) -> TorqueDecomposition: ...
 
     @abstractmethod
-    def _decompose(self, q, v, a) -> TorqueDecomposition: ...
+    def _mass_matrix(self, q, robot: str | None = None) -> np.ndarray: ...
 
     @abstractmethod
-    def _mass_matrix(self, q) -> np.ndarray: ...
+    def _chain_inertia(self, q, robot: str | None = None) -> dict: ...
