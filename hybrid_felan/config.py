@@ -87,6 +87,21 @@ def _config_type(tp) -> type | None:
     return None
 
 
+def _tuple_item_config(tp) -> type | None:
+    """The Config subclass of a ``tuple[X, ...]`` annotation's items, else None."""
+    if typing.get_origin(tp) in (typing.Union, types.UnionType):
+        for arg in typing.get_args(tp):
+            found = _tuple_item_config(arg)
+            if found is not None:
+                return found
+        return None
+    if typing.get_origin(tp) is tuple:
+        args = [a for a in typing.get_args(tp) if a is not Ellipsis]
+        if len(args) == 1:
+            return _config_type(args[0])
+    return None
+
+
 def _is_tuple(tp) -> bool:
     if tp is tuple or typing.get_origin(tp) is tuple:
         return True
@@ -133,6 +148,10 @@ class Config:
             sub = _config_type(tp)
             if sub is not None and isinstance(value, Mapping):
                 value = sub.from_dict(value, where=f"{where}.{name}")
+            elif _tuple_item_config(tp) is not None and isinstance(value, (list, tuple)):
+                item = _tuple_item_config(tp)
+                value = tuple(item.from_dict(v, where=f"{where}.{name}[{i}]") if isinstance(v, Mapping) else v
+                              for i, v in enumerate(value))
             elif _is_tuple(tp) and isinstance(value, list):
                 value = tuple(tuple(v) if isinstance(v, list) else v for v in value)
             kwargs[name] = value
