@@ -1,0 +1,143 @@
+"""Frames to joint-side values and back, through the shipped DBC (cantools) and a :class:`CanMapping`.
+
+:class:`CanCodec` decodes a frame's id and payload on a named bus into a :class:`DecodedFrame` (a joint's
+``q``, ``q̇``, ``τ`` on the joint side, or an IMU vector), or raises :class:`FrameError` saying why the frame is
+unusable (unknown id, unknown motor, truncated payload). It also encodes what a robot would send (the
+simulator side), truncating the motor fields as the firmware does.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ...errors import HybridFelanError
+from .mapping import CanMapping
+from .protocol import (
+    COMMAND_BITS, IMU_ACCEL, IMU_GYRO, IMU_QUATERNION, MOTOR_COMMAND, MOTOR_REPLY, REPLY_BITS, dequantize, load_dbc,
+    quantize,
+)
+
+__all__ = ["FrameError", "DecodedFrame", "CanCodec", "JOINT", "GYRO", "ACCEL", "QUATERNION"]
+
+JOINT, GYRO, ACCEL, QUATERNION = "joint", "gyro", "accel", "quaternion"
+_IMU_FIELDS = {IMU_GYRO: (GYRO, ("gyro_x", "gyro_y", "gyro_z")),
+               IMU_ACCEL: (ACCEL, ("acc_x", "acc_y", "acc_z")),
+               IMU_QUATERNION: (QUATERNION, ("quat_w", "quat_x", "quat_y", "quat_z"))}
+
+
+class FrameError(HybridFelanError, ValueError):
+    """A frame that cannot be used; ``reason`` is one of ``unknown_id``, ``unknown_motor``, ``truncated``,
+    ``unknown_bus``."""
+
+    def __init__(self, reason: str, message: str):
+        super().__init__(message)
+        self.reason = reason
+
+
+@dataclass(frozen=True)
+class DecodedFrame:
+    """One decoded frame: ``kind`` (joint, gyro, accel, quaternion), ``index`` (the joint's index in the
+    robot's actuated order; -1 for IMU frames) and ``values`` (joint: ``[q rad, q̇ rad/s, τ N·m]`` joint side;
+    gyro rad/s, accel m/s², quaternion ``[w, x, y, z]``, IMU frame)."""
+
+    kind: str
+    index: int
+    values: np.ndarray
+
+
+class CanCodec:
+    """Decoder and encoder of one robot's CAN traffic.
+
+    Parameters
+    ----------
+    mapping : CanMapping
+        Validated against ``robot`` here.
+    robot : RobotModel
+        Gives the actuated joint order (``index`` of decoded joint frames).
+    """
+
+    def __init__(self, mapping: CanMapping, robot):
+        self.mapping = mapping.validate(robot)
+        self.db = load_dbc()
+        self.reply = self.db.get_message_by_name(MOTOR_REPLY)
+        self.command = self.db.get_message_by_name(MOTOR_COMMAND)
+        self.imu = {name: self.db.get_message_by_name(name) for name in _IMU_FIELDS}
+        self.imu_by_id = {m.frame_id: (m, *_IMU_FIELDS[name]) for name, m in self.imu.items()}
+        order = {name: i for i, name in enumerate(robot.joint_names)}
+        self.channels = {(ch.bus, ch.motor_id): (order[ch.joint], ch) for ch in mapping.joints}
+        self.joint_channel = {order[ch.joint]: ch for ch in mapping.joints}
+        self.imu_bus = None if mapping.imu is None else mapping.imu.bus
+        self.buses = frozenset(mapping.buses)
+
+    # ------------------------------------------------------------------------------------------ decode
+    def decode(self, bus: str, arbitration_id: int, data: bytes) -> DecodedFrame:
+        """The frame's content, joint side; raise :class:`FrameError` for a frame that cannot be used."""
+        if bus not in self.buses:
+            raise FrameError("unknown_bus", f"frame on bus {bus!r}, which the mapping does not have")
+        if arbitration_id == self.mapping.reply_id:
+            return self._decode_reply(bus, data)
+        found = self.imu_by_id.get(arbitration_id)
+        if found is None or bus != self.imu_bus:
+            raise FrameError("unknown_id", f"unknown CAN id 0x{arbitration_id:03X} on bus {bus!r}")
+        message, kind, fields = found
+        if len(data) < message.length:
+            raise FrameError("truncated", f"{message.name} frame on bus {bus!r} has {len(data)} bytes, expected "
+                                          f"{message.length}")
+        decoded = message.decode(bytes(data[:message.length]), decode_choices=False)
+        return DecodedFrame(kind, -1, np.array([decoded[f] for f in fields], dtype=float))
+
+    def _decode_reply(self, bus: str, data: bytes) -> DecodedFrame:
+        if len(data) < self.reply.length:
+            raise FrameError("truncated", f"motor reply on bus {bus!r} has {len(data)} bytes, expected "
+                                          f"{self.reply.length}")
+        raw = self.reply.decode(bytes(data[:self.reply.length]), decode_choices=False, scaling=False)
+        found = self.channels.get((bus, raw["motor_id"]))
+        if found is None:
+            raise FrameError("unknown_motor", f"reply of motor id {raw['motor_id']} on bus {bus!r}, which the "
+                                              "mapping does not have")
+        index, ch = found
+        model = ch.model
+        motor = [dequantize(raw[f], getattr(model, f), REPLY_BITS[f]) for f in ("position", "velocity", "torque")]
+        q = ch.sign * motor[0] / ch.gear_ratio + ch.offset
+        v = ch.sign * motor[1] / ch.gear_ratio
+        tau = ch.sign * motor[2] * ch.gear_ratio
+        return DecodedFrame(JOINT, index, np.array([q, v, tau], dtype=float))
+
+    # ------------------------------------------------------------------------------------------ encode
+    def encode_reply(self, index: int, q: float, v: float, tau: float) -> tuple[str, int, bytes]:
+        """``(bus, id, payload)`` of the reply of the motor of joint ``index`` (robot order), joint-side values
+        converted to the motor side and truncated to the fixed-point fields as the firmware does."""
+        ch = self.joint_channel[index]
+        model = ch.model
+        motor = {"position": ch.sign * (q - ch.offset) * ch.gear_ratio, "velocity": ch.sign * v * ch.gear_ratio,
+                 "torque": ch.sign * tau / ch.gear_ratio}
+        raw = {f: int(quantize(x, getattr(model, f), REPLY_BITS[f])) for f, x in motor.items()}
+        payload = self.reply.encode({"motor_id": ch.motor_id, **raw}, scaling=False)
+        return ch.bus, self.mapping.reply_id, payload
+
+    def encode_command(self, index: int, q: float, v: float, kp: float, kd: float, tau: float
+                       ) -> tuple[str, int, bytes]:
+        """``(bus, id, payload)`` of an MIT-layout command to the motor of joint ``index`` (sent on its own id)."""
+        ch = self.joint_channel[index]
+        model = ch.model
+        motor = {"position": ch.sign * (q - ch.offset) * ch.gear_ratio, "velocity": ch.sign * v * ch.gear_ratio,
+                 "kp": kp / ch.gear_ratio ** 2, "kd": kd / ch.gear_ratio ** 2, "torque": ch.sign * tau / ch.gear_ratio}
+        raw = {f: int(quantize(x, getattr(model, f), COMMAND_BITS[f])) for f, x in motor.items()}
+        return ch.bus, ch.motor_id, self.command.encode(raw, scaling=False)
+
+    def encode_imu(self, gyro, acc, quat_wxyz) -> list[tuple[str, int, bytes]]:
+        """The three IMU frames ``(bus, id, payload)`` of one IMU sample (IMU frame; quaternion ``[w, x, y, z]``)."""
+        if self.imu_bus is None:
+            raise FrameError("unknown_bus", "the mapping has no IMU")
+        out = []
+        for name, values in ((IMU_GYRO, gyro), (IMU_ACCEL, acc), (IMU_QUATERNION, quat_wxyz)):
+            message = self.imu[name]
+            _, fields = _IMU_FIELDS[name]
+            signals = {}
+            for f, x in zip(fields, np.asarray(values, dtype=float)):
+                sig = message.get_signal_by_name(f)
+                signals[f] = float(np.clip(x, sig.minimum, sig.maximum))
+            out.append((self.imu_bus, message.frame_id, message.encode(signals)))
+        return out

@@ -1,0 +1,166 @@
+"""The CAN protocol: the shipped DBC against the MIT motor layout packed by hand, fixed-point round trips within
+one LSB, joint-side conversions, the mapping's validation and the decoder's refusals."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from hybrid_felan.errors import ConfigError
+from hybrid_felan.estimators.canbus import (
+    REPLY_BITS, CanMapping, FieldRange, JointChannel, MotorModel, default_mapping, dequantize, load_dbc, quantize,
+)
+from hybrid_felan.robots import RobotModel
+from hybrid_felan.estimators.canbus.codec import ACCEL, GYRO, JOINT, QUATERNION, CanCodec, FrameError
+
+
+def mit_pack_reply(motor_id: int, p: int, v: int, t: int) -> bytes:
+    """The reply bytes as the MIT mini-cheetah firmware packs them (independent of the DBC)."""
+    return bytes([motor_id, p >> 8, p & 0xFF, v >> 4, ((v & 0xF) << 4) | (t >> 8), t & 0xFF])
+
+
+def mit_pack_command(p: int, v: int, kp: int, kd: int, t: int) -> bytes:
+    return bytes([p >> 8, p & 0xFF, v >> 4, ((v & 0xF) << 4) | (kp >> 8), kp & 0xFF, kd >> 4,
+                  ((kd & 0xF) << 4) | (t >> 8), t & 0xFF])
+
+
+@pytest.fixture(scope="module")
+def b1():
+    return RobotModel.from_name("b1")
+
+
+@pytest.fixture(scope="module")
+def panda():
+    return RobotModel.from_name("panda")
+
+
+@pytest.fixture(scope="module")
+def codec(b1):
+    return CanCodec(default_mapping(b1), b1)
+
+
+@given(st.integers(0, 255), st.integers(0, 2 ** 16 - 1), st.integers(0, 4095), st.integers(0, 4095))
+@settings(max_examples=300, deadline=None)
+def test_dbc_reply_layout_is_the_mit_layout(motor_id, p, v, t):
+    reply = load_dbc().get_message_by_name("MotorReply")
+    payload = reply.encode({"motor_id": motor_id, "position": p, "velocity": v, "torque": t}, scaling=False)
+    assert payload == mit_pack_reply(motor_id, p, v, t)
+    assert reply.decode(payload, scaling=False) == {"motor_id": motor_id, "position": p, "velocity": v, "torque": t}
+
+
+@given(*(st.integers(0, 2 ** b - 1) for b in (16, 12, 12, 12, 12)))
+@settings(max_examples=200, deadline=None)
+def test_dbc_command_layout_is_the_mit_layout(p, v, kp, kd, t):
+    command = load_dbc().get_message_by_name("MotorCommand")
+    raw = {"position": p, "velocity": v, "kp": kp, "kd": kd, "torque": t}
+    assert command.encode(raw, scaling=False) == mit_pack_command(p, v, kp, kd, t)
+
+
+def test_quantize_truncates_like_the_firmware():
+    rng = FieldRange(-12.5, 12.5)
+    assert quantize(-12.5, rng, 16) == 0 and quantize(12.5, rng, 16) == 65535
+    assert quantize(100.0, rng, 16) == 65535 and quantize(-100.0, rng, 16) == 0  # clipped
+    lsb = 25.0 / 65535
+    x = dequantize(1000, rng, 16)
+    assert quantize(x + 0.9 * lsb, rng, 16) == 1000  # truncation, where rounding would give 1001
+    with pytest.raises(ConfigError, match="finite lo < hi"):
+        FieldRange(1.0, 1.0)
+
+
+@given(st.floats(-12.5, 12.5), st.floats(-65, 65), st.floats(-18, 18), st.integers(0, 11))
+@settings(max_examples=300, deadline=None)
+def test_joint_reply_round_trip_within_one_lsb(codec, q, v, tau, joint):
+    bus, frame_id, payload = codec.encode_reply(joint, q, v, tau)
+    frame = codec.decode(bus, frame_id, payload)
+    assert frame.kind == JOINT and frame.index == joint
+    model = MotorModel()
+    for x, got, field in zip((q, v, tau), frame.values, ("position", "velocity", "torque")):
+        assert 0.0 <= x - got <= model.lsb(field) * (1 + 1e-9)  # truncation: never above, under one LSB
+
+
+@given(st.lists(st.floats(-30, 30), min_size=3, max_size=3), st.lists(st.floats(-300, 300), min_size=3, max_size=3),
+       st.lists(st.floats(-1, 1), min_size=4, max_size=4))
+@settings(max_examples=200, deadline=None)
+def test_imu_round_trip_within_one_lsb(codec, gyro, acc, quat):
+    decoded = {f.kind: f.values for f in (codec.decode(*frame) for frame in codec.encode_imu(gyro, acc, quat))}
+    assert np.all(np.abs(decoded[GYRO] - gyro) <= 0.001 * (1 + 1e-9))
+    assert np.all(np.abs(decoded[ACCEL] - acc) <= 0.01 * (1 + 1e-9))
+    assert np.all(np.abs(decoded[QUATERNION] - quat) <= 1 / 32767 * (1 + 1e-9))
+
+
+def test_sign_gear_and_offset_convert_motor_side_to_joint_side(b1):
+    mapping = default_mapping(b1)
+    chans = list(mapping.joints)
+    chans[2] = replace(chans[2], sign=-1, gear_ratio=9.0, offset=0.2)
+    codec = CanCodec(replace(mapping, joints=tuple(chans)), b1)
+    bus, frame_id, payload = codec.encode_reply(2, 0.7, 1.5, 30.0)
+    raw = load_dbc().get_message_by_name("MotorReply").decode(payload, scaling=False)
+    model = MotorModel()
+    # motor side: θ = -(0.7 - 0.2)·9, θ̇ = -1.5·9, τ_m = -30 / 9
+    assert dequantize(raw["position"], model.position, 16) == pytest.approx(-4.5, abs=model.lsb("position"))
+    assert dequantize(raw["velocity"], model.velocity, 12) == pytest.approx(-13.5, abs=model.lsb("velocity"))
+    assert dequantize(raw["torque"], model.torque, 12) == pytest.approx(-30 / 9, abs=model.lsb("torque"))
+    q, v, tau = codec.decode(bus, frame_id, payload).values
+    assert q == pytest.approx(0.7, abs=model.lsb("position") / 9)
+    assert v == pytest.approx(1.5, abs=model.lsb("velocity") / 9)
+    assert tau == pytest.approx(30.0, abs=model.lsb("torque") * 9)
+
+
+def test_decoder_refuses_unusable_frames_with_their_reason(codec):
+    bus, frame_id, payload = codec.encode_reply(0, 0.0, 0.0, 0.0)
+    cases = [((bus, frame_id, payload[:5]), "truncated", "has 5 bytes, expected 6"),
+             ((bus, 0x3FF, payload), "unknown_id", "unknown CAN id 0x3FF"),
+             ((bus, frame_id, bytes([77]) + payload[1:]), "unknown_motor", "motor id 77"),
+             (("can9", frame_id, payload), "unknown_bus", "bus 'can9'"),
+             ((bus, 0x100, bytes(6)), "unknown_id", "0x100 on bus 'can0'")]  # an IMU id on a motor bus
+    for args, reason, message in cases:
+        with pytest.raises(FrameError, match=message) as err:
+            codec.decode(*args)
+        assert err.value.reason == reason
+
+
+def test_mapping_validation_names_the_bad_entry(b1, panda):
+    mapping = default_mapping(b1)
+    assert mapping.buses == ("can0", "can1", "can2", "can3", "can_imu")
+    assert mapping.validate(b1) is mapping
+    bad = replace(mapping, joints=mapping.joints[:-1] + (replace(mapping.joints[-1], joint="RR_knee"),))
+    with pytest.raises(ConfigError, match="joint 'RR_knee' .*is not an actuated joint"):
+        bad.validate(b1)
+    with pytest.raises(ConfigError, match=r"no channel for joints \['RR_calf_joint'\]"):
+        replace(mapping, joints=mapping.joints[:-1]).validate(b1)
+    with pytest.raises(ConfigError, match="share bus 'can0' motor id 1"):
+        replace(mapping, joints=mapping.joints + (replace(mapping.joints[0], joint="extra"),))
+    with pytest.raises(ConfigError, match="is mapped twice"):
+        replace(mapping, joints=mapping.joints + (replace(mapping.joints[0], motor_id=9),))
+    with pytest.raises(ConfigError, match="for robot 'b1', not 'panda'"):
+        mapping.validate(panda)
+    with pytest.raises(ConfigError, match="IMU frame 'nowhere'"):
+        replace(mapping, imu=replace(mapping.imu, frame="nowhere")).validate(b1)
+    with pytest.raises(ConfigError, match="sign must be 1 or -1"):
+        JointChannel(joint="j", bus="can0", motor_id=1, sign=2)
+    with pytest.raises(ConfigError, match="unknown motor model 'ak70'"):
+        JointChannel(joint="j", bus="can0", motor_id=1, motor="ak70")
+    with pytest.raises(ConfigError, match="motor_id must be an integer in 0..255"):
+        JointChannel(joint="j", bus="can0", motor_id=300)
+
+
+def test_mapping_file_round_trips_and_rejects_unknown_keys(b1, tmp_path):
+    mapping = default_mapping(b1)
+    path = tmp_path / "mapping.json"
+    path.write_text(json.dumps(mapping.to_dict()))
+    assert CanMapping.read(path) == mapping
+    d = mapping.to_dict()
+    d["joints"][3]["gear"] = 6
+    path.write_text(json.dumps(d))
+    with pytest.raises(ConfigError, match=r"unknown keys \['gear'\] in CAN mapping .*joints\[3\]"):
+        CanMapping.read(path)
+
+
+def test_reply_bits_match_the_dbc():
+    reply = load_dbc().get_message_by_name("MotorReply")
+    assert {s.name: s.length for s in reply.signals if s.name in REPLY_BITS} == REPLY_BITS
