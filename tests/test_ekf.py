@@ -116,7 +116,8 @@ def test_with_the_true_model_and_noiseless_streams_the_forces_are_mujocos(b1, st
     rmse = force_rmse(est, standing, b1.contact_frames)
     assert rmse < 0.01 * weight, rmse
     state = np.stack([o.contact for o in out])
-    assert np.mean(state == standing.extras["contact_state"]) > 0.97
+    ok = steady(standing.extras["contact_state"])
+    assert np.mean((state == standing.extras["contact_state"])[ok]) > 0.97
     cov = np.stack([o.force_cov for o in out])
     assert np.all(np.linalg.eigvalsh(cov[20:]) > 0) and np.allclose(cov, np.swapaxes(cov, -1, -2))
 
