@@ -80,7 +80,8 @@ def test_joint_reply_round_trip_within_one_lsb(codec, q, v, tau, joint):
     assert frame.kind == JOINT and frame.index == joint
     model = MotorModel()
     for x, got, field in zip((q, v, tau), frame.values, ("position", "velocity", "torque")):
-        assert 0.0 <= x - got <= model.lsb(field) * (1 + 1e-9)  # truncation: never above, under one LSB
+        lsb = model.lsb(field)
+        assert -1e-9 * lsb <= x - got <= lsb * (1 + 1e-9)  # truncation: not above (to rounding), under one LSB
 
 
 @given(st.lists(st.floats(-30, 30), min_size=3, max_size=3), st.lists(st.floats(-300, 300), min_size=3, max_size=3),
