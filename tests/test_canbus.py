@@ -8,7 +8,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from hybrid_felan.errors import ConfigError
@@ -73,6 +73,7 @@ def test_quantize_truncates_like_the_firmware():
 
 
 @given(st.floats(-12.5, 12.5), st.floats(-65, 65), st.floats(-18, 18), st.integers(0, 11))
+@example(q=0.0, v=0.0, tau=17.999999999999996, joint=0)  # rounds up to the top code
 @settings(max_examples=300, deadline=None)
 def test_joint_reply_round_trip_within_one_lsb(codec, q, v, tau, joint):
     bus, frame_id, payload = codec.encode_reply(joint, q, v, tau)
