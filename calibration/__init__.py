@@ -4,7 +4,7 @@ Typical use::
 
     from hybrid_felan.calibration import parse_free, identify, write_calibrated_urdf
     free = parse_free(robot, "payload", payload_frame="panda_link8")
-    result = identify(robot, data, free)            # CalibrationResult with certificate + identifiability
+    result = identify(robot, data, free)            # CalibrationResult: certificate, identifiability, Dynamics
     write_calibrated_urdf(result, robot, "out/panda_calibrated.urdf")
 """
 
@@ -12,22 +12,28 @@ from .constraints import Box, ConsistencyReport, LinearConstraint, body_constrai
 from .excitation_design import (
     ExcitationLimits, FourierTrajectory, design_excitation, regressor_condition, sample_dataset, trajectory_states,
 )
-from .identifiability import BaseParameters, Identifiability, QuantityFlag, analyse, flag_quantity
+from .identifiability import (
+    BaseParameters, Identifiability, IdentifiabilityReport, QuantityFlag, analyse, flag_quantity,
+)
 from .identification import DEFAULT_PAYLOAD_BOX, CalibrationResult, InconsistentPriorWarning, identify
 from .jobs import calibrate_arm_on_quadruped, calibrate_payload, transfer_bodies
-from .regressor import FreeSpec, ParameterLayout, StackedRegressor, build_regressor, parse_free, payload_map, predict_torque
-from .report import LEARNED_LOADERS, compare, load_learned_model, register_learned_loader
+from .regressor import (
+    FreeSpec, ParameterLayout, StackedRegressor, build_regressor, full_regressor, parse_free, payload_map,
+    predict_torque,
+)
+from .report import Comparison, compare, load_learned_model, load_truth
 from .solver import PSD_METHODS, Certificate, ConsistentLeastSquares, IdentificationError, SolverSettings
 from .urdf_io import read_link_inertials, write_calibrated_urdf
 
 __all__ = [
     "Box", "ConsistencyReport", "LinearConstraint", "body_constraints", "check_parameters", "collision_boxes",
     "ExcitationLimits", "FourierTrajectory", "design_excitation", "regressor_condition", "sample_dataset",
-    "trajectory_states", "BaseParameters", "Identifiability", "QuantityFlag", "analyse", "flag_quantity",
+    "trajectory_states", "BaseParameters", "Identifiability", "IdentifiabilityReport", "QuantityFlag", "analyse",
+    "flag_quantity",
     "DEFAULT_PAYLOAD_BOX", "CalibrationResult", "InconsistentPriorWarning", "identify", "calibrate_arm_on_quadruped",
     "calibrate_payload", "transfer_bodies",
-    "FreeSpec", "ParameterLayout", "StackedRegressor", "build_regressor", "parse_free", "payload_map",
-    "predict_torque", "LEARNED_LOADERS", "compare", "load_learned_model", "register_learned_loader", "PSD_METHODS",
+    "FreeSpec", "ParameterLayout", "StackedRegressor", "build_regressor", "full_regressor", "parse_free", "payload_map",
+    "predict_torque", "Comparison", "compare", "load_learned_model", "load_truth", "PSD_METHODS",
     "Certificate", "ConsistentLeastSquares", "IdentificationError", "SolverSettings", "read_link_inertials",
     "write_calibrated_urdf",
 ]

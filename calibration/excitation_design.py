@@ -20,11 +20,12 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 import scipy.optimize
+import scipy.spatial.transform
 
 from hybrid_felan.errors import ConfigError
 from hybrid_felan.robots import RobotModel
 
-from .regressor import FreeSpec, ParameterLayout, _full_regressor, payload_attachment
+from .regressor import FreeSpec, ParameterLayout, full_regressor, payload_attachment
 
 __all__ = ["FourierTrajectory", "ExcitationLimits", "design_excitation", "trajectory_states", "regressor_condition",
            "sample_dataset"]
@@ -191,7 +192,7 @@ def regressor_condition(robot: RobotModel, free: FreeSpec, q, v, a, *, rank_reve
     layout = ParameterLayout(robot.name, robot.body_names, robot.joint_names, free.payload)
     idx = layout.free_indices(free)
     attach = payload_attachment(robot, free.payload) if free.payload else None
-    y = _full_regressor(robot, layout, q, v, a, attach)[:, :, idx].reshape(-1, idx.size)
+    y = full_regressor(robot, layout, q, v, a, attach)[:, :, idx].reshape(-1, idx.size)
     norms = np.linalg.norm(y, axis=0)
     if np.any(norms == 0):
         return np.inf
@@ -281,10 +282,13 @@ def design_excitation(
 
 def sample_dataset(true_robot, trajectory: FourierTrajectory, *, duration: float, rate: float, noise: float | np.ndarray,
                    seed: int, t0: float = 0.0, trajectory_index: int = 0):
-    """A TrajectoryDataset of a TrueRobot along a Fourier trajectory, torques plus Gaussian noise.
+    """A TrajectoryDataset of a TrueRobot along a Fourier trajectory, generalised forces plus Gaussian noise.
 
-    ``tau = true_robot.generalized_forces(q, v, a) + N(0, noise²)``: on a floating base the base rows are the
-    wrench that realises the prescribed base motion (on a real robot it comes from measured contact forces).
+    ``true_robot.generalized_forces(q, v, a) + N(0, noise²)`` is recorded as the data set's target
+    (:func:`hybrid_felan.data.generalized_force_target`): the joint rows in ``tau``; on a floating base the
+    base rows, the wrench that realises the prescribed base motion (a fixture, or measured contact forces on
+    a real robot), as ``contact_forces[<root joint>]``: a world-frame wrench ``[f, m]`` at the base origin.
+    The noiseless generalised forces are ``extras['tau_true']``.
 
     Parameters
     ----------
@@ -299,11 +303,21 @@ def sample_dataset(true_robot, trajectory: FourierTrajectory, *, duration: float
     q, v, a = trajectory_states(robot, trajectory, t)
     tau_true = true_robot.generalized_forces(q, v, a)
     rng = np.random.default_rng(seed)
-    tau = tau_true + rng.standard_normal(tau_true.shape) * np.broadcast_to(np.asarray(noise, float), (robot.nv,))
+    noisy = tau_true + rng.standard_normal(tau_true.shape) * np.broadcast_to(np.asarray(noise, float), (robot.nv,))
+    tau = np.zeros_like(noisy)
+    tau[:, robot.actuated_v_slice] = noisy[:, robot.actuated_v_slice]
+    contact = {}
+    if robot.floating_base:
+        # base rows are Jᵀ[f, m] with the world-aligned base Jacobian [[R, 0], [0, R]]: f = R·row[:3], m = R·row[3:]
+        rot = scipy.spatial.transform.Rotation.from_quat(q[:, 3:7]).as_matrix()  # xyzw, as Pinocchio
+        wrench = np.concatenate([np.einsum("nij,nj->ni", rot, noisy[:, :3]),
+                                 np.einsum("nij,nj->ni", rot, noisy[:, 3:6])], axis=1)
+        contact[robot.model.names[1]] = wrench
     return TrajectoryDataset(
-        t=t, q=q, v=v, a=a, tau=tau, robot=robot.name, trajectory=np.full(t.size, trajectory_index),
-        extras={"tau_true": tau_true},
+        t=t, q=q, v=v, a=a, tau=tau, robot=robot.name, contact_forces=contact,
+        trajectory=np.full(t.size, trajectory_index), extras={"tau_true": tau_true},
         metadata={"source": "calibration.excitation_design.sample_dataset", "seed": seed, "noise": np.broadcast_to(
             np.asarray(noise, float), (robot.nv,)).tolist(), "rate": rate, "excitation": trajectory.to_dict(),
-            "base_rows": "prescribed base motion's wrench" if robot.floating_base else None},
+            "base_rows": (f"wrench of the prescribed base motion, contact_forces[{robot.model.names[1]!r}]"
+                          if robot.floating_base else None)},
     )

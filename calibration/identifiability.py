@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 
-__all__ = ["BaseParameters", "Identifiability", "QuantityFlag", "analyse", "flag_quantity"]
+__all__ = ["BaseParameters", "Identifiability", "IdentifiabilityReport", "QuantityFlag", "analyse", "flag_quantity"]
 
 
 @dataclass(frozen=True)
@@ -82,6 +82,83 @@ class QuantityFlag:
         return {"name": self.name, "identified": self.identified, "source": self.source,
                 "unidentified_fraction": self.unidentified_fraction, "std": self.std}
 
+    @classmethod
+    def from_dict(cls, d: dict) -> "QuantityFlag":
+        """Inverse of :meth:`to_dict` (``source`` is derived, so it is ignored)."""
+        return cls(str(d["name"]), bool(d["identified"]), float(d["unidentified_fraction"]),
+                   None if d.get("std") is None else float(d["std"]))
+
+
+@dataclass(frozen=True)
+class IdentifiabilityReport:
+    """What one identification's data determined, as saved with a calibration result.
+
+    Attributes
+    ----------
+    n_free : int
+        Free parameters.
+    rank : int
+        Base parameters (numerical rank of the column-scaled regressor).
+    condition_number : float
+        ``σ_max / σ_rank`` of the column-scaled regressor.
+    base_parameters : tuple of str
+        Names of the independent columns, one per base parameter.
+    unidentifiable_directions : int
+        ``n_free − rank``.
+    residual_std : float
+        σ̂ of the weighted equations (NaN when not computed).
+    rtol, ntol : float
+        Rank and null-space tolerances used.
+    quantities : tuple of QuantityFlag
+    """
+
+    n_free: int
+    rank: int
+    condition_number: float
+    base_parameters: tuple[str, ...]
+    unidentifiable_directions: int
+    residual_std: float
+    rtol: float
+    ntol: float
+    quantities: tuple[QuantityFlag, ...] = ()
+
+    def flag(self, name: str) -> QuantityFlag:
+        """The flag of quantity ``name`` (``body.mass``, ``chain:arm.mass``, ``payload.com``, ...).
+
+        Raises
+        ------
+        KeyError
+            No such quantity (the message lists the flagged ones).
+        """
+        for f in self.quantities:
+            if f.name == name:
+                return f
+        raise KeyError(f"no identifiability flag {name!r}; flags: {', '.join(f.name for f in self.quantities)}")
+
+    @property
+    def unidentified(self) -> tuple[str, ...]:
+        """Names of the quantities whose reported value (partly) comes from the prior."""
+        return tuple(f.name for f in self.quantities if not f.identified)
+
+    def to_dict(self) -> dict:
+        return {
+            "n_free": self.n_free, "rank": self.rank, "condition_number": self.condition_number,
+            "base_parameters": list(self.base_parameters), "unidentifiable_directions": self.unidentifiable_directions,
+            "residual_std": self.residual_std, "rtol": self.rtol, "ntol": self.ntol,
+            "quantities": [f.to_dict() for f in self.quantities],
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "IdentifiabilityReport":
+        """Inverse of :meth:`to_dict`."""
+        return cls(
+            n_free=int(d["n_free"]), rank=int(d["rank"]), condition_number=float(d["condition_number"]),
+            base_parameters=tuple(d["base_parameters"]), unidentifiable_directions=int(d["unidentifiable_directions"]),
+            residual_std=float("nan") if d.get("residual_std") is None else float(d["residual_std"]),
+            rtol=float(d["rtol"]), ntol=float(d["ntol"]),
+            quantities=tuple(QuantityFlag.from_dict(q) for q in d["quantities"]),
+        )
+
 
 @dataclass(frozen=True, eq=False)
 class Identifiability:
@@ -115,18 +192,18 @@ class Identifiability:
                                tuple(flags), self.rtol, self.ntol)
 
     def flag(self, name: str) -> QuantityFlag:
-        for f in self.flags:
-            if f.name == name:
-                return f
-        raise KeyError(f"no identifiability flag {name!r}; flags: {', '.join(f.name for f in self.flags)}")
+        return self.report().flag(name)
+
+    def report(self) -> IdentifiabilityReport:
+        """The JSON-able summary (no arrays) kept in a calibration result."""
+        return IdentifiabilityReport(
+            n_free=len(self.names), rank=self.base.rank, condition_number=float(self.base.condition_number),
+            base_parameters=tuple(self.base.names), unidentifiable_directions=int(self.null_space.shape[1]),
+            residual_std=float(self.sigma), rtol=self.rtol, ntol=self.ntol, quantities=self.flags,
+        )
 
     def to_dict(self) -> dict:
-        return {
-            "n_free": len(self.names), "rank": self.base.rank, "condition_number": self.base.condition_number,
-            "base_parameters": list(self.base.names), "unidentifiable_directions": int(self.null_space.shape[1]),
-            "residual_std": self.sigma, "rtol": self.rtol, "ntol": self.ntol,
-            "quantities": [f.to_dict() for f in self.flags],
-        }
+        return self.report().to_dict()
 
 
 def analyse(A: np.ndarray, names, *, rss: float | None = None, n_rows: int | None = None, rtol: float = 1e-7,

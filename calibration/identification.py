@@ -1,8 +1,9 @@
 """Physically consistent identification of a robot's free parameters from one data set.
 
-:func:`identify` stacks the weighted regressor (``regressor``), builds the consistency constraints
-(``constraints``), solves the QPs (``solver``), analyses identifiability (``identifiability``) and returns a
-frozen :class:`CalibrationResult` with the certificate.
+:func:`identify` stacks the weighted regressor on the rows where the data set's generalised-force target is
+known (``regressor``), builds the consistency constraints (``constraints``), solves the QPs (``solver``),
+analyses identifiability (``identifiability``) and returns a frozen :class:`CalibrationResult` with the
+certificate. The result, applied to its robot, meets the :class:`hybrid_felan.dynamics.Dynamics` protocol.
 """
 
 from __future__ import annotations
@@ -10,20 +11,23 @@ from __future__ import annotations
 import json
 import time
 import warnings
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
 
-from hybrid_felan.conventions import N_INERTIAL, mass_com_inertia_from_parameters, parameters_from_mass_com_inertia, \
-    pseudo_inertia
+from hybrid_felan.conventions import (
+    N_INERTIAL, friction_torque, mass_com_inertia_from_parameters, parameters_from_mass_com_inertia, pseudo_inertia,
+)
 from hybrid_felan.errors import ConfigError
 from hybrid_felan.robots import RobotModel
 
-from .constraints import Box, body_constraints, check_parameters, collision_boxes
-from .identifiability import Identifiability, analyse, flag_quantity
-from .regressor import FreeSpec, ParameterLayout, build_regressor, payload_attachment, payload_map, predict_torque
+from .constraints import BodyCheck, Box, ConsistencyReport, body_constraints, check_parameters, collision_boxes
+from .identifiability import Identifiability, IdentifiabilityReport, QuantityFlag, analyse, flag_quantity
+from .regressor import (
+    FreeSpec, ParameterLayout, StackedRegressor, build_regressor, payload_attachment, payload_map, predict_torque,
+)
 from .solver import Block, Certificate, ConsistentLeastSquares, SolverSettings
 
 __all__ = ["CalibrationResult", "identify", "DEFAULT_PAYLOAD_BOX", "RESULT_FORMAT", "InconsistentPriorWarning"]
@@ -33,6 +37,7 @@ class InconsistentPriorWarning(UserWarning):
     """The prior (CAD) has bodies whose inertia is not realisable inside their geometry (reported in the
     result's ``cad_consistency`` as well)."""
 
+
 RESULT_FORMAT = "hybrid_felan.calibration/1"
 DEFAULT_PAYLOAD_BOX = Box((-0.25, -0.25, -0.25), (0.25, 0.25, 0.25))
 """m, in the payload frame: where an unknown payload's mass may lie unless a box is given."""
@@ -40,7 +45,8 @@ DEFAULT_PAYLOAD_BOX = Box((-0.25, -0.25, -0.25), (0.25, 0.25, 0.25))
 
 @dataclass(frozen=True, eq=False)
 class CalibrationResult:
-    """Identified parameters of one robot, with their certificate and identifiability.
+    """Identified parameters of one robot, with their certificate and identifiability; with its CAD robot
+    attached it meets the ``Dynamics`` protocol (identified bodies, payload merged, identified friction).
 
     Attributes
     ----------
@@ -51,18 +57,26 @@ class CalibrationResult:
     prior : (layout.size,) prior θ
     free_indices : (n_free,) int
     certificate : Certificate
-    identifiability : dict
-        ``Identifiability.to_dict()``: rank, base parameters, per-quantity flags.
+    identifiability : IdentifiabilityReport
+        Rank, base parameters, per-quantity flags.
     base_parameters : dict name -> value (identified; the prior's value under ``prior_base_parameters``)
-    cad_consistency : dict
-        ``ConsistencyReport.to_dict()`` of the prior's bodies (CAD) against J ⪰ 0 and their boxes.
+    cad_consistency : ConsistencyReport
+        The prior's bodies (CAD) against J ⪰ 0 and their boxes.
     boxes : dict body -> Box used
-    fit_rmse : (nv,) training residual RMS per generalised-force component, N·m (N on base rows)
+    fit_rmse : (nv,) training residual RMS per generalised-force row, N·m (N on base rows); NaN on rows not used
     timings : dict step -> s
     settings : SolverSettings
+    nq, nv : int
+        Sizes of the robot's configuration and velocity.
+    rows_used : tuple of int
+        Generalised-force rows the fit used (where the data set's target is known).
+    target_source : str
+        What the target summed and why these rows (``GeneralizedForceTarget.source``).
     payload_placement : (4, 4) or None, payload frame in its parent joint frame
     payload_body : int or None, row of the payload's parent body
     n_samples : int
+    cad : RobotModel or None
+        The CAD model the parameters apply to (needed by the Dynamics methods; not saved).
     """
 
     robot: str
@@ -72,17 +86,30 @@ class CalibrationResult:
     prior: np.ndarray
     free_indices: np.ndarray
     certificate: Certificate
-    identifiability: dict
+    identifiability: IdentifiabilityReport
     base_parameters: dict
     prior_base_parameters: dict
-    cad_consistency: dict
+    cad_consistency: ConsistencyReport
     boxes: dict
     fit_rmse: np.ndarray
     timings: dict
     settings: SolverSettings
+    nq: int
+    nv: int
+    rows_used: tuple[int, ...] = ()
+    target_source: str = ""
     payload_placement: np.ndarray | None = None
     payload_body: int | None = None
     n_samples: int = 0
+    cad: RobotModel | None = field(default=None, repr=False)
+
+    def __post_init__(self):
+        calibrated = None
+        if self.cad is not None:
+            if self.cad.name != self.robot or self.cad.body_names != self.layout.body_names:
+                raise ConfigError(f"calibration is of robot {self.robot!r}, not {self.cad.name!r}")
+            calibrated = self.cad.with_inertial_parameters(self.merged_parameters())
+        object.__setattr__(self, "_calibrated", calibrated)
 
     # ------------------------------------------------------------------ views
     @property
@@ -114,22 +141,62 @@ class CalibrationResult:
             params[self.payload_body] += payload_map(pin.SE3(self.payload_placement)) @ self.payload
         return params
 
-    def flag(self, name: str) -> dict:
+    def flag(self, name: str) -> QuantityFlag:
         """The identifiability flag of a quantity (``body.mass``, ``chain:arm.mass``, ``payload.com``, …)."""
-        for q in self.identifiability["quantities"]:
-            if q["name"] == name:
-                return q
-        raise KeyError(f"no quantity {name!r}; quantities: {', '.join(q['name'] for q in self.identifiability['quantities'])}")
+        return self.identifiability.flag(name)
 
-    def robot_model(self, cad: RobotModel) -> RobotModel:
-        """The calibrated RobotModel (identified bodies, payload merged) derived from the CAD model."""
-        if cad.name != self.robot or cad.body_names != self.layout.body_names:
-            raise ConfigError(f"calibration is of robot {self.robot!r}, not {cad.name!r}")
-        return cad.with_inertial_parameters(self.merged_parameters())
+    def with_robot(self, cad: RobotModel) -> "CalibrationResult":
+        """This result with its CAD robot attached (for the Dynamics methods)."""
+        return replace(self, cad=cad)
+
+    def robot_model(self, cad: RobotModel | None = None) -> RobotModel:
+        """The calibrated RobotModel (identified bodies, payload merged) derived from the CAD model (default:
+        the attached one)."""
+        if cad is None:
+            return self._robot()
+        return self.with_robot(cad)._robot()
 
     def predict(self, cad: RobotModel, q, v, a) -> np.ndarray:
-        """(N, nv) generalised forces of the calibrated model (rigid body + friction + offsets)."""
+        """(N, nv) generalised forces the sensors read: rigid body + friction + torque offsets."""
         return predict_torque(cad, self.layout, self.theta, q, v, a)
+
+    # ------------------------------------------------------------------ Dynamics protocol
+    def _robot(self) -> RobotModel:
+        if self._calibrated is None:
+            raise ConfigError(f"calibration result of {self.robot!r} has no robot attached: use "
+                              "result.with_robot(cad) or CalibrationResult.load(path, robot=cad)")
+        return self._calibrated
+
+    def mass_matrix(self, q: np.ndarray) -> np.ndarray:
+        """``H(q)`` of the calibrated robot, (nv, nv) or (N, nv, nv)."""
+        return self._robot().mass_matrix(q)
+
+    def nonlinear_effects(self, q: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """``C(q, ν)ν + g(q)``, (nv,) or (N, nv); friction excluded."""
+        return self._robot().nonlinear_effects(q, v)
+
+    def gravity(self, q: np.ndarray) -> np.ndarray:
+        """``g(q)``, (nv,) or (N, nv)."""
+        return self._robot().gravity(q)
+
+    def friction(self, v: np.ndarray) -> np.ndarray:
+        """Identified joint friction ``f_c·tanh(q̇/v_s) + f_v·q̇`` on the actuated rows, (nv,) or (N, nv), N·m.
+
+        The torque offsets are a sensor bias, not dynamics: :meth:`predict` adds them, this does not.
+        """
+        v = np.asarray(v, dtype=float)
+        act = self._robot().actuated_v_slice
+        out = np.zeros_like(v)
+        out[..., act] = friction_torque(v[..., act], self.coulomb, self.viscous)
+        return out
+
+    def inverse_dynamics(self, q: np.ndarray, v: np.ndarray, a: np.ndarray) -> np.ndarray:
+        """``H a + nle + friction`` of the calibrated robot (armature of the CAD model included), (nv,) or (N, nv)."""
+        return self._robot().rnea(q, v, a) + self.friction(v)
+
+    def chain_inertia(self, q: np.ndarray) -> dict:
+        """Composite inertia per chain of the calibrated robot (``RobotModel.chain_inertia``)."""
+        return self._robot().chain_inertia(q)
 
     # ------------------------------------------------------------------ persistence
     def to_dict(self) -> dict:
@@ -140,13 +207,14 @@ class CalibrationResult:
         for k, name in enumerate(lay.body_names):
             bodies.append({"body": name, "free": name in self.free.bodies, "parameters": self.parameters[k].tolist(),
                            "merged_parameters": merged[k].tolist(), "prior": prior[k].tolist()})
-        out = {
-            "format": RESULT_FORMAT, "robot": self.robot,
+        return {
+            "format": RESULT_FORMAT, "robot": self.robot, "nq": self.nq, "nv": self.nv,
             "free": {"bodies": list(self.free.bodies), "payload": self.free.payload, "friction": self.free.friction,
                      "offsets": self.free.offsets},
             "layout": {"body_names": list(lay.body_names), "joint_names": list(lay.joint_names),
                        "payload_frame": lay.payload_frame},
             "theta": self.theta.tolist(), "prior": self.prior.tolist(), "free_indices": self.free_indices.tolist(),
+            "generalized_force": {"rows_used": list(self.rows_used), "source": self.target_source},
             "bodies": bodies,
             "payload": None if self.payload is None else {
                 "frame": lay.payload_frame, "parameters": self.payload.tolist(),
@@ -155,14 +223,13 @@ class CalibrationResult:
             "friction": {"joints": list(lay.joint_names), "coulomb": self.coulomb.tolist(),
                          "viscous": self.viscous.tolist(), "offset": self.offset.tolist()},
             "certificate": self.certificate.to_dict(),
-            "identifiability": self.identifiability,
+            "identifiability": self.identifiability.to_dict(),
             "base_parameters": self.base_parameters, "prior_base_parameters": self.prior_base_parameters,
-            "cad_consistency": self.cad_consistency,
+            "cad_consistency": self.cad_consistency.to_dict(),
             "boxes": {k: {"lower": list(b.lower), "upper": list(b.upper)} for k, b in self.boxes.items()},
-            "fit_rmse": self.fit_rmse.tolist(), "timings": {k: v for k, v in self.timings.items()},
-            "settings": asdict(self.settings), "n_samples": self.n_samples,
+            "fit_rmse": self.fit_rmse.tolist(), "timings": dict(self.timings),
+            "settings": self.settings.to_dict(), "n_samples": self.n_samples,
         }
-        return out
 
     def save(self, path) -> Path:
         path = Path(path)
@@ -171,34 +238,55 @@ class CalibrationResult:
         return path
 
     @classmethod
-    def from_dict(cls, d: dict) -> "CalibrationResult":
+    def from_dict(cls, d: dict, *, robot: RobotModel | None = None) -> "CalibrationResult":
+        """Inverse of :meth:`to_dict`; ``robot`` (the CAD model) is attached when given.
+
+        Raises
+        ------
+        ConfigError
+            Not a calibration result, or a robot that does not match it.
+        """
         if d.get("format") != RESULT_FORMAT:
             raise ConfigError(f"not a calibration result (format {d.get('format')!r}, expected {RESULT_FORMAT!r})")
         lay = ParameterLayout(d["robot"], tuple(d["layout"]["body_names"]), tuple(d["layout"]["joint_names"]),
                               d["layout"]["payload_frame"])
         f = d["free"]
-        cert = d["certificate"]
-        certificate = Certificate(
-            min_eigenvalues=cert["min_eigenvalues"], constraint_residuals=cert["constraint_residuals"],
-            status=cert["status"], iterations=cert["iterations"], qp_iterations=cert["qp_iterations"],
-            objective=cert["objective"], method=cert["method"], feasibility_tolerance=cert["feasibility_tolerance"],
-        )
         payload = d.get("payload")
-        timings = dict(d["timings"])
+        target = d.get("generalized_force", {})
+        nq, nv = d.get("nq"), d.get("nv")
+        if nq is None or nv is None:  # results written before the sizes were saved
+            if robot is None:
+                raise ConfigError(f"calibration result of {d['robot']!r} lacks nq / nv: load it with robot=")
+            nq, nv = robot.nq, robot.nv
         return cls(
             robot=d["robot"], layout=lay,
             free=FreeSpec(tuple(f["bodies"]), f["payload"], f["friction"], f["offsets"]),
-            theta=np.array(d["theta"]), prior=np.array(d["prior"]), free_indices=np.array(d["free_indices"], dtype=np.int64),
-            certificate=certificate, identifiability=d["identifiability"], base_parameters=d["base_parameters"],
-            prior_base_parameters=d["prior_base_parameters"], cad_consistency=d["cad_consistency"],
+            theta=np.array(d["theta"]), prior=np.array(d["prior"]),
+            free_indices=np.array(d["free_indices"], dtype=np.int64),
+            certificate=_certificate_from_dict(d["certificate"]),
+            identifiability=IdentifiabilityReport.from_dict(d["identifiability"]),
+            base_parameters=d["base_parameters"], prior_base_parameters=d["prior_base_parameters"],
+            cad_consistency=_consistency_from_dict(d["cad_consistency"]),
             boxes={k: Box(tuple(b["lower"]), tuple(b["upper"])) for k, b in d["boxes"].items()},
-            fit_rmse=np.array(d["fit_rmse"]), timings=timings, settings=SolverSettings.from_dict(d["settings"]),
+            fit_rmse=np.array(d["fit_rmse"], dtype=float), timings=dict(d["timings"]),
+            settings=SolverSettings.from_dict(d["settings"]), nq=int(nq), nv=int(nv),
+            rows_used=tuple(int(r) for r in target.get("rows_used", range(int(nv)))),
+            target_source=str(target.get("source", "")),
             payload_placement=None if payload is None else np.array(payload["placement"]),
             payload_body=None if payload is None else int(payload["parent_body"]), n_samples=d["n_samples"],
+            cad=robot,
         )
 
     @classmethod
-    def load(cls, path) -> "CalibrationResult":
+    def load(cls, path, *, robot: RobotModel | None = None) -> "CalibrationResult":
+        """Read a result written by :meth:`save`; ``robot`` (default: the catalogue robot of that name, when
+        there is one) is attached for the Dynamics methods.
+
+        Raises
+        ------
+        ConfigError
+            Missing file, not JSON, not a calibration result, or a robot that does not match it.
+        """
         path = Path(path)
         if not path.is_file():
             raise ConfigError(f"calibration result not found: {path}")
@@ -206,7 +294,27 @@ class CalibrationResult:
             d = json.loads(path.read_text())
         except json.JSONDecodeError as err:
             raise ConfigError(f"{path} is not JSON: {err}") from err
-        return cls.from_dict(d)
+        if robot is None and isinstance(d, dict) and d.get("robot") in RobotModel.available():
+            catalogue = RobotModel.from_name(d["robot"])
+            if tuple(d.get("layout", {}).get("body_names", ())) == catalogue.body_names:
+                robot = catalogue
+        return cls.from_dict(d, robot=robot)
+
+
+def _certificate_from_dict(cert: dict) -> Certificate:
+    return Certificate(
+        min_eigenvalues=cert["min_eigenvalues"], constraint_residuals=cert["constraint_residuals"],
+        status=cert["status"], iterations=cert["iterations"], qp_iterations=cert["qp_iterations"],
+        objective=cert["objective"], method=cert["method"], feasibility_tolerance=cert["feasibility_tolerance"],
+        converged=cert.get("converged", True),
+        refined=cert.get("refined", True),
+    )
+
+
+def _consistency_from_dict(d: dict) -> ConsistencyReport:
+    return ConsistencyReport(tuple(
+        BodyCheck(b["body"], float(b["min_eigenvalue"]), dict(b["violations"]), bool(b["has_box"])) for b in d["bodies"]
+    ))
 
 
 def _mass_com_inertia(pi: np.ndarray) -> dict:
@@ -279,14 +387,16 @@ def identify(
     robot : RobotModel
         The CAD model (its bodies are the prior unless ``prior`` is given).
     data : TrajectoryDataset
-        ``tau`` the generalised forces: actuated rows the joint torques; on a floating base the base rows are
-        the base wrench (from measured contact forces on a real robot, ``Σ J_cᵀ f_c``; zero rows with weight 0
-        when unknown).
+        Its generalised-force target (:func:`hybrid_felan.data.generalized_force_target`: ``Sᵀτ + push +
+        Σ J_cᵀ f_c``) is fitted on the rows where it is known: every row with contact forces or on a fixed
+        base; on a floating base without contact forces only the rows no contact reaches (the result says
+        which, ``rows_used`` and ``target_source``).
     free : FreeSpec
+        Friction / offsets are identified for the joints whose rows are used.
     prior : CalibrationResult, (n_bodies, 10) or (layout.size,), optional
         Values of the frozen parameters and the ridge target (default CAD, no friction / offsets).
     weights : (nv,) array, "auto" or None
-        Row weights; "auto" re-weights by the per-component residual RMS of a first unconstrained fit.
+        Row weights; "auto" re-weights by the per-row residual RMS of a first unconstrained fit.
     boxes : "collision", dict body -> Box, or None
         Where each body's mass may lie: the URDF collision geometry (coal), given boxes, or nowhere.
     payload_box : Box, optional
@@ -302,122 +412,161 @@ def identify(
     Raises
     ------
     DatasetError
-        Data of another robot, too few samples, non-finite values.
+        Data of another robot, too few samples, non-finite values, or free bodies that no known row touches.
     ConfigError
         Bad free spec, prior or weights.
     IdentificationError
         Infeasible constraints or a proxsuite failure.
     """
     settings = settings or SolverSettings()
-    t0 = time.perf_counter()
+    clock = _Clock()
     data.check_robot(robot)
     layout = ParameterLayout(robot.name, robot.body_names, robot.joint_names, free.payload)
     theta_prior = _prior_theta(robot, layout, prior)
-    t_boxes = time.perf_counter()
+    clock.lap("setup")
+    boxes = _resolve_boxes(robot, boxes, box_margin)
+    clock.lap("boxes")
+    reg = _stack(robot, data, free, theta_prior, weights, settings)
+    clock.lap("regressor")
+    R = np.linalg.qr(reg.A, mode="r")  # one QR gives AᵀA, the rank and the null space
+    clock.lap("qr")
+    position = {int(c): k for k, c in enumerate(reg.free)}
+    blocks, payload_body, placement = _blocks(robot, layout, free, theta_prior, position, boxes, payload_box, mass_min)
+    problem = ConsistentLeastSquares(
+        R.T @ R, reg.A.T @ reg.b, float(reg.b @ reg.b), theta_prior[reg.free], blocks,
+        nonnegative=[position[c] for c in range(layout.coulomb.start, layout.viscous.stop) if c in position],
+        equalities=_total_mass_equality(layout, free, theta_prior, position, total_mass), settings=settings,
+    )
+    x, certificate = problem.solve()
+    clock.lap("solve")
+    ident = analyse(R, reg.names, rss=problem.data_residual(x), n_rows=reg.A.shape[0], rtol=rtol, ntol=ntol)
+    ident = ident.with_flags(_flags(ident, robot, layout, free, position))
+    clock.lap("identifiability")
+    theta = theta_prior.copy()
+    theta[reg.free] = x
+    return CalibrationResult(
+        robot=robot.name, layout=layout, free=free, theta=theta, prior=theta_prior, free_indices=reg.free,
+        certificate=certificate, identifiability=ident.report(),
+        base_parameters=dict(zip(ident.base.names, ident.base(x).tolist())),
+        prior_base_parameters=dict(zip(ident.base.names, ident.base(theta_prior[reg.free]).tolist())),
+        cad_consistency=_check_prior(robot, layout, theta_prior, boxes), boxes=boxes,
+        fit_rmse=reg.residual_rms(x), timings=clock.laps(), settings=settings, nq=robot.nq, nv=robot.nv,
+        rows_used=tuple(int(r) for r in reg.rows), target_source=reg.source,
+        payload_placement=placement, payload_body=payload_body, n_samples=len(data), cad=robot,
+    )
+
+
+class _Clock:
+    """Wall-clock laps of the identification steps (s)."""
+
+    def __init__(self):
+        self._start = self._last = time.perf_counter()
+        self._laps: dict[str, float] = {}
+
+    def lap(self, name: str) -> None:
+        now = time.perf_counter()
+        self._laps[name] = now - self._last
+        self._last = now
+
+    def laps(self) -> dict[str, float]:
+        return {**self._laps, "total": time.perf_counter() - self._start}
+
+
+def _resolve_boxes(robot: RobotModel, boxes, margin: float) -> dict:
+    """Body -> Box: the collision geometry's (``"collision"``), the given ones, or none."""
     if isinstance(boxes, str):
         if boxes != "collision":
             raise ConfigError(f"boxes must be 'collision', a dict or None, got {boxes!r}")
-        boxes = collision_boxes(robot, margin=box_margin)
+        boxes = collision_boxes(robot, margin=margin)
     boxes = dict(boxes or {})
     unknown = set(boxes) - set(robot.body_names)
     if unknown:
         raise ConfigError(f"boxes for unknown bodies {sorted(unknown)}")
-
-    auto = isinstance(weights, str)
-    if auto and weights != "auto":
-        raise ConfigError(f"weights must be an array, 'auto' or None, got {weights!r}")
-    t_box_done = time.perf_counter()
-    reg = build_regressor(robot, data, free, theta_prior, weights=None if auto else weights)
-    t_reg = time.perf_counter()
-    if auto:
-        w = _auto_weights(reg, settings)
-        reg = build_regressor(robot, data, free, theta_prior, weights=w)
-    idx = reg.free
-    n = idx.size
-    # one QR of the weighted regressor gives AᵀA, the rank and the null space
-    R = np.linalg.qr(reg.A, mode="r")
-    ata = R.T @ R
-    atb = reg.A.T @ reg.b
-    bb = float(reg.b @ reg.b)
-    t_qr = time.perf_counter()
-
-    position = {int(c): k for k, c in enumerate(idx)}
-    blocks = []
-    block_labels = []
-    for body in free.bodies:
-        s = layout.body_slice(body)
-        ind = np.array([position[c] for c in range(s.start, s.stop)])
-        box = boxes.get(body)
-        cons = tuple(body_constraints(body, box, mass_min=mass_min))
-        blocks.append(Block(body, ind, cons, _centre(theta_prior[s], cons, box)))
-        block_labels.append(body)
-    payload_body, placement = None, None
-    if free.payload:
-        payload_body, se3 = payload_attachment(robot, free.payload)
-        placement = se3.homogeneous
-        s = layout.payload
-        ind = np.array([position[c] for c in range(s.start, s.stop)])
-        box = payload_box or DEFAULT_PAYLOAD_BOX
-        cons = tuple(body_constraints("payload", box, mass_min=mass_min))
-        blocks.append(Block("payload", ind, cons, _centre(theta_prior[s], cons, box)))
-    nonneg = [position[c] for c in range(layout.coulomb.start, layout.viscous.stop) if c in position]
-    equalities = []
-    if total_mass is not None:
-        coeff = np.zeros(n)
-        mass_cols = [N_INERTIAL * k for k in range(layout.n_bodies)] + ([layout.payload.start] if free.payload else [])
-        const = 0.0
-        for c in mass_cols:
-            if c in position:
-                coeff[position[c]] = 1.0
-            else:
-                const += theta_prior[c]
-        if not coeff.any():
-            raise ConfigError("total_mass given but no mass is free")
-        equalities.append((coeff, float(total_mass) - const))
-
-    problem = ConsistentLeastSquares(ata, atb, bb, theta_prior[idx], blocks, nonnegative=nonneg,
-                                     equalities=equalities, settings=settings)
-    x, certificate = problem.solve()
-    t_solve = time.perf_counter()
-
-    theta = theta_prior.copy()
-    theta[idx] = x
-    ident = analyse(R, reg.names, rss=problem.data_residual(x), n_rows=reg.A.shape[0], rtol=rtol, ntol=ntol)
-    ident = ident.with_flags(_flags(ident, robot, layout, free, position))
-    base = ident.base
-    t_ident = time.perf_counter()
-
-    res = (reg.A @ x - reg.b).reshape(reg.n_samples, reg.nv)
-    w = reg.weights
-    rmse = np.sqrt(np.mean(res ** 2, axis=0)) / np.where(w > 0, w, 1.0)
-    rmse[w == 0] = np.nan
-    cad_report = check_parameters(robot.body_names, theta_prior[layout.inertial], boxes, mass_min=0.0)
-    if not cad_report.consistent:
-        warnings.warn(f"{robot.name}: prior (CAD) inertial parameters not physically consistent with their "
-                      f"geometry: {cad_report.summary()}", InconsistentPriorWarning, stacklevel=2)
-    timings = {"setup": t_boxes - t0, "boxes": t_box_done - t_boxes, "regressor": t_reg - t_box_done, "qr": t_qr - t_reg, "solve": t_solve - t_qr,
-               "identifiability": t_ident - t_solve, "total": time.perf_counter() - t0}
-    return CalibrationResult(
-        robot=robot.name, layout=layout, free=free, theta=theta, prior=theta_prior, free_indices=idx,
-        certificate=certificate, identifiability=ident.to_dict(),
-        base_parameters=dict(zip(base.names, base(x).tolist())),
-        prior_base_parameters=dict(zip(base.names, base(theta_prior[idx]).tolist())),
-        cad_consistency=cad_report.to_dict(), boxes=boxes, fit_rmse=rmse, timings=timings, settings=settings,
-        payload_placement=placement, payload_body=payload_body, n_samples=len(data),
-    )
+    return boxes
 
 
-def _auto_weights(reg, settings) -> np.ndarray:
+def _stack(robot: RobotModel, data, free: FreeSpec, theta_prior: np.ndarray, weights, settings) -> StackedRegressor:
+    """The weighted regressor; with ``weights="auto"`` re-stacked with 1 / (residual RMS) of a first fit."""
+    if isinstance(weights, str):
+        if weights != "auto":
+            raise ConfigError(f"weights must be an array, 'auto' or None, got {weights!r}")
+        first = build_regressor(robot, data, free, theta_prior)
+        return build_regressor(robot, data, free, theta_prior, weights=_auto_weights(first, settings))
+    return build_regressor(robot, data, free, theta_prior, weights=weights)
+
+
+def _auto_weights(reg: StackedRegressor, settings) -> np.ndarray:
+    """(nv,) 1 / residual RMS per stacked row of a ridge least-squares fit (0 on rows not stacked)."""
     ata = reg.A.T @ reg.A
     ridge = settings.regularization * np.maximum(np.diag(ata), 1e-12 * max(np.diag(ata).mean(), 1e-300))
     x = np.linalg.solve(ata + np.diag(ridge), reg.A.T @ reg.b)
-    res = (reg.A @ x - reg.b).reshape(reg.n_samples, reg.nv)
-    rms = np.sqrt(np.mean(res ** 2, axis=0))
+    rms = reg.residual_rms(x)[reg.rows]
     floor = 1e-6 * max(rms.max(), 1e-12)
-    return 1.0 / np.maximum(rms, floor)
+    out = np.zeros(reg.nv)
+    out[reg.rows] = 1.0 / np.maximum(rms, floor)
+    return out
+
+
+def _blocks(robot, layout, free, theta_prior, position, boxes, payload_box, mass_min):
+    """The PSD blocks (freed bodies, payload) with their linear constraints and strictly consistent centres;
+    also the payload's parent body row and (4, 4) placement (None without a payload)."""
+    blocks = []
+    for body in free.bodies:
+        s = layout.body_slice(body)
+        box = boxes.get(body)
+        cons = tuple(body_constraints(body, box, mass_min=mass_min))
+        ind = np.array([position[c] for c in range(s.start, s.stop)])
+        blocks.append(Block(body, ind, cons, _centre(theta_prior[s], cons, box)))
+    if not free.payload:
+        return blocks, None, None
+    payload_body, se3 = payload_attachment(robot, free.payload)
+    s = layout.payload
+    box = payload_box or DEFAULT_PAYLOAD_BOX
+    cons = tuple(body_constraints("payload", box, mass_min=mass_min))
+    ind = np.array([position[c] for c in range(s.start, s.stop)])
+    blocks.append(Block("payload", ind, cons, _centre(theta_prior[s], cons, box)))
+    return blocks, payload_body, se3.homogeneous
+
+
+def _total_mass_equality(layout, free, theta_prior, position, total_mass) -> list:
+    """``[(coefficients (n_free,), value)]`` of a known total mass (bodies plus payload), or []."""
+    if total_mass is None:
+        return []
+    coeff = np.zeros(len(position))
+    const = 0.0
+    for c in _mass_columns(layout, free):
+        if c in position:
+            coeff[position[c]] = 1.0
+        else:
+            const += theta_prior[c]
+    if not coeff.any():
+        raise ConfigError("total_mass given but no mass is free")
+    return [(coeff, float(total_mass) - const)]
+
+
+def _mass_columns(layout: ParameterLayout, free: FreeSpec) -> list[int]:
+    return [N_INERTIAL * k for k in range(layout.n_bodies)] + ([layout.payload.start] if free.payload else [])
+
+
+def _check_prior(robot: RobotModel, layout: ParameterLayout, theta_prior: np.ndarray, boxes: dict) -> ConsistencyReport:
+    """The prior's (CAD's) bodies against J ⪰ 0 and their boxes; warns when one is not consistent."""
+    report = check_parameters(robot.body_names, theta_prior[layout.inertial], boxes, mass_min=0.0)
+    if not report.consistent:
+        warnings.warn(f"{robot.name}: prior (CAD) inertial parameters not physically consistent with their "
+                      f"geometry: {report.summary()}", InconsistentPriorWarning, stacklevel=3)
+    return report
+
+
+def _body_placements(robot: RobotModel) -> list[pin.SE3]:
+    """Pose of each body's joint frame in the base frame (world on a fixed base) at the neutral configuration."""
+    data = robot.new_data()
+    pin.forwardKinematics(robot.model, data, robot.neutral())
+    return [pin.SE3(data.oMi[k + 1]) for k in range(robot.n_bodies)]
 
 
 def _flags(ident: Identifiability, robot: RobotModel, layout: ParameterLayout, free: FreeSpec, position: dict):
+    """Identifiability flags of every reported quantity that depends on a free column (chain first moments at
+    the neutral configuration, base frame)."""
     n = len(position)
 
     def functional(cols, weights=None):
@@ -429,26 +578,33 @@ def _flags(ident: Identifiability, robot: RobotModel, layout: ParameterLayout, f
                 any_free = True
         return c if any_free else None
 
+    def inertial_flags(label: str, start: int):
+        return [flag_quantity(ident, f"{label}.mass", [functional([start])]),
+                flag_quantity(ident, f"{label}.com", [functional([start + i]) for i in range(4)]),
+                flag_quantity(ident, f"{label}.inertia", [functional([start + i]) for i in range(N_INERTIAL)])]
+
     flags = []
     for body in free.bodies:
-        s = layout.body_slice(body).start
-        flags.append(flag_quantity(ident, f"{body}.mass", [functional([s])]))
-        flags.append(flag_quantity(ident, f"{body}.com", [functional([s + i]) for i in range(4)]))
-        flags.append(flag_quantity(ident, f"{body}.inertia", [functional([s + i]) for i in range(N_INERTIAL)]))
+        flags += inertial_flags(body, layout.body_slice(body).start)
+    placements = _body_placements(robot)
     for chain in robot.all_chains:
-        cols = [N_INERTIAL * b for b in chain.body_indices]
-        c = functional(cols)
-        if c is not None:
-            flags.append(flag_quantity(ident, f"chain:{chain.name}.mass", [c]))
-    mass_cols = [N_INERTIAL * k for k in range(layout.n_bodies)] + ([layout.payload.start] if free.payload else [])
-    c = functional(mass_cols)
+        c = functional([N_INERTIAL * b for b in chain.body_indices])
+        if c is None:
+            continue
+        flags.append(flag_quantity(ident, f"chain:{chain.name}.mass", [c]))
+        # h = Σ_b (m_b t_b + R_b (m c)_b) at the neutral configuration, in the base frame: linear in π
+        cols = [N_INERTIAL * b + k for b in chain.body_indices for k in range(4)]  # m, mcx, mcy, mcz
+        moment = []
+        for i in range(3):
+            w = np.concatenate([np.r_[placements[b].translation[i], placements[b].rotation[i]]
+                                for b in chain.body_indices])
+            moment.append(functional(cols, w))
+        flags.append(flag_quantity(ident, f"chain:{chain.name}.first_moment", [m for m in moment if m is not None]))
+    c = functional(_mass_columns(layout, free))
     if c is not None:
         flags.append(flag_quantity(ident, "total_mass", [c]))
     if free.payload:
-        s = layout.payload.start
-        flags.append(flag_quantity(ident, "payload.mass", [functional([s])]))
-        flags.append(flag_quantity(ident, "payload.com", [functional([s + i]) for i in range(4)]))
-        flags.append(flag_quantity(ident, "payload.inertia", [functional([s + i]) for i in range(N_INERTIAL)]))
+        flags += inertial_flags("payload", layout.payload.start)
     for kind in ("coulomb", "viscous", "offset"):
         sl = getattr(layout, kind)
         for k, joint in enumerate(layout.joint_names):

@@ -80,7 +80,8 @@ def calibrate_arm_on_quadruped(robot: RobotModel, data, *, arm: str = "arm", leg
     robot : RobotModel
         The quadruped with the arm (CAD).
     data : TrajectoryDataset
-        Generalised forces including the base-wrench rows (from measured contact forces on a real robot).
+        With contact forces (measured or simulated) every row of the generalised force is fitted; without,
+        only the arm's rows, which cannot see the trunk: then pass ``include_mount=False``.
     arm : str
         The arm chain's name.
     legs_from : CalibrationResult, optional

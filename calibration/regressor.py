@@ -5,15 +5,17 @@ The full parameter vector of a robot is laid out as (see :class:`ParameterLayout
     θ = [π_1 … π_nb (10 each, Pinocchio order, body frames) | π_payload (10, payload frame, optional)
          | f_c (n_act, N·m) | f_v (n_act, N·m·s/rad) | offset (n_act, N·m)]
 
-and the generalised forces of one sample are linear in it::
+and the generalised force applied in one sample (:func:`hybrid_felan.data.generalized_force_target`:
+``Sᵀτ + push + Σ J_cᵀ f_c``) is linear in it::
 
-    τ = Y(q, ν, ν̇) π_bodies + Y_parent(q, ν, ν̇) A(X_frame) π_payload
+    τ_gen = Y(q, ν, ν̇) π_bodies + Y_parent(q, ν, ν̇) A(X_frame) π_payload
         + Sᵀ[f_c·tanh(q̇/v_s) + f_v·q̇ + offset] + armature·q̈
 
 with ``A(X)`` the linear map of a payload's parameters in its frame to the parent body's frame
 (``J' = T J Tᵀ`` on pseudo-inertias, ``T`` the homogeneous placement). A :class:`FreeSpec` chooses which
 blocks are estimated; the others are held at a prior (CAD or an earlier calibration) and enter the
-right-hand side.
+right-hand side. Only the rows where the target is known are stacked: on a floating base without contact
+forces, the rows that no contact reaches.
 """
 
 from __future__ import annotations
@@ -23,13 +25,16 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
-from hybrid_felan.conventions import N_INERTIAL, INERTIAL_PARAMETER_NAMES, pseudo_inertia, pseudo_inertia_to_parameters
+from hybrid_felan.conventions import (
+    COULOMB_VELOCITY_SCALE, N_INERTIAL, INERTIAL_PARAMETER_NAMES, pseudo_inertia, pseudo_inertia_to_parameters,
+)
+from hybrid_felan.data import GeneralizedForceTarget, generalized_force_target
 from hybrid_felan.errors import ConfigError, DatasetError, unknown_name_error
-from hybrid_felan.robots import COULOMB_VELOCITY_SCALE, RobotModel
+from hybrid_felan.robots import RobotModel
 
 __all__ = [
     "FreeSpec", "ParameterLayout", "StackedRegressor", "parse_free", "payload_map", "payload_attachment",
-    "build_regressor",
+    "build_regressor", "full_regressor", "predict_torque",
 ]
 
 
@@ -244,18 +249,22 @@ class ParameterLayout:
 class StackedRegressor:
     """The weighted regressor of a data set, split into free and frozen columns.
 
-    ``A x ≈ b`` with ``A = W Y[:, free]`` and ``b = W (τ − Y[:, frozen] θ_frozen − armature·q̈)``, rows
-    sample-major (``row = sample·nv + dof``).
+    ``A x ≈ b`` with ``A = W Y[rows, free]`` and ``b = W (target − Y[rows, frozen] θ_frozen − armature·q̈)``
+    over the stacked generalised-force rows only, sample-major (``equation = sample·len(rows) + k``).
 
     Attributes
     ----------
     layout : ParameterLayout
     free : (n_free,) int
         Column indices of θ that are estimated.
-    A : (N·nv, n_free)
-    b : (N·nv,)
+    A : (N·n_rows, n_free)
+    b : (N·n_rows,)
     weights : (nv,)
-        Row weights ``W`` per generalised-force component (1 / N·m).
+        Row weights ``W`` per generalised-force component (1 / N·m); zero on rows not stacked.
+    rows : (n_rows,) int
+        The generalised-force rows stacked: known in the target and of positive weight.
+    source : str
+        The target's account of what it summed and why these rows (``GeneralizedForceTarget.source``).
     n_samples : int
     nv : int
     """
@@ -265,6 +274,8 @@ class StackedRegressor:
     A: np.ndarray
     b: np.ndarray
     weights: np.ndarray
+    rows: np.ndarray
+    source: str
     n_samples: int
     nv: int
 
@@ -273,9 +284,20 @@ class StackedRegressor:
         all_names = self.layout.names
         return tuple(all_names[i] for i in self.free)
 
+    def residual_rms(self, x: np.ndarray) -> np.ndarray:
+        """(nv,) unweighted RMS of ``A x − b`` per generalised-force row (N·m; N on base rows), NaN on rows
+        not stacked."""
+        res = (self.A @ x - self.b).reshape(self.n_samples, self.rows.size)
+        out = np.full(self.nv, np.nan)
+        out[self.rows] = np.sqrt(np.mean(res ** 2, axis=0)) / self.weights[self.rows]
+        return out
 
-def _full_regressor(robot: RobotModel, layout: ParameterLayout, q, v, a, payload_placement) -> np.ndarray:
-    """(N, nv, layout.size) regressor of θ."""
+
+def full_regressor(robot: RobotModel, layout: ParameterLayout, q, v, a, payload_placement) -> np.ndarray:
+    """(N, nv, layout.size) regressor of θ at samples (N, nq), (N, nv), (N, nv).
+
+    ``payload_placement`` is :func:`payload_attachment` of the layout's payload frame (None without one).
+    """
     n = q.shape[0]
     out = np.zeros((n, robot.nv, layout.size))
     y = robot.regressor(q, v, a)
@@ -294,9 +316,50 @@ def _full_regressor(robot: RobotModel, layout: ParameterLayout, q, v, a, payload
     return out
 
 
+def _check_weights(robot: RobotModel, weights) -> np.ndarray:
+    weights = np.ones(robot.nv) if weights is None else np.asarray(weights, dtype=float)
+    if weights.shape != (robot.nv,) or np.any(weights < 0) or not np.all(np.isfinite(weights)):
+        raise ConfigError(f"weights must be ({robot.nv},) finite and >= 0")
+    return weights
+
+
+def _stacked_free_columns(robot: RobotModel, layout: ParameterLayout, free: FreeSpec, rows: np.ndarray) -> np.ndarray:
+    """The free columns, without the friction / offset columns of joints whose rows are not stacked (their
+    torque is not in the equations: they stay at the prior)."""
+    unseen = [k for k in range(layout.n_actuated) if robot.actuated_v_slice.start + k not in set(rows.tolist())]
+    dropped = [getattr(layout, kind).start + k for kind in ("coulomb", "viscous", "offset") for k in unseen]
+    return np.setdiff1d(layout.free_indices(free), np.array(dropped, dtype=np.int64))
+
+
+def _check_touched(robot: RobotModel, layout: ParameterLayout, free: FreeSpec, idx: np.ndarray, A: np.ndarray,
+                   source: str) -> None:
+    """Raise when a freed body (or the payload) has all its columns zero on the stacked rows."""
+    norms = np.linalg.norm(A, axis=0)
+    position = {int(c): k for k, c in enumerate(idx)}
+
+    def untouched(sl: slice) -> bool:
+        return all(norms[position[c]] == 0 for c in range(sl.start, sl.stop))
+
+    bodies = [b for b in free.bodies if untouched(layout.body_slice(b))]
+    payload = bool(free.payload) and untouched(layout.payload)
+    if not bodies and not payload:
+        return
+    by_chain: dict[str, list[str]] = {}
+    for b in bodies:
+        by_chain.setdefault(robot.chain_of_joint(b).name, []).append(b)
+    named = [f"{', '.join(names)} (chain {chain!r})" for chain, names in by_chain.items()]
+    if payload:
+        named.append(f"the payload on {free.payload!r}")
+    raise DatasetError(
+        f"no generalised-force row used touches the free parameters of {'; '.join(named)}: the target is "
+        f"{source}. Free only what these rows see, or give the data set its contact forces"
+    )
+
+
 def build_regressor(robot: RobotModel, data, free: FreeSpec, prior: np.ndarray, *,
-                    weights: np.ndarray | None = None, chunk: int = 2000) -> StackedRegressor:
-    """Stack the weighted regressor of a data set for the freed columns.
+                    weights: np.ndarray | None = None, chunk: int = 2000,
+                    target: GeneralizedForceTarget | None = None) -> StackedRegressor:
+    """Stack the weighted regressor of a data set for the freed columns, on the target's known rows.
 
     Parameters
     ----------
@@ -305,59 +368,65 @@ def build_regressor(robot: RobotModel, data, free: FreeSpec, prior: np.ndarray, 
     data : TrajectoryDataset
         Checked against ``robot`` (name, nq, nv).
     free : FreeSpec
+        Friction / offsets are freed only for joints whose rows are stacked.
     prior : (layout.size,) θ of the frozen columns (CAD or an earlier calibration).
     weights : (nv,) array, optional
-        Row weights per generalised-force component (default ones).
+        Row weights per generalised-force component (default ones); rows of weight 0 are not stacked.
     chunk : int
         Samples per regressor batch (bounds memory to ``chunk·nv·size`` floats).
+    target : GeneralizedForceTarget, optional
+        ``generalized_force_target(data, robot)`` if already formed.
 
     Raises
     ------
     DatasetError
-        Data of another robot; fewer scalar equations than free parameters.
+        Data of another robot; no known row; fewer scalar equations than free parameters; a freed body or
+        payload that no stacked row touches (the message names the bodies and their chains).
+    ConfigError
+        Bad prior or weights, nothing free.
     """
     data.check_robot(robot)
     layout = ParameterLayout(robot.name, robot.body_names, robot.joint_names, free.payload)
     prior = np.asarray(prior, dtype=float)
     if prior.shape != (layout.size,):
         raise ConfigError(f"prior must have shape ({layout.size},), got {prior.shape}")
-    idx = layout.free_indices(free)
+    weights = _check_weights(robot, weights)
+    target = generalized_force_target(data, robot) if target is None else target
+    rows = np.flatnonzero(target.known_rows & (weights > 0))
+    if rows.size == 0:
+        raise DatasetError(f"no generalised-force row to fit: the target is {target.source}")
+    idx = _stacked_free_columns(robot, layout, free, rows)
     if idx.size == 0:
         raise ConfigError("nothing to identify: no free parameter")
-    if weights is None:
-        weights = np.ones(robot.nv)
-    weights = np.asarray(weights, dtype=float)
-    if weights.shape != (robot.nv,) or np.any(weights < 0) or not np.all(np.isfinite(weights)):
-        raise ConfigError(f"weights must be ({robot.nv},) finite and >= 0")
-    n_rows_used = len(data) * int(np.count_nonzero(weights))
-    if n_rows_used < idx.size:
+    if len(data) * rows.size < idx.size:
         raise DatasetError(
-            f"data set has {len(data)} samples ({n_rows_used} weighted equations) for {idx.size} free parameters: "
-            f"at least {int(np.ceil(idx.size / max(1, np.count_nonzero(weights))))} samples are needed"
+            f"data set has {len(data)} samples ({len(data) * rows.size} equations on {rows.size} rows) for "
+            f"{idx.size} free parameters: at least {int(np.ceil(idx.size / rows.size))} samples are needed"
         )
     frozen = np.setdiff1d(np.arange(layout.size), idx)
     attach = payload_attachment(robot, free.payload) if free.payload else None
     arm = np.zeros(robot.nv)
     arm[robot.actuated_v_slice] = robot.armature
+    w = weights[rows]
     A_parts, b_parts = [], []
     for s in range(0, len(data), chunk):
         q, v, a = data.q[s:s + chunk], data.v[s:s + chunk], data.a[s:s + chunk]
-        y = _full_regressor(robot, layout, q, v, a, attach)
-        rhs = data.tau[s:s + chunk] - y[:, :, frozen] @ prior[frozen] - a * arm
-        A_parts.append((y[:, :, idx] * weights[None, :, None]).reshape(-1, idx.size))
-        b_parts.append((rhs * weights[None, :]).reshape(-1))
-    return StackedRegressor(layout, idx, np.concatenate(A_parts), np.concatenate(b_parts), weights,
-                            len(data), robot.nv)
+        y = full_regressor(robot, layout, q, v, a, attach)[:, rows]
+        rhs = target.values[s:s + chunk, rows] - y[:, :, frozen] @ prior[frozen] - (a * arm)[:, rows]
+        A_parts.append((y[:, :, idx] * w[None, :, None]).reshape(-1, idx.size))
+        b_parts.append((rhs * w[None, :]).reshape(-1))
+    A = np.concatenate(A_parts)
+    _check_touched(robot, layout, free, idx, A, target.source)
+    used = np.zeros(robot.nv)
+    used[rows] = w
+    return StackedRegressor(layout, idx, A, np.concatenate(b_parts), used, rows, target.source, len(data), robot.nv)
 
 
 def predict_torque(robot: RobotModel, layout: ParameterLayout, theta: np.ndarray, q, v, a) -> np.ndarray:
-    """(N, nv) generalised forces predicted by θ (plus the robot's armature)."""
+    """(N, nv) generalised forces predicted by θ (rigid body, friction, offsets, plus the robot's armature)."""
     q, v, a = (np.atleast_2d(np.asarray(x, dtype=float)) for x in (q, v, a))
     attach = payload_attachment(robot, layout.payload_frame) if layout.payload_frame else None
-    y = _full_regressor(robot, layout, q, v, a, attach)
+    y = full_regressor(robot, layout, q, v, a, attach)
     arm = np.zeros(robot.nv)
     arm[robot.actuated_v_slice] = robot.armature
     return y @ theta + a * arm
-
-
-__all__.append("predict_torque")

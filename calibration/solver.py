@@ -29,29 +29,32 @@ strictly consistent centre by the smallest step that makes it PSD. On the benchm
 ``tools/benchmarks/calibration_sim.py``) the two agree when the constraints are inactive; with active constraints
 the LMI method reaches an equal or lower objective several times faster, so it is the default.
 
-proxsuite is used as DESIGN.md says: box bounds by keyword, no explicit warm start, ``max_iter_in`` capped,
-infeasibility tolerances 1e-9; ``rho = 1e-7`` (its default 1e-5 needed ~30x more iterations here).
+Every QP goes through :mod:`hybrid_felan.qp` (the one proxsuite back-end) with ``rho = 1e-7``. A QP stopped by
+its iteration limit is not converged: the outcome is then marked so (``Certificate.converged``) and is not
+certified (``Certificate.certified``).
 """
 
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
-import pinocchio as pin
-import proxsuite
 
-from hybrid_felan.conventions import N_INERTIAL, pseudo_inertia, pseudo_inertia_to_parameters
+from hybrid_felan.config import Config
+from hybrid_felan.conventions import (
+    N_INERTIAL, log_cholesky_from_parameters, log_cholesky_jacobian, parameters_from_log_cholesky, pseudo_inertia,
+    pseudo_inertia_to_parameters,
+)
 from hybrid_felan.errors import ConfigError, HybridFelanError
+from hybrid_felan.qp import QPResult, QPSettings, solve_qp
 
 from .constraints import LinearConstraint, pseudo_inertia_basis
 
-__all__ = ["SolverSettings", "Block", "ConsistentLeastSquares", "Certificate", "QPSolution", "solve_qp",
-           "PSD_METHODS", "IdentificationError"]
+__all__ = ["SolverSettings", "Block", "ConsistentLeastSquares", "Certificate", "PSD_METHODS", "IdentificationError",
+           "diagonally_dominant_rows"]
 
 PSD_METHODS = ("lmi", "log_cholesky")
-_INF = 1e20
 _LOG = logging.getLogger(__name__)
 
 
@@ -60,7 +63,7 @@ class IdentificationError(HybridFelanError, RuntimeError):
 
 
 @dataclass(frozen=True)
-class SolverSettings:
+class SolverSettings(Config):
     """Settings of the consistent least-squares solver.
 
     Attributes
@@ -76,9 +79,10 @@ class SolverSettings:
         Relative objective change that stops either outer loop.
     feasibility_tolerance : float
         Largest accepted residual of a linear constraint (scaled units, see ``Certificate``).
-    eps_abs, rho, max_iter, max_iter_in : proxsuite settings (its default rho 1e-5 took ~30x more iterations
-        on the identification QPs than 1e-7).
+    eps_abs, rho, max_iter, max_iter_in : settings of every QP (:class:`hybrid_felan.qp.QPSettings`).
     """
+
+    config_name = "solver settings"
 
     method: str = "lmi"
     regularization: float = 1e-6
@@ -96,13 +100,12 @@ class SolverSettings:
             raise ConfigError(f"unknown PSD method {self.method!r}; valid: {', '.join(PSD_METHODS)}")
         if not self.regularization >= 0:
             raise ConfigError("regularization must be >= 0")
+        self.qp_settings()  # validates the QP settings
 
-    @classmethod
-    def from_dict(cls, d: dict) -> "SolverSettings":
-        unknown = set(d) - set(cls.__dataclass_fields__)
-        if unknown:
-            raise ConfigError(f"unknown solver setting(s) {sorted(unknown)}; valid: {sorted(cls.__dataclass_fields__)}")
-        return cls(**d)
+    def qp_settings(self) -> QPSettings:
+        """Settings of the identification QPs."""
+        return QPSettings(eps_abs=self.eps_abs, rho=self.rho, max_iter=self.max_iter, max_iter_in=self.max_iter_in,
+                          initial_guess="equality_constrained")
 
 
 @dataclass(frozen=True)
@@ -135,7 +138,7 @@ class Certificate:
     constraint_residuals : dict name -> float
         Violation of every linear constraint (0 when satisfied), in its own units (kg, kg·m, kg·m²).
     status : str
-        proxsuite status of the last QP and the outer loop's outcome.
+        Status of the last QP and the outer loop's outcome.
     iterations : int
         Outer iterations (re-centrings or Gauss-Newton steps).
     qp_iterations : int
@@ -143,6 +146,12 @@ class Certificate:
     objective : float
         ½‖Ax − b‖² + ridge at the solution.
     method : str
+    feasibility_tolerance : float
+    converged : bool
+        Every QP that produced the solution converged (none stopped at its iteration limit).
+    refined : bool
+        The outer loop (re-centrings, Gauss-Newton steps) met its tolerance; False: it stopped at its limit
+        with a consistent solution whose objective may still improve (reported, not a failure).
     """
 
     min_eigenvalues: dict
@@ -153,6 +162,8 @@ class Certificate:
     objective: float
     method: str
     feasibility_tolerance: float = 1e-8
+    converged: bool = True
+    refined: bool = True
 
     @property
     def max_residual(self) -> float:
@@ -167,9 +178,16 @@ class Certificate:
         """Every pseudo-inertia PSD (to -1e-12) and every residual within the feasibility tolerance."""
         return self.min_eigenvalue >= -1e-12 and self.max_residual <= self.feasibility_tolerance
 
+    @property
+    def certified(self) -> bool:
+        """Consistent and converged: only then does the certificate vouch for the solution."""
+        return self.consistent and self.converged
+
     def to_dict(self) -> dict:
         return {
-            "consistent": self.consistent, "method": self.method, "status": self.status,
+            "consistent": self.consistent, "converged": self.converged, "refined": self.refined,
+            "certified": self.certified,
+            "method": self.method, "status": self.status,
             "iterations": self.iterations, "qp_iterations": self.qp_iterations, "objective": self.objective,
             "min_eigenvalue": self.min_eigenvalue, "max_residual": self.max_residual,
             "feasibility_tolerance": self.feasibility_tolerance,
@@ -177,63 +195,7 @@ class Certificate:
         }
 
 
-@dataclass(frozen=True)
-class QPSolution:
-    x: np.ndarray
-    status: str
-    iterations: int
-    solved: bool
-
-
-def _make_qp(H, g, C, u, E, f, settings: SolverSettings, l_box=None, u_box=None):
-    n = H.shape[0]
-    n_eq = 0 if E is None else E.shape[0]
-    n_in = 0 if C is None else C.shape[0]
-    box = l_box is not None
-    qp = proxsuite.proxqp.dense.QP(n, n_eq, n_in, box)
-    s = qp.settings
-    s.eps_abs = settings.eps_abs
-    s.eps_rel = 0.0
-    s.max_iter = settings.max_iter
-    s.max_iter_in = settings.max_iter_in
-    s.eps_primal_inf = 1e-9
-    s.eps_dual_inf = 1e-9
-    s.verbose = False
-    s.initial_guess = proxsuite.proxqp.InitialGuess.EQUALITY_CONSTRAINED_INITIAL_GUESS
-    lo = None if C is None else np.full(n_in, -_INF)
-    kwargs = {}
-    if box:  # by keyword: positional box bounds can bind the wrong overload
-        kwargs = {"l_box": np.asarray(l_box, float), "u_box": np.asarray(u_box, float)}
-    qp.init(np.ascontiguousarray(H), np.ascontiguousarray(g), E, f, C, lo, u, rho=settings.rho, **kwargs)
-    return qp
-
-
-def _solution(qp) -> QPSolution:
-    status = qp.results.info.status
-    solved = status == proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
-    return QPSolution(np.array(qp.results.x), str(status).split(".")[-1], int(qp.results.info.iter), solved)
-
-
-def solve_qp(H, g, *, C=None, u=None, E=None, f=None, l_box=None, u_box=None,
-             settings: SolverSettings = SolverSettings()) -> QPSolution:
-    """``min ½xᵀHx + gᵀx`` s.t. ``Cx ≤ u``, ``Ex = f``, ``l_box ≤ x ≤ u_box`` with proxsuite's dense solver.
-
-    A run that ends primal or dual infeasible is retried with larger proximal parameters
-    (rho 1e-6, then proxsuite's 1e-5): proxsuite 0.8 was seen, rarely and not reproducibly, to declare a
-    feasible identification QP primal infeasible.
-    """
-    iterations = 0
-    for rho in dict.fromkeys((settings.rho, 1e-6, 1e-5)):
-        qp = _make_qp(H, g, C, u, E, f, replace(settings, rho=rho), l_box, u_box)
-        qp.solve()
-        sol = _solution(qp)
-        iterations += sol.iterations
-        if not sol.status.endswith("INFEASIBLE"):
-            break
-    return replace(sol, iterations=iterations)
-
-
-def _dd_rows(centre_pi: np.ndarray) -> np.ndarray:
+def diagonally_dominant_rows(centre_pi: np.ndarray) -> np.ndarray:
     """(32, 10) rows ``r`` with ``r·π ≤ 0`` ⇔ ``L⁻¹J(π)L⁻ᵀ`` diagonally dominant, ``LLᵀ = J(centre)``."""
     jc = pseudo_inertia(centre_pi)
     w = np.linalg.eigvalsh(jc)
@@ -252,24 +214,14 @@ def _dd_rows(centre_pi: np.ndarray) -> np.ndarray:
     return rows / np.linalg.norm(rows, axis=1, keepdims=True)
 
 
-def _log_cholesky_from_parameters(pi: np.ndarray) -> np.ndarray:
-    """θ (10,) of Pinocchio's ``LogCholeskyParameters`` with ``J(π) = U Uᵀ`` (π must have J ≻ 0)."""
-    j = pseudo_inertia(pi)
-    p = np.eye(4)[::-1]
-    lower = np.linalg.cholesky(p @ j @ p)  # J = (P L P)(P L P)ᵀ with P L P upper triangular
-    u = p @ lower @ p
-    alpha = np.log(u[3, 3])
-    v = u / u[3, 3]
-    return np.array([alpha, np.log(v[0, 0]), np.log(v[1, 1]), np.log(v[2, 2]), v[0, 1], v[1, 2], v[0, 2],
-                     v[0, 3], v[1, 3], v[2, 3]])
-
-
 @dataclass
 class _Outcome:  # mutable on purpose: solve() polishes x
     x: np.ndarray
     status: str
     iterations: int
     qp_iterations: int
+    converged: bool = True
+    refined: bool = True
     history: list = field(default_factory=list)
 
 
@@ -397,9 +349,14 @@ class ConsistentLeastSquares:
             min_eigenvalues=self.min_eigenvalues(out.x), constraint_residuals=self.residuals(out.x),
             status=out.status, iterations=out.iterations, qp_iterations=out.qp_iterations,
             objective=self.objective(out.x), method=self.settings.method,
-            feasibility_tolerance=self.settings.feasibility_tolerance,
+            feasibility_tolerance=self.settings.feasibility_tolerance, converged=out.converged,
+            refined=out.refined,
         )
         return out.x, cert
+
+    def _qp(self, H, g, *, C=None, u=None, E=None, f=None, l_box=None, u_box=None) -> QPResult:
+        """One identification QP: ``Cx ≤ u``, ``Ex = f``, box."""
+        return solve_qp(H, g, A=E, b=f, C=C, u=u, l_box=l_box, u_box=u_box, settings=self.settings.qp_settings())
 
     def _solve_lmi(self) -> _Outcome:
         """Re-centred DD inner approximation, added only on the blocks that need it.
@@ -414,7 +371,7 @@ class ConsistentLeastSquares:
         gz = S * self.g
         centres = {k: blk.centre.copy() for k, blk in enumerate(self.blocks)}
         active: list[int] = []
-        best, best_f, qp_iters, status, it = None, np.inf, 0, "not run", 0
+        best, best_f, qp_iters, status, it, best_converged = None, np.inf, 0, "not run", 0, False
         max_it = self.settings.recentre_iterations + len(self.blocks)
         while it < max_it:
             it += 1
@@ -422,17 +379,20 @@ class ConsistentLeastSquares:
             if active:
                 extra = np.zeros((32 * len(active), self.n))
                 for r, k in enumerate(active):
-                    extra[32 * r: 32 * (r + 1), self.blocks[k].indices] = _dd_rows(centres[k])
+                    extra[32 * r: 32 * (r + 1), self.blocks[k].indices] = diagonally_dominant_rows(centres[k])
             C, u, E, f = self._scaled_constraints(extra)
-            sol = solve_qp(Hz, gz, C=C, u=u, E=E, f=f, settings=self.settings)
+            sol = self._qp(Hz, gz, C=C, u=u, E=E, f=f)
             qp_iters += sol.iterations
             status = sol.status
-            if not sol.solved:
-                if best is None:
+            if not sol.converged:
+                if best is None and sol.infeasible:
                     raise IdentificationError(
                         f"identification QP not solved ({sol.status}): the constraints may be infeasible "
                         f"(check the boxes, the known total mass and the frozen parameters)"
                     )
+                if best is None:  # stopped at its iteration limit: returned, but not certified
+                    return _Outcome(S * sol.x, f"{status} after {sol.iterations} iterations; {it} QPs", it,
+                                    qp_iters, converged=False)
                 break
             x = S * sol.x
             fx = self.objective(x)
@@ -447,12 +407,14 @@ class ConsistentLeastSquares:
             if fx < best_f:
                 best, best_f = x, fx
             if done or not active:
+                best_converged = True
                 break
             for k in active:
                 centres[k] = x[self.blocks[k].indices]
         if best is None:
             raise IdentificationError(f"no consistent solution after {it} QPs ({status})")
-        return _Outcome(best, f"{status}; {it} QPs, DD on {len(active)} of {len(self.blocks)} blocks", it, qp_iters)
+        return _Outcome(best, f"{status}; {it} QPs, DD on {len(active)} of {len(self.blocks)} blocks", it, qp_iters,
+                        refined=best_converged)
 
     def _blockwise_towards_centres(self, x: np.ndarray, tol: float) -> np.ndarray:
         """Move each block that violates ``J ⪰ 0`` or one of its linear constraints (beyond ``tol``) towards its
@@ -515,8 +477,8 @@ class ConsistentLeastSquares:
         Hz = S[:, None] * self.H * S[None, :]
         z0 = x0 / S
         C, u, E, f = self._scaled_constraints()
-        sol = solve_qp(Hz, -Hz @ z0, C=C, u=u, E=E, f=f, settings=self.settings)
-        if not sol.solved:
+        sol = self._qp(Hz, -Hz @ z0, C=C, u=u, E=E, f=f)
+        if not sol.converged:
             return None
         x = S * sol.x
         for blk in self.blocks:
@@ -532,7 +494,7 @@ class ConsistentLeastSquares:
         for blk in self.blocks:
             in_block[blk.indices] = True
         free_lin = np.flatnonzero(~in_block)
-        thetas = [_log_cholesky_from_parameters(x[blk.indices]) for blk in self.blocks]
+        thetas = [log_cholesky_from_parameters(x[blk.indices]) for blk in self.blocks]
         # initial linear variables: optimal given the blocks at their centres would need a QP; start at prior
         z_lin = x[free_lin] / S[free_lin]
 
@@ -540,14 +502,14 @@ class ConsistentLeastSquares:
             out = np.empty(self.n)
             out[free_lin] = S[free_lin] * z_lin_
             for blk, th in zip(self.blocks, thetas_):
-                out[blk.indices] = pin.LogCholeskyParameters(th).toDynamicParameters()
+                out[blk.indices] = parameters_from_log_cholesky(th)
             return out
 
         def jacobian(thetas_):
             G = np.zeros((self.n, self.n))
             G[free_lin, free_lin] = S[free_lin]
             for blk, th in zip(self.blocks, thetas_):
-                G[np.ix_(blk.indices, blk.indices)] = pin.LogCholeskyParameters(th).calculateJacobian()
+                G[np.ix_(blk.indices, blk.indices)] = log_cholesky_jacobian(th)
             return G
 
         # variable order: y = [θ_block0 … θ_blockK, z_lin]; map y-index -> x position
@@ -559,6 +521,7 @@ class ConsistentLeastSquares:
         # iterates may violate the (curved in θ) linear constraints slightly; the final polish removes it
         tol_feas = self.settings.feasibility_tolerance
         mu = 0.0
+        finished = False
         for it in range(1, self.settings.gn_iterations + 1):
             G = jacobian(thetas)[:, order]
             Hy = G.T @ self.H @ G
@@ -577,10 +540,10 @@ class ConsistentLeastSquares:
                 E = Ex @ G
                 f = np.array([v for _, v in self.equalities]) - Ex @ x
             # box QP: the trust region (bounds by keyword); as inequality rows it was measured no better
-            sol = solve_qp(Hy, gy, C=C, u=u, E=E, f=f, l_box=-radius, u_box=radius, settings=self.settings)
+            sol = self._qp(Hy, gy, C=C, u=u, E=E, f=f, l_box=-radius, u_box=radius)
             qp_iters += sol.iterations
             status = sol.status
-            if not sol.solved:
+            if not sol.converged:
                 _LOG.debug("GN %d: QP %s", it, sol.status)
                 radius = np.where(in_block[order], radius * 0.25, radius)
                 if radius[in_block[order]].max(initial=0.0) < 1e-12:
@@ -597,7 +560,7 @@ class ConsistentLeastSquares:
                 projected = self._project(x_new)
                 if projected is not None:
                     x_new = projected
-                    new_thetas = [_log_cholesky_from_parameters(x_new[blk.indices]) for blk in self.blocks]
+                    new_thetas = [log_cholesky_from_parameters(x_new[blk.indices]) for blk in self.blocks]
                     new_z = x_new[free_lin] / S[free_lin]
                     viol = max(self.residuals(x_new).values(), default=0.0)
             f_new = self.objective(x_new)
@@ -614,11 +577,14 @@ class ConsistentLeastSquares:
                 elif ratio < 0.25:
                     radius = np.where(in_block[order], radius * 0.5, radius)
                 if small and in_region:
+                    finished = True
                     break
             else:
                 if small and in_region:
+                    finished = True
                     break
                 radius = np.where(in_block[order], radius * 0.25, radius)
                 if radius[in_block[order]].max(initial=0.0) < 1e-12:
                     break
-        return _Outcome(x, f"{status}; {it} Gauss-Newton steps ({accepted} accepted)", it, qp_iters)
+        return _Outcome(x, f"{status}; {it} Gauss-Newton steps ({accepted} accepted)", it, qp_iters,
+                        refined=finished)

@@ -213,7 +213,7 @@ class ContactEKF:
         Parameters are joint side (robot order, rad, rad/s, N·m) and IMU frame (rad/s, m/s², ``[w, x, y, z]``
         IMU to world).
         """
-        s, nv, nf = self.settings, self.nv, self.n_feet
+        nv, nf = self.nv, self.n_feet
         f = self.filter
         q = self._configuration(q_joints, quat_wxyz)
         if not self._started:

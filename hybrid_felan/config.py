@@ -20,7 +20,17 @@ import numpy as np
 
 from .errors import ConfigError
 
-__all__ = ["Config", "check_keys", "read_json", "to_jsonable"]
+__all__ = ["Config", "check_keys", "read_json", "to_jsonable", "is_integer", "is_number"]
+
+
+def is_integer(x) -> bool:
+    """An int or numpy integer, not a bool."""
+    return isinstance(x, (int, np.integer)) and not isinstance(x, bool)
+
+
+def is_number(x) -> bool:
+    """A real int / float (numpy included), not a bool."""
+    return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, bool)
 
 
 def check_keys(d: Any, valid, where: str, *, required=()) -> dict:
@@ -163,6 +173,11 @@ class Config:
     def to_dict(self) -> dict:
         """JSON-able dict that :meth:`from_dict` reads back to an equal object."""
         return {f.name: to_jsonable(getattr(self, f.name)) for f in dataclasses.fields(self)}
+
+    def require(self, ok: bool, field: str, what: str) -> None:
+        """For ``__post_init__``: raise a ConfigError ``"<Class>.<field> must be <what>, got <value>"`` unless ok."""
+        if not ok:
+            raise ConfigError(f"{self._where()}.{field} must be {what}, got {getattr(self, field)!r}")
 
     def replace(self, **changes):
         """A copy with ``changes`` (validated again); unknown names raise a ConfigError."""

@@ -15,7 +15,10 @@ base acceleration the time derivative of that local twist.
 
 The pseudo-inertia of a body, ``J(π) = [[Σ, h], [hᵀ, m]]`` with ``Σ = ½ tr(Ī)·1 − Ī`` (second moment of
 the mass distribution about the body origin) and ``h = m·c``, is linear in π; the body is physically
-consistent exactly when ``J(π) ⪰ 0`` (Wensing et al. 2017).
+consistent exactly when ``J(π) ⪰ 0`` (Wensing et al. 2017). Its log-Cholesky parameters θ (Pinocchio's
+``LogCholeskyParameters``, Rucker & Wensing 2022) give every consistent body: ``J = U Uᵀ`` with
+``U = e^α [[e^{d1}, s12, s13, t1], [0, e^{d2}, s23, t2], [0, 0, e^{d3}, t3], [0, 0, 0, 1]]`` and
+``θ = [α, d1, d2, d3, s12, s23, s13, t1, t2, t3]``.
 """
 
 from __future__ import annotations
@@ -32,6 +35,12 @@ __all__ = [
     "mass_com_inertia_from_parameters",
     "rotational_inertia_matrix",
     "is_physically_consistent",
+    "COULOMB_VELOCITY_SCALE",
+    "friction_torque",
+    "log_cholesky_from_parameters",
+    "parameters_from_log_cholesky",
+    "log_cholesky_jacobian",
+    "inv_softplus",
 ]
 
 GRAVITY = np.array([0.0, 0.0, -9.81])
@@ -39,6 +48,22 @@ GRAVITY = np.array([0.0, 0.0, -9.81])
 
 N_INERTIAL = 10
 INERTIAL_PARAMETER_NAMES = ("m", "mcx", "mcy", "mcz", "Ixx", "Ixy", "Iyy", "Ixz", "Iyz", "Izz")
+
+COULOMB_VELOCITY_SCALE = 1e-2
+"""rad/s. Coulomb friction is ``f_c · tanh(q̇ / COULOMB_VELOCITY_SCALE)``: smooth, so simulators, models and
+the identification regressor share one exact law."""
+
+
+def friction_torque(v: np.ndarray, coulomb: np.ndarray, viscous: np.ndarray) -> np.ndarray:
+    """Joint friction torque ``f_c·tanh(q̇/v_s) + f_v·q̇`` (N·m), opposing motion when subtracted.
+
+    Parameters
+    ----------
+    v : (..., n_actuated) joint velocities, rad/s
+    coulomb, viscous : (n_actuated,) N·m and N·m·s/rad
+    """
+    v = np.asarray(v, dtype=float)
+    return coulomb * np.tanh(v / COULOMB_VELOCITY_SCALE) + viscous * v
 
 
 def rotational_inertia_matrix(pi: np.ndarray) -> np.ndarray:
@@ -132,3 +157,63 @@ def mass_com_inertia_from_parameters(pi: np.ndarray) -> tuple[float, np.ndarray,
 def is_physically_consistent(pi: np.ndarray, tol: float = 0.0) -> bool:
     """True when the smallest eigenvalue of ``J(π)`` is at least ``-tol``."""
     return bool(np.linalg.eigvalsh(pseudo_inertia(pi)).min() >= -tol)
+
+
+def _log_cholesky_factor(theta: np.ndarray) -> np.ndarray:
+    """(..., 4, 4) upper-triangular ``U`` of θ (see the module docstring)."""
+    theta = np.asarray(theta, dtype=float)
+    u = np.zeros(theta.shape[:-1] + (4, 4))
+    u[..., 0, 0], u[..., 1, 1], u[..., 2, 2] = (np.exp(theta[..., k]) for k in (1, 2, 3))
+    u[..., 0, 1], u[..., 1, 2], u[..., 0, 2] = theta[..., 4], theta[..., 5], theta[..., 6]
+    u[..., 0, 3], u[..., 1, 3], u[..., 2, 3] = theta[..., 7], theta[..., 8], theta[..., 9]
+    u[..., 3, 3] = 1.0
+    return np.exp(theta[..., 0])[..., None, None] * u
+
+
+def parameters_from_log_cholesky(theta: np.ndarray) -> np.ndarray:
+    """Parameters (..., 10) of log-Cholesky θ (..., 10): ``π`` with ``J(π) = U Uᵀ`` (always consistent)."""
+    u = _log_cholesky_factor(theta)
+    return pseudo_inertia_to_parameters(u @ np.swapaxes(u, -1, -2))
+
+
+def log_cholesky_from_parameters(pi: np.ndarray) -> np.ndarray:
+    """Log-Cholesky θ (..., 10) of parameters (..., 10); inverse of :func:`parameters_from_log_cholesky`.
+
+    Raises
+    ------
+    ValueError
+        If a pseudo-inertia is not positive definite (θ exists only for strictly consistent bodies).
+    """
+    j = pseudo_inertia(pi)
+    flip = np.eye(4)[::-1]
+    try:
+        lower = np.linalg.cholesky(flip @ j @ flip)  # J = (P L P)(P L P)ᵀ with P L P upper triangular
+    except np.linalg.LinAlgError as err:
+        raise ValueError("pseudo-inertia is not positive definite: no log-Cholesky parameters") from err
+    u = flip @ lower @ flip
+    scale = u[..., 3, 3]
+    v = u / scale[..., None, None]
+    return np.stack([np.log(scale), np.log(v[..., 0, 0]), np.log(v[..., 1, 1]), np.log(v[..., 2, 2]),
+                     v[..., 0, 1], v[..., 1, 2], v[..., 0, 2], v[..., 0, 3], v[..., 1, 3], v[..., 2, 3]], axis=-1)
+
+
+def log_cholesky_jacobian(theta: np.ndarray) -> np.ndarray:
+    """(10, 10) Jacobian ``∂π/∂θ`` at one θ (10,) (Pinocchio's ``LogCholeskyParameters.calculateJacobian``)."""
+    import pinocchio as pin
+
+    return np.array(pin.LogCholeskyParameters(np.asarray(theta, dtype=float)).calculateJacobian())
+
+
+def inv_softplus(x):
+    """Inverse of ``softplus(y) = log(1 + e^y)`` for x > 0 (float in, float out; arrays elementwise).
+
+    Raises
+    ------
+    ValueError
+        If some ``x`` is not positive.
+    """
+    arr = np.asarray(x, dtype=float)
+    if not np.all(arr > 0):
+        raise ValueError(f"inv_softplus needs x > 0, got {x!r}")
+    out = arr + np.log(-np.expm1(-arr))  # = log(e^x − 1), without overflow for large x
+    return float(out) if out.ndim == 0 else out

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from hybrid_felan.data import TrajectoryDataset
+from hybrid_felan.data import CONTACT_FREE_KEY, TrajectoryDataset
 
 
 def random_state_dataset(robot, n: int, rng: np.random.Generator, *, n_traj: int = 4, truth=None,
@@ -27,7 +27,8 @@ def random_state_dataset(robot, n: int, rng: np.random.Generator, *, n_traj: int
     for k in range(n_traj):
         idx = traj == k
         t[idx] = 0.01 * np.arange(idx.sum())
-    return TrajectoryDataset(t=t, q=q, v=v, a=a, tau=tau, robot=robot.name, trajectory=traj)
+    return TrajectoryDataset(t=t, q=q, v=v, a=a, tau=tau, robot=robot.name, trajectory=traj,
+                             metadata={CONTACT_FREE_KEY: True})
 
 
 @pytest.fixture(autouse=True)

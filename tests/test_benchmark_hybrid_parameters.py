@@ -20,10 +20,15 @@ def test_hybrid_parameters_benchmark_quick(tmp_path):
     result = json.loads(out.read_text())
     assert result["quick"] is True and "machine" in result and "config" in result
     rows = {r["model"]: r for r in result["rows"]}
-    assert set(rows) == {"CAD", "mass-scale hybrid", "parameter hybrid", "parameter hybrid, total mass given",
-                         "parameter hybrid, Adam only", "modular FeLaN"}
-    # even the two-epoch run: the warm-started parameter hybrid is far below CAD, the known total mass is kept
-    assert rows["parameter hybrid"]["test_nmse_pct"] < 0.05 * rows["CAD"]["test_nmse_pct"]
+    assert set(rows) == {"CAD", "parameter hybrid", "parameter hybrid, total mass given", "parameter hybrid, Adam only",
+                         "modular FeLaN"}
+    # even the two-epoch run: the warm-started parameter hybrid is far below CAD and below Adam alone, the
+    # warm start lowered the loss at every step, the known total mass is kept
+    hybrid = rows["parameter hybrid"]
+    assert hybrid["test_nmse_pct"] < 0.05 * rows["CAD"]["test_nmse_pct"]
+    assert hybrid["test_nmse_pct"] < rows["parameter hybrid, Adam only"]["test_nmse_pct"]
+    losses = hybrid["warm_start_losses"]
+    assert all(b < a for a, b in zip(losses[:-1], losses[1:])) and losses[-1] < 0.1 * losses[0]
     assert abs(rows["parameter hybrid, total mass given"]["total_mass_error_pct"]) < 1e-6
     committed = BENCHMARKS / "results" / "hybrid_parameters.json"
     assert committed.is_file(), "the full run's results are not committed"

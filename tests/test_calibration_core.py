@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pinocchio as pin
 import pytest
@@ -10,12 +12,14 @@ from hybrid_felan.calibration import (
     Box, CalibrationResult, FreeSpec, SolverSettings, check_parameters, collision_boxes, design_excitation, identify,
     parse_free, payload_map, predict_torque, sample_dataset, trajectory_states,
 )
-from hybrid_felan.calibration.identifiability import analyse, flag_quantity
+from hybrid_felan.calibration.identifiability import IdentifiabilityReport, analyse, flag_quantity
 from hybrid_felan.calibration.regressor import ParameterLayout
-from hybrid_felan.calibration.solver import _dd_rows, _log_cholesky_from_parameters
-from hybrid_felan.conventions import pseudo_inertia
+from hybrid_felan.calibration.solver import diagonally_dominant_rows
+from hybrid_felan.conventions import log_cholesky_from_parameters, pseudo_inertia
+from hybrid_felan.dynamics import is_dynamics
 from hybrid_felan.errors import ConfigError, DatasetError
-from hybrid_felan.robots import Payload, PerturbationBounds, RobotModel, make_true_robot
+from hybrid_felan.robots import RobotModel
+from hybrid_felan.sim.true_robot import Payload, PerturbationBounds, make_true_robot
 
 PAYLOAD = Payload("panda_link8", 1.5, (0.02, -0.01, 0.04), ((2e-3, 0, 0), (0, 3e-3, 0), (0, 0, 2.5e-3)))
 EXACT = SolverSettings(regularization=1e-12)
@@ -73,7 +77,7 @@ def test_noiseless_payload_recovered_exactly(panda_payload_case, panda):
         np.testing.assert_allclose(res.coulomb, true.coulomb, atol=1e-7)
         np.testing.assert_allclose(res.viscous, true.viscous, atol=1e-7)
         assert res.certificate.consistent
-        assert res.flag("payload.mass")["identified"] and res.flag("payload.inertia")["identified"]
+        assert res.flag("payload.mass").identified and res.flag("payload.inertia").identified
 
 
 def test_mask_keeps_frozen_parameters_bit_exactly(panda_payload_case, panda):
@@ -96,9 +100,9 @@ def test_floating_base_arm_base_parameters_exact_and_mass_split_flagged(arm_case
     beta_true = ident.base(theta_true[res.free_indices])
     beta_id = ident.base(res.theta[res.free_indices])
     np.testing.assert_allclose(beta_id, beta_true, rtol=0, atol=1e-6 * np.abs(beta_true).max())
-    assert res.flag("total_mass")["identified"]
-    assert not res.flag("chain:arm.mass")["identified"]
-    assert not res.flag("root_joint.mass")["identified"]
+    assert res.flag("total_mass").identified
+    assert not res.flag("chain:arm.mass").identified
+    assert not res.flag("root_joint.mass").identified
     assert res.certificate.consistent
     np.testing.assert_allclose(res.coulomb[-6:], true.coulomb[-6:], atol=1e-5)  # QP tolerance 1e-8
 
@@ -126,7 +130,7 @@ def test_inconsistent_cad_is_reported(panda, panda_payload_case):
     assert {"panda_joint1", "panda_joint2"} <= set(report.inconsistent_bodies)
     _, free, _, data = panda_payload_case
     res = identify(panda, data, free, settings=EXACT)
-    assert {"panda_joint1", "panda_joint2"} <= set(res.cad_consistency["inconsistent_bodies"])
+    assert {"panda_joint1", "panda_joint2"} <= set(res.cad_consistency.inconsistent_bodies)
 
 
 def test_collision_box_contains_geometry_of_b1_thigh(b1_z1):
@@ -139,7 +143,7 @@ def test_collision_box_contains_geometry_of_b1_thigh(b1_z1):
 
 def test_dd_rows_are_an_inner_approximation(rng):
     centre = PAYLOAD.parameters()
-    rows = _dd_rows(centre)
+    rows = diagonally_dominant_rows(centre)
     hits = 0
     for _ in range(2000):
         pi = centre + rng.normal(scale=np.abs(centre) + 1e-3)
@@ -151,7 +155,7 @@ def test_dd_rows_are_an_inner_approximation(rng):
 
 def test_log_cholesky_inverse_matches_pinocchio():
     pi = PAYLOAD.parameters()
-    theta = _log_cholesky_from_parameters(pi)
+    theta = log_cholesky_from_parameters(pi)
     np.testing.assert_allclose(pin.LogCholeskyParameters(theta).toDynamicParameters(), pi, atol=1e-13)
 
 
@@ -225,3 +229,68 @@ def test_known_total_mass_is_enforced(panda):
     res = identify(panda, data, free, prior=true.true_parameters(), total_mass=total)
     assert res.merged_parameters()[:, 0].sum() == pytest.approx(total, abs=1e-7)
     assert res.certificate.consistent
+
+
+def test_calibration_result_is_the_dynamics_of_its_calibrated_robot(panda_payload_case, panda, tmp_path):
+    true, free, _, data = panda_payload_case
+    res = identify(panda, data, free, settings=EXACT)
+    assert is_dynamics(res) and (res.nq, res.nv) == (panda.nq, panda.nv)
+    q, v, a = data.q[:7], data.v[:7], data.a[:7]
+    calibrated = panda.with_inertial_parameters(res.merged_parameters())
+    vj = v[:, panda.actuated_v_slice]
+    friction = res.coulomb * np.tanh(vj / 1e-2) + res.viscous * vj  # the friction law, written out
+    np.testing.assert_allclose(res.inverse_dynamics(q, v, a), calibrated.rnea(q, v, a) + friction, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(res.inverse_dynamics(q, v, a), true.generalized_forces(q, v, a), atol=1e-6)
+    np.testing.assert_allclose(res.mass_matrix(q), calibrated.mass_matrix(q), atol=1e-14)
+    assert res.inverse_dynamics(q[0], v[0], a[0]).shape == (panda.nv,) and res.friction(v[0]).shape == (panda.nv,)
+    # the sensor model adds the identified torque offsets, the dynamics do not
+    np.testing.assert_allclose(res.predict(panda, q, v, a) - res.inverse_dynamics(q, v, a),
+                               np.broadcast_to(res.offset, q.shape), atol=1e-10)
+    masses = {k: float(ci.mass) for k, ci in res.chain_inertia(panda.neutral()).items()}
+    assert sum(masses.values()) == pytest.approx(res.merged_parameters()[:, 0].sum(), rel=1e-12)
+    # saved and loaded: the catalogue robot is attached again; the reports come back as dataclasses
+    back = CalibrationResult.load(res.save(tmp_path / "r.json"))
+    np.testing.assert_array_equal(back.inverse_dynamics(q, v, a), res.inverse_dynamics(q, v, a))
+    assert back.identifiability.to_dict() == res.identifiability.to_dict()
+    assert back.flag("payload.mass") == res.flag("payload.mass") and back.flag("payload.mass").identified
+    assert back.cad_consistency.inconsistent_bodies == res.cad_consistency.inconsistent_bodies
+    assert back.rows_used == tuple(range(panda.nv)) and "fixed base" in back.target_source
+    detached = dataclasses.replace(res, cad=None)
+    assert is_dynamics(detached)
+    with pytest.raises(ConfigError, match="no robot attached"):
+        detached.mass_matrix(q)
+    with pytest.raises(ConfigError, match="not 'z1'"):
+        res.with_robot(RobotModel.from_name("z1"))
+
+
+def test_identifiability_report_round_trips_and_names_missing_flags(rng):
+    a = rng.standard_normal((40, 3))
+    ident = analyse(np.column_stack([a, a[:, 0]]), ["a", "b", "c", "d"], rss=1.0, n_rows=40)
+    ident = ident.with_flags([flag_quantity(ident, "a", [np.array([1.0, 0, 0, 0])])])
+    report = ident.report()
+    assert IdentifiabilityReport.from_dict(report.to_dict()) == report
+    assert report.rank == 3 and report.unidentifiable_directions == 1 and report.unidentified == ("a",)
+    with pytest.raises(KeyError, match="flags: a"):
+        report.flag("b")
+
+
+def test_floating_base_without_contact_forces_fits_only_the_arm_rows(arm_case, b1_z1):
+    true, free, data = arm_case
+    blind = dataclasses.replace(data, contact_forces={})
+    with pytest.raises(DatasetError, match=r"root_joint \(chain 'base'\).*only rows 18-23 \(chain 'arm'\)"):
+        identify(b1_z1, blind, free, settings=EXACT)
+    res = identify(b1_z1, blind, parse_free(b1_z1, "chain:arm"), settings=EXACT)
+    assert res.rows_used == tuple(range(18, 24)) and "no contact forces" in res.target_source
+    # noiseless: the arm rows of the true robot are reproduced (to the QP's tolerance) although the trunk is
+    # perturbed and frozen at CAD; the CAD arm misses them by far more
+    arm = slice(18, 24)
+    truth = true.generalized_forces(data.q, data.v, data.a)[:, arm]
+    np.testing.assert_allclose(res.inverse_dynamics(data.q, data.v, data.a)[:, arm], truth, atol=1e-4)
+    assert np.abs(b1_z1.rnea(data.q, data.v, data.a)[:, arm] - truth).max() > 0.1
+    b1 = RobotModel.from_name("b1")
+    legs = make_true_robot(b1, seed=0)
+    traj, _ = design_excitation(b1, parse_free(b1, "chain:FL"), seed=0, n_candidates=1)
+    no_rows = dataclasses.replace(sample_dataset(legs, traj, duration=1.0, rate=20.0, noise=0.0, seed=0),
+                                  contact_forces={})
+    with pytest.raises(DatasetError, match="no generalised-force row to fit.*a contact can reach every row"):
+        identify(b1, no_rows, parse_free(b1, "chain:FL"))

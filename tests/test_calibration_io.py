@@ -12,8 +12,8 @@ from hybrid_felan.calibration import (
     write_calibrated_urdf,
 )
 from hybrid_felan.errors import ConfigError
-from hybrid_felan.models import NominalModel
-from hybrid_felan.robots import Payload, PerturbationBounds, RobotModel, make_true_robot
+from hybrid_felan.robots import RobotModel
+from hybrid_felan.sim.true_robot import Payload, PerturbationBounds, make_true_robot
 from hybrid_felan.tools.cli import main
 
 PAYLOAD = Payload("panda_link8", 1.2, (0.01, 0.02, 0.05))
@@ -57,17 +57,17 @@ def test_urdf_round_trip_floating_base_bodies(tmp_path):
 def test_compare_report_with_truth_and_learned_stand_in(panda_case, tmp_path):
     panda, true, free, data = panda_case
     res = identify(panda, data, free)
-    learned = NominalModel(make_true_robot(panda, seed=9).robot)
+    learned = make_true_robot(panda, seed=9).robot  # any Dynamics with chain_inertia stands in for a model
     rep = compare(panda, res, truth=true.true_parameters(), learned=learned, out=tmp_path)
-    arm = rep["chains"][0]
+    arm = rep.chains[0]
     # the independent composite mass: sum of the truth's body masses
-    assert arm["truth"]["mass"] == pytest.approx(true.true_parameters()[:, 0].sum(), rel=1e-12)
-    assert arm["identified_mass_rel_error"] < 5e-3
-    assert "learned_mass_rel_error" in arm
+    assert arm.value("truth").mass == pytest.approx(true.true_parameters()[:, 0].sum(), rel=1e-12)
+    assert arm.errors["identified"].mass < 5e-3
+    assert arm.value("learned").mass == pytest.approx(learned.total_mass, rel=1e-12)
     # the payload's carrier is not "frozen" alone: the data fixed its payload part
     assert res.payload is not None
-    assert rep["bodies"][res.payload_body]["mass_source"].endswith("+ payload (data)")
-    assert arm["mass_source"].endswith("+ payload (data)")
+    assert rep.bodies[res.payload_body].mass_source.endswith("+ payload (data)")
+    assert arm.mass_source.endswith("+ payload (data)")
     for name in ("comparison.md", "comparison.json", "bodies.png", "chains.png"):
         assert (tmp_path / name).stat().st_size > 0
 
@@ -83,9 +83,11 @@ def test_calibrate_and_compare_commands(panda_case, tmp_path, capsys):
     assert abs(result["payload"]["mass"] - PAYLOAD.mass) < 0.01 * PAYLOAD.mass
     assert (tmp_path / "cal" / "panda_calibrated.urdf").is_file()
     (tmp_path / "truth.json").write_text(json.dumps({"parameters": true.true_parameters().tolist()}))
-    (tmp_path / "learned.json").write_text(json.dumps({"parameters": true.true_parameters().tolist()}))
+    from hybrid_felan.models import NominalModel
+
+    NominalModel(panda).fit(data).save(tmp_path / "learned")
     rc = main(["compare", "--robot", "panda", "--calibration", str(tmp_path / "cal" / "calibration.json"),
-               "--true", str(tmp_path / "truth.json"), "--model", f"nominal:{tmp_path / 'learned.json'}",
+               "--true", str(tmp_path / "truth.json"), "--model", f"nominal:{tmp_path / 'learned'}",
                "--out", str(tmp_path / "cmp")])
     assert rc == 0
     assert (tmp_path / "cmp" / "chains.png").is_file()
@@ -94,7 +96,7 @@ def test_calibrate_and_compare_commands(panda_case, tmp_path, capsys):
     assert rc == 2
     assert "robot 'panda'" in capsys.readouterr().err
     with pytest.raises(ConfigError, match="family"):
-        load_learned_model(f"delan:{tmp_path / 'learned.json'}", panda)
+        load_learned_model(f"delan:{tmp_path / 'learned'}", panda)
 
 
 def test_arm_on_quadruped_with_legs_from_b1_calibration():
@@ -114,7 +116,7 @@ def test_arm_on_quadruped_with_legs_from_b1_calibration():
     data = sample_dataset(true, traj2, duration=3.0, rate=25.0, noise=0.01, seed=1)
     res = calibrate_arm_on_quadruped(b1_z1, data, legs_from=legs)
     assert np.array_equal(res.parameters[leg_rows], prior[leg_rows])  # legs held bit-exactly
-    assert res.certificate.consistent and not res.flag("chain:arm.mass")["identified"]
+    assert res.certificate.consistent and not res.flag("chain:arm.mass").identified
 
 
 def test_inconsistent_prior_warns(panda_case):
@@ -136,7 +138,7 @@ def test_auto_weights_and_fit_rmse_match_the_noise():
     res = identify(b1, data, free, weights="auto")
     np.testing.assert_allclose(res.fit_rmse, noise, rtol=0.2)  # the residual is the injected noise
     assert abs(res.payload[0] - payload.mass) < 0.01 * payload.mass
-    assert res.flag("payload.mass")["identified"] and res.certificate.consistent
+    assert res.flag("payload.mass").identified and res.certificate.consistent
 
 
 def test_calibrate_command_with_an_earlier_calibration_as_prior(panda_case, tmp_path):
@@ -150,3 +152,26 @@ def test_calibrate_command_with_an_earlier_calibration_as_prior(panda_case, tmp_
     first = json.loads((tmp_path / "first" / "calibration.json").read_text())
     # the payload of the first calibration is merged into the prior of body 7, held exactly
     assert second["bodies"][6]["parameters"] == first["bodies"][6]["merged_parameters"]
+
+
+def test_an_unconverged_identification_is_not_certified_and_writes_nothing(panda_case, tmp_path, capsys,
+                                                                           monkeypatch):
+    """proxsuite capped at one iteration: the CLI says why, exits 2 and leaves no calibration behind; with
+    --allow-unconverged it writes the result marked uncertified, with a warning."""
+    from hybrid_felan.calibration import SolverSettings
+    from hybrid_felan.qp import QPSettings
+
+    monkeypatch.setattr(SolverSettings, "qp_settings", lambda self: QPSettings(max_iter=1, max_iter_in=1))
+    _, _, _, data = panda_case
+    path = data.save(tmp_path / "data.npz")
+    before = path.read_bytes()
+    args = ["calibrate", "--robot", "panda", "--data", str(path), "--free", "payload", "--payload-frame",
+            "panda_link8", "--out", str(tmp_path / "cal")]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert "not certified (not converged" in err and "nothing written" in err
+    assert not (tmp_path / "cal").exists() and path.read_bytes() == before
+    with pytest.warns(UserWarning, match="UNCERTIFIED calibration"):
+        assert main(args + ["--allow-unconverged"]) == 0
+    cert = json.loads((tmp_path / "cal" / "calibration.json").read_text())["certificate"]
+    assert cert["certified"] is False and cert["converged"] is False

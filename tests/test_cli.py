@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from hybrid_felan.data import TrajectoryDataset
-from hybrid_felan.robots import PerturbationBounds, RobotModel, make_true_robot
+from hybrid_felan.robots import RobotModel
+from hybrid_felan.sim.true_robot import PerturbationBounds, make_true_robot
 from hybrid_felan.tools.cli import main
 
 CHAIN_COUNTS = {"panda": 1, "z1": 1, "b1": 4, "b1_z1": 5, "go2": 4, "anymal": 4, "anymal_kinova": 5, "solo12": 4}
@@ -37,7 +38,7 @@ def test_simulate_free_floating_b1_with_config_file(tmp_path, robots):
     config = tmp_path / "cfg.json"
     config.write_text(json.dumps({
         "robot": "b1", "scenario": "free_floating",
-        "true_robot": {"perturb": 0.0, "payload": {"frame": "trunk", "mass": 2.0, "com": [0.0, 0.0, 0.05]}},
+        "true_robot": {"bounds": {"mass": 0.0, "inertia": 0.0}, "payload": {"frame": "trunk", "mass": 2.0, "com": [0.0, 0.0, 0.05]}},
         "simulation": {"duration": 0.5, "record_every": 5},
     }))
     out = tmp_path / "b1.npz"
@@ -79,7 +80,7 @@ def test_simulate_refuses_to_overwrite(tmp_path, capsys):
     (["--robot", "panda", "--scenario", "free_floating"], "needs a floating-base robot"),
     (["--robot", "b1", "--scenario", "free_floating", "--samples", "3", "--duration", "1"], "not both"),
     (["--robot", "b1", "--scenario", "free_floating", "--set", "controller=walk"], "controller"),
-    (["--robot", "panda", "--scenario", "excitation", "--set", "wobble=1"], "unknown ExcitationConfig key 'wobble'"),
+    (["--robot", "panda", "--scenario", "excitation", "--set", "wobble=1"], "unknown keys ['wobble'] in ExcitationConfig"),
 ])
 def test_simulate_errors(tmp_path, capsys, argv, message):
     assert main(["simulate", *argv, "--no-progress", "--out", str(tmp_path / "e.npz")]) == 2
@@ -91,10 +92,10 @@ def test_simulate_unknown_config_key(tmp_path, capsys):
     config = tmp_path / "cfg.json"
     config.write_text(json.dumps({"robot": "panda", "scenario": "excitation", "true_robot": {"mass": 1}}))
     assert main(["simulate", "--config", str(config), "--out", str(tmp_path / "e.npz")]) == 2
-    assert "unknown true_robot key 'mass'" in capsys.readouterr().err
+    assert "unknown keys ['mass'] in true_robot" in capsys.readouterr().err
     config.write_text(json.dumps({"robots": "panda"}))
     assert main(["simulate", "--config", str(config), "--out", str(tmp_path / "e.npz")]) == 2
-    assert "unknown config key 'robots'" in capsys.readouterr().err
+    assert "unknown keys ['robots'] in config" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("name", sorted(CHAIN_COUNTS))

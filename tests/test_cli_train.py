@@ -3,42 +3,55 @@
 from __future__ import annotations
 
 import json
+import re
+from collections import ChainMap
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-import hybrid_felan.models as models
-from hybrid_felan.data import TrajectoryDataset
-from hybrid_felan.models import InverseDynamicsModel, NominalModel, TorqueDecomposition
-from hybrid_felan.models.base import as_batch
+import hybrid_felan.models.registry as registry
+from hybrid_felan.config import Config
+from hybrid_felan.conventions import COULOMB_VELOCITY_SCALE
+from hybrid_felan.data import CONTACT_FREE_KEY, TrajectoryDataset
+from hybrid_felan.models import InverseDynamicsModel, NominalModel, TorqueDecomposition, load
 from hybrid_felan.models.training import TrainingConfig, dataset_tensors, train
 from hybrid_felan.robots import RobotModel
-from hybrid_felan.robots.true_robot import COULOMB_VELOCITY_SCALE, PerturbationBounds, make_true_robot
+from hybrid_felan.sim.true_robot import TrueRobotSpec, truth_metadata
 from hybrid_felan.tools.cli import main
 
 ROBOT = "panda"
 
 
+@dataclass(frozen=True)
+class FrictionSettings(Config):
+    """Settings of the stand-in family: the initial friction coefficients."""
+
+    init: float = 0.0
+
+
 class LearnedFriction(InverseDynamicsModel):
-    """Stand-in learned family: the nominal rigid body plus per-joint Coulomb + viscous friction fitted by
-    :func:`train` (a convex problem with a known answer)."""
+    """Stand-in learned family: the robot's rigid-body terms plus per-joint Coulomb + viscous friction fitted
+    by :func:`train` (a convex problem with a known answer) — a family written against the contract's hooks."""
 
     family = "test_friction"
+    Settings = FrictionSettings
+    weights_file = "weights.pt"
 
-    def __init__(self, robot: RobotModel, *, init: float = 0.0, training: TrainingConfig):
-        self.robot, self.init, self.training = robot, init, training
+    def _rigid(self, q, v, a):
+        r = self.robot
+        return r.rnea(q, v, a)
 
-    def fit(self, data, val_data=None):
-        self.nominal_ = NominalModel(self.robot)
+    def _fit(self, data, val_data):
         n = self.robot.n_actuated
-        self.params_ = torch.nn.ParameterDict({"coulomb": torch.nn.Parameter(torch.full((n,), self.init)),
-                                               "viscous": torch.nn.Parameter(torch.full((n,), self.init))})
+        self.params_ = torch.nn.ParameterDict({k: torch.nn.Parameter(torch.full((n,), self.settings.init))
+                                               for k in ("coulomb", "viscous")})
 
         def tensors(ds):
             t = dataset_tensors(ds, dtype=self.training.dtype)
-            t["residual"] = torch.as_tensor(ds.tau - self.nominal_.predict(ds.q, ds.v, ds.a))
+            t["residual"] = torch.as_tensor(ds.tau - self._rigid(ds.q, ds.v, ds.a))
             return t
 
         def loss_fn(module, batch):
@@ -49,44 +62,33 @@ class LearnedFriction(InverseDynamicsModel):
 
         self.history_ = train(self.params_, loss_fn, tensors(data), None if val_data is None else tensors(val_data),
                               self.training)
-        self.fitted_ = True
-        return self
 
-    def _fit(self, data):  # pragma: no cover - fit is overridden
-        raise NotImplementedError
-
-    def _decompose(self, q, v, a):
-        dec = self.nominal_.decompose(q, v, a)
-        v = as_batch(v, self.robot.nv, "v")
+    def _friction(self, v, robot=None):
         with torch.no_grad():
             c, b = (self.params_[k].double().numpy() for k in ("coulomb", "viscous"))
-        friction = c * np.tanh(v / COULOMB_VELOCITY_SCALE) + b * v
-        return TorqueDecomposition(dec.inertial, dec.coriolis, dec.gravity, friction)
+        return c * np.tanh(v / COULOMB_VELOCITY_SCALE) + b * v
 
-    def _mass_matrix(self, q):
-        return self.nominal_.mass_matrix(q)
+    def _decompose(self, q, v, a, robot=None):
+        r = self.robot
+        gravity = r.gravity(q)
+        coriolis = r.nonlinear_effects(q, v) - gravity
+        return TorqueDecomposition(r.rnea(q, v, a) - coriolis - gravity, coriolis, gravity, self._friction(v))
 
-    def chain_inertia(self, q):
-        return self.nominal_.chain_inertia(q)
+    def _mass_matrix(self, q, robot=None):
+        return self.robot.mass_matrix(q)
+
+    def _chain_inertia(self, q, robot=None):
+        return self.robot.chain_inertia(q)
 
     def parameter_count(self) -> int:
         return 2 * self.robot.n_actuated
 
-    def save(self, folder: Path) -> Path:
-        folder.mkdir(parents=True, exist_ok=True)
-        torch.save(self.params_.state_dict(), folder / "weights.pt")
-        (folder / "settings.json").write_text(json.dumps({"init": self.init, "training": self.training.to_dict()}))
-        return folder
+    def _write_state(self, folder: Path) -> None:
+        torch.save(self.params_.state_dict(), folder / self.weights_file)
 
-    @classmethod
-    def load(cls, folder: Path, robot: RobotModel) -> "LearnedFriction":
-        s = json.loads((folder / "settings.json").read_text())
-        m = cls(robot, init=s["init"], training=TrainingConfig.from_dict(s["training"]))
-        m.nominal_ = NominalModel(robot)
-        state = torch.load(folder / "weights.pt")
-        m.params_ = torch.nn.ParameterDict({k: torch.nn.Parameter(v) for k, v in state.items()})
-        m.fitted_ = True
-        return m
+    def _read_state(self, folder: Path, meta: dict) -> None:
+        state = torch.load(folder / self.weights_file, weights_only=True)
+        self.params_ = torch.nn.ParameterDict({k: torch.nn.Parameter(v) for k, v in state.items()})
 
 
 @pytest.fixture(autouse=True)
@@ -98,22 +100,23 @@ def only_our_commands(monkeypatch):
 
 
 @pytest.fixture
-def registry(monkeypatch):
-    reg = dict(getattr(models, "MODELS", {}) or {})
-    reg["test_friction"] = LearnedFriction
-    monkeypatch.setattr(models, "MODELS", reg, raising=False)
-    return reg
+def with_test_family(monkeypatch):
+    """The registry with the stand-in family added (still lazy for the others)."""
+    monkeypatch.setattr(registry, "MODELS", ChainMap({"test_friction": LearnedFriction}, registry.MODELS))
+
+
+TRUE_SPEC = {"robot": ROBOT, "seed": 0, "bounds": {"mass": 0.0, "com": 0.0, "inertia": 0.0},
+             "coulomb": [0.5, 0.4, 0.3, 0.3, 0.2, 0.2, 0.1], "viscous": [0.2, 0.2, 0.1, 0.1, 0.05, 0.05, 0.02]}
 
 
 @pytest.fixture(scope="module")
 def true_panda():
     # CAD bodies (zero perturbation): the only unknown is the friction, which the stand-in can recover
-    return make_true_robot(RobotModel.from_name(ROBOT), seed=0, bounds=PerturbationBounds(0.0, 0.0, 0.0), coulomb=[0.5, 0.4, 0.3, 0.3, 0.2, 0.2, 0.1],
-                           viscous=[0.2, 0.2, 0.1, 0.1, 0.05, 0.05, 0.02])
+    return TrueRobotSpec.from_dict(TRUE_SPEC).build()
 
 
 def write_data(path: Path, robot, n_traj: int, seed: int, n: int = 60) -> Path:
-    """Random states; torques of the robot (a RobotModel or a TrueRobot with friction)."""
+    """Random states; torques of the robot (a RobotModel or a TrueRobot with friction, recorded as the truth)."""
     rng = np.random.default_rng(seed)
     rm = getattr(robot, "robot", robot)
     q = rm.random_configurations(n * n_traj, rng)
@@ -121,8 +124,9 @@ def write_data(path: Path, robot, n_traj: int, seed: int, n: int = 60) -> Path:
     a = rng.standard_normal((n * n_traj, rm.nv))
     tau = robot.generalized_forces(q, v, a) if hasattr(robot, "generalized_forces") else rm.rnea(q, v, a)
     t = np.tile(np.arange(n) * 0.01, n_traj)
-    return TrajectoryDataset(t=t, q=q, v=v, a=a, tau=tau, robot=rm.name,
-                             trajectory=np.repeat(np.arange(n_traj), n)).save(path)
+    meta = {CONTACT_FREE_KEY: True, **(truth_metadata(robot) if hasattr(robot, "generalized_forces") else {})}
+    return TrajectoryDataset(t=t, q=q, v=v, a=a, tau=tau, robot=rm.name, trajectory=np.repeat(np.arange(n_traj), n),
+                             metadata=meta).save(path)
 
 
 def training_dict(**over):
@@ -138,22 +142,25 @@ def write_config(tmp_path: Path, cfg: dict) -> Path:
 
 
 def test_nominal_family_train_and_evaluate(tmp_path, true_panda):
-    write_data(tmp_path / "train.npz", true_panda, 2, seed=1)
+    train_file = write_data(tmp_path / "train.npz", true_panda, 2, seed=1)
     test_file = write_data(tmp_path / "test.npz", true_panda, 1, seed=2)
     cfg = {"model": {"family": "nominal", "settings": {}}, "robot": ROBOT,
-           "data": {"train": ["train.npz"], "val": None}, "training": None, "output": "out"}
+           "data": {"train": ["train.npz"], "val": None}, "output": "out"}
     assert main(["train", "--config", str(write_config(tmp_path, cfg))]) == 0
-    assert json.loads((tmp_path / "out" / "config.json").read_text())["output"] == str(tmp_path / "out")
+    written = json.loads((tmp_path / "out" / "config.json").read_text())
+    assert written["output"] == str(tmp_path / "out") and written["training"] is None
+    assert written["model"]["settings"] == {"coulomb": None, "viscous": None, "fit_friction": False}
     assert main(["evaluate", "--model", str(tmp_path / "out"), "--data", str(test_file)]) == 0
     metrics = json.loads((tmp_path / "out" / "metrics_test.json").read_text())
     ds = TrajectoryDataset.load(test_file)
-    pred = NominalModel(RobotModel.from_name(ROBOT)).predict(ds.q, ds.v, ds.a)
+    pred = NominalModel(RobotModel.from_name(ROBOT)).fit(TrajectoryDataset.load(train_file)).predict(ds.q, ds.v, ds.a)
     manual = np.mean((ds.tau - pred) ** 2, axis=0) / np.var(ds.tau, axis=0)
     np.testing.assert_allclose(metrics["nmse_per_joint"], manual, rtol=1e-12)
     assert metrics["decomposition"] == {} and metrics["chain_mass"] is None
+    assert isinstance(load(tmp_path / "out" / "model"), NominalModel)
 
 
-def test_learned_family_recovers_friction_and_repeats_exactly(tmp_path, true_panda, registry):
+def test_learned_family_recovers_friction_and_repeats_exactly(tmp_path, true_panda, with_test_family):
     write_data(tmp_path / "train.npz", true_panda, 4, seed=1)
     write_data(tmp_path / "val.npz", true_panda, 1, seed=3)
     test_file = write_data(tmp_path / "test.npz", true_panda, 1, seed=2)
@@ -169,34 +176,51 @@ def test_learned_family_recovers_friction_and_repeats_exactly(tmp_path, true_pan
     np.testing.assert_allclose(wa["viscous"].numpy(), true_panda.viscous, rtol=0.02, atol=2e-3)
     history = json.loads((tmp_path / "run_a" / "history.json").read_text())
     assert len(history["val_loss"]) == history["epochs_run"] and (tmp_path / "run_a" / "ckpt.pt").exists()
-    spec = {"robot": ROBOT, "seed": 0, "bounds": {"mass": 0.1, "com": 0.01, "inertia": 0.1}, "armature": 0.0,
-            "coulomb": true_panda.coulomb.tolist(), "viscous": true_panda.viscous.tolist(), "payload": None}
+    # the truth as a spec file (perturbed, seed 0) and as the test data set itself (the old flag name too)
+    spec = dict(TRUE_SPEC, bounds={"mass": 0.1, "com": 0.01, "inertia": 0.1})
     (tmp_path / "true.json").write_text(json.dumps(spec))
     assert main(["evaluate", "--model", str(tmp_path / "run_a"), "--data", str(test_file),
                  "--true-robot", str(tmp_path / "true.json"), "--output", str(tmp_path / "m.json")]) == 0
+    assert main(["evaluate", "--model", str(tmp_path / "run_a"), "--data", str(test_file),
+                 "--true", str(test_file), "--output", str(tmp_path / "m_data.json")]) == 0
     m = json.loads((tmp_path / "m.json").read_text())
     assert m["parameter_count"] == 14 and m["family"] == "test_friction"
     test = TrajectoryDataset.load(test_file)
-    cad_mse = np.mean((test.tau - NominalModel(true_panda.cad).predict(test.q, test.v, test.a)) ** 2, axis=0)
+    cad_mse = np.mean((test.tau - true_panda.cad.rnea(test.q, test.v, test.a)) ** 2, axis=0)
     assert np.all(np.array(m["torque_mse_per_joint"]) < 1e-3 * cad_mse)
-    # chain masses against the (perturbed, seed 0) true robot of the spec: the model's are the CAD masses
-    perturbed = make_true_robot(RobotModel.from_name(ROBOT), seed=0)
+    # chain masses against the perturbed true robot of the spec: the model's are the CAD masses
+    perturbed = TrueRobotSpec.from_dict(spec).build()
     assert m["chain_mass"]["per_chain"]["arm"] == pytest.approx(
         abs(perturbed.cad.total_mass - perturbed.robot.total_mass), rel=1e-9)
+    # the data set's own truth is the unperturbed one: no mass error
+    m_data = json.loads((tmp_path / "m_data.json").read_text())
+    assert m_data["chain_mass"]["per_chain"]["arm"] == pytest.approx(0.0, abs=1e-12)
+    assert m_data["true_robot"]["spec"]["coulomb"] == TRUE_SPEC["coulomb"]
+
+
+def test_missing_training_keys_take_their_defaults(tmp_path, true_panda, with_test_family):
+    write_data(tmp_path / "train.npz", true_panda, 1, seed=1, n=20)
+    cfg = {"model": {"family": "test_friction"}, "robot": ROBOT, "data": {"train": "train.npz"},
+           "training": {"epochs": 1}, "output": "out"}
+    assert main(["train", "--config", str(write_config(tmp_path, cfg))]) == 0
+    written = json.loads((tmp_path / "out" / "config.json").read_text())
+    assert written["training"] == TrainingConfig(epochs=1).to_dict()
+    assert written["model"]["settings"] == {"init": 0.0} and written["data"]["val"] is None
 
 
 @pytest.mark.parametrize("mutate, message", [
-    (lambda c: c.update(extra=1), r"unknown keys \['extra'\]"),
+    (lambda c: c.update(extra=1), r"unknown keys \['extra'\] in config .*; valid keys: model, robot, data"),
     (lambda c: c.pop("output"), r"missing keys \['output'\]"),
-    (lambda c: c["training"].update(epoch=3), r"unknown keys \['epoch'\] in 'training'"),
-    (lambda c: c["training"].pop("seed"), r"missing keys \['seed'\] in 'training'"),
-    (lambda c: c["model"]["settings"].update(width=3), r"unknown settings \['width'\]"),
+    (lambda c: c["training"].update(epoch=3), r"unknown keys \['epoch'\] in 'training'; valid keys: epochs"),
+    (lambda c: c["model"]["settings"].update(width=3),
+     r"unknown keys \['width'\] in 'model.settings' of family 'test_friction'; valid keys: init"),
     (lambda c: c["model"].update(family="felan_x"), r"unknown model family 'felan_x'; valid model families: .*nominal"),
     (lambda c: c.update(robot="spot"), r"unknown robot 'spot'"),
+    (lambda c: c.update(robot={"urdf": "arm.urdf"}), r"'floating_base' must be true or false"),
     (lambda c: c["data"].update(train=["missing.npz"]), r"missing.npz does not exist"),
     (lambda c: c["training"].update(batch_size=0), r"batch_size"),
 ])
-def test_bad_configs_are_rejected(tmp_path, true_panda, registry, capsys, mutate, message):
+def test_bad_configs_are_rejected(tmp_path, true_panda, with_test_family, capsys, mutate, message):
     write_data(tmp_path / "train.npz", true_panda, 2, seed=1)
     cfg = {"model": {"family": "test_friction", "settings": {"init": 0.0}}, "robot": ROBOT,
            "data": {"train": ["train.npz"], "val": None}, "training": training_dict(epochs=1), "output": "out"}
@@ -204,7 +228,6 @@ def test_bad_configs_are_rejected(tmp_path, true_panda, registry, capsys, mutate
     assert main(["train", "--config", str(write_config(tmp_path, cfg))]) == 2
     err = capsys.readouterr().err
     assert "hybrid-felan train: error:" in err
-    import re
     assert re.search(message, err), err
 
 
@@ -213,19 +236,20 @@ def test_nominal_rejects_a_training_section(tmp_path, true_panda, capsys):
     cfg = {"model": {"family": "nominal", "settings": {}}, "robot": ROBOT,
            "data": {"train": ["train.npz"], "val": None}, "training": training_dict(), "output": "out"}
     assert main(["train", "--config", str(write_config(tmp_path, cfg))]) == 2
-    assert "learns nothing" in capsys.readouterr().err
+    assert "learns nothing by training" in capsys.readouterr().err
 
 
-def test_template_is_a_complete_config(tmp_path, registry, capsys):
+def test_template_is_a_complete_config(tmp_path, with_test_family, capsys):
     assert main(["train", "--template", "test_friction"]) == 0
     cfg = json.loads(capsys.readouterr().out)
     assert cfg["model"] == {"family": "test_friction", "settings": {"init": 0.0}}
     assert cfg["training"] == TrainingConfig().to_dict()
+    assert main(["train", "--template", "nominal"]) == 0
+    assert json.loads(capsys.readouterr().out)["training"] is None
 
 
 def test_registered_delan_family_round_trip(tmp_path, true_panda):
     """The real DeLaN family: train via the CLI, reload from the folder, evaluate; reload predicts the same."""
-    pytest.importorskip("hybrid_felan.models.delan")
     write_data(tmp_path / "train.npz", true_panda, 2, seed=1, n=40)
     test_file = write_data(tmp_path / "test.npz", true_panda, 1, seed=2, n=40)
     cfg = {"model": {"family": "delan", "settings": {"width": 8, "depth": 1, "seed": 0}}, "robot": ROBOT,
@@ -236,10 +260,10 @@ def test_registered_delan_family_round_trip(tmp_path, true_panda):
     metrics = json.loads((tmp_path / "delan" / "metrics_test.json").read_text())
     from hybrid_felan.tools.commands.evaluate import load_model
 
-    model, _ = load_model(tmp_path / "delan")
+    model = load_model(tmp_path / "delan")
+    assert model.settings.width == 8 and model.training.epochs == 2
     ds = TrajectoryDataset.load(test_file)
     pred = model.predict(ds.q, ds.v, ds.a)
     manual = np.mean((ds.tau - pred) ** 2, axis=0) / np.var(ds.tau, axis=0)
     np.testing.assert_allclose(metrics["nmse_per_joint"], manual, rtol=1e-10)
     assert metrics["parameter_count"] == sum(p.numel() for p in model.module_.parameters())
-    assert json.loads((tmp_path / "delan" / "train.json").read_text())["stopped_reason"] == "epochs"

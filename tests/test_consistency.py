@@ -181,19 +181,21 @@ def test_hard_cases_solved_exactly_without_fallback(gap):
 
 def test_fallback_to_proxsuite_solution_warns(monkeypatch):
     """If polishing never converges, proxsuite's own solution (to eps) is used, with a warning."""
-    from hybrid_felan.models import _consistency_core as core
+    import importlib
+
+    core = importlib.import_module("hybrid_felan.models._consistency_core")  # its documented test hook
 
     rng = np.random.default_rng(16)
     m, h, lo, hi = random_case(rng, 20, 5)
     exact = ChainConsistencyProjection(NAMES5, 0.5, total_mass=12.0)(m, h, lo, hi)
-    real = core._polish
+    real = core.polish_active_set
 
     def never(*args, **kwargs):
         out = list(real(*args, **kwargs))
         out[4] = np.zeros_like(out[4])  # "converged" flags
         return tuple(out)
 
-    monkeypatch.setattr(core, "_polish", never)
+    monkeypatch.setattr(core, "polish_active_set", never)
     proj = ChainConsistencyProjection(NAMES5, 0.5, total_mass=12.0)
     mm = m.clone().requires_grad_()
     with pytest.warns(RuntimeWarning, match="did not converge"):

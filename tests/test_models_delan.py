@@ -9,14 +9,14 @@ from torch.autograd.functional import jacobian
 
 from _model_data import one_torch_thread, random_state_dataset  # noqa: F401 (autouse fixture)
 from hybrid_felan.errors import ConfigError, NotFittedError
-from hybrid_felan.models import DeLaN
+from hybrid_felan.models import DeLaN, DeLaNSettings
 from hybrid_felan.models.delan import DeLaNNetwork
 from hybrid_felan.models.training import TrainingConfig
-from hybrid_felan.robots.true_robot import friction_torque
+from hybrid_felan.conventions import friction_torque
 
 
 def test_jvp_terms_equal_full_jacobian_float64(rng):
-    net = DeLaNNetwork(7, width=32, depth=2, friction=True, seed=3)
+    net = DeLaNNetwork(7, DeLaNSettings(width=32, depth=2, friction=True, seed=3))
     q, v, a = (torch.as_tensor(rng.standard_normal((4, 7))) for _ in range(3))
     out = net.terms(q, v, a)
     for b in range(4):
@@ -32,7 +32,7 @@ def test_jvp_terms_equal_full_jacobian_float64(rng):
 
 
 def test_mass_matrix_spd(rng):
-    net = DeLaNNetwork(7, width=64, depth=2, diag_eps=1e-3)
+    net = DeLaNNetwork(7, DeLaNSettings(width=64, depth=2, diag_eps=1e-3))
     with torch.no_grad():
         H = net.mass_matrix(torch.as_tensor(rng.uniform(-3, 3, (1000, 7))))
     assert torch.equal(H, H.transpose(1, 2))
@@ -46,8 +46,9 @@ def test_fit_learns_panda_dynamics_and_repeats(robots, rng):
     cfg = TrainingConfig(epochs=15, batch_size=128, lr=3e-3, seed=5)
     with pytest.raises(NotFittedError):
         DeLaN(robot).predict(train.q, train.v, train.a)
-    a = DeLaN(robot, width=32, depth=2, friction=True, energy_loss=1.0, seed=1, training=cfg).fit(train)
-    b = DeLaN(robot, width=32, depth=2, friction=True, energy_loss=1.0, seed=1, training=cfg).fit(train)
+    settings = DeLaNSettings(width=32, depth=2, friction=True, energy_loss=1.0, seed=1)
+    a = DeLaN(robot, settings, training=cfg).fit(train)
+    b = DeLaN(robot, settings, training=cfg).fit(train)
     for (ka, pa), (kb, pb) in zip(a.module_.state_dict().items(), b.module_.state_dict().items()):
         assert torch.equal(pa, pb), ka
     h = a.history_
@@ -61,7 +62,26 @@ def test_fit_learns_panda_dynamics_and_repeats(robots, rng):
 def test_settings_are_checked(robots):
     with pytest.raises(ConfigError, match="fixed-base"):
         DeLaN(robots["b1"])
-    with pytest.raises(ConfigError):
+    with pytest.raises(ConfigError, match="needs a robot or DeLaNSettings.n_dof"):
         DeLaN()
-    model = DeLaN(n_dof=2)
-    assert model.n_dof == 2 and model.robot is None
+    with pytest.raises(ConfigError, match="n_dof=3 contradicts robot panda"):
+        DeLaN(robots["panda"], DeLaNSettings(n_dof=3))
+    with pytest.raises(ConfigError, match="activation 'gelu' is unknown; valid activations: softplus"):
+        DeLaNSettings(activation="gelu")
+    model = DeLaN(None, DeLaNSettings(n_dof=2))
+    assert model.n_dof == 2 and model.robot is None and (model.nq, model.nv) == (2, 2)
+
+
+def test_robot_free_delan_fits_and_round_trips(rng, tmp_path):
+    """A DeLaN on a bare ``n_dof`` (no RobotModel): the reference 2-DOF data's case."""
+    from hybrid_felan.data import TrajectoryDataset
+    from hybrid_felan.models import load
+
+    n = 64
+    q, v, a = (rng.standard_normal((n, 2)) for _ in range(3))
+    data = TrajectoryDataset(t=0.01 * np.arange(n), q=q, v=v, a=a, tau=q + a, robot="two_link",
+                             trajectory=np.zeros(n, dtype=int))
+    model = DeLaN(None, DeLaNSettings(n_dof=2, width=8), training=TrainingConfig(epochs=1, batch_size=32)).fit(data)
+    back = load(model.save(tmp_path / "m"))
+    assert back.robot is None and back.n_dof == 2
+    np.testing.assert_array_equal(back.predict(q, v, a), model.predict(q, v, a))

@@ -11,15 +11,16 @@ from torch.autograd.functional import jacobian
 from _model_data import cross_chain_mask, one_torch_thread, random_state_dataset  # noqa: F401 (autouse fixture)
 from hybrid_felan.data import DatasetCollection
 from hybrid_felan.errors import ConfigError, NotFittedError
-from hybrid_felan.models import FeLaN, ModularFeLaN
+from hybrid_felan.models import FeLaN, FeLaNSettings, ModularFeLaN, ModularFeLaNSettings, load
 from hybrid_felan.models.felan import FeLaNNetwork, robot_layout
 from hybrid_felan.models.lagrangian import base_bias_force, spatial_inertia
 from hybrid_felan.models.training import TrainingConfig
 
 
 def _network(robot, modular, seed=0, diag_eps=1e-4):
-    net = FeLaNNetwork([robot_layout(robot)], modular=modular, width=16, depth=2, w_m=1e-3, seed=seed,
-                       total_mass_guess=robot.total_mass, diag_eps=diag_eps, armature=modular)
+    common = dict(width=16, depth=2, seed=seed, total_mass_guess=robot.total_mass, diag_eps=diag_eps)
+    settings = ModularFeLaNSettings(w_m=1e-3, **common) if modular else FeLaNSettings(**common)
+    net = FeLaNNetwork([robot_layout(robot)], settings)
     if modular:  # a visible per-robot armature (the modular default), so the factor has to fold it in
         with torch.no_grad():
             net.robots[robot.name].armature_raw.fill_(-2.0)
@@ -68,8 +69,7 @@ def test_jvp_coriolis_equals_full_jacobian(robots, rng, modular):
 
 def test_modular_composite_is_the_sum_of_chains(robots, rng):
     robot = robots["b1_z1"]
-    model = ModularFeLaN(robot, seed=3, total_mass_guess=robot.total_mass)
-    model.fitted_ = True  # untrained weights are fine for structural checks
+    model = _untrained(ModularFeLaN(robot, ModularFeLaNSettings(seed=3, total_mass_guess=robot.total_mass)), rng)
     q = robot.random_configurations(4, rng)
     ci = model.chain_inertia(q)
     assert set(ci) == {"base", *[c.name for c in robot.chains]}
@@ -152,16 +152,23 @@ def _quick(epochs=2, seed=0):
     return TrainingConfig(epochs=epochs, batch_size=128, lr=3e-3, seed=seed)
 
 
+def _untrained(model, rng):
+    """``model`` fitted for zero epochs: its seeded initial weights (structural checks need no training)."""
+    model.training = TrainingConfig(epochs=0)
+    return model.fit(random_state_dataset(model.robots[0], 8, rng))
+
+
 def test_fit_same_seed_same_weights_and_unfitted_raises(robots, rng):
     robot = robots["b1"]
     data = random_state_dataset(robot, 256, rng)
     with pytest.raises(NotFittedError):
         ModularFeLaN(robot).predict(data.q, data.v, data.a)
-    a = ModularFeLaN(robot, seed=1, training=_quick(), total_mass_guess=50.0).fit(data)
-    b = ModularFeLaN(robot, seed=1, training=_quick(), total_mass_guess=50.0).fit(data)
+    settings = ModularFeLaNSettings(seed=1, total_mass_guess=50.0)
+    a = ModularFeLaN(robot, settings, training=_quick()).fit(data)
+    b = ModularFeLaN(robot, settings, training=_quick()).fit(data)
     for (ka, pa), (kb, pb) in zip(a.module_.state_dict().items(), b.module_.state_dict().items()):
         assert ka == kb and torch.equal(pa, pb), ka
-    c = ModularFeLaN(robot, seed=2, training=_quick(), total_mass_guess=50.0)
+    c = _untrained(ModularFeLaN(robot, settings.replace(seed=2)), rng)
     assert not torch.equal(c.module_.chain_nets["FL"].layers[0].weight, a.module_.chain_nets["FL"].layers[0].weight)
     assert a.history_.epochs_run == 2
     assert a.history_.train_loss[-1] < a.history_.train_loss[0]
@@ -172,15 +179,15 @@ def test_fit_same_seed_same_weights_and_unfitted_raises(robots, rng):
 def test_chain_reuse_b1_to_b1_z1(robots, rng, tmp_path):
     """Leg chains trained on b1 load into a b1_z1 model; only the arm trains there."""
     b1, b1_z1 = robots["b1"], robots["b1_z1"]
-    src = ModularFeLaN(b1, seed=4, training=_quick(1), total_mass_guess=50.0)
+    src = ModularFeLaN(b1, ModularFeLaNSettings(seed=4, total_mass_guess=50.0), training=_quick(1))
     src.fit(random_state_dataset(b1, 128, rng))
     src.save(tmp_path / "b1")
     legs = ("FL", "FR", "RL", "RR")
-    dst = ModularFeLaN(b1_z1, seed=9, training=_quick(2), total_mass_guess=55.0, freeze_chains=legs)
-    dst.load_chains(tmp_path / "b1")
-    assert set(dst.loaded_chains_) == set(legs)
-    arm_before = dst.module_.chain_nets["arm"].layers[0].weight.clone()
+    settings = ModularFeLaNSettings(seed=9, total_mass_guess=55.0, freeze_chains=legs, chains_from=str(tmp_path / "b1"))
+    arm_before = _untrained(ModularFeLaN(b1_z1, settings), rng).module_.chain_nets["arm"].layers[0].weight.clone()
+    dst = ModularFeLaN(b1_z1, settings, training=_quick(2))
     dst.fit(random_state_dataset(b1_z1, 128, rng))
+    assert set(dst.loaded_chains_) == set(legs)
     for leg in legs:
         for p_src, p_dst in zip(src.module_.chain_nets[leg].parameters(), dst.module_.chain_nets[leg].parameters()):
             assert torch.equal(p_src, p_dst)
@@ -196,40 +203,49 @@ def test_chain_reuse_b1_to_b1_z1(robots, rng, tmp_path):
     a2 = np.diag(dst.module_.robots["b1_z1"].armature.detach().numpy()[:12])
     np.testing.assert_allclose(H1[:, 6:, 6:] - a1, H2[:, 6:18, 6:18] - a2, rtol=0, atol=1e-15)
     with pytest.raises(ConfigError, match="valid chains"):
-        ModularFeLaN(b1, freeze_chains=("tail",))
+        ModularFeLaN(b1, ModularFeLaNSettings(freeze_chains=("tail",)))
+    with pytest.raises(ConfigError, match="is not a saved model folder"):
+        ModularFeLaN(b1, ModularFeLaNSettings(chains_from=str(tmp_path)), training=_quick(1)).fit(
+            random_state_dataset(b1, 16, rng))
 
 
 def test_multi_robot_modular_shares_leg_networks(robots, rng):
     b1, b1_z1 = robots["b1"], robots["b1_z1"]
     data = DatasetCollection((random_state_dataset(b1, 96, rng), random_state_dataset(b1_z1, 96, rng)))
-    model = ModularFeLaN([b1, b1_z1], w_m=1e-3, seed=0, training=_quick(1), total_mass_guess=50.0).fit(data)
+    model = ModularFeLaN([b1, b1_z1], ModularFeLaNSettings(w_m=1e-3, seed=0, total_mass_guess=50.0),
+                         training=_quick(1)).fit(data)
     assert set(model.module_.chain_nets) == {"FL", "FR", "RL", "RR", "arm"}
     assert set(model.module_.robots) == {"b1", "b1_z1"}
     assert model.history_.logs[0]["mass"] > 0
-    d1 = model.decompose(data["b1"].q, data["b1"].v, data["b1"].a)
-    d2 = model.decompose(data["b1_z1"].q, data["b1_z1"].v, data["b1_z1"].a)
+    d1 = model.for_robot("b1").decompose(data["b1"].q, data["b1"].v, data["b1"].a)
+    d2 = model.for_robot("b1_z1").decompose(data["b1_z1"].q, data["b1_z1"].v, data["b1_z1"].a)
+    with pytest.raises(ConfigError, match="use for_robot"):
+        model.predict(data["b1"].q, data["b1"].v, data["b1"].a)
     assert d1.total.shape == (96, 18) and d2.total.shape == (96, 24)
     # the original FeLaN is one robot only
     with pytest.raises(ConfigError):
-        FeLaNNetwork([robot_layout(b1), robot_layout(b1_z1)], modular=False)
-    felan = FeLaN(b1, training=_quick(1), total_mass_guess=50.0).fit(data["b1"])
+        FeLaNNetwork([robot_layout(b1), robot_layout(b1_z1)], FeLaNSettings())
+    with pytest.raises(ConfigError, match="one robot only"):
+        FeLaN((b1, b1_z1))
+    felan = FeLaN(b1, FeLaNSettings(total_mass_guess=50.0), training=_quick(1)).fit(data["b1"])
     assert set(felan.chain_inertia(b1.neutral())) == {"total"}
 
 
 def test_save_load_roundtrip(robots, rng, tmp_path):
     robot = robots["b1"]
-    model = FeLaN(robot, seed=2, training=_quick(1), total_mass_guess=50.0).fit(random_state_dataset(robot, 64, rng))
+    model = FeLaN(robot, FeLaNSettings(seed=2, total_mass_guess=50.0), training=_quick(1))
+    model.fit(random_state_dataset(robot, 64, rng))
     model.save(tmp_path / "m")
-    other = FeLaN(robot, seed=99).load_weights(tmp_path / "m")
+    again = load(tmp_path / "m")
+    assert isinstance(again, FeLaN) and again.settings.seed == 2 and again.is_fitted
+    assert again.training == model.training
     q = robot.random_configurations(3, rng)
-    np.testing.assert_array_equal(model.mass_matrix(q), other.mass_matrix(q))
-    again = FeLaN.load(tmp_path / "m", robot)
-    assert again.seed == 2 and again.is_fitted
     np.testing.assert_array_equal(model.mass_matrix(q), again.mass_matrix(q))
-    with pytest.raises(ConfigError, match="saved for robots"):
-        FeLaN.load(tmp_path / "m", robots["b1_z1"])
-    with pytest.raises(ConfigError, match="not a ModularFeLaN"):
-        ModularFeLaN.load(tmp_path / "m", robot)
+    (tmp_path / "m" / "weights.pt").unlink()
+    with pytest.raises(ConfigError, match="no weights file"):
+        load(tmp_path / "m")
+    with pytest.raises(ConfigError, match="no saved model"):
+        load(tmp_path / "nothing")
 
 
 def _rotational_schur(M: np.ndarray, AtA: np.ndarray) -> np.ndarray:
@@ -269,8 +285,8 @@ def test_chain_schur_complement_forms(robots, rng, form):
         gaps += [_triangle_gap(_rotational_schur(M[b], AtA[b])) for b in range(len(q))]
     assert min(gaps) < -1e-3  # kg·m²: not representable by the inertia form
     # the model's chains: PSD Schur complements of the requested form
-    model = ModularFeLaN(robot, seed=1, total_mass_guess=robot.total_mass, schur_form=form)
-    model.fitted_ = True
+    model = _untrained(ModularFeLaN(robot, ModularFeLaNSettings(seed=1, total_mass_guess=robot.total_mass,
+                                                                schur_form=form)), rng)
     with torch.no_grad():
         t = model.module_.composite_terms("b1", torch.as_tensor(q[:, 7:]))
     for name, d in t["chains"].items():
@@ -282,7 +298,7 @@ def test_chain_schur_complement_forms(robots, rng, form):
             if form == "inertia":
                 assert _triangle_gap(P) > -1e-10
     with pytest.raises(ConfigError, match="schur_form"):
-        ModularFeLaN(robot, schur_form="diagonal")
+        ModularFeLaNSettings(schur_form="diagonal")
 
 
 def _spatial(m, h, inertia):

@@ -7,8 +7,8 @@ import pinocchio as pin
 import pytest
 
 from hybrid_felan.errors import ConfigError, SimulationError
-from hybrid_felan.robots import make_true_robot
-from hybrid_felan.robots.true_robot import friction_torque
+from hybrid_felan.conventions import friction_torque
+from hybrid_felan.sim.true_robot import make_true_robot
 from hybrid_felan.sim import ExcitationConfig, MultisineTrajectory, draw_multisine, get_scenario, simulate_excitation
 from hybrid_felan.sim.excitation import ACCELERATION_LIMITS, joint_limits
 
@@ -110,7 +110,7 @@ def test_floating_base_fixture_wrench(robots):
 
 
 def test_config_errors(robots):
-    with pytest.raises(ConfigError, match="valid ExcitationConfig keys"):
+    with pytest.raises(ConfigError, match=r"unknown keys \[.samples.\] in ExcitationConfig; valid keys: n_samples"):
         ExcitationConfig.from_dict({"n_samples": 10, "samples": 3})
     with pytest.raises(ConfigError, match="limit_scale"):
         ExcitationConfig(limit_scale=1.5)

@@ -8,8 +8,8 @@ import pytest
 
 from hybrid_felan.conventions import GRAVITY
 from hybrid_felan.errors import ConfigError, SimulationError
-from hybrid_felan.robots import make_true_robot
-from hybrid_felan.robots.true_robot import friction_torque
+from hybrid_felan.conventions import friction_torque
+from hybrid_felan.sim.true_robot import make_true_robot
 from hybrid_felan.sim import FreeFloatingConfig, get_scenario, simulate_free_floating
 
 
@@ -88,7 +88,7 @@ def test_deterministic_and_integrators_agree(b1_true, controller):
 def test_errors(robots):
     with pytest.raises(SimulationError, match="fixed base"):
         simulate_free_floating(robots["panda"], FreeFloatingConfig(duration=0.01))
-    with pytest.raises(ConfigError, match="valid FreeFloatingConfig keys"):
+    with pytest.raises(ConfigError, match=r"unknown keys \[.gain.\] in FreeFloatingConfig; valid keys: "):
         FreeFloatingConfig.from_dict({"duration": 1.0, "gain": 3})
     with pytest.raises(ConfigError, match="integrator"):
         FreeFloatingConfig(integrator="euler")

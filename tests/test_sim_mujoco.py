@@ -18,7 +18,8 @@ import pinocchio as pin
 import pytest
 
 from hybrid_felan.errors import ConfigError, RobotModelError, SimulationError
-from hybrid_felan.robots import Payload, PerturbationBounds, RobotModel, make_true_robot
+from hybrid_felan.robots import RobotModel
+from hybrid_felan.sim.true_robot import Payload, PerturbationBounds, make_true_robot
 from hybrid_felan.sim.excitation import decomposition_truth
 from hybrid_felan.sim.contact import ContactSimConfig, simulate_contact, stance_configuration
 from hybrid_felan.sim.mujoco_model import build_mujoco_model, foot_geometries

@@ -157,8 +157,8 @@ def test_float32_dtype():
 
 
 def test_config_rejects_unknown_and_bad_values():
-    with pytest.raises(ConfigError, match="unknown training config keys \\['epoch'\\]"):
-        TrainingConfig.from_dict({"epoch": 3})
+    with pytest.raises(ConfigError, match=r"unknown keys \['epoch'\] in training; valid keys: epochs, batch_size"):
+        TrainingConfig.from_dict({"epoch": 3}, where="training")
     with pytest.raises(ConfigError, match="batch_size"):
         TrainingConfig(batch_size=0)
     with pytest.raises(ConfigError, match="lr_schedule"):
@@ -167,8 +167,11 @@ def test_config_rejects_unknown_and_bad_values():
         TrainingConfig(dtype="float16")
     with pytest.raises(ConfigError, match="resume"):
         TrainingConfig(resume=True)
-    cfg = TrainingConfig.from_dict({"epochs": 3, "lr": 0.1})
+    cfg = TrainingConfig.from_dict({"epochs": 3, "lr": 0.1})  # missing keys take their defaults
+    assert cfg == TrainingConfig(epochs=3, lr=0.1)
     assert TrainingConfig.from_dict(cfg.to_dict()) == cfg
+    with pytest.raises(ConfigError, match="unknown keys \\['epoch'\\]"):
+        cfg.replace(epoch=2)
 
 
 def test_ragged_data_raise():

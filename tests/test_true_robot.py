@@ -6,7 +6,8 @@ import pytest
 
 from hybrid_felan.conventions import mass_com_inertia_from_parameters, pseudo_inertia
 from hybrid_felan.errors import RobotModelError
-from hybrid_felan.robots import Payload, PerturbationBounds, friction_torque, make_true_robot
+from hybrid_felan.conventions import friction_torque
+from hybrid_felan.sim.true_robot import Payload, PerturbationBounds, as_true_robot, make_true_robot
 
 
 @pytest.mark.parametrize("name", ["panda", "b1_z1", "anymal_kinova"])
@@ -91,8 +92,6 @@ def test_floating_base_friction_only_on_joints(robots, rng):
 
 
 def test_as_true_robot(robots):
-    from hybrid_felan.robots import as_true_robot
-
     cad = robots["go2"]
     exact = as_true_robot(cad)
     np.testing.assert_allclose(exact.true_parameters(), cad.inertial_parameters(), rtol=1e-12, atol=1e-14)
@@ -133,3 +132,119 @@ def test_design_and_unit_error_shared_by_sibling_robots(robots):
     np.testing.assert_array_equal(again.true_parameters(), b1.true_parameters())
     with pytest.raises(RobotModelError, match="design_seed"):
         make_true_robot(robots["b1"], seed=1, unit_bounds=unit)
+
+
+# ----------------------------------------------------------------------------- the spec
+def _full_spec():
+    from hybrid_felan.sim.true_robot import TrueRobotSpec
+
+    return TrueRobotSpec(
+        robot="b1_z1", seed=3, bounds=PerturbationBounds(mass=0.05, com=0.005, inertia=0.05),
+        payload=Payload("gripperStator", 0.7, (0.0, 0.01, 0.05)), armature=0.01, coulomb=tuple([0.1] * 18),
+        viscous=0.02, perturb_bodies=("root_joint", "joint1"), design_seed=7,
+        unit_bounds=PerturbationBounds(0.01, 0.001, 0.01),
+    )
+
+
+def test_true_robot_spec_round_trips_through_json(robots):
+    import json
+
+    from hybrid_felan.sim.true_robot import TrueRobotSpec
+
+    spec = _full_spec()
+    back = TrueRobotSpec.from_dict(json.loads(json.dumps(spec.to_dict())))
+    assert back == spec
+    a, b = spec.build(robots["b1_z1"]), back.build()
+    assert b.spec == spec and b.payload == spec.payload
+    np.testing.assert_array_equal(a.true_parameters(), b.true_parameters())
+    np.testing.assert_array_equal(a.coulomb, np.full(18, 0.1))
+    # the same draws as make_true_robot with the same arguments
+    direct = make_true_robot(robots["b1_z1"], seed=3, bounds=spec.bounds, payload=spec.payload, armature=0.01,
+                             coulomb=0.1, viscous=0.02, perturb_bodies=("root_joint", "joint1"), design_seed=7,
+                             unit_bounds=spec.unit_bounds)
+    np.testing.assert_array_equal(direct.true_parameters(), a.true_parameters())
+    # a robot given by its URDF round-trips too
+    urdf = TrueRobotSpec(robot={"urdf": str(robots["z1"].urdf_path), "floating_base": False,
+                                "locked_joints": ["jointGripper"], "name": "z1"}, seed=1)
+    again = TrueRobotSpec.from_dict(json.loads(json.dumps(urdf.to_dict())))
+    assert again == urdf and again.build().robot.nv == robots["z1"].nv
+    assert spec.to_dict()["robot"] == "b1_z1"  # a catalogue robot is written by its name
+
+
+def test_true_robot_spec_errors(robots):
+    from hybrid_felan.errors import ConfigError
+    from hybrid_felan.sim.true_robot import TrueRobotSpec
+
+    with pytest.raises(ConfigError, match=r"unknown keys \['mass'\] in true_robot"):
+        TrueRobotSpec.from_dict({"robot": "panda", "mass": 1.0})
+    with pytest.raises(ConfigError, match=r"unknown keys \['radius'\] in true_robot.payload"):
+        TrueRobotSpec.from_dict({"robot": "panda", "payload": {"frame": "panda_link8", "mass": 1.0,
+                                                               "com": [0, 0, 0], "radius": 1}})
+    with pytest.raises(ConfigError, match="missing keys"):
+        TrueRobotSpec.from_dict({"seed": 1})
+    with pytest.raises(ConfigError, match="floating_base"):
+        TrueRobotSpec.from_dict({"robot": {"urdf": "x.urdf"}})
+    with pytest.raises(ConfigError, match="true_robot.robot"):
+        TrueRobotSpec(robot=3)
+    with pytest.raises(RobotModelError, match="of robot 'panda', not of 'z1'"):
+        TrueRobotSpec(robot="panda").build(robots["z1"])
+
+
+def test_simulated_data_set_rebuilds_its_true_robot(tmp_path, robots):
+    """simulate -> true_robot_from_dataset: the rebuilt truth gives the data set's torques (rnea + friction)."""
+    import dataclasses
+
+    from hybrid_felan.data import TrajectoryDataset
+    from hybrid_felan.errors import DatasetError
+    from hybrid_felan.sim.true_robot import true_robot_from_dataset
+    from hybrid_felan.tools.cli import main
+
+    out = tmp_path / "panda.npz"
+    assert main(["simulate", "--robot", "panda", "--scenario", "excitation", "--samples", "80", "--seed", "5",
+                 "--coulomb", "0.2", "--viscous", "0.05", "--armature", "0.01", "--payload-mass", "0.8",
+                 "--no-progress", "--out", str(out)]) == 0
+    data = TrajectoryDataset.load(out)
+    true = true_robot_from_dataset(out)
+    assert true_robot_from_dataset(data).spec == true.spec and true.payload.mass == 0.8
+    robot, va = true.robot, true.robot.actuated_v_slice
+    target = robot.rnea(data.q, data.v, data.a)
+    target[:, va] += true.friction(data.v)
+    np.testing.assert_allclose(target, data.extras["tau_noiseless"], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(true.true_parameters(), data.metadata["simulate"]["true_robot"]["parameters"],
+                               rtol=0, atol=0)
+    # an independent check of the friction part: the law with the spec's own numbers
+    tau_rigid = robot.rnea(data.q, data.v, data.a)[:, va]
+    np.testing.assert_allclose(data.extras["tau_noiseless"][:, va] - tau_rigid,
+                               0.2 * np.tanh(data.v[:, va] / 1e-2) + 0.05 * data.v[:, va], atol=1e-9)
+    with pytest.raises(DatasetError, match="records no true-robot spec"):
+        true_robot_from_dataset(dataclasses.replace(data, metadata={}))
+    other = {**data.metadata, "true_robot_spec": {**data.metadata["true_robot_spec"], "robot": "z1"}}
+    with pytest.raises(DatasetError, match="of robot 'panda' but its true-robot spec builds 'z1'"):
+        true_robot_from_dataset(dataclasses.replace(data, metadata=other))
+
+
+def test_free_floating_data_set_records_its_spec(robots):
+    from hybrid_felan.sim import FreeFloatingConfig, simulate_free_floating
+    from hybrid_felan.sim.true_robot import TrueRobotSpec, true_robot_from_dataset
+
+    spec = TrueRobotSpec(robot="b1", seed=2, coulomb=0.1, viscous=0.05)
+    data = simulate_free_floating(spec.build(robots["b1"]), FreeFloatingConfig(duration=0.05, seed=1), progress=False)
+    assert data.metadata["true_robot_spec"] == spec.to_dict()
+    true = true_robot_from_dataset(data)
+    np.testing.assert_allclose(true.generalized_forces(data.q, data.v, data.a),
+                               spec.build(robots["b1"]).generalized_forces(data.q, data.v, data.a), rtol=0, atol=0)
+
+
+def test_contact_data_set_rebuilds_its_true_robot(robots):
+    """MuJoCo contact data: the rebuilt truth has the simulated bodies and friction (the recorded extras)."""
+    pytest.importorskip("mujoco")
+    from hybrid_felan.sim.contact import ContactSimConfig, simulate_contact
+    from hybrid_felan.sim.true_robot import TrueRobotSpec, true_robot_from_dataset
+
+    spec = TrueRobotSpec(robot="b1", seed=4, bounds=PerturbationBounds(0, 0, 0),
+                         payload=Payload("trunk", 1.5, (0.0, 0.0, 0.05)), coulomb=0.1, viscous=0.02)
+    data = simulate_contact(spec.build(robots["b1"]), ContactSimConfig(duration=0.1, settle=0.1, seed=1))
+    true = true_robot_from_dataset(data)
+    np.testing.assert_array_equal(true.true_parameters(), spec.build(robots["b1"]).true_parameters())
+    np.testing.assert_allclose(data.extras["friction"][:, 6:], true.friction(data.v), rtol=0, atol=1e-15)
+    np.testing.assert_allclose(true.robot.total_mass, robots["b1"].total_mass + 1.5, rtol=1e-12)

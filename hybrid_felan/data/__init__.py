@@ -1,15 +1,22 @@
-"""Data sets: validated trajectory arrays, collections over robots, loaders of the reference sets."""
+"""Data sets: validated trajectory arrays, collections over robots, the generalised-force target, loaders of the
+reference sets."""
 
+from .batch import as_batch
 from .decomposition import DECOMPOSITION_TERMS, TorqueDecomposition
 from .dataset import FORMAT_VERSION, DatasetCollection, TrajectoryDataset, concatenate
+from .target import (
+    CONTACT_FREE_KEY, GeneralizedForceTarget, contact_reachable_rows, generalized_force_target, is_contact_free,
+)
 from .loaders import (
     DELAN_TEST_CHARACTERS, PANDA_GAZ2019_DELAY, PANDA_GAZ2019_OMEGA_F, SARCOS_DT, delan_test_trajectories,
     fit_panda_gaz2019_delay, load_delan_character, load_panda_gaz2019, load_sarcos, panda_gaz2019_reference,
 )
 
 __all__ = [
-    "DECOMPOSITION_TERMS", "TorqueDecomposition",
+    "DECOMPOSITION_TERMS", "TorqueDecomposition", "as_batch",
     "FORMAT_VERSION", "DatasetCollection", "TrajectoryDataset", "concatenate",
+    "CONTACT_FREE_KEY", "GeneralizedForceTarget", "contact_reachable_rows", "generalized_force_target",
+    "is_contact_free",
     "DELAN_TEST_CHARACTERS", "PANDA_GAZ2019_DELAY", "PANDA_GAZ2019_OMEGA_F", "SARCOS_DT", "delan_test_trajectories",
     "fit_panda_gaz2019_delay", "load_delan_character", "load_panda_gaz2019", "load_sarcos", "panda_gaz2019_reference",
 ]

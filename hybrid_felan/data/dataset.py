@@ -43,11 +43,13 @@ class TrajectoryDataset:
     a : (N, nv)
         Generalised acceleration (derivative of ``v``).
     tau : (N, nv)
-        Generalised forces applied by the actuators (``Sᵀτ``: zero on an unactuated floating base), N·m.
+        Generalised forces applied by the actuators (``Sᵀτ``: zero on an unactuated floating base), N·m. The
+        whole applied generalised force, with pushes and contacts, is :func:`generalized_force_target`.
     robot : str
         Robot name (``RobotModel.name``).
     contact_forces : mapping frame name -> (N, 3) or (N, 6)
-        World-frame contact forces (or wrenches ``[f, m]``) on the robot, N / N·m.
+        World-frame contact forces (or wrenches ``[f, m]``) on the robot, N / N·m; when present, taken as all
+        the external contacts.
     trajectory : (N,) int
         Trajectory index of each sample (default: all 0).
     extras : mapping name -> (N, ...) array

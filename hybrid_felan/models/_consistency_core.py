@@ -25,7 +25,7 @@ turned into *equality rows* (always active, multiplier of free sign): a pinned C
 optimum are always linearly independent (both CoM rows of one coordinate cannot be active when
 ``lo < hi`` and ``m > 0``; all K mass rows with the total mass only in the pinned-mass case).
 
-Solution strategy: proxsuite (``proxqp.dense``) solves each infeasible sample to ``eps``; its active set
+Solution strategy: proxsuite (through :mod:`hybrid_felan.qp`) solves each infeasible sample to ``eps``; its active set
 is then *polished*: the equality-constrained KKT system at that active set is solved exactly (batched
 ``numpy.linalg.solve``) and the active set corrected by primal-dual active-set steps until the KKT
 conditions hold to rounding (primal slack ≥ −tol, multipliers ≥ −tol). The polished point satisfies
@@ -33,6 +33,9 @@ the active constraints to machine precision and is the point at which the exact 
 differentiation of the same KKT system) is taken. Samples that are already feasible are returned
 unchanged. ``method="active_set"`` starts the active-set steps from the rows violated by the raw
 input and calls proxsuite only for the samples on which they do not converge.
+
+Test hook: :func:`polish_active_set` is looked up at call time, so a test may replace it (``monkeypatch``)
+to exercise the fallback to proxsuite's own solution.
 """
 
 from __future__ import annotations
@@ -43,6 +46,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import ConfigError, HybridFelanError
+from ..qp import DenseQP, QPSettings
 
 __all__ = [
     "ConsistencyError",
@@ -54,10 +58,10 @@ __all__ = [
     "solve_projection",
     "projection_vjp",
     "project_numpy",
+    "polish_active_set",
 ]
 
 METHODS = ("proxsuite", "active_set")
-_INF = 1e20  # proxsuite's "no bound"
 
 
 class ConsistencyError(HybridFelanError, ValueError):
@@ -384,7 +388,7 @@ def _resolve_conflicts(spec, new, old, slack, nus, pairs):
             new[i, order[0]] = False
 
 
-def _polish(spec, xhat, G, b, act, tol_p, tol_d, equality, pairs):
+def polish_active_set(spec, xhat, G, b, act, tol_p, tol_d, equality, pairs):
     """Primal-dual active-set steps from ``act``; returns x, nu, mu, act, converged, steps.
 
     ``equality`` (B, r) rows are always active and their multipliers are not sign-tested; ``pairs``
@@ -423,31 +427,19 @@ def _polish(spec, xhat, G, b, act, tol_p, tol_d, equality, pairs):
 
 def _proxsuite_solve(spec, xhat_b, G_b, b_b, eq_b):
     """One sample with proxsuite's dense ProxQP; returns (x, z) or raises ConsistencyError."""
-    import proxsuite
-
     n, neq, r = spec.n_vars, spec.n_eq, G_b.shape[0]
     w = spec.w_diag
-    qp = proxsuite.proxqp.dense.QP(n, neq, r)
-    s = qp.settings
-    s.eps_abs = spec.eps
-    s.eps_rel = 0.0
-    s.max_iter = spec.max_iter
-    s.max_iter_in = spec.max_iter_in
-    s.eps_primal_inf = 1e-9
-    s.eps_dual_inf = 1e-9
-    s.verbose = False
     eq = {}
     if neq:
         a = np.zeros((1, n))
         a[0, :spec.n_chains] = 1.0
         eq = dict(A=a, b=np.array([spec.total_mass - spec.base_mass]))
-    qp.init(H=np.diag(w), g=-w * xhat_b, **eq, C=G_b, l=np.maximum(b_b, -_INF),
-            u=np.where(eq_b, b_b, _INF))
-    qp.solve()
-    status = qp.results.info.status
-    if status != proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED:
-        raise ConsistencyError(f"proxsuite did not solve the consistency QP ({status}) for raw input {xhat_b}")
-    return np.array(qp.results.x), np.array(qp.results.z)
+    settings = QPSettings(eps_abs=spec.eps, max_iter=spec.max_iter, max_iter_in=spec.max_iter_in)
+    result = DenseQP(n, neq, r, settings=settings).solve(np.diag(w), -w * xhat_b, **eq, C=G_b, l=b_b,
+                                                         u=np.where(eq_b, b_b, np.inf))
+    if not result.converged:
+        raise ConsistencyError(f"proxsuite did not solve the consistency QP ({result.status}) for raw input {xhat_b}")
+    return result.x, result.z
 
 
 def _heuristic_active_set(spec, xhat, G, b):
@@ -502,7 +494,7 @@ def solve_projection(spec: ProjectionSpec, xhat: np.ndarray, rows: ConstraintRow
     if idx.size:
         if spec.method == "active_set":
             start = _heuristic_active_set(spec, xhat[idx], G[idx], b[idx])
-            xs, nus, mus, act, conv, steps = _polish(spec, xhat[idx], G[idx], b[idx], start, tol_p[idx], tol_d[idx],
+            xs, nus, mus, act, conv, steps = polish_active_set(spec, xhat[idx], G[idx], b[idx], start, tol_p[idx], tol_d[idx],
                                                      eq_rows[idx], pairs)
             n_refine += steps
             redo = ~conv
@@ -531,13 +523,13 @@ def solve_projection(spec: ProjectionSpec, xhat: np.ndarray, rows: ConstraintRow
                 x_qp.append(xq)
                 nu_qp.append(np.where(eq_rows[i], -zq[:r], np.maximum(-zq[:r], 0.0)))  # proxsuite: z < 0 at l
             n_qp += sub.size
-            x2, nu2, mu2, act2, conv2, steps = _polish(spec, xhat[sub], G[sub], b[sub], np.array(starts),
+            x2, nu2, mu2, act2, conv2, steps = polish_active_set(spec, xhat[sub], G[sub], b[sub], np.array(starts),
                                                        tol_p[sub], tol_d[sub], eq_rows[sub], pairs)
             n_refine += steps
             if not conv2.all():  # second chance: from the cheap heuristic start
                 again = np.flatnonzero(~conv2)
                 s3 = sub[again]
-                x3, nu3, mu3, act3, conv3, steps = _polish(
+                x3, nu3, mu3, act3, conv3, steps = polish_active_set(
                     spec, xhat[s3], G[s3], b[s3], _heuristic_active_set(spec, xhat[s3], G[s3], b[s3]),
                     tol_p[s3], tol_d[s3], eq_rows[s3], pairs)
                 n_refine += steps

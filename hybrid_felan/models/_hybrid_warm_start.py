@@ -1,202 +1,163 @@
-"""Levenberg–Marquardt warm start of the hybrid's rigid-body corrections (``correction="parameters"``).
+"""Levenberg–Marquardt warm start of the hybrid's rigid-body corrections (θ, armature, friction).
 
-Before the networks are trained, the rigid-body part of the hybrid — the body coordinates ``θ`` (through
-the consistency projection), the learned armature and the joint friction — is fitted by a few damped
-Gauss-Newton steps on the training loss with the residual networks held at their initial output::
-
-    min_x  Σ ‖(rnea_CAD + Y(π̂(θ) − π_CAD) + Δa·q̈ + f(q̇) + r_res − τ) / σ‖² / count + ρ · mean θ²
-
-The prior term is linear in ``π̂``, so the Jacobian is ``Y ∂π̂/∂θ`` (``∂π̂/∂θ`` by reverse-mode through the
-QP, a few hundred backward passes of a small graph) plus closed forms for the armature and friction.
-Starting from CAD (``θ = 0``) with the ridge, directions the data do not excite stay at CAD — unlike
-Adam, whose sign-like early steps move every coordinate and leave the unidentified ones wherever they land.
+Before the networks train, ``scipy.optimize.least_squares`` minimises the model's own training residuals
+(:meth:`HybridNetwork.residuals`, whose squared norm is the loss) over the rigid-body variables, with the
+residual networks' forces held at their initial values. Its Jacobian comes from torch by the chain rule
+through :class:`RigidCorrection`: reverse mode through the consistency QP for the few corrected quantities
+(``∂c/∂x``), then one batched forward-mode pass of the residuals along those columns. Starting from CAD
+(``θ = 0``) with the ridge, directions the data do not excite stay at CAD.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import torch
+from scipy.optimize import least_squares
 from torch.autograd.functional import jacobian
 
-from ..robots.true_robot import COULOMB_VELOCITY_SCALE
-
-__all__ = ["warm_start_rigid"]
+__all__ = ["WarmStartResult", "warm_start_rigid"]
 
 
-def _sigmoid(x: torch.Tensor) -> torch.Tensor:
-    return torch.sigmoid(x)
+@dataclass(frozen=True)
+class WarmStartResult:
+    """What the warm start did.
+
+    Attributes
+    ----------
+    losses : loss ``|r|²`` at each Jacobian evaluation (the accepted iterates) and at the solution
+    n_samples : rows used
+    n_variables : rigid-body variables fitted
+    nfev, njev : residual and Jacobian evaluations
+    status, message : ``scipy.optimize.least_squares``'s
+    """
+
+    losses: tuple[float, ...]
+    n_samples: int
+    n_variables: int
+    nfev: int
+    njev: int
+    status: int
+    message: str
 
 
-def warm_start_rigid(module, data: dict, *, iterations: int = 25, max_samples: int = 4096, seed: int = 0) -> dict:
-    """Fit ``θ``, armature and friction of a parameter-correcting :class:`HybridNetwork` in place.
+def _subset(data: dict, max_samples: int, seed: int) -> dict:
+    """A seeded random subset of ``max_samples`` rows (all rows when there are fewer)."""
+    n = data["q"].shape[0]
+    if n <= max_samples:
+        return dict(data)
+    idx = torch.randperm(n, generator=torch.Generator().manual_seed(seed))[:max_samples]
+    return {k: (x[idx] if isinstance(x, torch.Tensor) and x.shape[:1] == (n,) else x) for k, x in data.items()}
+
+
+def _variables(module) -> dict[str, torch.nn.Parameter]:
+    """The trainable rigid-body parameters by state-dict name: θ of every body, armature, friction."""
+    params = dict(module.named_parameters())
+    names = list(module.theta_names())
+    for name, p in module.robots.items():
+        if p.armature_raw is not None:
+            names.append(f"robots.{name}.armature_raw")
+        if p.friction is not None:
+            names += [f"robots.{name}.friction.raw_coulomb", f"robots.{name}.friction.raw_viscous"]
+    return {n: params[n] for n in names if params[n].requires_grad}
+
+
+class _RigidProblem:
+    """The least-squares problem ``min_x |r(x)|²`` of the rigid-body variables ``x`` (flattened)."""
+
+    def __init__(self, module, batch: dict, variables: dict):
+        self.module, self.batch, self.variables = module, batch, variables
+        self.shapes = [(n, p.shape, p.numel()) for n, p in variables.items()]
+        with torch.no_grad():
+            self.fixed = module.network_forces(batch, create_graph=False)
+        self.losses: list[float] = []
+        self._last: tuple[np.ndarray, np.ndarray] | None = None
+        self.jac_x: np.ndarray | None = None
+
+    def x0(self) -> np.ndarray:
+        return torch.cat([p.detach().reshape(-1) for p in self.variables.values()]).numpy().copy()
+
+    def values(self, x: torch.Tensor) -> dict:
+        out, pos = {}, 0
+        for name, shape, size in self.shapes:
+            out[name] = x[pos:pos + size].reshape(shape)
+            pos += size
+        return out
+
+    def write(self, x: np.ndarray) -> None:
+        """Put ``x`` into the module's parameters."""
+        with torch.no_grad():
+            for name, t in self.values(torch.as_tensor(x)).items():
+                self.variables[name].copy_(t)
+
+    def _theta_selection(self, template, x: torch.Tensor) -> torch.Tensor:
+        """(n_θ entries, n_x) derivative of the correction's θ block (in its order) with respect to x."""
+        offsets, pos = {}, 0
+        for name, _, size in self.shapes:
+            offsets[name] = pos
+            pos += size
+        blocks = []
+        for name, t in template.theta.items():
+            block = torch.zeros(t.numel(), x.numel(), dtype=x.dtype)
+            if name in offsets:
+                block[:, offsets[name]:offsets[name] + t.numel()] = torch.eye(t.numel(), dtype=x.dtype)
+            blocks.append(block)
+        return torch.cat(blocks)
+
+    def _residuals(self, correction) -> torch.Tensor:
+        return self.module.residuals(self.batch, correction=correction, network_forces=self.fixed)
+
+    def fun(self, x: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            r = self._residuals(self.module.rigid_correction(self.values(torch.as_tensor(x)))).numpy()
+        self._last = (x.copy(), r)
+        return r
+
+    def jac(self, x: np.ndarray) -> np.ndarray:
+        xt = torch.as_tensor(x)
+        with torch.no_grad():
+            template = self.module.rigid_correction(self.values(xt))
+        c0 = template.flatten()
+        # reverse mode through the QP for the physical quantities; θ itself is a selection of x
+        J_phys = jacobian(lambda y: self.module.rigid_correction(self.values(y)).flatten(theta=False), xt)
+        Jc = torch.cat([J_phys, self._theta_selection(template, xt)])  # (n_c, n_x)
+
+        def along(t):  # forward-mode derivative of the residuals along the corrected quantities' column t
+            return torch.func.jvp(lambda c: self._residuals(template.unflatten(c)), (c0,), (t,))[1]
+
+        J = torch.func.vmap(along)(Jc.T.contiguous()).T
+        r = self._last[1] if self._last is not None and np.array_equal(self._last[0], x) else self.fun(x)
+        self.losses.append(float(r @ r))
+        self.jac_x = x.copy()
+        return J.numpy()
+
+
+def warm_start_rigid(module, data: dict, *, iterations: int = 25, max_samples: int = 4096,
+                     seed: int = 0) -> WarmStartResult:
+    """Fit θ, armature and friction of a :class:`HybridNetwork` in place (its ``tau_scale`` already set).
 
     Parameters
     ----------
-    module : HybridNetwork (``correction="parameters"``), its ``tau_scale`` already set
-    data : training tensors of ``HybridModel.tensors`` (``q, v, a, tau, cad_rnea, Y, robot``)
-    iterations : int
-        Levenberg–Marquardt iterations.
-    max_samples : int
-        Rows used (a seeded random subset when there are more).
+    module : HybridNetwork
+    data : training tensors of ``HybridModel.tensors``
+    iterations : Jacobian evaluations at most
+    max_samples : rows used (a seeded random subset when there are more)
     seed : int
-
-    Returns
-    -------
-    dict with ``loss`` (list, per accepted iteration, starting with the initial loss) and ``n_samples``.
     """
-    n = data["q"].shape[0]
-    gen = torch.Generator().manual_seed(seed)
-    idx = torch.randperm(n, generator=gen)[:max_samples] if n > max_samples else torch.arange(n)
-    batch = {k: (x[idx] if isinstance(x, torch.Tensor) and x.shape[:1] == (n,) else x) for k, x in data.items()}
-    robot_idx = batch.get("robot")
-    # the global parameter vector: shared θ, per-robot θ, then per robot armature / friction
-    blocks: list[tuple[str, torch.nn.Parameter]] = []
-    for k, t in module.body_theta.items():
-        if t.requires_grad:
-            blocks.append((f"shared:{k}", t))
-    for name, p in module.robots.items():
-        for k, t in p.own_theta.items():
-            if t.requires_grad:
-                blocks.append((f"{name}:{k}", t))
-    n_theta = sum(t.numel() for _, t in blocks)
-    for name, p in module.robots.items():
-        if p.armature_raw is not None and p.armature_raw.requires_grad:
-            blocks.append((f"{name}:armature", p.armature_raw))
-        if p.friction is not None:
-            for attr in ("raw_coulomb", "raw_viscous"):
-                t = getattr(p.friction, attr)
-                if t.requires_grad:
-                    blocks.append((f"{name}:{attr}", t))
-    offsets = {}
-    start = 0
-    for key, t in blocks:
-        offsets[key] = (start, start + t.numel())
-        start += t.numel()
-    n_x = start
-    if n_x == 0:
-        return {"loss": [], "n_samples": int(idx.numel())}
-
-    # the residual networks' current forces, held fixed
-    fixed = {}
-    with torch.no_grad():
-        for r, name in enumerate(module.robot_names):
-            p = module.robots[name]
-            rows = slice(None) if robot_idx is None else (robot_idx == r)
-            q = batch["q"][rows][..., :p.nq]
-            v = batch["v"][rows][..., :p.nv]
-            a = batch["a"][rows][..., :p.nv]
-            res = module.residual_terms(name, q, v, a, create_graph=False)
-            fixed[name] = (rows, q, v, a, (res["inertial"] + res["coriolis"]).detach())
-    count = sum(f[1].shape[0] * module.robots[name].nv for name, f in fixed.items())
-
-    def residual_and_jacobian(with_jacobian: bool):
-        rs, Js = [], []
-        for name, (rows, q, v, a, res) in fixed.items():
-            p = module.robots[name]
-            nb, nv = p.n_base, p.nv
-            scale = p.tau_scale
-            Y = batch["Y"][rows][:, :nv, :10 * len(p.bodies)].to(torch.float64)
-            with torch.no_grad():
-                pred = module.rigid_parameter_forces(name, batch["cad_rnea"][rows][..., :nv], Y, a)
-                pred = pred + module.joint_friction(name, v) + res
-                r = ((pred - batch["tau"][rows][..., :nv]) / scale).reshape(-1)
-            rs.append(r)
-            if not with_jacobian:
-                continue
-            B = q.shape[0]
-            J = torch.zeros(B, nv, n_x, dtype=torch.float64)
-            theta = module.body_theta_of(name).detach()
-            keys = [f"shared:{b['name'].replace('.', '_')}" if b["shared"] else f"{name}:{b['name'].replace('.', '_')}"
-                    for b in p.bodies]
-
-            def pi_of(th):
-                return module.corrected_parameters(name, theta=th)[0].reshape(-1)
-
-            dpi = jacobian(pi_of, theta)  # (10 n_b, n_b, 10)
-            dpi = dpi.reshape(dpi.shape[0], -1)
-            YJ = torch.einsum("bnp,pk->bnk", Y, dpi)  # (B, nv, 10 n_b)
-            for b, key in enumerate(keys):
-                if key in offsets:
-                    s0, s1 = offsets[key]
-                    J[:, :, s0:s1] += YJ[:, :, 10 * b:10 * b + 10]
-            if f"{name}:armature" in offsets:
-                s0, s1 = offsets[f"{name}:armature"]
-                d = _sigmoid(p.armature_raw.detach())
-                J[:, nb:, s0:s1] += torch.diag_embed(a[:, nb:] * d)
-            if p.friction is not None:
-                vj = v[:, nb:]
-                for attr, basis in (("raw_coulomb", torch.tanh(vj / COULOMB_VELOCITY_SCALE)), ("raw_viscous", vj)):
-                    if f"{name}:{attr}" in offsets:
-                        s0, s1 = offsets[f"{name}:{attr}"]
-                        d = _sigmoid(getattr(p.friction, attr).detach())
-                        J[:, nb:, s0:s1] += torch.diag_embed(basis * d)
-            Js.append((J / scale[None, :, None]).reshape(B * nv, n_x))
-        # the group-mass prior as extra residual rows: sqrt(w·count/G)·(m̂_k − m_k^CAD)/m_k^CAD
-        w = module.chain_mass_prior
-        if w > 0:
-            for name in fixed:
-                p = module.robots[name]
-                G = len(p.groups)
-                c = (w * count / G) ** 0.5
-                theta = module.body_theta_of(name).detach()
-                with torch.no_grad():
-                    m_hat = module.corrected_parameters(name)[1]
-                rs.append(c * (m_hat - p.m_cad) / p.m_cad)
-                if with_jacobian:
-                    dm = jacobian(lambda th: module.corrected_parameters(name, theta=th)[1], theta).reshape(G, -1)
-                    Jm = torch.zeros(G, n_x, dtype=torch.float64)
-                    for b, bd in enumerate(p.bodies):
-                        key = (f"shared:{bd['name'].replace('.', '_')}" if bd["shared"]
-                               else f"{name}:{bd['name'].replace('.', '_')}")
-                        if key in offsets:
-                            s0, s1 = offsets[key]
-                            Jm[:, s0:s1] += dm[:, 10 * b:10 * b + 10]
-                    Js.append(c * Jm / p.m_cad[:, None])
-        r = torch.cat(rs)
-        return r, (torch.cat(Js) if with_jacobian else None)
-
-    def get_x():
-        return torch.cat([t.detach().reshape(-1) for _, t in blocks])
-
-    def set_x(x):
-        with torch.no_grad():
-            for key, t in blocks:
-                s0, s1 = offsets[key]
-                t.copy_(x[s0:s1].reshape(t.shape))
-
-    rho = module.parameter_prior / max(n_theta, 1)
-    ridge = torch.zeros(n_x, dtype=torch.float64)
-    ridge[:n_theta] = rho
-
-    def objective(r, x):
-        return float((r @ r) / count + (ridge * x * x).sum())
-
-    x = get_x()
-    r, J = residual_and_jacobian(True)
-    losses = [objective(r, x)]
-    lam = 1e-3
-    for _ in range(iterations):
-        A = J.T @ J / count + torch.diag(ridge)
-        g = J.T @ r / count + ridge * x
-        diag = torch.clamp(torch.diagonal(A), min=1e-12)
-        accepted = False
-        for _ in range(8):
-            step = torch.linalg.solve(A + lam * torch.diag(diag), -g)
-            x_new = x + step
-            set_x(x_new)
-            r_new, _ = residual_and_jacobian(False)
-            f_new = objective(r_new, x_new)
-            if np.isfinite(f_new) and f_new < losses[-1]:
-                accepted = True
-                lam = max(lam / 10, 1e-9)
-                break
-            lam *= 10
-        if not accepted:
-            set_x(x)
-            break
-        x = x_new
-        losses.append(f_new)
-        if losses[-2] - losses[-1] < 1e-6 * losses[-2]:
-            break
-        r, J = residual_and_jacobian(True)
-    return {"loss": losses, "n_samples": int(idx.numel())}
+    batch = _subset(data, max_samples, seed)
+    n = int(batch["q"].shape[0])
+    variables = _variables(module)
+    if not variables:
+        return WarmStartResult((), n, 0, 0, 0, 0, "no trainable rigid-body variable")
+    problem = _RigidProblem(module, batch, variables)
+    x0 = problem.x0()
+    sol = least_squares(problem.fun, x0, jac=problem.jac, method="trf", tr_solver="exact", x_scale="jac",
+                        ftol=1e-8, xtol=1e-10, gtol=1e-10, max_nfev=iterations)
+    problem.write(sol.x)
+    losses = list(problem.losses)
+    if problem.jac_x is None or not np.array_equal(problem.jac_x, sol.x):
+        r = problem.fun(sol.x)
+        losses.append(float(r @ r))
+    return WarmStartResult(tuple(losses), n, int(sol.x.size), int(sol.nfev), int(sol.njev), int(sol.status),
+                           str(sol.message))

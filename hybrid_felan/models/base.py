@@ -14,31 +14,27 @@
   method takes one sample or a batch and returns the matching shape.
 * Before ``fit`` every prediction raises :class:`~hybrid_felan.errors.NotFittedError`.
 
-Subclasses fill ``_fit``, ``_decompose`` (batched, (N, ·) arrays), ``_mass_matrix`` and ``_chain_inertia``;
-they may override ``_friction`` and ``_gravity`` / ``_nonlinear_effects`` where a cheaper path exists.
+* ``save(folder)`` writes the one save format and ``hybrid_felan.models.load(folder)`` reads any family back
+  (``persistence``); ``export()`` gives the torch-free NumPy evaluator where the family has one.
+
+Subclasses fill ``_fit``, ``_decompose`` (batched, (N, ·) arrays), ``_mass_matrix``, ``_friction`` and
+``_chain_inertia`` (each taking the robot's name as ``robot=`` in a multi-robot family), and the persistence
+hooks ``_json_state`` / ``_write_state`` / ``_read_state`` where they keep learned state.
 """
 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from pathlib import Path
 from typing import ClassVar, final
 
 import numpy as np
 
+from ..data.batch import as_batch
 from ..data.decomposition import TorqueDecomposition
 from ..errors import ConfigError, DatasetError, NotFittedError
 
 __all__ = ["TorqueDecomposition", "InverseDynamicsModel", "as_batch", "RobotView"]
-
-
-def as_batch(x: np.ndarray, width: int, name: str) -> np.ndarray:
-    """(N, width) float64 view of a (width,) or (N, width) input; raise a DatasetError otherwise."""
-    arr = np.asarray(x, dtype=float)
-    if arr.ndim == 1:
-        arr = arr[None, :]
-    if arr.ndim != 2 or arr.shape[1] != width:
-        raise DatasetError(f"{name} must have shape (N, {width}) or ({width},), got {np.shape(x)}")
-    return arr
 
 
 def _unbatch(x: np.ndarray, single: bool) -> np.ndarray:
@@ -135,11 +131,14 @@ class InverseDynamicsModel(_DynamicsMixin, ABC):
         The family's frozen settings dataclass (a ``Config``).
     multi_robot : bool
         The family fits several robots at once (``robot`` is then a tuple).
+    trains : bool
+        ``fit`` runs the training loop (the family takes a ``training`` config); False for closed-form fits.
     """
 
     family: ClassVar[str] = ""
     Settings: ClassVar[type]
     multi_robot: ClassVar[bool] = False
+    trains: ClassVar[bool] = True
 
     def __init__(self, robot, settings=None, *, training=None, warm_start: bool = False):
         if settings is not None and not isinstance(settings, self.Settings):
@@ -177,6 +176,7 @@ class InverseDynamicsModel(_DynamicsMixin, ABC):
     # ---------------------------------------------------------------------------------------------- fit
     @property
     def is_fitted(self) -> bool:
+        """True once ``fit`` (or ``hybrid_felan.models.load``) has built the learned state."""
         return getattr(self, "fitted_", False)
 
     def _check_fitted(self):
@@ -196,6 +196,31 @@ class InverseDynamicsModel(_DynamicsMixin, ABC):
         self._fit(data, val_data)
         self.fitted_ = True
         return self
+
+    def _starts_from_scratch(self) -> bool:
+        """True when ``_fit`` must build the learned state anew (not a warm start of a fitted model)."""
+        return not (self.warm_start and self.is_fitted)
+
+    # ----------------------------------------------------------------------------------- save / export
+    def save(self, folder) -> Path:
+        """Write the fitted model into ``folder`` in the one save format (see ``persistence``); return it."""
+        from .persistence import save
+
+        return save(self, folder)
+
+    def export(self, robot: str | None = None):
+        """The torch-free NumPy evaluator of the fitted model (of robot ``robot`` in a multi-robot model)."""
+        raise NotImplementedError(f"{type(self).__name__} has no NumPy evaluator")
+
+    def _json_state(self) -> dict:
+        """Learned state kept in ``model.json`` (JSON-able); none by default."""
+        return {}
+
+    def _write_state(self, folder: Path) -> None:
+        """Write learned state files (weights) into ``folder``; none by default."""
+
+    def _read_state(self, folder: Path, meta: dict) -> None:
+        """Restore the learned state from ``folder`` and its ``model.json`` content ``meta``; none by default."""
 
     def _check_data(self, data) -> None:
         """Every data set of ``data`` is of one of the model's robots (shapes and name)."""
@@ -232,11 +257,6 @@ class InverseDynamicsModel(_DynamicsMixin, ABC):
             raise NotImplementedError(f"{type(self).__name__} defines no robot: override _sizes")
         return r.nq, r.nv
 
-    def _friction(self, v: np.ndarray, robot: str | None = None) -> np.ndarray:
-        """(N, nv) batched friction hook; default: the friction term of a zero-acceleration decomposition at
-        a neutral configuration is not defined in general, so families override this."""
-        raise NotImplementedError(f"{type(self).__name__} does not define _friction")
-
     # ------------------------------------------------------------------------------------------- hooks
     @abstractmethod
     def _fit(self, data, val_data) -> None: ...
@@ -246,6 +266,9 @@ class InverseDynamicsModel(_DynamicsMixin, ABC):
 
     @abstractmethod
     def _mass_matrix(self, q, robot: str | None = None) -> np.ndarray: ...
+
+    @abstractmethod
+    def _friction(self, v, robot: str | None = None) -> np.ndarray: ...
 
     @abstractmethod
     def _chain_inertia(self, q, robot: str | None = None) -> dict: ...

@@ -23,13 +23,8 @@ physically consistent, with exact gradients for training:
 Both accept float32 and float64 tensors (solved in float64, returned in the input dtype; a float32
 output meets the constraints to float32 rounding).
 
-Why not ``proxsuite.torch.qplayer.QPFunction`` (proxsuite 0.8) directly: measured on the same QP
-(``tools/benchmarks/consistency_qp.py``) its forward leaves constraint violations of about 3e-7 at
-``eps=1e-9``, its backward is inexact (``eps_backward=1e-4``, and it allocates the gradients in torch's
-default dtype, float32, whatever the input dtype: errors ~1e-5 against finite differences), it re-solves
-feasible samples, keeps every sample's solver in the autograd graph until backward, and it is slower than
-this layer in both passes. (A ``BatchQP`` still referenced at interpreter exit makes nanobind report
-leaks; the per-sample dense ``QP`` objects used here are freed after each solve.)
+Why not ``proxsuite.torch.qplayer.QPFunction``: on the same QP its forward is less accurate, its backward
+inexact (and in float32) and both passes slower; ``tools/benchmarks/consistency_qp.py`` runs the two side by side.
 """
 
 from __future__ import annotations

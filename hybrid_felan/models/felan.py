@@ -32,21 +32,24 @@ Gravity follows from ``m`` and ``h``: ``P = −gᵀ(m p_B + R_B h(q))``, so the 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 import torch
 from torch import nn
 
-from ..conventions import GRAVITY
+from ..config import Config, is_integer, is_number
+from ..conventions import GRAVITY, inv_softplus
 from ..errors import ConfigError, DatasetError, unknown_name_error
 from ..robots.robot_model import ChainInertia
-from .base import InverseDynamicsModel, TorqueDecomposition, as_batch
+from .base import InverseDynamicsModel, TorqueDecomposition
 from .lagrangian import (
+    ACTIVATIONS,
     MLP,
     JointFriction,
     TorchInverseDynamicsModel,
-    _row_scale,
+    row_scale,
     gravity_in_base,
     lagrangian_terms,
     n_tril,
@@ -57,12 +60,8 @@ from .lagrangian import (
     tril_from_vector,
 )
 
-__all__ = ["ChainLayout", "RobotLayout", "robot_layout", "FeLaNNetwork", "FeLaN", "ModularFeLaN",
-           "reversed_cholesky", "inv_softplus"]
-
-
-def inv_softplus(x: float) -> float:
-    return float(np.log(np.expm1(x)))
+__all__ = ["ChainLayout", "RobotLayout", "robot_layout", "FeLaNSettings", "ModularFeLaNSettings", "FeLaNNetwork",
+           "FeLaN", "ModularFeLaN", "copy_chains", "reversed_cholesky", "inv_softplus", "SCHUR_FORMS", "MASS_INITS"]
 
 
 @dataclass(frozen=True)
@@ -145,6 +144,121 @@ def _rotational_schur(LS: torch.Tensor, eps: float, form: str) -> torch.Tensor:
     return _trace_form(LS, eps)[1]
 
 
+@dataclass(frozen=True)
+class _ChainNetworkSettings(Config):
+    """The settings FeLaN and modular FeLaN share (see :class:`FeLaNSettings`)."""
+
+    width: int = 16
+    depth: int = 2
+    activation: str = "softplus"
+    friction: bool = True
+    diag_eps: float = 1e-4
+    energy_loss: float = 0.0
+    total_mass_guess: float = 10.0
+    seed: int = 0
+    schur_form: str = "cholesky"
+    init_scale: float = 0.1
+
+    def __post_init__(self):
+        need = self.require
+        need(is_integer(self.width) and self.width >= 1, "width", "an integer >= 1")
+        need(is_integer(self.depth) and self.depth >= 0, "depth", "an integer >= 0")
+        need(self.activation in ACTIVATIONS, "activation", f"one of {', '.join(ACTIVATIONS)}")
+        need(isinstance(self.friction, bool), "friction", "a bool")
+        need(is_number(self.diag_eps) and self.diag_eps > 0, "diag_eps", "a number > 0")
+        need(is_number(self.energy_loss) and self.energy_loss >= 0, "energy_loss", "a number >= 0")
+        need(is_number(self.total_mass_guess) and self.total_mass_guess > 0, "total_mass_guess", "a number > 0 (kg)")
+        need(is_integer(self.seed), "seed", "an integer")
+        need(self.schur_form in SCHUR_FORMS, "schur_form", f"one of {', '.join(SCHUR_FORMS)}")
+        need(is_number(self.init_scale) and self.init_scale > 0, "init_scale", "a number > 0")
+
+
+@dataclass(frozen=True)
+class FeLaNSettings(_ChainNetworkSettings):
+    """Settings of :class:`FeLaN` (and of its :class:`FeLaNNetwork`).
+
+    Attributes
+    ----------
+    width, depth, activation
+        Every network's hidden width, number of hidden layers and activation (``lagrangian.ACTIVATIONS``).
+    friction : bool
+        Learn Coulomb + viscous friction per joint (per robot).
+    diag_eps : float
+        Added to the softplus diagonal of each ``L_k`` and to ``Σ``'s eigenvalues.
+    energy_loss : float
+        Weight of the energy residual (the DeLaN eq. 10 term; 0 by default).
+    total_mass_guess : float
+        kg; the initial total mass (modular: half to the base, half to the chains unless ``mass_init="cad"``).
+    seed : int
+        Initialisation seed (same seed, same weights).
+    schur_form : {"cholesky", "inertia"}
+        Form of the rotational Schur complement of each chain's ``M_k − A_kᵀA_k`` (modular) or of the whole
+        ``M − Σ A_kᵀA_k`` (FeLaN): a general PSD matrix from a Cholesky factor (default, the seed's) or the
+        inertia form ``tr(Σ)·1 − Σ``. A chain's Schur complement is its articulated inertia seen from the
+        base, not a rigid body's: the triangle inequality of the inertia form need not hold there and that
+        form biases the base rows (``tools/benchmarks/table1.py``).
+    init_scale : float
+        Scale of every network's initial output layer: small, so the model starts near its biases (joint blocks
+        ``diag L_k ≈ 0.3``, no coupling, a moderate composite inertia) instead of at random couplings.
+    armature : bool
+        Learn a rotor armature per joint and robot, added to the joint diagonal of ``H`` (still SPD and
+        branch-sparse).
+    """
+
+    armature: bool = False
+
+    def __post_init__(self):
+        super().__post_init__()
+        if not isinstance(self.armature, bool):
+            raise ConfigError(f"{type(self).__name__}.armature must be a bool, got {self.armature!r}")
+
+
+@dataclass(frozen=True)
+class ModularFeLaNSettings(_ChainNetworkSettings):
+    """Settings of :class:`ModularFeLaN`: those of :class:`FeLaNSettings` (``armature`` defaults to True) and
+
+    Attributes
+    ----------
+    w_m : float
+        Weight of the auxiliary chain-mass loss (eq. 22).
+    armature : bool
+        Per-robot rotor armature (default True): chain networks are shared by name across robots, the motors
+        are not (``b1`` and ``b1_z1`` of Table I have 0.010 and 0.015 kg·m²).
+    mass_init : {"split", "cad"}
+        Initial chain and base masses: half the total to the base and the rest split evenly over the chains,
+        or the given (CAD) robots' own masses. Torques cannot place mass between the trunk and a chain's first
+        body, so where that split starts matters.
+    chains_from : str or None
+        Folder of a saved modular FeLaN whose chain networks (and chain masses) ``fit`` copies by name into the
+        new module before training (every chain both models have).
+    freeze_chains : tuple of str
+        Chains whose networks and masses do not train (typically those copied from ``chains_from``).
+    """
+
+    armature: bool = True
+    w_m: float = 0.0
+    mass_init: str = "split"
+    chains_from: str | None = None
+    freeze_chains: tuple[str, ...] = ()
+
+    def __post_init__(self):
+        super().__post_init__()
+        name = type(self).__name__
+        if not isinstance(self.armature, bool):
+            raise ConfigError(f"{name}.armature must be a bool, got {self.armature!r}")
+        if not (is_number(self.w_m) and self.w_m >= 0):
+            raise ConfigError(f"{name}.w_m must be a number >= 0, got {self.w_m!r}")
+        if self.mass_init not in MASS_INITS:
+            raise unknown_name_error("mass_init", self.mass_init, MASS_INITS, ConfigError)
+        if self.chains_from is not None and not isinstance(self.chains_from, (str, Path)):
+            raise ConfigError(f"{name}.chains_from must be a folder path or None, got {self.chains_from!r}")
+        if self.chains_from is not None:
+            object.__setattr__(self, "chains_from", str(self.chains_from))
+        if isinstance(self.freeze_chains, str) or not all(isinstance(c, str) for c in self.freeze_chains):
+            raise ConfigError(f"{name}.freeze_chains must be a list of chain names, got {self.freeze_chains!r}")
+        object.__setattr__(self, "freeze_chains", tuple(self.freeze_chains))
+
+
 class _RobotPart(nn.Module):
     """Per-robot parameters: base constants (modular) or total mass + composite network (FeLaN), friction."""
 
@@ -178,65 +292,38 @@ class _RobotPart(nn.Module):
 
 
 class FeLaNNetwork(nn.Module):
-    """Torch module of FeLaN (``modular=False``, one robot) or modular FeLaN (``modular=True``, ≥ 1 robots).
+    """Torch module of FeLaN (``FeLaNSettings``, one robot) or modular FeLaN (``ModularFeLaNSettings``, ≥ 1
+    robots).
 
     Parameters
     ----------
     layouts : sequence of RobotLayout
         The robots (chains matched by name must have the same number of joints).
-    modular : bool
-    width, depth, activation : network settings (every network)
-    w_m : float
-        Weight of the auxiliary per-chain mass loss (modular only).
-    friction : bool
-        Learn Coulomb + viscous friction per joint (per robot).
-    diag_eps : float
-        Added to the softplus diagonal of each ``L_k`` (and to ``Σ``'s eigenvalues, in kg·m²·… units).
-    energy_loss : float
-        Weight of the energy residual ``ν̇ᵀ…`` (the DeLaN eq. 10 term; 0 by default).
-    total_mass_guess : float
-        kg; initial total mass (split half base, half chains in the modular model).
-    seed : int
-    armature : bool
-        Learn a rotor armature per joint and robot, added to the joint diagonal of ``H`` (so
-        ``H = LᵀL + diag(0, a)``, still SPD and branch-sparse). Several units of one design share the chain
-        networks by name; their motors and gearboxes need not match.
-    init_scale : float
-        Scale of every network's initial output layer: small, so the model starts near its biases (the
-        joint blocks ``diag L_k ≈ 0.3``, no coupling, a moderate composite inertia) instead of at random
-        couplings, which at scale 1 start the base rotational inertia 3–24× too large and some joint
-        diagonals near zero (softplus saturated) on b1.
+    settings : FeLaNSettings or ModularFeLaNSettings
+        Which of the two models, and its settings (see those classes).
     mass_init : dict, optional
         Modular: ``{"chains": {chain: kg}, "base": {robot: kg}}`` initial masses (default: half of
         ``total_mass_guess`` to each base, the other half split evenly over the chains).
-    schur_form : {"cholesky", "inertia"}
-        Form of the rotational Schur complement of each chain's ``M_k − A_kᵀA_k`` (modular) or of the whole
-        ``M − Σ A_kᵀA_k`` (FeLaN): a general PSD matrix from a Cholesky factor (default, the seed's), or the
-        inertia form ``tr(Σ)·1 − Σ``. The trunk's constants (modular) always use the inertia form (a rigid
-        body). A chain's Schur complement is its articulated inertia seen from the base, which is not a rigid
-        body's: with the hip joint free, roll costs the leg almost nothing, so the triangle inequality of the
-        inertia form cannot hold and that form biases the base rows (measured on ``b1`` in
-        ``tools/benchmarks/table1.py``).
     """
 
-    def __init__(self, layouts: Sequence[RobotLayout], *, modular: bool, width: int = 16, depth: int = 2,
-                 activation: str = "softplus", w_m: float = 0.0, friction: bool = True, diag_eps: float = 1e-4,
-                 energy_loss: float = 0.0, total_mass_guess: float = 10.0, seed: int = 0,
-                 schur_form: str = "cholesky", mass_init: dict | None = None, init_scale: float = 0.1,
-                 armature: bool = False):
+    def __init__(self, layouts: Sequence[RobotLayout], settings: _ChainNetworkSettings,
+                 *, mass_init: dict | None = None):
         super().__init__()
-        if schur_form not in SCHUR_FORMS:
-            raise unknown_name_error("schur_form", schur_form, SCHUR_FORMS, ConfigError)
-        self.schur_form = schur_form
+        if not isinstance(settings, (FeLaNSettings, ModularFeLaNSettings)):
+            raise ConfigError(f"FeLaNNetwork takes FeLaNSettings or ModularFeLaNSettings, got "
+                              f"{type(settings).__name__}")
+        modular = isinstance(settings, ModularFeLaNSettings)
+        s = settings
+        width, depth, activation, friction = s.width, s.depth, s.activation, s.friction
+        w_m = s.w_m if modular else 0.0
+        diag_eps, energy_loss, total_mass_guess, seed = s.diag_eps, s.energy_loss, s.total_mass_guess, s.seed
+        init_scale, armature = s.init_scale, s.armature
+        self.schur_form = s.schur_form
         layouts = tuple(layouts)
         if not layouts:
             raise ConfigError("FeLaN needs at least one robot")
         if not modular and len(layouts) != 1:
-            raise ConfigError("the original FeLaN has an all-joint network: one robot only (use modular=True)")
-        if not init_scale > 0:
-            raise ConfigError(f"init_scale must be > 0, got {init_scale!r}")
-        if w_m < 0 or energy_loss < 0 or diag_eps <= 0 or total_mass_guess <= 0:
-            raise ConfigError("w_m and energy_loss must be >= 0, diag_eps and total_mass_guess > 0")
+            raise ConfigError("the original FeLaN has an all-joint network: one robot only (use ModularFeLaNSettings)")
         self.layouts = layouts
         self.robot_names = tuple(lay.name for lay in layouts)
         if len(set(self.robot_names)) != len(self.robot_names):
@@ -547,55 +634,27 @@ class FeLaNNetwork(nn.Module):
 
 # ============================================================================================== wrappers
 class _FeLaNBase(TorchInverseDynamicsModel, InverseDynamicsModel):
-    """Shared numpy-facing part of FeLaN and modular FeLaN."""
+    """Shared numpy-facing part of FeLaN and modular FeLaN (learned state ``module_``, ``history_``)."""
 
-    _modular = False
-
-    def __init__(self, robots, *, width, depth, activation, w_m, friction, diag_eps, energy_loss,
-                 total_mass_guess, seed, training, freeze_chains, schur_form="cholesky", mass_init="split",
-                 armature=False):
-        robots = (robots,) if hasattr(robots, "floating_base") else tuple(robots)
-        self.robots = robots
-        self.layouts = tuple(robot_layout(r) for r in robots)
-        self.width, self.depth, self.activation = width, depth, activation
-        self.w_m, self.friction, self.diag_eps, self.energy_loss = w_m, friction, diag_eps, energy_loss
-        self.schur_form = schur_form
-        if mass_init not in MASS_INITS:
-            raise unknown_name_error("mass_init", mass_init, MASS_INITS, ConfigError)
-        self.mass_init = mass_init
-        self.armature = bool(armature)
-        self.total_mass_guess, self.seed, self.training = total_mass_guess, seed, training
-        self.freeze_chains = tuple(freeze_chains or ())
-        self.module_ = self._build_module()
-        for name in self.freeze_chains:
-            if name not in self.module_.chain_names:
-                raise unknown_name_error("chain", name, self.module_.chain_names, ConfigError)
-        self._apply_freeze()
-
-    @property
-    def robot(self):
-        """The robot (a single-robot model) — used by metrics for contact-force targets."""
-        return self.robots[0] if len(self.robots) == 1 else None
-
-    def _settings(self) -> dict:
-        return {"robots": [r.name for r in self.robots], "width": self.width, "depth": self.depth,
-                "activation": self.activation, "w_m": self.w_m, "friction": self.friction,
-                "diag_eps": self.diag_eps, "energy_loss": self.energy_loss, "schur_form": self.schur_form,
-                "mass_init": self.mass_init, "armature": self.armature,
-                "total_mass_guess": self.total_mass_guess, "seed": self.seed,
-                "freeze_chains": list(self.freeze_chains)}
+    def __init__(self, robot, settings=None, *, training=None, warm_start: bool = False):
+        if isinstance(robot, list):
+            robot = tuple(robot)
+        super().__init__(robot, settings, training=training, warm_start=warm_start)
+        if not self.robots:
+            raise ConfigError(f"{type(self).__name__} needs a floating-base robot")
+        self.layouts = tuple(robot_layout(r) for r in self.robots)
+        chains = {c.name for lay in self.layouts for c in lay.chains}
+        for name in getattr(self.settings, "freeze_chains", ()):
+            if name not in chains:
+                raise unknown_name_error("chain", name, chains, ConfigError)
 
     def _build_module(self) -> FeLaNNetwork:
-        return FeLaNNetwork(self.layouts, modular=self._modular, width=self.width, depth=self.depth,
-                            activation=self.activation, w_m=self.w_m, friction=self.friction,
-                            diag_eps=self.diag_eps, energy_loss=self.energy_loss, schur_form=self.schur_form,
-                            mass_init=self._mass_init_values(), armature=self.armature,
-                            total_mass_guess=self.total_mass_guess, seed=self.seed)
+        return FeLaNNetwork(self.layouts, self.settings, mass_init=self._mass_init_values())
 
     def _mass_init_values(self) -> dict | None:
         """``mass_init="cad"``: the given robots' own chain and base masses (chains shared by name take the
-        mean over the robots); ``"split"``: None (the network's default split)."""
-        if self.mass_init == "split" or not self._modular:
+        mean over the robots); otherwise None (the network's default split)."""
+        if getattr(self.settings, "mass_init", "split") == "split":
             return None
         chains: dict[str, list[float]] = {}
         base = {}
@@ -605,14 +664,6 @@ class _FeLaNBase(TorchInverseDynamicsModel, InverseDynamicsModel):
             for k, m in masses.items():
                 chains.setdefault(k, []).append(m)
         return {"chains": {k: float(np.mean(v)) for k, v in chains.items()}, "base": base}
-
-    def _apply_freeze(self):
-        m = self.module_
-        for name in self.freeze_chains:
-            for p in m.chain_nets[name].parameters():
-                p.requires_grad_(False)
-            if m.chain_raw_mass is not None:
-                m.chain_raw_mass[name].requires_grad_(False)
 
     # -------------------------------------------------------------------------------------- data
     def _robot_index(self, name: str) -> int:
@@ -625,7 +676,7 @@ class _FeLaNBase(TorchInverseDynamicsModel, InverseDynamicsModel):
         """Training tensors: ``q``, ``v``, ``a`` and the generalised-force target ``tau`` (padded to the
         largest robot), ``robot`` (N,) index, ``trajectory`` (N,) (offset per robot to stay distinct)."""
         from ..data.dataset import DatasetCollection
-        from .metrics import generalized_force_target
+        from ..data import generalized_force_target
 
         parts = data.parts if isinstance(data, DatasetCollection) else (data,)
         nq = max(lay.nq for lay in self.layouts)
@@ -636,7 +687,7 @@ class _FeLaNBase(TorchInverseDynamicsModel, InverseDynamicsModel):
             r = self._robot_index(p.robot)
             robot = self.robots[r]
             p.check_robot(robot)
-            target = generalized_force_target(p, robot)
+            target = generalized_force_target(p, robot).values
             pad = lambda x, w: np.pad(np.asarray(x, float), ((0, 0), (0, w - x.shape[1])))  # noqa: E731
             cols["q"].append(pad(p.q, nq))
             cols["v"].append(pad(p.v, nv))
@@ -652,72 +703,57 @@ class _FeLaNBase(TorchInverseDynamicsModel, InverseDynamicsModel):
         out["trajectory"] = torch.as_tensor(np.concatenate(cols["trajectory"]), dtype=torch.int64)
         return out
 
-    def _fit(self, data, val_data=None) -> None:
+    def _prepare_module(self, module: FeLaNNetwork) -> None:
+        """Family-specific changes to a module before training (chain reuse, frozen chains)."""
+
+    def _fit(self, data, val_data) -> None:
         train_data = self.tensors(data)
         val = None if val_data is None else self.tensors(val_data)
-        m = self.module_
-        for r, name in enumerate(m.robot_names):
+        module = self._module_for_fit()
+        self._prepare_module(module)
+        for r, name in enumerate(module.robot_names):
             sel = train_data["robot"] == r
             if sel.any():
                 nv = self.layouts[r].nv
-                m.robots[name].tau_scale.copy_(_row_scale(train_data["tau"][sel][:, :nv]))
+                module.robots[name].tau_scale.copy_(row_scale(train_data["tau"][sel][:, :nv]))
+        self.module_ = module
         self._train_module(train_data, val)
 
-    def fit(self, data, val_data=None):
-        """Train on a TrajectoryDataset or a DatasetCollection (optionally with validation data); return self."""
-        self._fit(data, val_data)
-        self.fitted_ = True
-        return self
-
     # -------------------------------------------------------------------------------------- evaluation
-    def _pick_robot(self, robot: str | None, nq: int) -> RobotLayout:
-        if robot is not None:
-            return self.module_.layout(robot)
-        matches = [lay for lay in self.layouts if lay.nq == nq]
-        if len(matches) != 1:
-            raise ConfigError(f"cannot tell the robot from nq={nq} among {[lay.name for lay in self.layouts]}: "
-                              "use decompose_robot(robot, q, v, a)")
-        return matches[0]
+    def _layout(self, robot: str | None) -> RobotLayout:
+        return self.layouts[0] if robot is None else self.module_.layout(robot)
 
-    def decompose_robot(self, robot: str | None, q, v, a) -> TorqueDecomposition:
-        """:meth:`decompose` for one named robot of a multi-robot model."""
-        self._check_fitted()
-        lay = self._pick_robot(robot, np.shape(q)[-1])
-        q, v, a = as_batch(q, lay.nq, "q"), as_batch(v, lay.nv, "v"), as_batch(a, lay.nv, "a")
-        self._eval_robot = lay.name
-        out = self._evaluate(q, v, a)
-        return TorqueDecomposition(out["inertial"], out["coriolis"], out["gravity"], out["friction"])
-
-    def _eval_batch(self, q, v, a):
+    def _eval_batch(self, q, v, a, robot=None):
         t = lambda x: torch.as_tensor(x, dtype=torch.float64)  # noqa: E731
-        out = self.module_.terms(self._eval_robot, t(q), t(v), t(a), create_graph=False)
+        out = self.module_.terms(self._layout(robot).name, t(q), t(v), t(a), create_graph=False)
         return {k: out[k] for k in ("inertial", "coriolis", "gravity", "friction")}
 
-    def _decompose(self, q, v, a) -> TorqueDecomposition:
-        return self.decompose_robot(None, q, v, a)
+    def _decompose(self, q, v, a, robot=None) -> TorqueDecomposition:
+        out = self._evaluate(q, v, a, robot)
+        return TorqueDecomposition(out["inertial"], out["coriolis"], out["gravity"], out["friction"])
 
-    def _mass_matrix(self, q, robot: str | None = None) -> np.ndarray:
-        lay = self._pick_robot(robot, np.shape(q)[-1])
-        q = as_batch(q, lay.nq, "q")
+    def _mass_matrix(self, q, robot=None) -> np.ndarray:
+        lay = self._layout(robot)
         with torch.no_grad():
             return self.module_.composite_terms(lay.name, torch.as_tensor(q[:, 7:]))["H"].detach().numpy()
 
-    def mass_matrix_robot(self, robot: str, q) -> np.ndarray:
-        self._check_fitted()
-        return self._mass_matrix(q, robot)
+    def _friction(self, v, robot=None) -> np.ndarray:
+        f = self.module_.robots[self._layout(robot).name].friction
+        out = np.zeros_like(v)
+        if f is not None:
+            with torch.no_grad():
+                out[:, 6:] = f(torch.as_tensor(v[:, 6:], dtype=torch.float64)).numpy()
+        return out
 
-    def chain_inertia(self, q, robot: str | None = None) -> dict:
-        """Composite inertia per chain (modular) or of the whole robot (``"total"``, FeLaN), base frame."""
-        self._check_fitted()
-        lay = self._pick_robot(robot, np.shape(q)[-1])
-        qb = as_batch(q, lay.nq, "q")
-        single = np.ndim(q) == 1
+    def _chain_inertia(self, q, robot=None) -> dict:
+        """Composite inertia per chain and of the base (modular) or of the whole robot (``"total"``, FeLaN),
+        base frame, arrays (N, ...)."""
+        lay = self._layout(robot)
         with torch.no_grad():
-            t = self.module_.composite_terms(lay.name, torch.as_tensor(qb[:, 7:]))
+            t = self.module_.composite_terms(lay.name, torch.as_tensor(q[:, 7:]))
 
         def pack(m, h, inertia):
-            m, h, inertia = (x.detach().numpy() for x in (m, h, inertia))
-            return ChainInertia(m[0], h[0], inertia[0]) if single else ChainInertia(m, h, inertia)
+            return ChainInertia(*(x.detach().numpy().copy() for x in (m, h, inertia)))
 
         if t["base"] is None:
             return {"total": pack(t["m"], t["h"], t["I"])}
@@ -726,34 +762,12 @@ class _FeLaNBase(TorchInverseDynamicsModel, InverseDynamicsModel):
             out[name] = pack(d["m"], d["h"], d["I"])
         return out
 
-    # -------------------------------------------------------------------------------------- chain reuse
-    def load_chains(self, source, chains: Sequence[str] | None = None) -> "_FeLaNBase":
-        """Copy chain networks (and chain masses) by name from another modular FeLaN or a saved folder.
+    def export(self, robot: str | None = None):
+        """The torch-free :class:`~hybrid_felan.models.export.FeLaNEvaluator` of one robot of the model."""
+        self._check_fitted()
+        from .export import export_felan
 
-        Parameters
-        ----------
-        source : ModularFeLaN or path of a folder written by :meth:`save`
-        chains : names to copy (default: every chain both models have)
-        """
-        state = self._source_state(source, _FeLaNBase)
-        m = self.module_
-        names = self.module_.chain_names if chains is None else tuple(chains)
-        copied = []
-        for name in names:
-            prefix = f"chain_nets.{name}."
-            sub = {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}
-            if not sub:
-                if chains is not None:
-                    raise ConfigError(f"source has no chain {name!r}")
-                continue
-            m.chain_nets[name].load_state_dict(sub)
-            key = f"chain_raw_mass.{name}"
-            if m.chain_raw_mass is not None and key in state:
-                with torch.no_grad():
-                    m.chain_raw_mass[name].copy_(state[key])
-            copied.append(name)
-        self.loaded_chains_ = tuple(copied)
-        return self
+        return export_felan(self.module_, self._layout(robot).name)
 
 
 class FeLaN(_FeLaNBase):
@@ -761,31 +775,20 @@ class FeLaN(_FeLaNBase):
 
     Parameters
     ----------
-    robot : RobotModel (floating base)
-    width, depth, activation : network settings (default 2 × 16, softplus)
-    friction : bool; diag_eps : float; energy_loss : float; total_mass_guess : float (kg); seed : int
+    robot : RobotModel (floating base, one coordinate per joint)
+    settings : FeLaNSettings, optional
     training : TrainingConfig, optional
-    schur_form : {"cholesky", "inertia"}
-        See :class:`FeLaNNetwork`.
-    armature : bool
-        Learn a per-joint armature (default False: one robot's networks already hold it).
+    warm_start : bool
+        ``fit`` continues from the fitted weights instead of a fresh initialisation.
     """
 
     family = "felan"
-    _modular = False
+    Settings = FeLaNSettings
 
-    def __init__(self, robot, *, width: int = 16, depth: int = 2, activation: str = "softplus",
-                 friction: bool = True, diag_eps: float = 1e-4, energy_loss: float = 0.0,
-                 total_mass_guess: float = 10.0, seed: int = 0, training=None, schur_form: str = "cholesky",
-                 armature: bool = False):
-        super().__init__(robot, width=width, depth=depth, activation=activation, w_m=0.0, friction=friction,
-                         diag_eps=diag_eps, energy_loss=energy_loss, total_mass_guess=total_mass_guess,
-                         seed=seed, training=training, freeze_chains=(), schur_form=schur_form, armature=armature)
-
-    def _settings(self) -> dict:
-        out = super()._settings()
-        del out["w_m"], out["freeze_chains"], out["mass_init"]
-        return out
+    def __init__(self, robot, settings: FeLaNSettings | None = None, *, training=None, warm_start: bool = False):
+        if isinstance(robot, (tuple, list)):
+            raise ConfigError("the original FeLaN has an all-joint network: one robot only (use ModularFeLaN)")
+        super().__init__(robot, settings, training=training, warm_start=warm_start)
 
 
 class ModularFeLaN(_FeLaNBase):
@@ -793,34 +796,54 @@ class ModularFeLaN(_FeLaNBase):
 
     Parameters
     ----------
-    robots : RobotModel or sequence of RobotModel
-    width, depth, activation : network settings (default 2 × 16, softplus)
-    w_m : float
-        Weight of the auxiliary chain-mass loss (eq. 22).
-    friction : bool; diag_eps : float; energy_loss : float; total_mass_guess : float (kg); seed : int
+    robot : RobotModel or tuple of RobotModel
+    settings : ModularFeLaNSettings, optional
     training : TrainingConfig, optional
-    freeze_chains : sequence of str
-        Chains whose networks and masses do not train (reused from another model, see :meth:`load_chains`).
-    schur_form : {"cholesky", "inertia"}
-        See :class:`FeLaNNetwork`.
-    armature : bool
-        Learn a per-joint armature per robot (default True): the chain networks are shared by name across
-        robots, the motors are not (``b1`` and ``b1_z1`` of Table I have 0.010 and 0.015 kg·m²).
-    mass_init : {"split", "cad"}
-        Initial chain and base masses: half the total to the base and the rest split evenly over the chains
-        (default), or the given (CAD) robots' own masses. Torques cannot place mass between the trunk and a
-        chain's first body, so where that split starts matters; and a chain mass below the truth forces its
-        rotational inertia up (``I_k ⪰ [h_k]×ᵀ[h_k]×/m_k`` for the identified first moment ``h_k``).
+    warm_start : bool
+        ``fit`` continues from the fitted weights instead of a fresh initialisation.
+
+    Learned state: ``module_``, ``history_`` and ``loaded_chains_`` (the chains copied from
+    ``settings.chains_from``).
     """
 
     family = "modular_felan"
-    _modular = True
+    Settings = ModularFeLaNSettings
+    multi_robot = True
 
-    def __init__(self, robots, *, width: int = 16, depth: int = 2, activation: str = "softplus",
-                 w_m: float = 0.0, friction: bool = True, diag_eps: float = 1e-4, energy_loss: float = 0.0,
-                 total_mass_guess: float = 10.0, seed: int = 0, training=None, freeze_chains: Sequence[str] = (),
-                 schur_form: str = "cholesky", mass_init: str = "split", armature: bool = True):
-        super().__init__(robots, width=width, depth=depth, activation=activation, w_m=w_m, friction=friction,
-                         diag_eps=diag_eps, energy_loss=energy_loss, total_mass_guess=total_mass_guess,
-                         seed=seed, training=training, freeze_chains=freeze_chains, schur_form=schur_form,
-                         mass_init=mass_init, armature=armature)
+    def _prepare_module(self, module: FeLaNNetwork) -> None:
+        if self.settings.chains_from is not None and self._starts_from_scratch():
+            self.loaded_chains_ = copy_chains(module, Path(self.settings.chains_from))
+        for name in self.settings.freeze_chains:
+            for p in module.chain_nets[name].parameters():
+                p.requires_grad_(False)
+            module.chain_raw_mass[name].requires_grad_(False)
+
+
+def copy_chains(module: FeLaNNetwork, folder: Path) -> tuple[str, ...]:
+    """Copy every chain network (and chain mass) that ``module`` shares by name with the modular FeLaN saved in
+    ``folder``; return the names copied."""
+    from .persistence import MODEL_FILE
+
+    path = folder / "weights.pt"
+    meta = folder / MODEL_FILE
+    if not path.is_file() or not meta.is_file():
+        raise ConfigError(f"chains_from {folder} is not a saved model folder (no {MODEL_FILE} / weights.pt)")
+    state = torch.load(path, weights_only=True)
+    copied = []
+    for name in module.chain_names:
+        prefix = f"chain_nets.{name}."
+        sub = {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}
+        if not sub:
+            continue
+        try:
+            module.chain_nets[name].load_state_dict(sub)
+        except RuntimeError as err:
+            raise ConfigError(f"chain {name!r} of {folder} does not fit this model's chain network: {err}") from err
+        key = f"chain_raw_mass.{name}"
+        if key in state:
+            with torch.no_grad():
+                module.chain_raw_mass[name].copy_(state[key])
+        copied.append(name)
+    if not copied:
+        raise ConfigError(f"chains_from {folder} shares no chain with this model ({', '.join(module.chain_names)})")
+    return tuple(copied)

@@ -1,163 +1,242 @@
-"""The hybrid model: Pinocchio's CAD dynamics as the prior, modular-FeLaN chain residuals, a consistency QP.
+"""The hybrid model: Pinocchio's CAD dynamics as the prior, consistent body corrections, chain residuals.
 
-Two ways to correct the CAD rigid body (``correction=``):
-
-``"parameters"`` (default) — every body of positive CAD mass gets consistent inertial parameters::
+Generalised forces (floating or fixed base)::
 
     τ̂ = rnea_CAD(q, ν, ν̇) + Y(q, ν, ν̇)(π̂ − π_CAD) + Δa·q̈              (corrected rigid body + armature)
         + ΔH(q) ν̇ + ΔC(q, ν) ν + f_c tanh(q̇/v_s) + f_v q̇                (residual inertia, friction)
 
-* ``π_b(θ_b)`` from the pseudo-inertia ``J_b = C_b L(θ_b) L(θ_b)ᵀ C_b`` (``C_b = J_b,CAD^{1/2}``, ``L`` lower
-  triangular with diagonal ``exp θ``; :func:`body_parameters`): consistent by construction, ``θ = 0`` is
-  the CAD body, ten dimensionless coordinates per body; masses, centres of mass and rotational inertias
-  (hence gravity torques of CoM errors) are all learnable. ``Y`` is ``RobotModel.regressor`` restricted to
-  those bodies, precomputed per sample as data (float32; it multiplies only the correction), so the prior
-  term is linear in ``π̂``. A ridge ``parameter_prior · mean θ²`` keeps what torques cannot identify near
-  CAD, and ``chain_mass_prior · mean_k((m̂_k − m_k^CAD)/m_k^CAD)²`` decides the one split they cannot see
-  (mass between the trunk and a chain's first body at its joint) in favour of the heavy trunk. Before the
-  networks train, :func:`~hybrid_felan.models._hybrid_warm_start.warm_start_rigid` fits θ, armature and
-  friction by Levenberg–Marquardt (``warm_start=True``), which Adam alone reaches slowly and less exactly.
+* ``π̂_b(θ_b)``: pseudo-inertia ``J_b = C_b L(θ_b) L(θ_b)ᵀ C_b`` (``C_b = J_b,CAD^{1/2}``, ``L`` lower
+  triangular with diagonal ``exp θ``; :func:`body_parameters`) for every body of positive CAD mass:
+  consistent by construction, ``θ = 0`` is CAD. ``Y`` is ``RobotModel.regressor`` restricted to those
+  bodies, computed once per sample as data, so the prior term is linear in ``π̂``.
 * The bodies' masses and neutral first moments, summed per group (the trunk, each chain), go through
   :class:`~hybrid_felan.models.consistency.ChainConsistencyProjection` (positive masses, the total mass when
-  given, then CoM boxes — by default from the link geometry, ``com_lo = com_hi = "geometry"``); each group's
-  bodies are scaled by ``m̂_k / m_k(θ)`` and, when its CoM left its box, moved with the projected CoM (a
-  scaled or moved consistent body stays consistent), so the gradients pass the QP.
-* ``Δa = softplus(·) ≥ 0`` per actuated joint (added to the CAD armature; starts at ``armature_init``).
-* Evaluation (:meth:`HybridModel.decompose`, ``mass_matrix``, ``chain_inertia``, ``export``) runs Pinocchio
-  on :meth:`HybridModel.corrected_robot` (``π̂`` and the armature baked in), which equals the training
-  expression by linearity.
+  given, CoM boxes from the link geometry); each group's bodies are scaled and, when its CoM left its box,
+  moved with the projected CoM, so the corrected bodies stay consistent and gradients pass the QP.
+* ``ΔH = ΔLᵀΔL``, ``ΔL`` branch-sparse like FeLaN's: chain ``k``'s rows ``[0, ΔA_k, …, ΔL_k, …]`` from its
+  network on ``q_k``; on a floating base the rows ``[0, ΔL_B]`` on the angular block. The linear columns are
+  zero: the residual never changes the total mass or first moment (the QP's job). ``ΔC ν`` by one JVP and
+  one reverse pass (:func:`~hybrid_felan.models.lagrangian.lagrangian_terms`).
+* The training loss is the squared norm of :meth:`HybridNetwork.residuals` (torque rows over their scale,
+  a ridge on ``θ``, a relative chain-mass prior); the Levenberg–Marquardt warm start runs
+  ``scipy.optimize.least_squares`` on the same residuals (``_hybrid_warm_start``).
+* Evaluation runs Pinocchio on :meth:`HybridModel.corrected_robot` (``π̂`` and the armature baked in),
+  equal to the training expression by linearity in the inertial parameters.
 
-``"mass"`` — one mass scale per group (the original hybrid). Generalised forces (floating or fixed base)::
-
-    τ̂ = rnea_CAD(q, ν, ν̇) + Σ_k (s_k − 1) · rnea_k(q, ν, ν̇)      (mass / first-moment correction)
-        + ΔH(q) ν̇ + ΔC(q, ν) ν                                    (residual inertia, Lagrangian)
-        + f_c tanh(q̇/v_s) + f_v q̇                                 (friction per joint)
-
-* ``k`` runs over the mass groups: the floating base (its trunk body) and each chain (or, with
-  ``mass_grouping="body"``, every body). ``rnea_k`` is the
-  rigid-body dynamics of group ``k``'s CAD bodies alone (every other body massless): rigid-body dynamics
-  are linear in the inertial parameters, so scaling group ``k``'s bodies by ``s_k = m̂_k / m_k^CAD`` adds
-  exactly ``(s_k − 1)·rnea_k``. The corrected chain is a physically consistent
-  rigid-body chain (a scaled consistent body is consistent) with mass ``m̂_k`` and first moment
-  ``s_k·h_k^CAD(q_k)``; its contribution ``s_k·H_k(q)`` to the mass matrix is PSD and branch-sparse.
-  The raw corrected masses ``m_k^CAD(1 + δ_k)`` and first moments go through
-  :class:`~hybrid_felan.models.consistency.ChainConsistencyProjection` (groups = base + chains,
-  ``m_k ≥ m_min_k``, ``Σ_k m_k = M`` when the total mass is known, CoM boxes), which passes
-  exact gradients to ``δ_k``.
-* ``ΔH = ΔLᵀΔL`` with the factor ``ΔL`` branch-sparse like FeLaN's: chain ``k``'s rows
-  ``[0 (n_k×3), ΔA_k (n_k×3), …, ΔL_k, …]`` from chain ``k``'s network on ``q_k`` only; the base rows
-  ``[0, ΔL_B]`` on the angular block (a constant 3×3 lower-triangular factor). The linear columns are zero,
-  so the residual never changes the total mass or first moment (those are the QP's job); it carries rotor
-  armature, rotational-inertia and coupling errors. ``ΔH ⪰ 0`` keeps ``H = H_CAD + Σ(s_k−1)H_k + ΔH``
-  symmetric positive definite and branch-sparse at every ``q``.
-* ``ΔC ν = ΔḢν − ½∂(νᵀΔHν)/∂q (+ V ×* (ΔHν)_base)`` by one JVP and one reverse pass (``lagrangian``).
-
-With ``residual=False`` (and ``δ = 0``, no friction) the model is Pinocchio's CAD model exactly.
-One model can hold several robots (a quadruped with and without an arm): the residual networks and the
-relative mass corrections ``δ_k`` are shared by chain name (modular FeLaN's reuse); the CAD prior, the
-base mass correction, the projection (total mass), the base factor and the friction are per robot.
-The prior terms are computed by Pinocchio in NumPy and fed to torch as data (they carry no gradient with
-respect to the weights); :meth:`HybridModel.export` bakes ``s_k`` into one scaled Pinocchio model for the
-NumPy evaluator (``export``).
+With ``residual=False``, ``friction=False`` and ``θ = 0`` the model is Pinocchio's CAD model. One model can
+hold several robots: the residual networks are shared by chain name, the chain bodies' corrections by body
+name (``share_bodies``); the trunk's correction, the projection, the base factor, armature and friction are
+per robot.
 """
 
 from __future__ import annotations
 
-from typing import Mapping, Sequence
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping
 
 import numpy as np
 import torch
 from torch import nn
 
-from ..conventions import pseudo_inertia
-from ..errors import ConfigError, DatasetError, RobotModelError, unknown_name_error
+from ..config import Config
+from ..conventions import inv_softplus, pseudo_inertia
+from ..errors import ConfigError, DatasetError, NotFittedError, RobotModelError, unknown_name_error
 from ..robots.robot_model import ChainInertia
-from .base import InverseDynamicsModel, TorqueDecomposition, as_batch
+from .base import InverseDynamicsModel, TorqueDecomposition
 from .lagrangian import (
+    ACTIVATIONS,
     MLP,
     JointFriction,
     TorchInverseDynamicsModel,
-    _row_scale,
+    friction_torch,
     lagrangian_terms,
     n_tril,
+    row_scale,
     seeded_generator,
     stacked_forward,
     tril_from_vector,
 )
 
-__all__ = ["HybridNetwork", "HybridModel", "MASS_GROUPS", "mass_groups", "chain_prior_robots",
-           "group_prior_robots", "scaled_robot", "residual_layout", "CORRECTIONS", "body_parameters",
+__all__ = ["HybridSettings", "HybridNetwork", "HybridModel", "RigidCorrection", "MassGroup", "CorrectedBody",
+           "mass_groups", "group_neutral_moments", "residual_layout", "body_parameters",
            "parameters_from_pseudo_inertia"]
 
 
-MASS_GROUPS = ("chain", "body")
+# ---------------------------------------------------------------------------------------------- settings
+def _frozen(value):
+    """Lists and arrays as nested tuples of floats (mapping values too), so settings compare equal after JSON."""
+    if isinstance(value, Mapping):
+        return {str(k): _frozen(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple, np.ndarray)):
+        return tuple(_frozen(v) for v in value)
+    if isinstance(value, (np.floating, np.integer)):
+        return value.item()
+    return value
 
 
-def mass_groups(cad, kind: str) -> list[dict]:
-    """The groups of bodies whose masses the hybrid corrects (one scale each).
+@dataclass(frozen=True)
+class HybridSettings(Config):
+    """Settings of :class:`HybridModel`, passed down whole to :class:`HybridNetwork`.
 
-    ``kind="chain"``: the floating base's trunk and each chain; ``kind="body"``: every body of positive
-    CAD mass. Each group: ``name``, ``joint_ids`` (Pinocchio joints = bodies), ``chain`` (the chain it
-    belongs to, ``"base"`` for the trunk), ``shared`` (False for the trunk: a per-robot correction).
+    Attributes
+    ----------
+    width, depth, activation : hidden width, hidden layers and activation of the chain residual networks
+    residual : learn the residual inertia ``ΔH`` (False: rigid-body corrections and friction only)
+    residual_scale : scale of the networks' initial output layer and of the initial base factor
+    friction, armature : learn joint Coulomb + viscous friction / a per-joint armature ``Δa ≥ 0``
+    armature_init : kg·m², initial ``Δa`` (added to the CAD armature)
+    total_mass : kg, known total mass (a projection constraint), or a mapping robot name -> kg
+    m_min_fraction : lower bound of each group's mass as a fraction of its CAD mass, in (0, 1)
+    com_lo, com_hi : ``"geometry"`` (boxes from the link collision geometry grown by ``com_margin``), boxes
+        (G, 3) m (base frame, neutral configuration, trunk first), a mapping robot -> boxes, or None
+    com_margin : m
+    mass_weights : (G,) projection weights of the group masses (or a mapping robot -> weights); None: ones
+    parameter_prior : weight of ``mean θ²`` (keeps what the torques cannot identify at CAD)
+    chain_mass_prior : weight of ``Σ_robots mean_k ((m̂_k − m_k,CAD)/m_k,CAD)²``: mass the torques cannot place
+        (the trunk versus a chain's first body) goes to the heavy trunk
+    share_bodies : several robots: one correction per chain-body name (same hardware) or one per robot
+    levenberg_marquardt : fit ``θ``, armature and friction by ``scipy.optimize.least_squares`` on the
+        model's residuals before Adam (Adam alone reaches them slowly and less exactly)
+    lm_iterations, lm_samples : its Jacobian evaluations at most, and the rows it uses (seeded subset)
+    freeze_chains : chains whose networks and body corrections are not trained
+    chains_from : folder of a saved hybrid whose networks and body corrections initialise the common chains
+    seed : weight initialisation and the warm start's subset
     """
-    if kind not in MASS_GROUPS:
-        raise unknown_name_error("mass grouping", kind, MASS_GROUPS, ConfigError)
-    model = cad.model
-    out = []
-    for c in cad.all_chains:
-        if kind == "chain":
-            out.append({"name": c.name, "joint_ids": tuple(c.joint_ids), "chain": c.name, "shared": c.name != "base"})
-            continue
-        for j in c.joint_ids:
-            if model.inertias[j].mass > 0:
-                out.append({"name": model.names[j], "joint_ids": (j,), "chain": c.name, "shared": c.name != "base"})
-    return out
+
+    config_name = "hybrid settings"
+
+    width: int = 16
+    depth: int = 2
+    activation: str = "softplus"
+    residual: bool = True
+    residual_scale: float = 0.1
+    friction: bool = True
+    armature: bool = True
+    armature_init: float = 1e-3
+    total_mass: Any = None
+    m_min_fraction: float = 0.2
+    com_lo: Any = "geometry"
+    com_hi: Any = "geometry"
+    com_margin: float = 0.02
+    mass_weights: Any = None
+    parameter_prior: float = 1e-3
+    chain_mass_prior: float = 1e-3
+    share_bodies: bool = True
+    levenberg_marquardt: bool = True
+    lm_iterations: int = 25
+    lm_samples: int = 4096
+    freeze_chains: tuple[str, ...] = ()
+    chains_from: str | None = None
+    seed: int = 0
+
+    def __post_init__(self):
+        for name in ("total_mass", "com_lo", "com_hi", "mass_weights"):  # JSON lists and arrays -> tuples
+            object.__setattr__(self, name, _frozen(getattr(self, name)))
+
+        def need(ok: bool, name: str, what: str):
+            if not ok:
+                raise ConfigError(f"hybrid setting {name!r} must be {what}, got {getattr(self, name)!r}")
+
+        def is_int(x):
+            return isinstance(x, (int, np.integer)) and not isinstance(x, bool)
+
+        def is_num(x):
+            return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, bool)
+
+        need(is_int(self.width) and self.width >= 1, "width", "an integer >= 1")
+        need(is_int(self.depth) and self.depth >= 0, "depth", "an integer >= 0")
+        if self.activation not in ACTIVATIONS:
+            raise unknown_name_error("activation", self.activation, ACTIVATIONS, ConfigError)
+        for name in ("residual", "friction", "armature", "share_bodies", "levenberg_marquardt"):
+            need(isinstance(getattr(self, name), bool), name, "a bool")
+        need(is_num(self.residual_scale) and self.residual_scale > 0, "residual_scale", "a number > 0")
+        need(is_num(self.armature_init) and self.armature_init > 0, "armature_init", "a number > 0")
+        need(is_num(self.m_min_fraction) and 0 < self.m_min_fraction < 1, "m_min_fraction", "a number in (0, 1)")
+        need(is_num(self.com_margin) and self.com_margin >= 0, "com_margin", "a number >= 0")
+        need(is_num(self.parameter_prior) and self.parameter_prior >= 0, "parameter_prior", "a number >= 0")
+        need(is_num(self.chain_mass_prior) and self.chain_mass_prior >= 0, "chain_mass_prior", "a number >= 0")
+        need(is_int(self.lm_iterations) and self.lm_iterations >= 1, "lm_iterations", "an integer >= 1")
+        need(is_int(self.lm_samples) and self.lm_samples >= 1, "lm_samples", "an integer >= 1")
+        need(is_int(self.seed), "seed", "an integer")
+        need(self.total_mass is None or isinstance(self.total_mass, Mapping)
+             or (is_num(self.total_mass) and self.total_mass > 0), "total_mass",
+             "None, a mass > 0 kg or a mapping robot -> kg")
+        for name in ("com_lo", "com_hi"):
+            value = getattr(self, name)
+            need(not isinstance(value, str) or value == "geometry", name, "'geometry', boxes, a mapping or None")
+        if (self.com_lo == "geometry") != (self.com_hi == "geometry"):
+            raise ConfigError(f"com_lo and com_hi must both be 'geometry' (or boxes / None), got {self.com_lo!r}, "
+                              f"{self.com_hi!r}")
+        need(isinstance(self.freeze_chains, (tuple, list)) and all(isinstance(c, str) for c in self.freeze_chains),
+             "freeze_chains", "a list of chain names")
+        object.__setattr__(self, "freeze_chains", tuple(self.freeze_chains))
+        need(self.chains_from is None or isinstance(self.chains_from, (str, Path)), "chains_from", "None or a folder")
+        if self.chains_from is not None:
+            object.__setattr__(self, "chains_from", str(self.chains_from))
+
+    def per_robot(self, name: str, robots: tuple[str, ...]):
+        """``total_mass``, ``com_lo``, ``com_hi``, ``mass_weights`` of robot ``name`` (a value given once applies
+        to a single robot, a mapping by robot name to several)."""
+        out = []
+        for field in ("total_mass", "com_lo", "com_hi", "mass_weights"):
+            value = getattr(self, field)
+            if isinstance(value, Mapping):
+                unknown = sorted(set(value) - set(robots))
+                if unknown:
+                    raise ConfigError(f"hybrid setting {field!r} names unknown robots {unknown}; "
+                                      f"robots: {list(robots)}")
+                value = value.get(name)
+            elif value is not None and not isinstance(value, str) and len(robots) > 1:
+                raise ConfigError(f"hybrid setting {field!r} must be a mapping robot name -> value for a model of "
+                                  f"several robots {list(robots)}")
+            out.append(value)
+        return tuple(out)
 
 
-def _massless_except(cad, keep: set):
-    """The CAD robot with every body outside ``keep`` massless and no armature.
+# ---------------------------------------------------------------------------------------------- structure
+@dataclass(frozen=True)
+class MassGroup:
+    """A group of bodies whose summed mass and first moment the projection keeps consistent.
 
-    (Built on a copy of the Pinocchio model with ``pin.Inertia.Zero()``: ``Inertia.FromDynamicParameters``
-    of a zero mass gives a NaN centre of mass.)
+    Attributes
+    ----------
+    name : the chain's name (``"base"`` for the trunk)
+    joint_ids : Pinocchio joint (= body) ids
+    shared : corrections shared by name across robots (False for the trunk)
     """
-    import pinocchio as pin
 
-    from ..robots.robot_model import RobotModel
-
-    model = cad.model.copy()
-    for j in range(1, model.njoints):
-        if j not in keep:
-            model.inertias[j] = pin.Inertia.Zero()
-    model.armature = np.zeros(model.nv)
-    return RobotModel(model, name=cad.name, floating_base=cad.floating_base, contact_frames=cad.contact_frames,
-                      end_effector=cad.end_effector, urdf_path=cad.urdf_path, locked_joints=cad.locked_joints)
+    name: str
+    joint_ids: tuple[int, ...]
+    shared: bool
 
 
-def group_prior_robots(cad, groups: list[dict]) -> dict:
-    """Per mass group, the CAD robot with only that group's bodies (massless elsewhere, no armature)."""
-    return {g["name"]: _massless_except(cad, set(g["joint_ids"])) for g in groups}
+@dataclass(frozen=True)
+class CorrectedBody:
+    """A body of positive CAD mass with its own consistent correction ``θ`` (10 coordinates).
+
+    Attributes
+    ----------
+    name, joint_id : Pinocchio body name and joint id
+    group : index of its :class:`MassGroup`
+    chain : its chain's name
+    parameter : state-dict name of its ``θ`` in :class:`HybridNetwork`
+    """
+
+    name: str
+    joint_id: int
+    group: int
+    chain: str
+    parameter: str
 
 
-def chain_prior_robots(cad) -> dict:
-    """Per chain (and the floating base), the CAD robot with every other body massless and no armature."""
-    return group_prior_robots(cad, mass_groups(cad, "chain"))
+def mass_groups(cad) -> list[MassGroup]:
+    """The trunk (floating base) and each chain of ``cad`` as mass groups, trunk first."""
+    return [MassGroup(c.name, tuple(c.joint_ids), c.name != "base") for c in cad.all_chains]
 
 
-def scaled_robot(cad, scales: Mapping[int, float]):
-    """The CAD robot with body ``j``'s inertial parameters multiplied by ``scales[j]`` (armature kept)."""
-    import pinocchio as pin
-
-    from ..robots.robot_model import RobotModel
-
-    model = cad.model.copy()
-    for j, sj in scales.items():
-        inertia = model.inertias[j]
-        model.inertias[j] = pin.Inertia(sj * inertia.mass, inertia.lever, sj * inertia.inertia)
-    return RobotModel(model, name=cad.name, floating_base=cad.floating_base, contact_frames=cad.contact_frames,
-                      end_effector=cad.end_effector, urdf_path=cad.urdf_path, locked_joints=cad.locked_joints)
-
-
-def _group_neutral_moments(cad, groups: list[dict]) -> tuple[np.ndarray, np.ndarray]:
+def group_neutral_moments(cad, groups) -> tuple[np.ndarray, np.ndarray]:
     """CAD mass (G,) kg and first moment at the neutral configuration (G, 3) kg·m (base frame) per group."""
     import pinocchio as pin
 
@@ -166,7 +245,7 @@ def _group_neutral_moments(cad, groups: list[dict]) -> tuple[np.ndarray, np.ndar
     m = np.zeros(len(groups))
     h = np.zeros((len(groups), 3))
     for k, g in enumerate(groups):
-        for j in g["joint_ids"]:
+        for j in g.joint_ids:
             body = data.oMi[j].act(model.inertias[j])
             m[k] += body.mass
             h[k] += body.mass * body.lever
@@ -180,17 +259,12 @@ def residual_layout(cad) -> list[dict]:
     if cad.nq - nq0 != cad.nv - nb:
         raise ConfigError(f"the hybrid needs one position coordinate per joint; {cad.name} has nq={cad.nq}, "
                           f"nv={cad.nv}")
-    out = []
-    for c in cad.chains:
-        js = slice(c.v_slice.start - nb, c.v_slice.stop - nb)
-        out.append({"name": c.name, "nv": c.nv, "v_slice": c.v_slice, "j_slice": js,
-                    "n_out": n_tril(c.nv) + (3 * c.nv if cad.floating_base else 0)})
-    return out
+    return [{"name": c.name, "nv": c.nv, "v_slice": c.v_slice,
+             "j_slice": slice(c.v_slice.start - nb, c.v_slice.stop - nb),
+             "n_out": n_tril(c.nv) + (3 * c.nv if cad.floating_base else 0)} for c in cad.chains]
 
 
-CORRECTIONS = ("mass", "parameters")
-
-
+# ---------------------------------------------------------------------------------------------- body maths
 def _sqrt_psd(J: np.ndarray) -> np.ndarray:
     """Symmetric square root ``C`` (..., 4, 4) of PSD pseudo-inertias: ``C C = J`` (negative roundoff clipped)."""
     w, u = np.linalg.eigh(0.5 * (J + np.swapaxes(J, -1, -2)))
@@ -211,45 +285,15 @@ def parameters_from_pseudo_inertia(J: torch.Tensor) -> torch.Tensor:
 
 
 def body_parameters(theta: torch.Tensor, sqrt_cad: torch.Tensor) -> torch.Tensor:
-    """Consistent body parameters from relative log-Cholesky coordinates.
+    """Consistent body parameters (..., 10) from relative log-Cholesky coordinates ``θ`` (..., 10).
 
-    ``J(θ) = C L(θ) L(θ)ᵀ C`` with ``C = J_CAD^{1/2}`` and ``L`` lower triangular (4×4), diagonal
-    ``exp(θ[:4])``, strict lower triangle ``θ[4:]``. ``J(θ) ⪰ 0`` for every θ (consistent by construction)
-    and ``θ = 0`` gives the CAD body (``J = C² = J_CAD``); the coordinates are dimensionless, so one
-    learning rate and one ridge weight fit bodies of very different size.
-
-    Parameters
-    ----------
-    theta : (..., 10)
-    sqrt_cad : (..., 4, 4) symmetric square roots of the CAD pseudo-inertias
-
-    Returns
-    -------
-    (..., 10) parameters ``[m, mcx, mcy, mcz, Ixx, Ixy, Iyy, Ixz, Iyz, Izz]`` (body frame).
+    ``J(θ) = C L(θ) L(θ)ᵀ C`` with ``C = J_CAD^{1/2}`` (``sqrt_cad``, (..., 4, 4)) and ``L`` lower triangular,
+    diagonal ``exp(θ[:4])``, strict lower triangle ``θ[4:]``: ``J(θ) ⪰ 0`` for every θ and ``θ = 0`` gives the
+    CAD body. Dimensionless, so one learning rate and one ridge weight fit bodies of any size.
     """
     L = tril_from_vector(theta, 4, diag=torch.exp)
     CL = sqrt_cad.to(theta.dtype) @ L
     return parameters_from_pseudo_inertia(CL @ CL.transpose(-1, -2))
-
-
-def _inv_softplus(x: float) -> float:
-    return float(np.log(np.expm1(x)))
-
-
-def _geometry_com_boxes(cad, groups: list[dict], com_lo, com_hi, margin: float):
-    """``com_lo = com_hi = "geometry"``: each group's CoM box from its bodies' collision geometry and CAD CoMs
-    (:func:`~hybrid_felan.robots.geometry.group_com_boxes`, neutral configuration, base frame)."""
-    from ..robots.geometry import group_com_boxes
-
-    if com_lo != "geometry" or com_hi != "geometry":
-        raise ConfigError(f"com_lo and com_hi must both be 'geometry' (or arrays / None), got {com_lo!r}, {com_hi!r}")
-    if not margin >= 0:
-        raise ConfigError(f"com_margin must be >= 0, got {margin!r}")
-    try:
-        return group_com_boxes(cad, [g["joint_ids"] for g in groups], margin=margin)
-    except RobotModelError as err:
-        raise ConfigError(f"{cad.name}: no CoM boxes from the link geometry ({err}); pass com_lo=None, "
-                          "com_hi=None or explicit boxes") from err
 
 
 def _translate_bodies(pi: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
@@ -268,15 +312,60 @@ def _translate_bodies(pi: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
     return torch.cat([pi[:, :1], h + m * d, pi[:, 4:] + rot], -1)
 
 
-class _HybridRobot(nn.Module):
-    """Per-robot part of the hybrid: CAD chain masses, projection, base residual factor, friction."""
+def _key(name: str) -> str:
+    """A ParameterDict key for a body name (no dots)."""
+    return name.replace(".", "_")
 
-    def __init__(self, cad, *, residual: bool, residual_scale: float, friction: bool, total_mass,
-                 m_min_fraction: float, com_lo, com_hi, mass_weights, grouping: str, gen: torch.Generator,
-                 correction: str = "parameters", armature: bool = False, armature_init: float = 1e-3,
-                 share_bodies: bool = True, com_margin: float = 0.02):
+
+@dataclass(frozen=True)
+class RigidCorrection:
+    """The rigid-body state of every robot of a :class:`HybridNetwork` (what the warm start varies).
+
+    Attributes
+    ----------
+    theta : state-dict name -> (10,) body coordinates (each shared one once)
+    parameters : robot -> (n_b, 10) corrected body parameters ``π̂`` (projected)
+    masses : robot -> (G,) projected group masses, kg
+    armature : robot -> (n_actuated,) learned armature kg·m², or None
+    coulomb, viscous : robot -> (n_actuated,) friction coefficients, or None
+    """
+
+    theta: dict
+    parameters: dict
+    masses: dict
+    armature: dict
+    coulomb: dict
+    viscous: dict
+
+    _FIELDS = ("parameters", "masses", "armature", "coulomb", "viscous")
+
+    def flatten(self, *, theta: bool = True) -> torch.Tensor:
+        """Every tensor in one vector, θ last (the order :meth:`unflatten` reads); ``theta=False`` leaves θ out."""
+        parts = [t.reshape(-1) for f in self._FIELDS for t in getattr(self, f).values() if t is not None]
+        return torch.cat(parts + ([t.reshape(-1) for t in self.theta.values()] if theta else []))
+
+    def unflatten(self, flat: torch.Tensor) -> "RigidCorrection":
+        """A correction of this one's shapes filled from ``flat``."""
+        pos = 0
+
+        def take(t):
+            nonlocal pos
+            if t is None:
+                return None
+            out = flat[pos:pos + t.numel()].reshape(t.shape)
+            pos += t.numel()
+            return out
+
+        fields = {f: {k: take(t) for k, t in getattr(self, f).items()} for f in self._FIELDS}
+        return RigidCorrection(theta={k: take(t) for k, t in self.theta.items()}, **fields)
+
+
+# ---------------------------------------------------------------------------------------------- torch module
+class _HybridRobot(nn.Module):
+    """Per-robot part of the hybrid: corrected bodies, projection, base residual factor, armature, friction."""
+
+    def __init__(self, cad, settings: HybridSettings, *, robots: tuple[str, ...], gen: torch.Generator):
         super().__init__()
-        self.share_bodies = bool(share_bodies)
         from .consistency import ChainConsistencyProjection  # lazy: proxsuite
 
         self.name = cad.name
@@ -285,86 +374,65 @@ class _HybridRobot(nn.Module):
         self.n_base = 6 if self.floating else 0
         self.layout = residual_layout(cad)
         self.chain_names = tuple(d["name"] for d in self.layout)
-        # mass groups: the trunk (a per-robot correction) and the chains or bodies (shared by name)
-        self.correction = correction
-        self.groups = mass_groups(cad, "chain" if correction == "parameters" else grouping)
-        self.group_names = tuple(g["name"] for g in self.groups)
-        m_cad, h_cad = _group_neutral_moments(cad, self.groups)
-        self.bodies: list[dict] = []
-        self.own_theta = nn.ParameterDict()
-        if correction == "parameters":
-            self._init_parameter_correction(cad)
-        self.armature_raw = (nn.Parameter(torch.full((cad.n_actuated,), _inv_softplus(armature_init),
-                                                     dtype=torch.float64)) if armature else None)
+        self.groups = mass_groups(cad)
+        self.group_names = tuple(g.name for g in self.groups)
+        m_cad, _ = group_neutral_moments(cad, self.groups)
         self.register_buffer("m_cad", torch.as_tensor(m_cad, dtype=torch.float64))
-        self.register_buffer("h_cad_neutral", torch.as_tensor(h_cad, dtype=torch.float64))
-        self.own_names = tuple(g["name"] for g in self.groups if not g["shared"])
-        self.own_delta = nn.ParameterDict({
-            _key(n): nn.Parameter(torch.zeros((), dtype=torch.float64)) for n in self.own_names})
-        self.projection = ChainConsistencyProjection(
-            self.group_names, m_min_fraction * m_cad, total_mass=total_mass, base_mass=0.0, weights=mass_weights)
-        if isinstance(com_lo, str) or isinstance(com_hi, str):
-            com_lo, com_hi = _geometry_com_boxes(cad, self.groups, com_lo, com_hi, com_margin)
+        self.own_theta = nn.ParameterDict()
+        self._init_bodies(cad, settings.share_bodies)
+        total_mass, com_lo, com_hi, weights = settings.per_robot(cad.name, robots)
+        self.projection = ChainConsistencyProjection(self.group_names, settings.m_min_fraction * m_cad,
+                                                     total_mass=total_mass, base_mass=0.0, weights=weights)
+        if com_lo == "geometry":
+            com_lo, com_hi = self._geometry_boxes(cad, settings.com_margin)
         self.com_lo = None if com_lo is None else torch.as_tensor(np.asarray(com_lo, float))
         self.com_hi = None if com_hi is None else torch.as_tensor(np.asarray(com_hi, float))
-        if residual and self.floating:
+        self.armature_raw = (nn.Parameter(torch.full((cad.n_actuated,), inv_softplus(settings.armature_init),
+                                                     dtype=torch.float64)) if settings.armature else None)
+        self.base_factor = None
+        if settings.residual and self.floating:
             base = torch.zeros(6, dtype=torch.float64)
-            base[:3] = residual_scale * 0.1 * (torch.rand(3, generator=gen, dtype=torch.float64) + 0.5)
+            base[:3] = settings.residual_scale * 0.1 * (torch.rand(3, generator=gen, dtype=torch.float64) + 0.5)
             self.base_factor = nn.Parameter(base)
-        else:
-            self.base_factor = None
-        self.friction = JointFriction(cad.n_actuated) if friction else None
+        self.friction = JointFriction(cad.n_actuated) if settings.friction else None
         self.register_buffer("tau_scale", torch.ones(cad.nv, dtype=torch.float64))
 
-    def _init_parameter_correction(self, cad) -> None:
-        """Bodies of positive CAD mass: CAD parameters, pseudo-inertia square roots, neutral placements."""
+    def _init_bodies(self, cad, share: bool) -> None:
+        """Bodies of positive CAD mass: CAD parameters, pseudo-inertia square roots, neutral placements, θ."""
         import pinocchio as pin
 
         model, data = cad.model, cad.new_data()
         pin.forwardKinematics(model, data, cad.neutral())
+        self.bodies: list[CorrectedBody] = []
         for k, g in enumerate(self.groups):
-            for j in g["joint_ids"]:
+            for j in g.joint_ids:
                 if model.inertias[j].mass > 0:
-                    self.bodies.append({"name": model.names[j], "joint_id": j, "group": k, "chain": g["chain"],
-                                        "shared": g["shared"] and self.share_bodies})
+                    key = _key(model.names[j])
+                    name = f"body_theta.{key}" if g.shared and share else f"robots.{cad.name}.own_theta.{key}"
+                    self.bodies.append(CorrectedBody(model.names[j], j, k, g.name, name))
         if not self.bodies:
             raise ConfigError(f"{cad.name}: no body of positive mass to correct")
-        params = cad.inertial_parameters()[[b["joint_id"] - 1 for b in self.bodies]]
+        params = cad.inertial_parameters()[[b.joint_id - 1 for b in self.bodies]]
         self.register_buffer("pi_cad", torch.as_tensor(params, dtype=torch.float64))
         self.register_buffer("sqrt_cad", torch.as_tensor(_sqrt_psd(pseudo_inertia(params)), dtype=torch.float64))
-        rot = np.stack([data.oMi[b["joint_id"]].rotation for b in self.bodies])
-        pos = np.stack([data.oMi[b["joint_id"]].translation for b in self.bodies])
+        rot = np.stack([data.oMi[b.joint_id].rotation for b in self.bodies])
+        pos = np.stack([data.oMi[b.joint_id].translation for b in self.bodies])
         self.register_buffer("rot_neutral", torch.as_tensor(rot, dtype=torch.float64))
         self.register_buffer("pos_neutral", torch.as_tensor(pos, dtype=torch.float64))
-        self.register_buffer("body_group", torch.as_tensor([b["group"] for b in self.bodies], dtype=torch.int64))
+        self.register_buffer("body_group", torch.as_tensor([b.group for b in self.bodies], dtype=torch.int64))
         for b in self.bodies:
-            if not b["shared"]:
-                self.own_theta[_key(b["name"])] = nn.Parameter(torch.zeros(10, dtype=torch.float64))
+            if b.parameter.startswith("robots."):
+                self.own_theta[_key(b.name)] = nn.Parameter(torch.zeros(10, dtype=torch.float64))
 
-    @property
-    def armature(self) -> torch.Tensor | None:
-        """(n_actuated,) learned armature (kg·m², ≥ 0, added to the CAD's), or None."""
-        return None if self.armature_raw is None else nn.functional.softplus(self.armature_raw)
+    def _geometry_boxes(self, cad, margin: float):
+        """Each group's CoM box from its bodies' collision geometry and CAD CoMs (neutral, base frame)."""
+        from ..robots.geometry import group_com_boxes
 
-
-def _key(name: str) -> str:
-    """A ParameterDict key for a group name (no dots)."""
-    return name.replace(".", "_")
-
-
-def _per_robot(value, cads, what: str):
-    """A setting given once (one robot) or as a dict robot name -> value."""
-    names = [c.name for c in cads]
-    if isinstance(value, str):  # a named rule (e.g. com_lo="geometry") applies to every robot
-        return {n: value for n in names}
-    if isinstance(value, Mapping):
-        unknown = sorted(set(value) - set(names))
-        if unknown:
-            raise ConfigError(f"{what} given for unknown robots {unknown}; robots: {names}")
-        return {n: value.get(n) for n in names}
-    if value is not None and len(cads) > 1:
-        raise ConfigError(f"{what} must be a dict robot name -> value for a model of several robots")
-    return {n: value for n in names}
+        try:
+            return group_com_boxes(cad, [g.joint_ids for g in self.groups], margin=margin)
+        except RobotModelError as err:
+            raise ConfigError(f"{cad.name}: no CoM boxes from the link geometry ({err}); set com_lo and com_hi "
+                              "to None or to explicit boxes") from err
 
 
 class HybridNetwork(nn.Module):
@@ -374,171 +442,84 @@ class HybridNetwork(nn.Module):
     ----------
     cads : sequence of RobotModel
         The CAD robots (chains shared by name must have the same number of joints).
-    width, depth, activation : residual networks' settings
-    residual : bool
-        Learn the residual inertia ``ΔH`` (False: only mass corrections and friction).
-    residual_scale : float
-        Scale of the residual networks' initial output layer.
-    friction : bool
-    total_mass : float, dict robot -> float, or None
-        Known total mass (kg), a constraint of the projection.
-    m_min_fraction : float
-        Lower bound of each group mass (base, chains) as a fraction of its CAD mass.
-    com_lo, com_hi : "geometry", (G, 3) (or dict robot -> (G, 3)) or None
-        CoM boxes (m, base frame, at the neutral configuration) per group (base first) for the projection.
-        ``"geometry"`` (default): from the groups' link collision geometry and CAD CoMs, grown by
-        ``com_margin`` (:func:`~hybrid_felan.robots.geometry.group_com_boxes`). With
-        ``correction="parameters"`` a group whose CoM leaves its box has all its bodies moved back with the
-        projected CoM; with ``"mass"`` each group keeps its CAD CoM, which the box contains.
-    com_margin : float, m
-        Growth of the geometry boxes on every side.
-    mass_weights : (G,) (or dict) or None
-        Projection weights of the masses.
-    mass_grouping : {"body", "chain"}
-        One mass scale per body (default) or one per chain and the trunk (see :func:`mass_groups`). On
-        b1_z1 random-state data (4096 samples, 60 epochs) ``"body"`` with ``mass_prior=1e-2`` gave the lower
-        torque error and the total mass to 0.1 %; ``"chain"`` kept the leg-chain masses closer to CAD.
-    mass_prior : float
-        Weight of ``mean_k δ_k²`` in the loss: pulls the relative mass corrections towards the CAD masses,
-        which fixes the directions the torques cannot identify (e.g. mass moved between the trunk and a
-        chain's first body) and barely moves the identifiable ones.
-    seed : int
-    correction : {"parameters", "mass"}
-        Per-body consistent parameter corrections (default; ``mass_grouping`` is then unused: the
-        projection groups are the trunk and the chains) or one mass scale per group. On b1_z1 data of a
-        perturbed true robot (4096 random states, 80 epochs; ``tools/benchmarks/hybrid_parameters.py``): held-out
-        nMSE 0.00013 % against 0.36 % for ``"mass"``, 3.2 % for modular FeLaN and 6.8 % for CAD.
-    parameter_prior : float
-        Weight of ``mean θ²`` (``correction="parameters"``).
-    armature : bool or None
-        Learn a per-joint armature (None: with ``correction="parameters"`` only).
-    armature_init : float, kg·m²
-        Initial learned armature (added to the CAD's).
-    chain_mass_prior : float
-        Weight of ``Σ_robots mean_k ((m̂_k − m_k^CAD)/m_k^CAD)²`` over the projection groups (trunk, chains)
-        (``correction="parameters"``): relative, so mass the torques cannot place (trunk versus a chain's
-        first body at its joint) goes to the heavy trunk rather than into the chains.
-    share_bodies : bool
-        With several robots and ``correction="parameters"``: one body correction per chain body name for
-        all robots (True: the robots' chains are the same hardware) or one per robot (False: physically
-        different robots of one model, e.g. two quadrupeds, only the residual networks shared).
+    settings : HybridSettings
     """
 
-    def __init__(self, cads, *, width: int = 16, depth: int = 2, activation: str = "softplus",
-                 residual: bool = True, residual_scale: float = 0.1, friction: bool = True,
-                 total_mass=None, m_min_fraction: float = 0.2, com_lo="geometry", com_hi="geometry", mass_weights=None,
-                 mass_grouping: str = "body", mass_prior: float = 1e-2, seed: int = 0,
-                 correction: str = "parameters", parameter_prior: float = 1e-3, armature=None,
-                 armature_init: float = 1e-3, chain_mass_prior: float = 1e-3, share_bodies: bool = True,
-                 com_margin: float = 0.02):
+    def __init__(self, cads, settings: HybridSettings):
         super().__init__()
-        if not chain_mass_prior >= 0:
-            raise ConfigError(f"chain_mass_prior must be >= 0, got {chain_mass_prior!r}")
-        self.chain_mass_prior = float(chain_mass_prior)
-        if correction not in CORRECTIONS:
-            raise unknown_name_error("correction", correction, CORRECTIONS, ConfigError)
-        if not parameter_prior >= 0:
-            raise ConfigError(f"parameter_prior must be >= 0, got {parameter_prior!r}")
-        if not armature_init > 0:
-            raise ConfigError(f"armature_init must be > 0, got {armature_init!r}")
-        self.correction = correction
-        self.parameter_prior = float(parameter_prior)
-        learn_armature = (correction == "parameters") if armature is None else bool(armature)
-        if not mass_prior >= 0:
-            raise ConfigError(f"mass_prior must be >= 0, got {mass_prior!r}")
-        self.mass_prior = float(mass_prior)
-        cads = tuple(cads)
-        if not cads:
-            raise ConfigError("the hybrid model needs at least one CAD robot")
-        if not 0 < m_min_fraction < 1:
-            raise ConfigError(f"m_min_fraction must be in (0, 1), got {m_min_fraction!r}")
+        self.settings = settings
+        cads = self._check_robots(tuple(cads))
         self.robot_names = tuple(c.name for c in cads)
-        if len(set(self.robot_names)) != len(cads):
-            raise ConfigError(f"robot names must be distinct, got {self.robot_names}")
-        gen = seeded_generator(seed)
-        self.residual = bool(residual)
+        self.floating = cads[0].floating_base
+        gen = seeded_generator(settings.seed)
         dims: dict[str, int] = {}
         for cad in cads:
             for d in residual_layout(cad):
                 if dims.setdefault(d["name"], d["nv"]) != d["nv"]:
                     raise ConfigError(f"chain {d['name']!r} has {dims[d['name']]} joints in one robot and "
                                       f"{d['nv']} in {cad.name}: chains shared by name must match")
-        floating = {c.floating_base for c in cads}
-        if len(floating) != 1:
-            raise ConfigError("the robots of one hybrid model must all be floating-base or all fixed-base")
-        self.floating = floating.pop()
         self.chain_names = tuple(dims)
-        if self.residual:
+        self.nets = None
+        if settings.residual:
             n_out = lambda n: n_tril(n) + (3 * n if self.floating else 0)  # noqa: E731
             self.nets = nn.ModuleDict({
-                name: MLP(n, n_out(n), width=width, depth=depth, activation=activation, generator=gen,
-                          out_scale=residual_scale) for name, n in dims.items()})
-        else:
-            self.nets = None
-        self.mass_grouping = mass_grouping
-        shared = dict.fromkeys(g["name"] for cad in cads for g in mass_groups(cad, mass_grouping) if g["shared"])
-        if correction == "parameters":
-            shared = {}
-        self.mass_delta = nn.ParameterDict({
-            _key(name): nn.Parameter(torch.zeros((), dtype=torch.float64)) for name in shared})
-        tm = _per_robot(total_mass, cads, "total_mass")
-        lo = _per_robot(com_lo, cads, "com_lo")
-        hi = _per_robot(com_hi, cads, "com_hi")
-        mw = _per_robot(mass_weights, cads, "mass_weights")
-        self.robots = nn.ModuleDict({
-            c.name: _HybridRobot(c, residual=self.residual, residual_scale=residual_scale, friction=friction,
-                                 total_mass=tm[c.name], m_min_fraction=m_min_fraction, com_lo=lo[c.name],
-                                 com_hi=hi[c.name], mass_weights=mw[c.name], grouping=mass_grouping, gen=gen,
-                                 correction=correction, armature=learn_armature, armature_init=armature_init,
-                                 share_bodies=share_bodies, com_margin=com_margin)
-            for c in cads})
-        # body corrections shared by name (chain bodies); the trunk's are per robot (``own_theta``)
-        self.body_theta = nn.ParameterDict()
+                name: MLP(n, n_out(n), width=settings.width, depth=settings.depth, activation=settings.activation,
+                          generator=gen, out_scale=settings.residual_scale) for name, n in dims.items()})
+        self.robots = nn.ModuleDict({c.name: _HybridRobot(c, settings, robots=self.robot_names, gen=gen)
+                                     for c in cads})
+        self.body_theta = nn.ParameterDict()  # chain bodies shared by name; the others are ``own_theta``
         for part in self.robots.values():
             for b in part.bodies:
-                if b["shared"] and _key(b["name"]) not in self.body_theta:
-                    self.body_theta[_key(b["name"])] = nn.Parameter(torch.zeros(10, dtype=torch.float64))
+                key = b.parameter[len("body_theta."):]
+                if b.parameter.startswith("body_theta.") and key not in self.body_theta:
+                    self.body_theta[key] = nn.Parameter(torch.zeros(10, dtype=torch.float64))
+
+    @staticmethod
+    def _check_robots(cads: tuple) -> tuple:
+        if not cads:
+            raise ConfigError("the hybrid model needs at least one CAD robot")
+        names = [c.name for c in cads]
+        if len(set(names)) != len(names):
+            raise ConfigError(f"robot names must be distinct, got {names}")
+        if len({c.floating_base for c in cads}) != 1:
+            raise ConfigError("the robots of one hybrid model must all be floating-base or all fixed-base")
+        return cads
 
     def part(self, robot: str) -> _HybridRobot:
         if robot not in self.robots:
             raise unknown_name_error("robot", robot, self.robot_names, ConfigError)
         return self.robots[robot]
 
-    # -------------------------------------------------------------------------------------- masses
-    def corrected_masses(self, robot: str) -> tuple[torch.Tensor, torch.Tensor]:
-        """Projected group masses ``m̂`` (G,) kg and first moments at the neutral configuration (G, 3).
+    def chain_parameter_names(self, chain: str) -> list[str]:
+        """State-dict names of what chain ``chain`` shares across robots: its network and its bodies' θ."""
+        if chain not in self.chain_names:
+            raise unknown_name_error("chain", chain, self.chain_names, ConfigError)
+        names = [] if self.nets is None else [f"nets.{chain}.{n}" for n, _ in self.nets[chain].named_parameters()]
+        for part in self.robots.values():
+            names += [b.parameter for b in part.bodies
+                      if b.chain == chain and b.parameter.startswith("body_theta.") and b.parameter not in names]
+        return names
 
-        Groups: ``part(robot).group_names`` (:func:`mass_groups`: the trunk first on a floating base).
-        """
-        p = self.part(robot)
-        if self.correction == "parameters":
-            _, m, h = self.corrected_parameters(robot)
-            return m, h
-        delta = torch.stack([self.mass_delta[_key(g["name"])] if g["shared"] else p.own_delta[_key(g["name"])]
-                             for g in p.groups])
-        m_raw = p.m_cad * (1.0 + delta)
-        h_raw = (1.0 + delta)[:, None] * p.h_cad_neutral
-        m, h = p.projection(m_raw[None], h_raw[None], lo=p.com_lo, hi=p.com_hi)
-        return m[0], h[0]
+    def theta_names(self) -> list[str]:
+        """State-dict names of every body's θ, each shared one once."""
+        return [f"body_theta.{k}" for k in self.body_theta] + [
+            f"robots.{n}.own_theta.{k}" for n, p in self.robots.items() for k in p.own_theta]
 
-    def body_theta_of(self, robot: str) -> torch.Tensor:
-        """(n_b, 10) relative log-Cholesky coordinates of ``robot``'s corrected bodies (0 = CAD)."""
-        p = self.part(robot)
-        return torch.stack([self.body_theta[_key(b["name"])] if b["shared"] else p.own_theta[_key(b["name"])]
-                            for b in p.bodies])
-
+    # -------------------------------------------------------------------------------------- rigid part
     def corrected_parameters(self, robot: str, theta: torch.Tensor | None = None
                              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Corrected body parameters ``π̂`` (n_b, 10), projected group masses (G,) and neutral first moments.
 
-        ``π_b(θ_b)`` (:func:`body_parameters`, consistent) are summed per group (trunk, chains) into a mass
-        and a first moment at the neutral configuration (base frame), projected by the consistency QP, and
-        each group's bodies are scaled by ``m̂_k / m_k(θ)`` (a scaled consistent body stays consistent).
-        Gradients flow through the QP to ``θ``. Bodies: ``part(robot).bodies`` (positive CAD mass).
-        ``theta`` (n_b, 10) replaces the module's own coordinates (for Jacobians).
+        ``π_b(θ_b)`` (:func:`body_parameters`) are summed per group into a mass and a neutral first moment
+        (base frame), projected by the consistency QP (masses first, then the CoM boxes), and each group's
+        bodies are scaled by ``m̂_k / m_k(θ)`` and moved with the projected CoM. Gradients flow through the QP.
+        ``theta`` (n_b, 10) replaces the robot's own coordinates.
         """
         p = self.part(robot)
-        pi = body_parameters(self.body_theta_of(robot) if theta is None else theta, p.sqrt_cad)
+        if theta is None:
+            params = dict(self.named_parameters())
+            theta = torch.stack([params[b.parameter] for b in p.bodies])
+        pi = body_parameters(theta, p.sqrt_cad)
         m_b, h_b = pi[:, 0], pi[:, 1:4]
         h_world = torch.einsum("bij,bj->bi", p.rot_neutral, h_b) + p.pos_neutral * m_b[:, None]
         G = len(p.groups)
@@ -546,10 +527,7 @@ class HybridNetwork(nn.Module):
         h_raw = torch.zeros(G, 3, dtype=pi.dtype).index_add(0, p.body_group, h_world)
         if p.com_lo is None and p.com_hi is None:
             m, h = p.projection(m_raw[None], h_raw[None])
-            scale = m[0] / m_raw
-            return scale[p.body_group][:, None] * pi, m[0], h[0]
-        # masses first (scaling keeps each group's CoM), then the CoM boxes: the groups' bodies move with
-        # the projected group CoM, so the corrected bodies have exactly the projected masses and moments
+            return (m[0] / m_raw)[p.body_group][:, None] * pi, m[0], h[0]
         m1, _ = p.projection(m_raw[None], h_raw[None])
         m, h = p.projection(m1, (m1[0] / m_raw)[None, :, None] * h_raw[None], lo=p.com_lo, hi=p.com_hi)
         m, h = m[0], h[0]
@@ -559,52 +537,82 @@ class HybridNetwork(nn.Module):
             return scaled, m, h
         return _translate_bodies(scaled, torch.einsum("bji,bj->bi", p.rot_neutral, shift)), m, h
 
-    def mass_scales(self, robot: str) -> torch.Tensor:
-        """(G,) ``s_k = m̂_k / m_k^CAD`` in the robot's group order (base first on a floating base)."""
-        return self.corrected_masses(robot)[0] / self.part(robot).m_cad
+    def rigid_correction(self, values: Mapping[str, torch.Tensor] | None = None) -> RigidCorrection:
+        """θ, ``π̂``, group masses, armature and friction of every robot; ``values`` (state-dict name ->
+        tensor) replaces parameters (the warm start's Jacobian)."""
+        params = dict(self.named_parameters())
+        params.update(values or {})
+        theta = {n: params[n] for n in self.theta_names()}
+        out = {f: {} for f in ("parameters", "masses", "armature", "coulomb", "viscous")}
+        soft = nn.functional.softplus
+        for name, p in self.robots.items():
+            pi, m, _ = self.corrected_parameters(name, torch.stack([theta[b.parameter] for b in p.bodies]))
+            out["parameters"][name], out["masses"][name] = pi, m
+            out["armature"][name] = None if p.armature_raw is None else soft(params[f"robots.{name}.armature_raw"])
+            has = p.friction is not None
+            out["coulomb"][name] = soft(params[f"robots.{name}.friction.raw_coulomb"]) if has else None
+            out["viscous"][name] = soft(params[f"robots.{name}.friction.raw_viscous"]) if has else None
+        return RigidCorrection(theta=theta, **out)
+
+    def rigid_forces(self, robot: str, correction: RigidCorrection, cad_rnea: torch.Tensor, Y: torch.Tensor,
+                     v: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        """``rnea_CAD + Y (π̂ − π_CAD) + Δa·q̈ + friction`` (B, nv): everything but the residual networks.
+
+        ``Y`` (B, nv', ≥10·n_b) is the regressor restricted to the corrected bodies (padding allowed); by
+        linearity ``rnea_CAD + Y(π̂ − π_CAD)`` is the RNEA of the corrected robot.
+        """
+        p = self.part(robot)
+        nb = p.n_base
+        dpi = (correction.parameters[robot] - p.pi_cad).reshape(-1).to(cad_rnea.dtype)
+        Yb = Y[:, :p.nv, :dpi.numel()].to(cad_rnea.dtype)
+        # a matrix-vector product (not einsum): batched by the warm start's vmap it stays one matrix product
+        out = cad_rnea + (Yb.reshape(-1, dpi.numel()) @ dpi).reshape(Yb.shape[:2])
+        joint = torch.zeros_like(a[..., nb:])
+        if correction.armature[robot] is not None:
+            joint = joint + correction.armature[robot] * a[..., nb:]
+        if correction.coulomb[robot] is not None:
+            joint = joint + friction_torch(v[..., nb:], correction.coulomb[robot], correction.viscous[robot])
+        return out + torch.cat([torch.zeros_like(a[..., :nb]), joint], -1)
 
     # -------------------------------------------------------------------------------------- residual
     def residual_factor(self, robot: str, qj: torch.Tensor) -> torch.Tensor:
         """(B, n_rows, nv) rows of ``ΔL`` (chain rows, then 3 angular base rows on a floating base)."""
         p = self.part(robot)
-        B = qj.shape[0]
-        dt = qj.dtype
-        # same-size chains through one batched network pass
+        B, dt = qj.shape[0], qj.dtype
         outputs = {}
-        groups: dict[int, list[dict]] = {}
+        by_size: dict[int, list[dict]] = {}
         for d in p.layout:
-            groups.setdefault(d["nv"], []).append(d)
-        for group in groups.values():
+            by_size.setdefault(d["nv"], []).append(d)
+        for group in by_size.values():  # same-size chains through one batched network pass
             y = stacked_forward([self.nets[d["name"]] for d in group],
                                 torch.stack([qj[..., d["j_slice"]] for d in group]))
             for g, d in enumerate(group):
                 outputs[d["name"]] = y[g]
         rows = []
         for d in p.layout:
-            n = d["nv"]
-            y = outputs[d["name"]]
-            Lk = tril_from_vector(y[..., :n_tril(n)], n)
+            n, y = d["nv"], outputs[d["name"]]
             blocks = []
             if p.floating:
                 blocks += [torch.zeros(B, n, 3, dtype=dt), y[..., n_tril(n):].reshape(B, n, 3)]
             for d2 in p.layout:
-                blocks.append(Lk if d2 is d else torch.zeros(B, n, d2["nv"], dtype=dt))
+                blocks.append(tril_from_vector(y[..., :n_tril(n)], n) if d2 is d
+                              else torch.zeros(B, n, d2["nv"], dtype=dt))
             rows.append(torch.cat(blocks, -1))
         if p.floating:
             LB = tril_from_vector(p.base_factor.to(dt), 3).expand(B, 3, 3)
-            rows.append(torch.cat([torch.zeros(B, 3, 3, dtype=dt), LB,
-                                   torch.zeros(B, 3, p.nv - 6, dtype=dt)], -1))
+            rows.append(torch.cat([torch.zeros(B, 3, 3, dtype=dt), LB, torch.zeros(B, 3, p.nv - 6, dtype=dt)], -1))
         return torch.cat(rows, -2)
 
     def residual_mass_matrix(self, robot: str, qj: torch.Tensor) -> torch.Tensor:
+        """``ΔH = ΔLᵀΔL`` (B, nv, nv) at joint positions ``qj`` (B, n_j)."""
         R = self.residual_factor(robot, qj)
         return R.transpose(-1, -2) @ R
 
     def residual_terms(self, robot: str, q, v, a, *, create_graph: bool) -> dict:
-        """Residual inertial and Coriolis forces (B, nv) and ``ΔH`` (B, nv, nv)."""
+        """Residual inertial and Coriolis forces (B, nv) at ``q`` (B, nq), ``v``, ``a`` (B, nv)."""
         p = self.part(robot)
         qj = q[..., (7 if p.floating else 0):]
-        if not self.residual:
+        if not self.settings.residual:
             z = torch.zeros_like(v)
             return {"inertial": z, "coriolis": z}
         zero = torch.zeros(qj.shape[0], dtype=qj.dtype)
@@ -618,90 +626,76 @@ class HybridNetwork(nn.Module):
         return {"inertial": t.inertial, "coriolis": t.coriolis}
 
     def joint_friction(self, robot: str, v: torch.Tensor) -> torch.Tensor:
+        """Learned friction as a generalised force (B, nv) (zero base rows; zero without friction)."""
         p = self.part(robot)
-        f = torch.zeros_like(v)
-        if p.friction is not None:
-            f = torch.cat([torch.zeros_like(v[..., :p.n_base]), p.friction(v[..., p.n_base:])], -1)
-        return f
+        if p.friction is None:
+            return torch.zeros_like(v)
+        return torch.cat([torch.zeros_like(v[..., :p.n_base]), p.friction(v[..., p.n_base:])], -1)
 
-    # -------------------------------------------------------------------------------------- dynamics
-    def terms(self, robot: str, batch: Mapping[str, torch.Tensor], *, create_graph: bool = False) -> dict:
-        """Inertial / Coriolis / gravity / friction (B, nv) of ``robot`` from a batch with the prior tensors.
+    # -------------------------------------------------------------------------------------- loss
+    def _robot_rows(self, batch: Mapping[str, torch.Tensor]):
+        """(robot name, row selector) of every robot with rows in ``batch``."""
+        idx = batch.get("robot")
+        for r, name in enumerate(self.robot_names):
+            rows = slice(None) if idx is None else (idx == r)
+            if idx is None or bool(rows.any()):
+                yield name, rows
 
-        The batch holds ``q, v, a`` and, per prior term ``x ∈ {inertial, coriolis, gravity}``,
-        ``cad_x`` (B, nv) (the CAD robot) and ``chain_x`` (B, G, nv) (each mass group's bodies alone, in
-        the robot's group order: base, then chains).
-        """
-        s = self.mass_scales(robot).to(batch["q"].dtype)
+    def network_forces(self, batch: Mapping[str, torch.Tensor], *, create_graph: bool) -> dict:
+        """Residual networks' inertial + Coriolis forces (B_r, nv_r) per robot of ``batch``."""
         out = {}
-        for x in ("inertial", "coriolis", "gravity"):
-            out[x] = batch[f"cad_{x}"] + torch.einsum("k,bkn->bn", s - 1.0, batch[f"chain_{x}"])
-        res = self.residual_terms(robot, batch["q"], batch["v"], batch["a"], create_graph=create_graph)
-        out["inertial"] = out["inertial"] + res["inertial"]
-        out["coriolis"] = out["coriolis"] + res["coriolis"]
-        out["friction"] = self.joint_friction(robot, batch["v"])
+        for name, rows in self._robot_rows(batch):
+            p = self.robots[name]
+            res = self.residual_terms(name, batch["q"][rows][..., :p.nq], batch["v"][rows][..., :p.nv],
+                                      batch["a"][rows][..., :p.nv], create_graph=create_graph)
+            out[name] = res["inertial"] + res["coriolis"]
         return out
+
+    def residual_blocks(self, batch: Mapping[str, torch.Tensor], *, correction: RigidCorrection | None = None,
+                        network_forces: Mapping[str, torch.Tensor] | None = None) -> dict[str, torch.Tensor]:
+        """Unweighted residual blocks whose squared norms are the loss terms.
+
+        ``torque``: ``mask·(τ̂ − τ)/σ / √count`` over the known rows; ``parameter_prior``: every θ over
+        ``√n_θ`` (squared norm ``mean θ²``); ``chain_mass_prior``: ``(m̂_k − m_k,CAD)/m_k,CAD / √G`` per robot.
+        ``correction`` and ``network_forces`` replace the module's own (the warm start holds the networks).
+        """
+        correction = self.rigid_correction() if correction is None else correction
+        if network_forces is None:
+            network_forces = self.network_forces(batch, create_graph=torch.is_grad_enabled())
+        torque, count = [], 0.0
+        for name, rows in self._robot_rows(batch):
+            p = self.robots[name]
+            v, a = batch["v"][rows][..., :p.nv], batch["a"][rows][..., :p.nv]
+            pred = self.rigid_forces(name, correction, batch["cad_rnea"][rows][..., :p.nv], batch["Y"][rows], v, a)
+            mask = batch["mask"][rows][..., :p.nv]
+            err = mask * (pred + network_forces[name] - batch["tau"][rows][..., :p.nv]) / p.tau_scale.to(pred.dtype)
+            torque.append(err.reshape(-1))
+            count = count + mask.sum()
+        thetas = torch.stack(list(correction.theta.values()))
+        masses = [(correction.masses[n] - p.m_cad) / p.m_cad / math.sqrt(len(p.groups)) for n, p in self.robots.items()]
+        return {"torque": torch.cat(torque) / torch.sqrt(torch.clamp(torch.as_tensor(count), min=1.0)),
+                "parameter_prior": thetas.reshape(-1) / math.sqrt(thetas.numel()),
+                "chain_mass_prior": torch.cat(masses)}
+
+    def block_weights(self) -> dict[str, float]:
+        """Weight of each residual block in the loss."""
+        return {"torque": 1.0, "parameter_prior": float(self.settings.parameter_prior),
+                "chain_mass_prior": float(self.settings.chain_mass_prior)}
+
+    def residuals(self, batch: Mapping[str, torch.Tensor], *, correction: RigidCorrection | None = None,
+                  network_forces: Mapping[str, torch.Tensor] | None = None) -> torch.Tensor:
+        """The weighted residual vector ``r`` of a batch: the training loss is ``|r|²``."""
+        blocks = self.residual_blocks(batch, correction=correction, network_forces=network_forces)
+        w = self.block_weights()
+        return torch.cat([math.sqrt(w[k]) * b for k, b in blocks.items() if w[k] > 0])
 
     def loss(self, batch: dict) -> tuple[torch.Tensor, dict]:
-        create = torch.is_grad_enabled()
-        idx = batch.get("robot")
-        sse, count = 0.0, 0
-        for r, name in enumerate(self.robot_names):
-            p = self.robots[name]
-            rows = slice(None) if idx is None else (idx == r)
-            if idx is not None and not bool(rows.any()):
-                continue
-            q = batch["q"][rows][..., :p.nq]
-            v = batch["v"][rows][..., :p.nv]
-            a = batch["a"][rows][..., :p.nv]
-            tau = batch["tau"][rows][..., :p.nv]
-            if self.correction == "parameters":
-                rigid = self.rigid_parameter_forces(name, batch["cad_rnea"][rows][..., :p.nv],
-                                                    batch["Y"][rows], a)
-            else:
-                K = len(p.group_names)
-                s = self.mass_scales(name).to(q.dtype)
-                rigid = batch["cad_rnea"][rows][..., :p.nv] + torch.einsum(
-                    "k,bkn->bn", s - 1.0, batch["chain_rnea"][rows][:, :K, :p.nv])
-            res = self.residual_terms(name, q, v, a, create_graph=create)
-            pred = rigid + res["inertial"] + res["coriolis"] + self.joint_friction(name, v)
-            scale = p.tau_scale.to(pred.dtype)
-            sse = sse + (((pred - tau) / scale) ** 2).sum()
-            count += q.shape[0] * p.nv
-        torque = sse / count
-        logs = {"torque": float(torque.detach())}
-        if self.correction == "parameters":
-            thetas = list(self.body_theta.values()) + [t for p in self.robots.values() for t in p.own_theta.values()]
-            prior = torch.stack(thetas).pow(2).mean().to(torque.dtype)
-            logs["parameter_prior"] = float(prior.detach())
-            total = torque + self.parameter_prior * prior
-            if self.chain_mass_prior > 0:
-                mp = sum(((self.corrected_parameters(n)[1] - p.m_cad) / p.m_cad).pow(2).mean()
-                         for n, p in self.robots.items()).to(torque.dtype)
-                logs["chain_mass_prior"] = float(mp.detach())
-                total = total + self.chain_mass_prior * mp
-            return total, logs
-        if self.mass_prior > 0:
-            deltas = list(self.mass_delta.values()) + [d for p in self.robots.values() for d in p.own_delta.values()]
-            prior = torch.stack(deltas).pow(2).mean().to(torque.dtype)
-            logs["mass_prior"] = float(prior.detach())
-            return torque + self.mass_prior * prior, logs
-        return torque, logs
-
-    def rigid_parameter_forces(self, robot: str, cad_rnea: torch.Tensor, Y: torch.Tensor,
-                               a: torch.Tensor) -> torch.Tensor:
-        """``rnea_CAD + Y (π̂ − π_CAD) + Δa·q̈`` (B, nv): the corrected rigid-body forces (+ learned armature).
-
-        ``Y`` (B, nv', ≥10·n_b) is the regressor restricted to the corrected bodies (padded rows/columns
-        allowed); by linearity ``rnea_CAD + Y(π̂ − π_CAD)`` is the RNEA of the corrected robot.
-        """
-        p = self.part(robot)
-        dpi = (self.corrected_parameters(robot)[0] - p.pi_cad).reshape(-1).to(cad_rnea.dtype)
-        out = cad_rnea + torch.einsum("bnp,p->bn", Y[:, :p.nv, :dpi.numel()].to(cad_rnea.dtype), dpi)
-        if p.armature_raw is not None:
-            arm = p.armature.to(a.dtype) * a[..., p.n_base:]
-            out = out + torch.cat([torch.zeros_like(a[..., :p.n_base]), arm], -1)
-        return out
+        """``|r|²`` of :meth:`residuals` and the squared norm of each unweighted block (logs)."""
+        blocks = self.residual_blocks(batch)
+        w = self.block_weights()
+        sq = {k: b.pow(2).sum() for k, b in blocks.items()}
+        total = sum(w[k] * s for k, s in sq.items() if w[k] > 0)
+        return total, {k: float(s.detach()) for k, s in sq.items()}
 
     @staticmethod
     def loss_fn(module: "HybridNetwork", batch: dict):
@@ -709,418 +703,245 @@ class HybridNetwork(nn.Module):
         return module.loss(batch)
 
 
+# ---------------------------------------------------------------------------------------------- the model
 class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
-    """Pinocchio CAD prior + modular-FeLaN chain residuals + consistency projection of chain masses.
+    """Pinocchio CAD prior + consistent body corrections + modular-FeLaN chain residuals (one or more robots).
 
-    Parameters
-    ----------
-    cads : RobotModel or sequence of RobotModel
-        The CAD (nominal) robot(s).
-    width, depth, activation, residual, residual_scale, friction, total_mass, m_min_fraction, com_lo,
-    com_hi, com_margin, mass_weights, mass_grouping, mass_prior, seed, correction, parameter_prior, armature,
-    armature_init
-        See :class:`HybridNetwork`.
-    warm_start : bool
-        With ``correction="parameters"``: fit the rigid-body corrections, armature and friction by a few
-        Levenberg–Marquardt steps before training (``_hybrid_warm_start``); its losses are ``warm_start_``.
-    training : TrainingConfig, optional
+    ``HybridModel(robot, settings=None, *, training=None, warm_start=False)``: ``robot`` one RobotModel or a
+    tuple of them, ``settings`` a :class:`HybridSettings`, ``training`` a
+    :class:`~hybrid_felan.models.training.TrainingConfig`. Learned state: ``module_`` (:class:`HybridNetwork`),
+    ``history_``, ``warm_start_`` (the Levenberg–Marquardt result or None), ``loaded_chains_``.
     """
 
     family = "hybrid"
-
-    def __init__(self, cads, *, width: int = 16, depth: int = 2, activation: str = "softplus",
-                 residual: bool = True, residual_scale: float = 0.1, friction: bool = True,
-                 total_mass=None, m_min_fraction: float = 0.2, com_lo="geometry", com_hi="geometry",
-                 mass_weights=None, mass_grouping: str = "body", mass_prior: float = 1e-2, seed: int = 0,
-                 training=None, freeze_chains: Sequence[str] = (), correction: str = "parameters",
-                 parameter_prior: float = 1e-3, armature=None, armature_init: float = 1e-3,
-                 warm_start: bool = True, chain_mass_prior: float = 1e-3, share_bodies: bool = True,
-                 com_margin: float = 0.02):
-        self.robots = (cads,) if hasattr(cads, "floating_base") else tuple(cads)
-        self.com_margin = com_margin
-        self.share_bodies = bool(share_bodies)
-        self.chain_mass_prior = chain_mass_prior
-        self.warm_start = bool(warm_start)
-        self.correction, self.parameter_prior = correction, parameter_prior
-        self.armature, self.armature_init = armature, armature_init
-        self.freeze_chains = tuple(freeze_chains or ())
-        self.mass_grouping, self.mass_prior = mass_grouping, mass_prior
-        self.width, self.depth, self.activation = width, depth, activation
-        self.residual, self.residual_scale, self.friction = residual, residual_scale, friction
-        self.total_mass, self.m_min_fraction = total_mass, m_min_fraction
-        self.com_lo, self.com_hi, self.mass_weights = com_lo, com_hi, mass_weights
-        self.seed, self.training = seed, training
-        self.module_ = self._build_module()
-        self._group_robots = ({} if correction == "parameters" else
-                              {r.name: group_prior_robots(r, self.module_.part(r.name).groups) for r in self.robots})
-        for name in self.freeze_chains:
-            if name not in self.module_.chain_names:
-                raise unknown_name_error("chain", name, self.module_.chain_names, ConfigError)
-            if self.module_.nets is not None:
-                for p in self.module_.nets[name].parameters():
-                    p.requires_grad_(False)
-            for key in self._shared_keys(name):
-                self._shared_dict()[1][key].requires_grad_(False)
-
-    def _shared_dict(self):
-        """(state-dict prefix, ParameterDict) of the chain corrections shared by name."""
-        if self.module_.correction == "parameters":
-            return "body_theta", self.module_.body_theta
-        return "mass_delta", self.module_.mass_delta
-
-    def _shared_keys(self, chain: str) -> list[str]:
-        """Keys of the shared corrections (mass groups, or bodies with ``correction="parameters"``) of ``chain``."""
-        keys = []
-        for part in self.module_.robots.values():
-            items = part.bodies if self.module_.correction == "parameters" else part.groups
-            for g in items:
-                if g["shared"] and g["chain"] == chain and _key(g["name"]) not in keys:
-                    keys.append(_key(g["name"]))
-        return keys
-
-    def _joint_scales(self, robot: str) -> dict[int, float]:
-        """Pinocchio joint (body) id -> mass scale ``s`` of its group."""
-        p = self.module_.part(robot)
-        with torch.no_grad():
-            s = self.module_.mass_scales(robot).detach().numpy()
-        return {j: float(s[k]) for k, g in enumerate(p.groups) for j in g["joint_ids"]}
-
-    def load_chains(self, source, chains: Sequence[str] | None = None) -> "HybridModel":
-        """Copy chain residual networks and mass corrections by name from another hybrid or a saved folder.
-
-        Parameters
-        ----------
-        source : HybridModel or path of a folder written by :meth:`save`
-        chains : names to copy (default: every chain both models have)
-        """
-        state = self._source_state(source, HybridModel)
-        m = self.module_
-        prefix_c, shared = self._shared_dict()
-        copied = []
-        for name in (m.chain_names if chains is None else tuple(chains)):
-            keys = self._shared_keys(name)
-            if not keys or any(f"{prefix_c}.{k}" not in state for k in keys):
-                if chains is not None:
-                    raise ConfigError(f"source has no chain {name!r} (with the same mass groups)")
-                continue
-            with torch.no_grad():
-                for k in keys:
-                    shared[k].copy_(state[f"{prefix_c}.{k}"])
-            if m.nets is not None:
-                prefix = f"nets.{name}."
-                m.nets[name].load_state_dict({k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)})
-            copied.append(name)
-        self.loaded_chains_ = tuple(copied)
-        return self
-
-    @property
-    def robot(self):
-        """The CAD robot of a single-robot model (None for several)."""
-        return self.robots[0] if len(self.robots) == 1 else None
-
-    def _settings(self) -> dict:
-        def clean(x):
-            if x is None or isinstance(x, (int, float, str)):
-                return x
-            if isinstance(x, Mapping):
-                return {k: clean(v) for k, v in x.items()}
-            return np.asarray(x, float).tolist()
-
-        return {"robots": [r.name for r in self.robots], "width": self.width, "depth": self.depth,
-                "activation": self.activation, "residual": self.residual, "residual_scale": self.residual_scale,
-                "friction": self.friction, "total_mass": clean(self.total_mass),
-                "m_min_fraction": self.m_min_fraction, "com_lo": clean(self.com_lo), "com_hi": clean(self.com_hi),
-                "mass_weights": clean(self.mass_weights), "mass_grouping": self.mass_grouping,
-                "mass_prior": self.mass_prior, "seed": self.seed,
-                "freeze_chains": list(self.freeze_chains), "correction": self.correction,
-                "parameter_prior": self.parameter_prior, "armature": self.armature,
-                "armature_init": self.armature_init, "warm_start": self.warm_start,
-                "share_bodies": self.share_bodies, "com_margin": self.com_margin,
-                "chain_mass_prior": self.chain_mass_prior}
+    Settings = HybridSettings
+    multi_robot = True
 
     def _build_module(self) -> HybridNetwork:
-        return HybridNetwork(self.robots, width=self.width, depth=self.depth, activation=self.activation,
-                             residual=self.residual, residual_scale=self.residual_scale, friction=self.friction,
-                             total_mass=self.total_mass, m_min_fraction=self.m_min_fraction, com_lo=self.com_lo,
-                             com_hi=self.com_hi, mass_weights=self.mass_weights,
-                             mass_grouping=self.mass_grouping, mass_prior=self.mass_prior, seed=self.seed,
-                             correction=self.correction, parameter_prior=self.parameter_prior,
-                             armature=self.armature, armature_init=self.armature_init,
-                             chain_mass_prior=self.chain_mass_prior, share_bodies=self.share_bodies,
-                             com_margin=self.com_margin)
+        return HybridNetwork(self.robots, self.settings)
 
-    def _cad(self, robot: str | None, nq: int | None = None):
-        if robot is not None:
-            for r in self.robots:
-                if r.name == robot:
-                    return r
-            raise unknown_name_error("robot", robot, [r.name for r in self.robots], ConfigError)
-        matches = [r for r in self.robots if r.nq == nq]
-        if len(matches) != 1:
-            raise ConfigError(f"cannot tell the robot from nq={nq} among {[r.name for r in self.robots]}: "
-                              "pass robot=")
-        return matches[0]
+    # -------------------------------------------------------------------------------------- fit
+    def _fit(self, data, val_data) -> None:
+        fresh = self._starts_from_scratch()
+        self.module_ = self._module_for_fit()
+        if fresh:
+            self.loaded_chains_ = self._reuse_chains()
+            self._freeze_chains()
+        train_t = self.tensors(data)
+        val_t = None if val_data is None else self.tensors(val_data)
+        if fresh:
+            self._set_row_scales(train_t)
+        self.warm_start_ = None
+        if fresh and self.settings.levenberg_marquardt:
+            from ._hybrid_warm_start import warm_start_rigid
 
-    # -------------------------------------------------------------------------------------- prior
-    def prior_terms(self, robot: str, q: np.ndarray, v: np.ndarray, a: np.ndarray, *, split: bool = True) -> dict:
-        """Pinocchio terms of the CAD robot and of each chain alone, as float64 tensors.
+            train_t, val_t = self._split_validation(train_t, val_t)
+            self.warm_start_ = warm_start_rigid(self.module_, train_t, iterations=self.settings.lm_iterations,
+                                                max_samples=self.settings.lm_samples, seed=self.settings.seed)
+        self._train_module(train_t, val_t)
 
-        ``split``: ``cad_{inertial,coriolis,gravity}`` (N, nv) and ``chain_…`` (N, K, nv); otherwise
-        ``cad_rnea`` and ``chain_rnea`` (what training needs).
-        """
-        cad = self._cad(robot)
-        p = self.module_.part(robot)
-        if self.module_.correction == "parameters":
-            return self._parameter_prior_terms(cad, q, v, a, split=split)
-        robots = [cad] + [self._group_robots[robot][n] for n in p.group_names]
-        out = {}
-        if split:
-            parts = {"inertial": [], "coriolis": [], "gravity": []}
-            for r in robots:
-                g = r.gravity(q)
-                nle = r.nonlinear_effects(q, v)
-                parts["gravity"].append(g)
-                parts["coriolis"].append(nle - g)
-                parts["inertial"].append(r.rnea(q, v, a) - nle)
-            for x, arrs in parts.items():
-                out[f"cad_{x}"] = torch.as_tensor(arrs[0])
-                out[f"chain_{x}"] = torch.as_tensor(np.stack(arrs[1:], 1))
-        else:
-            arrs = [r.rnea(q, v, a) for r in robots]
-            out["cad_rnea"] = torch.as_tensor(arrs[0])
-            out["chain_rnea"] = torch.as_tensor(np.stack(arrs[1:], 1))
-        return out
+    def _reuse_chains(self) -> tuple[str, ...]:
+        """Copy the common chains' networks and body θ from ``settings.chains_from``; their names."""
+        src = self.settings.chains_from
+        if src is None:
+            return ()
+        path = Path(src) / self.weights_file
+        if not path.is_file():
+            raise ConfigError(f"chains_from: no weights file {path} (a folder written by HybridModel.save)")
+        state = torch.load(path, weights_only=True)
+        params = dict(self.module_.named_parameters())
+        copied = []
+        for chain in self.module_.chain_names:
+            names = self.module_.chain_parameter_names(chain)
+            if not names or any(n not in state or state[n].shape != params[n].shape for n in names):
+                continue
+            with torch.no_grad():
+                for n in names:
+                    params[n].copy_(state[n])
+            copied.append(chain)
+        return tuple(copied)
 
-    def _parameter_prior_terms(self, cad, q, v, a, *, split: bool) -> dict:
-        """``correction="parameters"``: the corrected robot's split terms, or ``cad_rnea`` and the regressor
-        ``Y`` (N, nv, 10·n_b) of the corrected bodies (float32: it multiplies the small correction only)."""
-        if split:
-            r = self.corrected_robot(cad.name)
-            g = r.gravity(q)
-            nle = r.nonlinear_effects(q, v)
-            return {"inertial": torch.as_tensor(r.rnea(q, v, a) - nle), "coriolis": torch.as_tensor(nle - g),
-                    "gravity": torch.as_tensor(g)}
-        cols = np.concatenate([np.arange(10 * (b["joint_id"] - 1), 10 * b["joint_id"])
-                               for b in self.module_.part(cad.name).bodies])
-        n = len(q)
-        Y = np.empty((n, cad.nv, cols.size), dtype=np.float32)
-        for s in range(0, n, 2048):
-            Y[s:s + 2048] = cad.regressor(q[s:s + 2048], v[s:s + 2048], a[s:s + 2048])[..., cols]
-        return {"cad_rnea": torch.as_tensor(cad.rnea(q, v, a)), "Y": torch.as_tensor(Y)}
+    def _freeze_chains(self) -> None:
+        params = dict(self.module_.named_parameters())
+        for chain in self.settings.freeze_chains:
+            for n in self.module_.chain_parameter_names(chain):
+                params[n].requires_grad_(False)
 
-    def corrected_robot(self, robot: str | None = None):
-        """The CAD robot with the corrected (projected) body parameters and the learned armature baked in.
-
-        ``correction="parameters"``: ``π̂`` of every corrected body; ``"mass"``: each group's bodies scaled.
-        The armature is the CAD's plus the learned one (when learned).
-        """
-        cad = self._cad(robot, self.robots[0].nq if robot is None and len(self.robots) == 1 else None)
+    def _set_row_scales(self, tensors: dict) -> None:
+        """Each robot's ``tau_scale`` from the standard deviation of its known target rows."""
         m = self.module_
-        p = m.part(cad.name)
-        if m.correction == "parameters":
-            with torch.no_grad():
-                pi = m.corrected_parameters(cad.name)[0].detach().numpy()
-            params = cad.inertial_parameters()
-            params[[b["joint_id"] - 1 for b in p.bodies]] = pi
-            r = cad.with_inertial_parameters(params, name=cad.name)
-        else:
-            r = scaled_robot(cad, self._joint_scales(cad.name))
-        if p.armature_raw is not None:
-            with torch.no_grad():
-                arm = p.armature.detach().numpy()
-            r = r.with_armature(cad.armature + arm, name=cad.name)
-        return r
+        for r, name in enumerate(m.robot_names):
+            sel = tensors["robot"] == r
+            if sel.any():
+                nv = m.robots[name].nv
+                known = tensors["mask"][sel][:, :nv].bool().all(0)
+                scale = row_scale(tensors["tau"][sel][:, :nv])
+                m.robots[name].tau_scale.copy_(torch.where(known, scale, torch.ones_like(scale)))
+
+    def _split_validation(self, train_t: dict, val_t: dict | None):
+        """The split ``train`` would make (same function, same seed), so the warm start sees no validation row."""
+        from .training import TrainingConfig, split_tensors_by_trajectory
+
+        config = self.training if self.training is not None else TrainingConfig()
+        if val_t is None and config.val_fraction > 0:
+            return split_tensors_by_trajectory(train_t, config.val_fraction, seed=config.seed)
+        return train_t, val_t
 
     def tensors(self, data) -> dict:
-        """Training tensors (padded to the largest robot): ``q, v, a``, the generalised-force target
-        ``tau``, the prior ``cad_rnea`` (N, nv) and ``chain_rnea`` (N, K, nv), ``robot`` and ``trajectory``."""
+        """Training tensors, padded to the largest robot: ``q, v, a``, the generalised-force target ``tau``, its
+        known-row ``mask`` (N, nv), the prior ``cad_rnea`` (N, nv), the corrected bodies' regressor ``Y``
+        (N, nv, 10·n_b, float32), ``robot`` and ``trajectory``."""
         from ..data.dataset import DatasetCollection
-        from .metrics import generalized_force_target
 
+        if getattr(self, "module_", None) is None:
+            raise NotFittedError("HybridModel has no module yet: call fit(data) first")
         parts = data.parts if isinstance(data, DatasetCollection) else (data,)
         nq = max(r.nq for r in self.robots)
         nv = max(r.nv for r in self.robots)
-        K = max(len(p.groups) for p in self.module_.robots.values())
         P = max(10 * len(p.bodies) for p in self.module_.robots.values())
-        by_params = self.module_.correction == "parameters"
-        cols = {k: [] for k in ("q", "v", "a", "tau", "cad_rnea", "robot", "trajectory")}
-        cols["Y" if by_params else "chain_rnea"] = []
-        offset = 0
         names = [r.name for r in self.robots]
+        cols: dict[str, list] = {}
+        offset = 0
         for part in parts:
             if part.robot not in names:
                 raise DatasetError(f"data of robot {part.robot!r}; this model has robots {names}")
-            cad = self._cad(part.robot)
-            part.check_robot(cad)
-            target = generalized_force_target(part, cad)
-            pad = lambda x, w: np.pad(np.asarray(x, float), ((0, 0), (0, w - np.shape(x)[1])))  # noqa: E731
-            prior = self.prior_terms(part.robot, part.q, part.v, part.a, split=False)
-            cols["q"].append(pad(part.q, nq))
-            cols["v"].append(pad(part.v, nv))
-            cols["a"].append(pad(part.a, nv))
-            cols["tau"].append(pad(target, nv))
-            cols["cad_rnea"].append(pad(prior["cad_rnea"].detach().numpy(), nv))
-            if by_params:
-                Y = prior["Y"].numpy()
-                cols["Y"].append(np.pad(Y, ((0, 0), (0, nv - Y.shape[1]), (0, P - Y.shape[2]))))
-            else:
-                cr = prior["chain_rnea"].detach().numpy()
-                cols["chain_rnea"].append(np.pad(cr, ((0, 0), (0, K - cr.shape[1]), (0, nv - cr.shape[2]))))
-            cols["robot"].append(np.full(len(part), names.index(part.robot)))
+            for k, x in self._part_tensors(part, nq, nv, P).items():
+                cols.setdefault(k, []).append(x)
+            cols.setdefault("robot", []).append(np.full(len(part), names.index(part.robot)))
             traj = np.asarray(part.trajectory, dtype=np.int64)
-            cols["trajectory"].append(traj + offset)
+            cols.setdefault("trajectory", []).append(traj + offset)
             offset += int(traj.max()) + 1
         out = {k: torch.as_tensor(np.concatenate(v), dtype=torch.float64) for k, v in cols.items()
                if k not in ("robot", "trajectory", "Y")}
-        if by_params:
-            out["Y"] = torch.as_tensor(np.concatenate(cols["Y"]))
+        out["Y"] = torch.as_tensor(np.concatenate(cols["Y"]))
         out["robot"] = torch.as_tensor(np.concatenate(cols["robot"]), dtype=torch.int64)
         out["trajectory"] = torch.as_tensor(np.concatenate(cols["trajectory"]), dtype=torch.int64)
         return out
 
-    def _fit(self, data, val_data=None) -> None:
-        train_data = self.tensors(data)
-        val = None if val_data is None else self.tensors(val_data)
-        m = self.module_
-        for r, name in enumerate(m.robot_names):
-            sel = train_data["robot"] == r
-            if sel.any():
-                nv = m.robots[name].nv
-                m.robots[name].tau_scale.copy_(_row_scale(train_data["tau"][sel][:, :nv]))
-        self.warm_start_ = None
-        if self.warm_start and m.correction == "parameters":
-            from ._hybrid_warm_start import warm_start_rigid
-            from .training import TrainingConfig, split_tensors_by_trajectory
+    def _part_tensors(self, part, nq: int, nv: int, P: int) -> dict[str, np.ndarray]:
+        """One robot's data set as padded arrays (see :meth:`tensors`)."""
+        from ..data import generalized_force_target
 
-            config = self.training if self.training is not None else TrainingConfig()
-            if val is None and getattr(config, "val_fraction", 0) > 0:
-                # the split train() would make (same function, same seed): the warm start sees no validation row
-                train_data, val = split_tensors_by_trajectory(train_data, config.val_fraction, seed=config.seed)
-            self.warm_start_ = warm_start_rigid(m, train_data, seed=self.seed)
-        self._train_module(train_data, val)
+        cad = self._cad(part.robot)
+        part.check_robot(cad)
+        target = generalized_force_target(part, cad)
+        if not target.all_known and not target.known_rows.any():
+            raise DatasetError(f"data of {cad.name}: no generalised-force row is known ({target.source})")
+        pad = lambda x, w: np.pad(np.asarray(x, float), ((0, 0), (0, w - np.shape(x)[1])))  # noqa: E731
+        cols = np.concatenate([np.arange(10 * (b.joint_id - 1), 10 * b.joint_id)
+                               for b in self.module_.part(cad.name).bodies])
+        Y = np.empty((len(part), cad.nv, cols.size), dtype=np.float32)
+        for s in range(0, len(part), 2048):
+            Y[s:s + 2048] = cad.regressor(part.q[s:s + 2048], part.v[s:s + 2048], part.a[s:s + 2048])[..., cols]
+        mask = np.broadcast_to(target.known_rows.astype(float), (len(part), cad.nv))
+        return {"q": pad(part.q, nq), "v": pad(part.v, nv), "a": pad(part.a, nv), "tau": pad(target.values, nv),
+                "mask": pad(mask, nv), "cad_rnea": pad(cad.rnea(part.q, part.v, part.a), nv),
+                "Y": np.pad(Y, ((0, 0), (0, nv - cad.nv), (0, P - cols.size)))}
 
-    def fit(self, data, val_data=None) -> "HybridModel":
-        """Train on a TrajectoryDataset or DatasetCollection of the CAD robot(s); return self."""
-        self._fit(data, val_data)
-        self.fitted_ = True
-        return self
+    # -------------------------------------------------------------------------------------- robots
+    def _cad(self, robot: str | None):
+        names = [r.name for r in self.robots]
+        if robot is None:
+            if len(names) == 1:
+                return self.robots[0]
+            raise ConfigError(f"this hybrid has robots {names}: name one")
+        if robot not in names:
+            raise unknown_name_error("robot", robot, names, ConfigError)
+        return self.robots[names.index(robot)]
 
-    # -------------------------------------------------------------------------------------- evaluation
-    def decompose_robot(self, robot: str | None, q, v, a) -> TorqueDecomposition:
-        """:meth:`decompose` for one named robot of a multi-robot model."""
+    def corrected_robot(self, robot: str | None = None):
+        """The CAD robot with the corrected (projected) body parameters and the learned armature baked in."""
         self._check_fitted()
-        cad = self._cad(robot, np.shape(q)[-1])
-        q, v, a = as_batch(q, cad.nq, "q"), as_batch(v, cad.nv, "v"), as_batch(a, cad.nv, "a")
-        self._eval_robot = cad.name
-        out = self._evaluate(q, v, a)
-        return TorqueDecomposition(out["inertial"], out["coriolis"], out["gravity"], out["friction"])
-
-    def _eval_batch(self, q, v, a):
-        if self.module_.correction == "parameters":
-            out = self._parameter_prior_terms(self._cad(self._eval_robot), q, v, a, split=True)
-            res = self.module_.residual_terms(self._eval_robot, torch.as_tensor(q), torch.as_tensor(v),
-                                              torch.as_tensor(a), create_graph=False)
-            return {"inertial": out["inertial"] + res["inertial"], "coriolis": out["coriolis"] + res["coriolis"],
-                    "gravity": out["gravity"],
-                    "friction": self.module_.joint_friction(self._eval_robot, torch.as_tensor(v))}
-        batch = {"q": torch.as_tensor(q), "v": torch.as_tensor(v), "a": torch.as_tensor(a)}
-        batch.update(self.prior_terms(self._eval_robot, q, v, a, split=True))
-        out = self.module_.terms(self._eval_robot, batch, create_graph=False)
-        return {k: out[k] for k in ("inertial", "coriolis", "gravity", "friction")}
-
-    def _decompose(self, q, v, a) -> TorqueDecomposition:
-        return self.decompose_robot(None, q, v, a)
-
-    def _mass_matrix(self, q, robot: str | None = None) -> np.ndarray:
-        cad = self._cad(robot, np.shape(q)[-1])
-        q = as_batch(q, cad.nq, "q")
-        m = self.module_
-        # rigid-body dynamics are linear in the inertial parameters: H_CAD + Σ(s−1)H_g = H of the scaled robot
-        H = self.corrected_robot(cad.name).mass_matrix(q)
-        if m.residual:
+        cad = self._cad(robot)
+        p = self.module_.part(cad.name)
+        with torch.no_grad():
+            pi = self.module_.corrected_parameters(cad.name)[0].numpy()
+        params = cad.inertial_parameters()
+        params[[b.joint_id - 1 for b in p.bodies]] = pi
+        r = cad.with_inertial_parameters(params, name=cad.name)
+        if p.armature_raw is not None:
             with torch.no_grad():
-                qj = torch.as_tensor(q[:, (7 if cad.floating_base else 0):])
-                H = H + m.residual_mass_matrix(cad.name, qj).detach().numpy()
-        return H
-
-    def mass_matrix_robot(self, robot: str, q) -> np.ndarray:
-        self._check_fitted()
-        return self._mass_matrix(q, robot)
+                arm = nn.functional.softplus(p.armature_raw).numpy()
+            r = r.with_armature(cad.armature + arm, name=cad.name)
+        return r
 
     def chain_masses(self, robot: str | None = None) -> dict[str, float]:
-        """Corrected (projected) masses of the base and the chains, kg."""
+        """Corrected (projected) masses of the trunk (``"base"``) and the chains, kg."""
         self._check_fitted()
-        cad = self._cad(robot, self.robots[0].nq if robot is None and len(self.robots) == 1 else None)
+        cad = self._cad(robot)
         p = self.module_.part(cad.name)
         with torch.no_grad():
-            m = self.module_.corrected_masses(cad.name)[0].detach().numpy()
-        out = {c.name: 0.0 for c in cad.all_chains}
-        for k, g in enumerate(p.groups):
-            out[g["chain"]] += float(m[k])
-        return out
+            m = self.module_.corrected_parameters(cad.name)[1].numpy()
+        return {g.name: float(m[k]) for k, g in enumerate(p.groups)}
 
-    def group_masses(self, robot: str | None = None) -> dict[str, float]:
-        """Corrected (projected) mass of every mass group (chains, or bodies with ``mass_grouping="body"``)."""
-        self._check_fitted()
-        cad = self._cad(robot, self.robots[0].nq if robot is None and len(self.robots) == 1 else None)
-        p = self.module_.part(cad.name)
-        with torch.no_grad():
-            m = self.module_.corrected_masses(cad.name)[0].detach().numpy()
-        return {n: float(m[k]) for k, n in enumerate(p.group_names)}
-
-    def chain_inertia(self, q, robot: str | None = None) -> dict:
-        """Per-chain composite inertia (base frame) of the corrected model.
-
-        Chain ``k``: mass ``m̂_k``, first moment ``s_k h_k^CAD(q)``, rotational inertia
-        ``s_k I_k^CAD(q) + ΔA_kᵀΔA_k`` (the residual's angular block of that chain); base: the scaled CAD
-        base plus ``ΔL_BᵀΔL_B``.
-        """
-        self._check_fitted()
-        r = self._cad(robot, np.shape(q)[-1])
-        qb = as_batch(q, r.nq, "q")
-        single = np.ndim(q) == 1
-        cad = self.corrected_robot(r.name).chain_inertia(qb)
+    # -------------------------------------------------------------------------------------- hooks
+    def _eval_batch(self, q, v, a, robot):
+        name = self._cad(robot).name
         m = self.module_
-        p = m.part(r.name)
-        with torch.no_grad():
-            extra = {}
-            if m.residual and r.floating_base:
-                R = m.residual_factor(r.name, torch.as_tensor(qb[:, 7:])).detach().numpy()
-                for d in p.layout:
-                    rows = slice(d["v_slice"].start - 6, d["v_slice"].stop - 6)
-                    A = R[:, rows, 3:6]
-                    extra[d["name"]] = np.einsum("bni,bnj->bij", A, A)
-                B = R[:, -3:, 3:6]
-                extra["base"] = np.einsum("bni,bnj->bij", B, B)
-        out = {}
-        for name, ci in cad.items():
-            inertia = ci.rotational_inertia + extra.get(name, 0.0)
-            out[name] = (ChainInertia(ci.mass[0], ci.first_moment[0], inertia[0]) if single
-                         else ChainInertia(ci.mass, ci.first_moment, inertia))
-        return out
+        r = self.corrected_robot(name)
+        g = r.gravity(q)
+        nle = r.nonlinear_effects(q, v)
+        qt, vt, at = (torch.as_tensor(x) for x in (q, v, a))
+        res = m.residual_terms(name, qt, vt, at, create_graph=False)
+        return {"inertial": torch.as_tensor(r.rnea(q, v, a) - nle) + res["inertial"],
+                "coriolis": torch.as_tensor(nle - g) + res["coriolis"], "gravity": torch.as_tensor(g),
+                "friction": m.joint_friction(name, vt)}
 
+    def _decompose(self, q, v, a, robot: str | None = None) -> TorqueDecomposition:
+        out = self._evaluate(q, v, a, robot)
+        return TorqueDecomposition(out["inertial"], out["coriolis"], out["gravity"], out["friction"])
+
+    def _mass_matrix(self, q, robot: str | None = None) -> np.ndarray:
+        cad = self._cad(robot)
+        H = self.corrected_robot(cad.name).mass_matrix(q)  # linear in the parameters: H of the corrected robot
+        if self.settings.residual:
+            with torch.no_grad():
+                qj = torch.as_tensor(q[:, (7 if cad.floating_base else 0):])
+                H = H + self.module_.residual_mass_matrix(cad.name, qj).numpy()
+        return H
+
+    def _friction(self, v, robot: str | None = None) -> np.ndarray:
+        with torch.no_grad():
+            return self.module_.joint_friction(self._cad(robot).name, torch.as_tensor(v)).numpy()
+
+    def _chain_inertia(self, q, robot: str | None = None) -> dict[str, ChainInertia]:
+        """Per-chain composite inertia (base frame) of the corrected robot; on a floating base the residual's
+        angular blocks ``ΔA_kᵀΔA_k`` (chain ``k``) and ``ΔL_BᵀΔL_B`` (trunk) add to the rotational inertia."""
+        cad = self._cad(robot)
+        out = self.corrected_robot(cad.name).chain_inertia(q)
+        if not (self.settings.residual and cad.floating_base):
+            return out
+        p = self.module_.part(cad.name)
+        with torch.no_grad():
+            R = self.module_.residual_factor(cad.name, torch.as_tensor(q[:, 7:])).numpy()
+        blocks = {d["name"]: R[:, d["v_slice"].start - 6:d["v_slice"].stop - 6, 3:6] for d in p.layout}
+        blocks["base"] = R[:, -3:, 3:6]
+        return {name: ChainInertia(ci.mass, ci.first_moment,
+                                   ci.rotational_inertia + np.einsum("bni,bnj->bij", blocks[name], blocks[name]))
+                for name, ci in out.items()}
+
+    # -------------------------------------------------------------------------------------- export
     def export(self, robot: str | None = None):
         """The NumPy evaluator (``hybrid_felan.models.export.HybridEvaluator``) of one robot of this model."""
         from .export import HybridEvaluator
 
         self._check_fitted()
-        r = self._cad(robot, self.robots[0].nq if robot is None and len(self.robots) == 1 else None)
+        r = self._cad(robot)
         m = self.module_
         p = m.part(r.name)
         corrected = self.corrected_robot(r.name)
-        params = corrected.inertial_parameters()
         if p.armature_raw is not None:  # the evaluator keeps its robot's armature (and saves it)
             r = r.with_armature(corrected.armature, name=r.name)
         with torch.no_grad():
             nets = {}
-            if m.residual:
+            if m.nets is not None:
                 for name in p.chain_names:
-                    nets[name] = [(layer.weight.detach().numpy().copy(), layer.bias.detach().numpy().copy())
+                    nets[name] = [(layer.weight.numpy().copy(), layer.bias.numpy().copy())
                                   for layer in m.nets[name].layers]
-            base_factor = None if p.base_factor is None else p.base_factor.detach().numpy().copy()
+            base_factor = None if p.base_factor is None else p.base_factor.numpy().copy()
             coulomb = viscous = None
             if p.friction is not None:
-                coulomb = p.friction.coulomb.detach().numpy().copy()
-                viscous = p.friction.viscous.detach().numpy().copy()
-        return HybridEvaluator(r, inertial_parameters=params, networks=nets, activation=self.activation,
-                               base_factor=base_factor, coulomb=coulomb, viscous=viscous)
+                coulomb, viscous = p.friction.coulomb.numpy().copy(), p.friction.viscous.numpy().copy()
+        return HybridEvaluator(r, inertial_parameters=corrected.inertial_parameters(), networks=nets,
+                               activation=self.settings.activation, base_factor=base_factor, coulomb=coulomb,
+                               viscous=viscous)

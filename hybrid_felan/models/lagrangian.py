@@ -24,9 +24,10 @@ from torch import nn
 from torch.func import jvp
 
 from ..errors import ConfigError, unknown_name_error
-from ..robots.true_robot import COULOMB_VELOCITY_SCALE
+from ..conventions import COULOMB_VELOCITY_SCALE, inv_softplus
 
 __all__ = [
+    "perturb_parameters",
     "ACTIVATIONS",
     "MLP",
     "stacked_forward",
@@ -42,6 +43,8 @@ __all__ = [
     "JointFriction",
     "friction_torch",
     "gravity_in_base",
+    "row_scale",
+    "TorchInverseDynamicsModel",
 ]
 
 ACTIVATIONS: dict[str, Callable[[], nn.Module]] = {
@@ -110,6 +113,16 @@ def stacked_forward(nets, x: torch.Tensor) -> torch.Tensor:
         if k < n_layers - 1:
             x = nets[0].act(x)
     return x
+
+
+def perturb_parameters(module: nn.Module, *, seed: int, scale: float = 0.3) -> nn.Module:
+    """Add ``scale·N(0, 1)`` (seeded) to every parameter of ``module`` in place and return it: a network away
+    from its initialisation, for checks that must not sit at a trivial point."""
+    gen = seeded_generator(seed)
+    with torch.no_grad():
+        for p in module.parameters():
+            p.add_(scale * torch.randn(p.shape, generator=gen, dtype=p.dtype))
+    return module
 
 
 def n_tril(n: int) -> int:
@@ -289,7 +302,7 @@ def matrix_products(H: torch.Tensor, v: torch.Tensor, a: torch.Tensor) -> tuple[
 
 
 def friction_torch(v: torch.Tensor, coulomb: torch.Tensor, viscous: torch.Tensor) -> torch.Tensor:
-    """``f_c·tanh(q̇/v_s) + f_v·q̇`` (the same model as ``hybrid_felan.robots.friction_torque``)."""
+    """``f_c·tanh(q̇/v_s) + f_v·q̇``: the torch twin of ``hybrid_felan.conventions.friction_torque``."""
     return coulomb * torch.tanh(v / COULOMB_VELOCITY_SCALE) + viscous * v
 
 
@@ -298,9 +311,8 @@ class JointFriction(nn.Module):
 
     def __init__(self, n: int, *, init_coulomb: float = 0.05, init_viscous: float = 0.05):
         super().__init__()
-        inv = lambda x: float(np.log(np.expm1(x)))  # noqa: E731  (softplus⁻¹)
-        self.raw_coulomb = nn.Parameter(torch.full((n,), inv(init_coulomb), dtype=torch.float64))
-        self.raw_viscous = nn.Parameter(torch.full((n,), inv(init_viscous), dtype=torch.float64))
+        self.raw_coulomb = nn.Parameter(torch.full((n,), inv_softplus(init_coulomb), dtype=torch.float64))
+        self.raw_viscous = nn.Parameter(torch.full((n,), inv_softplus(init_viscous), dtype=torch.float64))
 
     @property
     def coulomb(self) -> torch.Tensor:
@@ -315,23 +327,30 @@ class JointFriction(nn.Module):
 
 
 # ---------------------------------------------------------------------------------------------- model wrapper
-def _row_scale(target: torch.Tensor, floor: float = 1e-6) -> torch.Tensor:
+def row_scale(target: torch.Tensor, floor: float = 1e-6) -> torch.Tensor:
     """(nv,) per-row standard deviation of a training target, floored (rows without signal get 1)."""
     std = target.std(0) if target.shape[0] > 1 else torch.ones(target.shape[-1], dtype=target.dtype)
     return torch.where(std > floor, std, torch.ones_like(std))
 
 
 class TorchInverseDynamicsModel:
-    """Mixin for the torch models: numpy ↔ torch evaluation in chunks, training through ``train``, save/load.
+    """Mixin of the torch families: training through ``train``, chunked numpy <-> torch evaluation, weights.
 
-    A subclass (also an :class:`InverseDynamicsModel`) provides ``_build_module()``, ``_training_tensors(data)
-    -> (train, val)``, ``_eval_batch(q, v, a) -> dict of tensors``, and ``_settings()`` (its JSON-able
-    keyword settings). The learned state is ``module_`` (a torch module) and ``history_``.
+    A subclass (also an :class:`~hybrid_felan.models.base.InverseDynamicsModel`) provides
+    ``_build_module() -> nn.Module`` (from ``self.settings``) and ``_eval_batch(q, v, a, robot) -> dict of
+    tensors``. Its learned state is ``module_`` (the torch module) and ``history_`` (a TrainingHistory).
     """
 
     _chunk = 4096
+    weights_file = "weights.pt"
 
     # -- training -------------------------------------------------------------------------------------
+    def _module_for_fit(self) -> nn.Module:
+        """The fitted module (warm start) or a new one from the settings (a fit from scratch)."""
+        if not self._starts_from_scratch():
+            return self.module_
+        return self._build_module()
+
     def _train_module(self, train_data: dict, val_data: dict | None) -> None:
         from .training import TrainingConfig, train  # lazy: training pulls in the loop machinery
 
@@ -342,96 +361,46 @@ class TorchInverseDynamicsModel:
         self.history_ = train(module, type(module).loss_fn, train_data, val_data, config)
         module.to(torch.float64)
 
-    # -- evaluation -----------------------------------------------------------------------------------
-    def _chunks(self, n: int):
-        for start in range(0, n, self._chunk):
-            yield slice(start, min(n, start + self._chunk))
+    def parameter_count(self) -> int:
+        """Trainable scalar parameters of the module."""
+        return int(sum(p.numel() for p in self.module_.parameters() if p.requires_grad))
 
-    def _evaluate(self, q: np.ndarray, v: np.ndarray, a: np.ndarray) -> dict[str, np.ndarray]:
+    # -- evaluation -----------------------------------------------------------------------------------
+    def _evaluate(self, q: np.ndarray, v: np.ndarray, a: np.ndarray, robot: str | None = None
+                  ) -> dict[str, np.ndarray]:
+        """``_eval_batch`` over chunks of ``_chunk`` samples, as numpy arrays (N, nv)."""
         module = self.module_
         module.eval()
         parts: dict[str, list] = {}
-        for sl in self._chunks(q.shape[0]):
-            out = self._eval_batch(q[sl], v[sl], a[sl])
+        for start in range(0, q.shape[0], self._chunk):
+            sl = slice(start, min(q.shape[0], start + self._chunk))
+            out = self._eval_batch(q[sl], v[sl], a[sl], robot)
             for k, x in out.items():
                 parts.setdefault(k, []).append(x.detach().cpu().numpy())
         return {k: np.concatenate(x, 0) for k, x in parts.items()}
 
-    # -- persistence ----------------------------------------------------------------------------------
-    def save(self, folder) -> "Path":
-        """Write ``model.json`` (family, settings) and ``weights.pt`` (the module's state_dict) into ``folder``."""
-        import json
+    # -- persistence (the format is ``hybrid_felan.models.persistence``'s) ---------------------------
+    def _write_state(self, folder) -> None:
+        """Write ``weights.pt`` (the module's state_dict) into ``folder``, atomically."""
         from pathlib import Path
 
-        self._check_fitted_or_built()
         folder = Path(folder)
-        folder.mkdir(parents=True, exist_ok=True)
-        meta = {"family": self.family, "settings": self._settings(), "format": 1}
-        tmp = folder / "weights.pt.tmp"
+        tmp = folder / (self.weights_file + ".tmp")
         torch.save(self.module_.state_dict(), tmp)
-        tmp.replace(folder / "weights.pt")
-        (folder / "model.json").write_text(json.dumps(meta, indent=2, sort_keys=True))
-        return folder
+        tmp.replace(folder / self.weights_file)
 
-    @staticmethod
-    def _source_state(source, cls: type) -> dict:
-        """The state_dict of ``source``: a model of class ``cls``, or a folder written by :meth:`save`."""
-        if isinstance(source, cls):
-            return source.module_.state_dict()
+    def _read_state(self, folder, meta: dict) -> None:
+        """Build the module from the settings and load ``weights.pt`` (``weights_only=True``)."""
         from pathlib import Path
 
-        path = Path(source) / "weights.pt"
+        from ..errors import ConfigError as _ConfigError
+
+        path = Path(folder) / self.weights_file
         if not path.is_file():
-            raise ConfigError(f"no weights file {path} (expected a {cls.__name__} or a folder written by save)")
-        return torch.load(path, weights_only=True)
-
-    def _check_fitted_or_built(self):
-        if getattr(self, "module_", None) is None:
-            from ..errors import NotFittedError
-
-            raise NotFittedError(f"{type(self).__name__} has no module yet: call fit(data) first")
-
-    @classmethod
-    def load(cls, folder, robots=None) -> "TorchInverseDynamicsModel":
-        """Rebuild a model written by :meth:`save`: its class from ``model.json``'s family, its settings, its
-        weights. ``robots``: the RobotModel(s) it was built for (DeLaN: optional)."""
-        import json
-        from pathlib import Path
-
-        from . import model_family
-
-        path = Path(folder) / "model.json"
-        if not path.is_file():
-            raise ConfigError(f"no model file {path}")
-        meta = json.loads(path.read_text())
-        family = model_family(meta["family"])
-        if cls is not TorchInverseDynamicsModel and not issubclass(family, cls):
-            raise ConfigError(f"{path} holds a {meta['family']!r} model, not a {cls.__name__}")
-        settings = dict(meta["settings"])
-        names = settings.pop("robots", None) or settings.pop("robot", None)
-        if isinstance(names, str):
-            names = [names]
-        given = () if robots is None else ((robots,) if hasattr(robots, "floating_base") else tuple(robots))
-        if names and [r.name for r in given] != list(names) and (given or meta["family"] != "delan"):
-            raise ConfigError(f"{path} was saved for robots {names}, got {[r.name for r in given]}")
-        if meta["family"] == "delan":
-            model = family(given[0] if given else None, **settings)
-        else:
-            model = family(given if len(given) > 1 else given[0], **settings)
-        return model.load_weights(folder)
-
-    def load_weights(self, folder, *, strict: bool = True) -> "TorchInverseDynamicsModel":
-        """Load ``weights.pt`` of a model saved with the same settings; marks the model fitted."""
-        from pathlib import Path
-
-        path = Path(folder) / "weights.pt"
-        if not path.is_file():
-            from ..errors import ConfigError as _CE
-
-            raise _CE(f"no weights file {path}")
-        if getattr(self, "module_", None) is None:
-            self.module_ = self._build_module()
-        state = torch.load(path, weights_only=True)
-        self.module_.load_state_dict(state, strict=strict)
-        self.fitted_ = True
-        return self
+            raise _ConfigError(f"no weights file {path}")
+        module = self._build_module()
+        try:
+            module.load_state_dict(torch.load(path, weights_only=True))
+        except RuntimeError as err:
+            raise _ConfigError(f"weights {path} do not fit the settings of its model.json: {err}") from err
+        self.module_ = module

@@ -3,7 +3,7 @@
 nMSE follows the seeds' definition, per generalised-force row ``j``:
 ``nMSE_j = mean_n((τ_nj − τ̂_nj)²) / var_n(τ_nj)`` (population variance over the test samples).
 On a floating base in contact, the target is the full generalised force ``Sᵀτ + Σ_c J_cᵀ f_c`` (what the
-models predict), see :func:`generalized_force_target`.
+models predict), see :func:`hybrid_felan.data.generalized_force_target`.
 """
 
 from __future__ import annotations
@@ -13,12 +13,12 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from ..data import generalized_force_target
 from ..errors import DatasetError
 
 __all__ = [
     "nmse_per_joint",
     "torque_mse",
-    "generalized_force_target",
     "truth_decomposition",
     "decomposition_errors",
     "chain_groups",
@@ -70,48 +70,6 @@ def torque_mse(tau: np.ndarray, tau_hat: np.ndarray, *, per_joint: bool = False)
     tau, tau_hat = _pair(tau, tau_hat)
     sq = (tau - tau_hat) ** 2
     return sq.mean(axis=0) if per_joint else float(sq.mean())
-
-
-def generalized_force_target(dataset, robot=None) -> np.ndarray:
-    """The generalised force the inverse-dynamics models predict, (N, nv).
-
-    ``Sᵀτ + push + Σ_c (J_c,linᵀ f_c + J_c,angᵀ m_c)``: the actuator forces, the generalised force of a
-    base push (extras ``push``, (N, nv), when present) and the contact forces ``f_c`` (world frame, at the
-    contact frames' origins) with their moments ``m_c`` about those origins (extras ``contact_moment``,
-    (N, n_contacts, 3) in the order of ``contact_forces``, when present; (N, 6) wrenches ``[f, m]`` carry
-    their own). ``J_c`` is the world-aligned frame Jacobian. The true robot's equation of motion is then
-    ``rnea(q, v, a) + friction(v) = target``. Without contacts and pushes this is ``dataset.tau``.
-
-    Raises
-    ------
-    DatasetError
-        Contact forces present but no robot given, or a ``contact_moment`` of the wrong shape.
-    """
-    tau = np.array(dataset.tau, dtype=float)
-    if "push" in dataset.extras:
-        push = np.asarray(dataset.extras["push"], dtype=float)
-        if push.shape != tau.shape:
-            raise DatasetError(f"extras['push'] has shape {push.shape}, expected {tau.shape}")
-        tau += push
-    if not dataset.contact_forces:
-        return tau
-    if robot is None:
-        raise DatasetError("the data set has contact forces: pass its robot to form Sᵀτ + Σ J_cᵀ f_c")
-    frames = list(dataset.contact_forces)
-    moments = dataset.extras.get("contact_moment")
-    if moments is not None and moments.shape != (len(tau), len(frames), 3):
-        raise DatasetError(f"extras['contact_moment'] has shape {moments.shape}, "
-                           f"expected {(len(tau), len(frames), 3)}")
-    for k, frame in enumerate(frames):
-        f = dataset.contact_forces[frame]
-        jac = robot.frame_jacobian(dataset.q, frame, "local_world_aligned")  # (N, 6, nv)
-        if f.shape[1] == 6:
-            tau += np.einsum("nkv,nk->nv", jac, f)
-            continue
-        tau += np.einsum("nkv,nk->nv", jac[:, :3], f)
-        if moments is not None:
-            tau += np.einsum("nkv,nk->nv", jac[:, 3:], moments[:, k])
-    return tau
 
 
 def truth_decomposition(dataset, keys: Mapping[str, str] | None = None) -> dict[str, np.ndarray]:
@@ -289,14 +247,13 @@ def _row_names(robot, nv: int) -> tuple[str, ...]:
 
 
 def model_robot(model, name: str):
-    """The RobotModel a model holds for robot ``name`` (``model.robot``, or one of ``model.robots``)."""
-    robot = getattr(model, "robot", None)
-    if robot is not None:
-        return robot
-    for r in getattr(model, "robots", None) or ():
+    """The RobotModel a model holds for robot ``name`` (the one robot of a single-robot model), or None."""
+    robots = tuple(getattr(model, "robots", None) or ())
+    for r in robots:
         if r.name == name:
             return r
-    return None
+    robot = getattr(model, "robot", None)
+    return robot if hasattr(robot, "nv") else None
 
 
 def evaluate_model(model, dataset, *, robot=None, true_robot=None, truth_keys=None,
@@ -305,22 +262,22 @@ def evaluate_model(model, dataset, *, robot=None, true_robot=None, truth_keys=No
 
     Parameters
     ----------
-    model : InverseDynamicsModel
+    model : InverseDynamicsModel (a multi-robot one answers through ``for_robot(dataset.robot)``), or any
+        object with ``decompose`` and ``chain_inertia`` (an exported evaluator)
     dataset : TrajectoryDataset
     robot : RobotModel, optional
-        Needed when the data carry contact forces (the target includes ``Σ J_cᵀ f_c``); defaults to
-        ``model.robot`` when the model has one.
+        Needed when the data carry contact forces (the target includes ``Σ J_cᵀ f_c``); defaults to the
+        model's robot of the data set's name.
     true_robot : TrueRobot or RobotModel, optional
-        Chain-mass errors are computed when given and the model answers ``chain_inertia``.
+        Chain-mass errors are computed when given and the model reports composite inertias.
     truth_keys : mapping term -> extras name, optional (see :func:`truth_decomposition`)
     actuated_only : bool
         ``nmse_mean`` averages the actuated joints only (the base rows are reported per row either way).
     """
     robot = robot if robot is not None else model_robot(model, dataset.robot)
-    target = generalized_force_target(dataset, robot)
-    multi = hasattr(model, "decompose_robot")  # a multi-robot model answers for the data set's robot
-    dec = (model.decompose_robot(dataset.robot, dataset.q, dataset.v, dataset.a) if multi
-           else model.decompose(dataset.q, dataset.v, dataset.a))
+    target = generalized_force_target(dataset, robot).values
+    view = model.for_robot(dataset.robot) if getattr(model, "multi_robot", False) else model
+    dec = view.decompose(dataset.q, dataset.v, dataset.a)
     pred = dec.total
     nmse = nmse_per_joint(target, pred)
     rows = slice(None)
@@ -332,11 +289,8 @@ def evaluate_model(model, dataset, *, robot=None, true_robot=None, truth_keys=No
     chain_mass = None
     if true_robot is not None:
         q0 = robot.neutral() if robot is not None else dataset.q[0]
-        try:
-            ci = model.chain_inertia(q0, robot=dataset.robot) if multi else model.chain_inertia(q0)
-        except NotImplementedError:
-            ci = None
-        if ci is not None:
+        ci = view.chain_inertia(q0)
+        if ci:  # empty for a model without composite inertias (DeLaN)
             chain_mass = chain_mass_errors({k: float(np.ravel(v.mass)[0]) for k, v in ci.items()}, true_robot)
     return EvaluationReport(
         robot=dataset.robot, n_samples=len(dataset), row_names=_row_names(robot, dataset.nv),

@@ -19,11 +19,12 @@ import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Callable, Mapping
 
 import numpy as np
 import torch
 
+from ..config import Config, is_integer, is_number
 from ..errors import ConfigError, DatasetError
 
 __all__ = [
@@ -58,8 +59,9 @@ def torch_dtype(name: str) -> torch.dtype:
 
 
 @dataclass(frozen=True)
-class TrainingConfig:
-    """Settings of :func:`train` (every one explicit; :meth:`from_dict` rejects unknown keys).
+class TrainingConfig(Config):
+    """Settings of :func:`train` (a :class:`~hybrid_felan.config.Config`: ``from_dict`` rejects unknown keys
+    and fills missing ones with the defaults below).
 
     Attributes
     ----------
@@ -128,16 +130,7 @@ class TrainingConfig:
     shuffle: bool = True
 
     def __post_init__(self):
-        def need(cond: bool, name: str, what: str):
-            if not cond:
-                raise ConfigError(f"training config field {name!r} must be {what}, got {getattr(self, name)!r}")
-
-        def is_int(x):
-            return isinstance(x, (int, np.integer)) and not isinstance(x, bool)
-
-        def is_num(x):
-            return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, bool)
-
+        need, is_int, is_num = self.require, is_integer, is_number
         need(is_int(self.epochs) and self.epochs >= 0, "epochs", "an integer >= 0")
         need(is_int(self.batch_size) and self.batch_size >= 1, "batch_size", "an integer >= 1")
         need(is_num(self.lr) and self.lr > 0, "lr", "a number > 0")
@@ -166,20 +159,6 @@ class TrainingConfig:
         need(isinstance(self.shuffle, bool), "shuffle", "a bool")
         if self.checkpoint_path is not None:
             object.__setattr__(self, "checkpoint_path", str(self.checkpoint_path))
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "TrainingConfig":
-        """Build from a mapping; unknown keys raise a ConfigError that lists the valid ones."""
-        if not isinstance(d, Mapping):
-            raise ConfigError(f"training config must be a mapping, got {type(d).__name__}")
-        valid = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - valid)
-        if unknown:
-            raise ConfigError(f"unknown training config keys {unknown}; valid keys: {', '.join(sorted(valid))}")
-        return cls(**dict(d))
-
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
 
 
 @dataclass(frozen=True)
@@ -220,6 +199,7 @@ class TrainingHistory:
     resumed_from_epoch: int | None = None
 
     def to_dict(self) -> dict:
+        """JSON-able dict (tuples as lists)."""
         d = dataclasses.asdict(self)
         d["train_loss"] = list(self.train_loss)
         d["val_loss"] = None if self.val_loss is None else list(self.val_loss)
@@ -416,7 +396,7 @@ def train(
     ckpt_path = None if config.checkpoint_path is None else Path(config.checkpoint_path)
     if config.resume and ckpt_path is not None and ckpt_path.exists():
         try:
-            ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+            ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=True)
         except Exception as err:  # noqa: BLE001 - any unreadable file is the user's problem to see
             raise ConfigError(f"cannot read checkpoint {ckpt_path}: {err}") from err
         if ckpt.get("version") != _CHECKPOINT_VERSION:

@@ -57,7 +57,7 @@ class RobotModel:
 
     Build one with :meth:`from_urdf` or :meth:`from_name`. The wrapped ``pin.Model`` must not be modified
     in place: derive new robots with :meth:`with_inertial_parameters` (or
-    :func:`hybrid_felan.robots.make_true_robot`).
+    :func:`hybrid_felan.sim.true_robot.make_true_robot`).
 
     Attributes
     ----------
@@ -462,7 +462,7 @@ class RobotModel:
             # a massless body (a dummy link) has no centre of mass: Pinocchio would divide by zero
             massless = params[j - 1, 0] == 0.0 and not params[j - 1].any()
             model.inertias[j] = pin.Inertia.Zero() if massless else pin.Inertia.FromDynamicParameters(params[j - 1])
-        return self._derived(model, name)
+        return self.with_model(model, name=name)
 
     def with_armature(self, armature: np.ndarray, *, name: str | None = None) -> "RobotModel":
         """A new robot with these (n_actuated,) rotor armatures, kg·m² (added to H's diagonal)."""
@@ -473,9 +473,13 @@ class RobotModel:
         full = np.zeros(self.nv)
         full[self.actuated_v_slice] = arm
         model.armature = full
-        return self._derived(model, name)
+        return self.with_model(model, name=name)
 
-    def _derived(self, model: pin.Model, name: str | None) -> "RobotModel":
+    def with_model(self, model: pin.Model, *, name: str | None = None) -> "RobotModel":
+        """The same robot (chains, contact frames, URDF, locked joints) on a modified copy of its ``pin.Model``
+        (the same joint tree: changed inertias, armature or added frames)."""
+        if model.nq != self.nq or model.nv != self.nv or list(model.names) != list(self._model.names):
+            raise RobotModelError(f"{self.name}: with_model needs the same joint tree (got nq={model.nq}, nv={model.nv})")
         return RobotModel(
             model, name=name or self.name, floating_base=self.floating_base, contact_frames=self.contact_frames,
             end_effector=self.end_effector, urdf_path=self.urdf_path, locked_joints=self.locked_joints,

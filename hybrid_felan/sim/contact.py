@@ -37,17 +37,17 @@ import dataclasses
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping
 
 import mujoco
 import numpy as np
 import pinocchio as pin
 
-from ..conventions import GRAVITY
+from ..config import Config
+from ..conventions import GRAVITY, friction_torque
 from ..data.dataset import TrajectoryDataset
 from ..errors import ConfigError, SimulationError, unknown_name_error
 from ..robots.robot_model import RobotModel
-from ..robots.true_robot import as_true_robot, friction_torque
+from .true_robot import as_true_robot, truth_metadata
 from .mujoco_model import MujocoRobot, build_mujoco_model, foot_geometries, quat_xyzw_to_matrix
 
 __all__ = [
@@ -66,7 +66,7 @@ _LIMIT_MARGIN = 0.02  # rad, references stay this far inside finite joint limits
 
 
 @dataclass(frozen=True)
-class ContactSimConfig:
+class ContactSimConfig(Config):
     """Settings of :func:`simulate_contact` (SI units).
 
     Attributes
@@ -162,21 +162,6 @@ class ContactSimConfig:
                 f"ContactSimConfig.pd_frequency {self.pd_frequency} Hz is too high for timestep {self.timestep} s "
                 "(2π·f·dt must stay below 0.5 for the explicit PD loop)"
             )
-
-    @classmethod
-    def from_dict(cls, values: Mapping[str, Any]) -> "ContactSimConfig":
-        """Build from a mapping; unknown keys raise a :class:`ConfigError` that lists the valid ones."""
-        names = [f.name for f in dataclasses.fields(cls)]
-        unknown = [k for k in values if k not in names]
-        if unknown:
-            raise unknown_name_error("ContactSimConfig key", unknown[0], names, cls=ConfigError)
-        return cls(**dict(values))
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-serialisable dict (``from_dict`` inverts it)."""
-        out = dataclasses.asdict(self)
-        out["frequency_band"] = list(self.frequency_band)
-        return out
 
     @property
     def n_record(self) -> int:
@@ -401,6 +386,188 @@ def _foot_contacts(m: mujoco.MjModel, d: mujoco.MjData, foot_of_geom: np.ndarray
         in_contact[foot[c]] |= local[c, 0] > 0
 
 
+@dataclass(frozen=True)
+class _ControlPlan:
+    """Everything the stepping loop needs, fixed before the first step (one row per MuJoCo step)."""
+
+    q_stance: np.ndarray
+    kp: np.ndarray
+    kd: np.ndarray
+    tau_ff: np.ndarray
+    effort: np.ndarray
+    n_settle: int
+    n_steps: int
+    t_all: np.ndarray
+    q_ref: np.ndarray
+    dv_ref: np.ndarray
+    push: np.ndarray
+
+
+@dataclass(frozen=True)
+class _Recording:
+    """Arrays filled at the recorded steps (MuJoCo coordinates; forces world frame)."""
+
+    qpos: np.ndarray
+    qvel: np.ndarray
+    qacc: np.ndarray
+    tau_motor: np.ndarray
+    friction: np.ndarray
+    push: np.ndarray
+    forces: np.ndarray
+    points: np.ndarray
+    in_contact: np.ndarray
+    gap: np.ndarray
+
+    @classmethod
+    def empty(cls, n_record: int, m: mujoco.MjModel, n_act: int, n_feet: int) -> "_Recording":
+        return cls(
+            qpos=np.empty((n_record, m.nq)), qvel=np.empty((n_record, m.nv)), qacc=np.empty((n_record, m.nv)),
+            tau_motor=np.empty((n_record, n_act)), friction=np.empty((n_record, n_act)),
+            push=np.empty((n_record, 3)), forces=np.zeros((n_record, n_feet, 3)),
+            points=np.zeros((n_record, n_feet, 3)), in_contact=np.zeros((n_record, n_feet), dtype=bool),
+            gap=np.zeros(n_record),
+        )
+
+
+def _check_can_stand(robot: RobotModel) -> None:
+    if robot.floating_base and not robot.contact_frames:
+        raise SimulationError(
+            f"{robot.name}: a floating-base robot without contact frames has nothing to stand on; give "
+            "contact_frames to RobotModel.from_urdf (or use the free-floating simulator)"
+        )
+
+
+def _control_plan(robot: RobotModel, cad: RobotModel, config: ContactSimConfig,
+                  rng: np.random.Generator) -> _ControlPlan:
+    """Stance, PD gains, feed-forward, torque limits, joint references and base pushes of every step."""
+    n_act = robot.n_actuated
+    act = robot.actuated_v_slice
+    amp = _joint_amplitudes(robot, config.leg_amplitude, config.arm_amplitude)
+    q_stance = stance_configuration(cad, state=config.stance, foot_radius=config.foot_radius,
+                                    clearance=config.base_clearance, margin=amp)
+    kp, kd = pd_gains(cad, q_stance, config.pd_frequency, config.pd_damping)
+    tau_ff = _static_feedforward(cad, q_stance)
+    lo, hi = _limits(robot)
+    effort = np.array(robot.model.effortLimit, dtype=float)[act]
+    effort = np.where(np.isfinite(effort) & (effort < 1e6) & (effort > 0), effort, np.inf)
+    if not config.torque_limits:
+        effort = np.full(n_act, np.inf)
+
+    n_settle = int(round(config.settle / config.timestep))
+    n_steps = n_settle + config.n_record * config.decimation
+    t_all = (np.arange(n_steps) - n_settle) * config.timestep
+    amplitudes, omegas, phases = _excitation(config, amp, rng)
+    dq_ref, dv_ref = _references(t_all, 0.0, config.ramp, amplitudes, omegas, phases)
+    q_ref = np.clip(q_stance[robot.nq - n_act:] + dq_ref, lo + _LIMIT_MARGIN, hi - _LIMIT_MARGIN)
+    weight = robot.total_mass * float(np.linalg.norm(GRAVITY))
+    push = (_push_schedule(config, t_all, 0.0, config.push_force_ratio * weight, rng)
+            if robot.floating_base else np.zeros((n_steps, 3)))
+    return _ControlPlan(q_stance=q_stance, kp=kp, kd=kd, tau_ff=tau_ff, effort=effort, n_settle=n_settle,
+                        n_steps=n_steps, t_all=t_all, q_ref=q_ref, dv_ref=dv_ref, push=push)
+
+
+def _step_and_record(true, mjr: MujocoRobot, d: mujoco.MjData, plan: _ControlPlan, config: ContactSimConfig,
+                     progress: bool) -> _Recording:
+    """Run every MuJoCo step under PD control, friction and pushes; record every ``decimation``-th step."""
+    robot = true.robot
+    m = mjr.model
+    n_feet = len(mjr.feet)
+    foot_of_geom = np.full(m.ngeom, -1, dtype=np.int64)
+    foot_of_geom[mjr.foot_geom_ids] = np.arange(n_feet)
+    rec_arrays = _Recording.empty(config.n_record, m, robot.n_actuated, n_feet)
+    jq, jv, ctrl_ids = mjr.joint_qpos, mjr.joint_qvel, mjr.actuator_ids
+    base_body = mjr.base_body_id
+    floating = robot.floating_base
+    gen_force = np.zeros((1, m.nv))
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=plan.n_steps, desc=f"MuJoCo {robot.name}", unit="step")
+    record_every = config.decimation
+    r = rec_arrays
+    for k in range(plan.n_steps):
+        qj, vj = d.qpos[jq], d.qvel[jv]
+        tau = plan.tau_ff + plan.kp * (plan.q_ref[k] - qj) + plan.kd * (plan.dv_ref[k] - vj)
+        np.clip(tau, -plan.effort, plan.effort, out=tau)
+        fric = friction_torque(vj, true.coulomb, true.viscous)  # = true.friction(v) on the joints
+        d.ctrl[ctrl_ids] = tau
+        d.qfrc_applied[:] = 0.0
+        d.qfrc_applied[jv] = -fric
+        if base_body is not None:
+            d.xfrc_applied[base_body, :3] = plan.push[k]
+        rec = k - plan.n_settle
+        record = rec >= 0 and rec % record_every == 0
+        if record:
+            i = rec // record_every
+            r.qpos[i], r.qvel[i] = d.qpos, d.qvel
+            r.tau_motor[i], r.friction[i], r.push[i] = tau, fric, plan.push[k]
+        mujoco.mj_step(m, d)
+        if record:
+            # The acceleration that the recorded forces produce, M⁻¹(smooth + Jᵀ·contact forces), from the
+            # step's factorised M: it equals d.qacc up to the solver's convergence, which now and then stops
+            # early (a failed line search near a contact change, ~1e-4 m/s²); this keeps the recorded
+            # equation of motion exact, the integrated trajectory is unchanged.
+            np.add(d.qfrc_smooth, d.qfrc_constraint, out=gen_force[0])
+            mujoco.mj_solveM(m, d, r.qacc[i:i + 1], gen_force)
+            r.gap[i] = np.abs(r.qacc[i] - d.qacc).max()
+            _foot_contacts(m, d, foot_of_geom, r.forces[i], r.points[i], r.in_contact[i])
+            if not np.all(np.isfinite(d.qacc)) or (floating and d.qpos[2] < 0):
+                raise SimulationError(
+                    f"{robot.name}: MuJoCo simulation diverged at t = {plan.t_all[k]:.3f} s (base height "
+                    f"{d.qpos[2]:.3f} m)"
+                )
+        if bar is not None and (k % 200 == 199 or k == plan.n_steps - 1):
+            bar.update(k + 1 - bar.n)
+    if bar is not None:
+        bar.close()
+    return rec_arrays
+
+
+def _truth_extras(robot: RobotModel, q: np.ndarray, v: np.ndarray, a: np.ndarray, rec: _Recording) -> dict:
+    """The decomposition truth, the solver gap and, on a floating base, the push and the IMU signals."""
+    n_record, nv = q.shape[0], robot.nv
+    friction_full = np.zeros((n_record, nv))
+    friction_full[:, robot.actuated_v_slice] = rec.friction
+    gravity_torque = robot.gravity(q)
+    extras: dict[str, np.ndarray] = {
+        # the split of decomposition_truth, by cheaper passes: H a = rnea(q, 0, a) − g, C ν = nle(q, ν) − g
+        "inertial": robot.rnea(q, np.zeros_like(v), a) - gravity_torque,
+        "coriolis": robot.nonlinear_effects(q, v) - gravity_torque,
+        "gravity": gravity_torque,
+        "friction": friction_full,
+        "solver_gap": rec.gap,
+    }
+    if robot.floating_base:
+        rot = quat_xyzw_to_matrix(q[:, 3:7])
+        lin, omega = v[:, :3], v[:, 3:6]
+        base_com = np.asarray(robot.model.inertias[1].lever)
+        push_local = np.einsum("nji,nj->ni", rot, rec.push)
+        push_gen = np.zeros((n_record, nv))
+        push_gen[:, :3] = push_local
+        push_gen[:, 3:6] = np.cross(base_com, push_local)
+        gravity = np.asarray(robot.model.gravity.linear)
+        extras.update({
+            "push": push_gen,
+            "push_force": rec.push,
+            "imu_gyro": omega.copy(),
+            "imu_acc": a[:, :3] + np.cross(omega, lin) - np.einsum("nji,j->ni", rot, gravity),
+        })
+    return extras
+
+
+def _contact_records(robot: RobotModel, mjr: MujocoRobot, q: np.ndarray, rec: _Recording) -> tuple[dict, dict]:
+    """(contact_forces by frame, extras ``contact_moment`` / ``contact_point`` / ``contact_state``)."""
+    if not mjr.feet:
+        return {}, {}
+    # where a foot is in the air, report its frame origin as the (unused) contact point
+    origins = _frame_origins(robot, q, [f.frame for f in mjr.feet])
+    points = np.where(rec.in_contact[..., None], rec.points, origins)
+    moments = np.cross(points - origins, rec.forces)  # about each contact frame's origin
+    contact_forces = {f.frame: rec.forces[:, k] for k, f in enumerate(mjr.feet)}
+    return contact_forces, {"contact_moment": moments, "contact_point": points, "contact_state": rec.in_contact}
+
+
 def simulate_contact(true_robot, config: ContactSimConfig | None = None, *,
                      progress: bool = False) -> TrajectoryDataset:
     """Simulate the true robot standing, excited and pushed, in MuJoCo; record a data set.
@@ -427,159 +594,40 @@ def simulate_contact(true_robot, config: ContactSimConfig | None = None, *,
     """
     config = config or ContactSimConfig()
     true = as_true_robot(true_robot)
-    robot, cad = true.robot, true.cad
-    if robot.floating_base and not robot.contact_frames:
-        raise SimulationError(
-            f"{robot.name}: a floating-base robot without contact frames has nothing to stand on; give "
-            "contact_frames to RobotModel.from_urdf (or use the free-floating simulator)"
-        )
-    floating = robot.floating_base
+    robot = true.robot
+    _check_can_stand(robot)
     mjr: MujocoRobot = build_mujoco_model(
-        robot, timestep=config.timestep, floor=floating, friction=config.floor_friction,
+        robot, timestep=config.timestep, floor=robot.floating_base, friction=config.floor_friction,
         foot_radius=config.foot_radius, solver_tolerance=config.solver_tolerance,
     )
-    m, d = mjr.model, mjr.new_data()
-    rng = np.random.default_rng(config.seed)
-    n_act, nv = robot.n_actuated, robot.nv
-    act = robot.actuated_v_slice
+    plan = _control_plan(robot, true.cad, config, np.random.default_rng(config.seed))
+    d = mjr.new_data()
+    mjr.set_state(d, plan.q_stance)
+    mujoco.mj_forward(mjr.model, d)
+    rec = _step_and_record(true, mjr, d, plan, config, progress)
 
-    amp = _joint_amplitudes(robot, config.leg_amplitude, config.arm_amplitude)
-    q_stance = stance_configuration(cad, state=config.stance, foot_radius=config.foot_radius,
-                                    clearance=config.base_clearance, margin=amp)
-    kp, kd = pd_gains(cad, q_stance, config.pd_frequency, config.pd_damping)
-    tau_ff = _static_feedforward(cad, q_stance)
-    lo, hi = _limits(robot)
-    effort = np.array(robot.model.effortLimit, dtype=float)[act]
-    effort = np.where(np.isfinite(effort) & (effort < 1e6) & (effort > 0), effort, np.inf)
-    if not config.torque_limits:
-        effort = np.full(n_act, np.inf)
-
-    n_settle = int(round(config.settle / config.timestep))
-    n_record = config.n_record
-    n_steps = n_settle + n_record * config.decimation
-    t_all = (np.arange(n_steps) - n_settle) * config.timestep
-    amplitudes, omegas, phases = _excitation(config, amp, rng)
-    dq_ref, dv_ref = _references(t_all, 0.0, config.ramp, amplitudes, omegas, phases)
-    q_ref = np.clip(q_stance[robot.nq - n_act:] + dq_ref, lo + _LIMIT_MARGIN, hi - _LIMIT_MARGIN)
-    weight = robot.total_mass * float(np.linalg.norm(GRAVITY))
-    push = (_push_schedule(config, t_all, 0.0, config.push_force_ratio * weight, rng)
-            if floating else np.zeros((n_steps, 3)))
-
-    mjr.set_state(d, q_stance)
-    mujoco.mj_forward(m, d)
-    n_feet = len(mjr.feet)
-    foot_of_geom = np.full(m.ngeom, -1, dtype=np.int64)
-    foot_of_geom[mjr.foot_geom_ids] = np.arange(n_feet)
-
-    qpos = np.empty((n_record, m.nq))
-    qvel = np.empty((n_record, m.nv))
-    qacc = np.empty((n_record, m.nv))
-    tau_motor = np.empty((n_record, n_act))
-    friction = np.empty((n_record, n_act))
-    push_rec = np.empty((n_record, 3))
-    forces = np.zeros((n_record, n_feet, 3))
-    points = np.zeros((n_record, n_feet, 3))
-    in_contact = np.zeros((n_record, n_feet), dtype=bool)
-    gap = np.zeros(n_record)
-
-    jq, jv, ctrl_ids = mjr.joint_qpos, mjr.joint_qvel, mjr.actuator_ids
-    base_body = mjr.base_body_id
-    gen_force = np.zeros((1, m.nv))
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=n_steps, desc=f"MuJoCo {robot.name}", unit="step")
-    record_every = config.decimation
-    for k in range(n_steps):
-        qj, vj = d.qpos[jq], d.qvel[jv]
-        tau = tau_ff + kp * (q_ref[k] - qj) + kd * (dv_ref[k] - vj)
-        np.clip(tau, -effort, effort, out=tau)
-        fric = friction_torque(vj, true.coulomb, true.viscous)  # = true.friction(v) on the joints
-        d.ctrl[ctrl_ids] = tau
-        d.qfrc_applied[:] = 0.0
-        d.qfrc_applied[jv] = -fric
-        if base_body is not None:
-            d.xfrc_applied[base_body, :3] = push[k]
-        rec = k - n_settle
-        record = rec >= 0 and rec % record_every == 0
-        if record:
-            i = rec // record_every
-            qpos[i], qvel[i] = d.qpos, d.qvel
-            tau_motor[i], friction[i], push_rec[i] = tau, fric, push[k]
-        mujoco.mj_step(m, d)
-        if record:
-            # The acceleration that the recorded forces produce, M⁻¹(smooth + Jᵀ·contact forces), from the
-            # step's factorised M: it equals d.qacc up to the solver's convergence, which now and then stops
-            # early (a failed line search near a contact change, ~1e-4 m/s²); this keeps the recorded
-            # equation of motion exact, the integrated trajectory is unchanged.
-            np.add(d.qfrc_smooth, d.qfrc_constraint, out=gen_force[0])
-            mujoco.mj_solveM(m, d, qacc[i:i + 1], gen_force)
-            gap[i] = np.abs(qacc[i] - d.qacc).max()
-            _foot_contacts(m, d, foot_of_geom, forces[i], points[i], in_contact[i])
-            if not np.all(np.isfinite(d.qacc)) or (floating and d.qpos[2] < 0):
-                raise SimulationError(
-                    f"{robot.name}: MuJoCo simulation diverged at t = {t_all[k]:.3f} s (base height "
-                    f"{d.qpos[2]:.3f} m)"
-                )
-        if bar is not None and (k % 200 == 199 or k == n_steps - 1):
-            bar.update(k + 1 - bar.n)
-    if bar is not None:
-        bar.close()
-
-    q = mjr.q_from_qpos(qpos)
-    v = mjr.v_from_qvel(q, qvel)
-    a = mjr.a_from_qacc(q, v, qacc)
-    tau_full = np.zeros((n_record, nv))
-    tau_full[:, act] = tau_motor
-    friction_full = np.zeros((n_record, nv))
-    friction_full[:, act] = friction
-    gravity_torque = robot.gravity(q)
-    extras: dict[str, np.ndarray] = {
-        # the split of decomposition_truth, by cheaper passes: H a = rnea(q, 0, a) − g, C ν = nle(q, ν) − g
-        "inertial": robot.rnea(q, np.zeros_like(v), a) - gravity_torque,
-        "coriolis": robot.nonlinear_effects(q, v) - gravity_torque,
-        "gravity": gravity_torque,
-        "friction": friction_full,
-        "solver_gap": gap,
-    }
-    if robot.floating_base:
-        rot = quat_xyzw_to_matrix(q[:, 3:7])
-        lin, omega = v[:, :3], v[:, 3:6]
-        base_com = np.asarray(robot.model.inertias[1].lever)
-        push_local = np.einsum("nji,nj->ni", rot, push_rec)
-        push_gen = np.zeros((n_record, nv))
-        push_gen[:, :3] = push_local
-        push_gen[:, 3:6] = np.cross(base_com, push_local)
-        gravity = np.asarray(robot.model.gravity.linear)
-        extras.update({
-            "push": push_gen,
-            "push_force": push_rec,
-            "imu_gyro": omega.copy(),
-            "imu_acc": a[:, :3] + np.cross(omega, lin) - np.einsum("nji,j->ni", rot, gravity),
-        })
-    contact_forces = {}
-    if n_feet:
-        # where a foot is in the air, report its frame origin as the (unused) contact point
-        origins = _frame_origins(robot, q, [f.frame for f in mjr.feet])
-        points = np.where(in_contact[..., None], points, origins)
-        moments = np.cross(points - origins, forces)  # about each contact frame's origin
-        contact_forces = {f.frame: forces[:, k] for k, f in enumerate(mjr.feet)}
-        extras.update({"contact_moment": moments, "contact_point": points, "contact_state": in_contact})
-    t = np.arange(n_record) * config.timestep * config.decimation
+    q = mjr.q_from_qpos(rec.qpos)
+    v = mjr.v_from_qvel(q, rec.qvel)
+    a = mjr.a_from_qacc(q, v, rec.qacc)
+    tau_full = np.zeros((config.n_record, robot.nv))
+    tau_full[:, robot.actuated_v_slice] = rec.tau_motor
+    extras = _truth_extras(robot, q, v, a, rec)
+    contact_forces, contact_extras = _contact_records(robot, mjr, q, rec)
+    extras.update(contact_extras)
+    t = np.arange(config.n_record) * config.timestep * config.decimation
     metadata = {
         "simulator": "mujoco",
         "mujoco_version": mujoco.__version__,
         "config": config.to_dict(),
         "seed": int(config.seed),
         "robot": robot.name,
-        "true_robot_seed": int(true.seed),
-        "stance": q_stance.tolist(),
-        "kp": kp.tolist(),
-        "kd": kd.tolist(),
+        **truth_metadata(true),
+        "stance": plan.q_stance.tolist(),
+        "kp": plan.kp.tolist(),
+        "kd": plan.kd.tolist(),
         "feet": [dataclasses.asdict(f) for f in mjr.feet],
         "contact_frames": [f.frame for f in mjr.feet],
-        "solver_acceleration_gap": float(gap.max()),
+        "solver_acceleration_gap": float(rec.gap.max()),
         "conventions": "Pinocchio: q quaternion xyzw, base twist local; forces world frame, on the robot",
     }
     return TrajectoryDataset(

@@ -37,16 +37,17 @@ zero on the base rows.
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
-from typing import Any, Mapping
 
 import numpy as np
 
+from ..config import Config
 from ..data.dataset import TrajectoryDataset
 from ..errors import ConfigError, SimulationError, unknown_name_error
 from ..robots.robot_model import RobotModel
-from ..robots.true_robot import TrueRobot, as_true_robot
+from ..config import is_integer
+from ._validation import check_fields
+from .true_robot import TrueRobot, as_true_robot, truth_metadata
 
 __all__ = [
     "ExcitationConfig",
@@ -75,36 +76,8 @@ DEFAULT_ACCELERATION_LIMIT = 10.0
 _UNBOUNDED_HALF_RANGE = np.pi  # rad, position half-range of joints without finite limits
 
 
-def config_from_dict(cls, values: Mapping[str, Any]):
-    """Build a config dataclass from a mapping; unknown keys raise a ConfigError listing the valid ones.
-
-    Lists become tuples (JSON has no tuples).
-    """
-    names = [f.name for f in dataclasses.fields(cls)]
-    if not isinstance(values, Mapping):
-        raise ConfigError(f"{cls.__name__} expects a mapping, got {type(values).__name__}")
-    for key in values:
-        if key not in names:
-            raise unknown_name_error(f"{cls.__name__} key", key, names, cls=ConfigError)
-    clean = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
-    try:
-        return cls(**clean)
-    except TypeError as err:
-        raise ConfigError(f"{cls.__name__}: {err}") from err
-
-
-def _check(cls_name: str, checks: Mapping[str, bool], obj) -> None:
-    for name, ok in checks.items():
-        if not ok:
-            raise ConfigError(f"{cls_name}.{name} has an invalid value {getattr(obj, name)!r}")
-
-
-def _is_int(x) -> bool:
-    return isinstance(x, (int, np.integer)) and not isinstance(x, bool)
-
-
 @dataclass(frozen=True)
-class ExcitationConfig:
+class ExcitationConfig(Config):
     """Settings of :func:`simulate_excitation` (SI units).
 
     Attributes
@@ -157,29 +130,21 @@ class ExcitationConfig:
             value = getattr(self, name)
             if value is not None:
                 object.__setattr__(self, name, tuple(float(x) for x in np.atleast_1d(value)))
-        _check("ExcitationConfig", {
-            "n_samples": _is_int(self.n_samples) and self.n_samples >= 2,
+        check_fields("ExcitationConfig", {
+            "n_samples": is_integer(self.n_samples) and self.n_samples >= 2,
             "dt": self.dt > 0,
-            "n_sinusoids": _is_int(self.n_sinusoids) and self.n_sinusoids >= 1,
+            "n_sinusoids": is_integer(self.n_sinusoids) and self.n_sinusoids >= 1,
             "omega_f": self.omega_f > 0,
-            "active_joints": self.active_joints is None or (_is_int(self.active_joints) and self.active_joints >= 1),
+            "active_joints": self.active_joints is None or (is_integer(self.active_joints) and self.active_joints >= 1),
             "limit_scale": 0 < self.limit_scale <= 1,
             "velocity_limits": self.velocity_limits is None or min(self.velocity_limits) > 0,
             "acceleration_limits": self.acceleration_limits is None or min(self.acceleration_limits) > 0,
             "coefficient_bound": self.coefficient_bound in ("worst_case", "per_draw"),
             "noise_std": self.noise_std >= 0,
-            "seed": _is_int(self.seed),
-            "n_trajectories": _is_int(self.n_trajectories) and self.n_trajectories >= 1,
+            "seed": is_integer(self.seed),
+            "n_trajectories": is_integer(self.n_trajectories) and self.n_trajectories >= 1,
         }, self)
 
-    @classmethod
-    def from_dict(cls, values: Mapping[str, Any]) -> "ExcitationConfig":
-        """Build from a mapping; unknown keys raise a :class:`ConfigError` that lists the valid ones."""
-        return config_from_dict(cls, values)
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-serialisable dict (``from_dict`` inverts it)."""
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
 
 
 @dataclass(frozen=True)
@@ -443,7 +408,7 @@ def simulate_excitation(true_robot, config: ExcitationConfig | None = None, *,
         "velocity_bound": bounds[1].tolist(),
         "acceleration_bound": bounds[2].tolist(),
         "coefficient_bound_c": cs,
-        "true_robot_seed": int(true.seed),
+        **truth_metadata(true),
         "base_fixture": (
             f"base held at the identity pose; its wrench [f, m] (world frame, at {robot.model.names[1]!r}) "
             "is contact_forces[that frame]" if robot.floating_base else None

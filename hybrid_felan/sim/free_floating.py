@@ -25,18 +25,19 @@ friction = tau``, and ``tau_noiseless`` (equal to ``tau``: this simulator adds n
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
-from typing import Any, Mapping
 
 import numpy as np
 import pinocchio as pin
 
+from ..config import Config
 from ..data.dataset import TrajectoryDataset
 from ..errors import ConfigError, SimulationError
-from ..robots.true_robot import as_true_robot
+from ..config import is_integer
+from ._validation import check_fields
+from .true_robot import as_true_robot, truth_metadata
 from .excitation import (
-    MultisineTrajectory, _check, _is_int, config_from_dict, decomposition_truth, draw_multisine,
+    MultisineTrajectory, decomposition_truth, draw_multisine,
     joint_limits,
 )
 
@@ -44,7 +45,7 @@ __all__ = ["FreeFloatingConfig", "simulate_free_floating"]
 
 
 @dataclass(frozen=True)
-class FreeFloatingConfig:
+class FreeFloatingConfig(Config):
     """Settings of :func:`simulate_free_floating` (SI units).
 
     Attributes
@@ -95,21 +96,21 @@ class FreeFloatingConfig:
     n_trajectories: int = 1
 
     def __post_init__(self):
-        _check("FreeFloatingConfig", {
+        check_fields("FreeFloatingConfig", {
             "duration": self.duration > 0,
             "dt": 0 < self.dt <= 0.01,
-            "record_every": _is_int(self.record_every) and self.record_every >= 1,
+            "record_every": is_integer(self.record_every) and self.record_every >= 1,
             "integrator": self.integrator in ("rk4", "semi_implicit_euler"),
             "controller": self.controller in ("pd", "torque"),
             "kp": self.kp >= 0, "kd": self.kd >= 0,
             "torque_amplitude": self.torque_amplitude >= 0,
-            "n_sinusoids": _is_int(self.n_sinusoids) and self.n_sinusoids >= 1,
+            "n_sinusoids": is_integer(self.n_sinusoids) and self.n_sinusoids >= 1,
             "omega_f": self.omega_f > 0,
             "limit_scale": 0 < self.limit_scale <= 1,
             "base_height": np.isfinite(self.base_height),
             "noise_std": self.noise_std >= 0,
-            "seed": _is_int(self.seed),
-            "n_trajectories": _is_int(self.n_trajectories) and self.n_trajectories >= 1,
+            "seed": is_integer(self.seed),
+            "n_trajectories": is_integer(self.n_trajectories) and self.n_trajectories >= 1,
         }, self)
         if self.n_steps < self.record_every:
             raise ConfigError(
@@ -117,14 +118,6 @@ class FreeFloatingConfig:
                 f"steps of {self.dt} s"
             )
 
-    @classmethod
-    def from_dict(cls, values: Mapping[str, Any]) -> "FreeFloatingConfig":
-        """Build from a mapping; unknown keys raise a :class:`ConfigError` that lists the valid ones."""
-        return config_from_dict(cls, values)
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-serialisable dict (``from_dict`` inverts it)."""
-        return dataclasses.asdict(self)
 
     @property
     def n_steps(self) -> int:
@@ -264,7 +257,7 @@ def simulate_free_floating(true_robot, config: FreeFloatingConfig | None = None,
         "config": config.to_dict(),
         "seed": int(config.seed),
         "robot": robot.name,
-        "true_robot_seed": int(true.seed),
+        **truth_metadata(true),
         "integrator": f"{config.integrator}, step {config.dt} s, pin.integrate on the configuration manifold",
         "conventions": "Pinocchio: q quaternion xyzw, base twist local; no contact, gravity on",
     }

@@ -382,83 +382,68 @@ class MujocoRobot:
         return out[0] if single else out
 
     # ------------------------------------------------------------------ velocity, acceleration, force
+    def _to_mujoco(self, q: np.ndarray, x: np.ndarray, what: str) -> np.ndarray:
+        """A Pinocchio tangent vector (velocity or force, rows (…, nv)) in MuJoCo's layout: base linear part
+        rotated from the base frame to the world frame, joints reordered."""
+        q, single = self._rows(q, self.robot.nq, "q")
+        x, _ = self._rows(x, self.robot.nv, what)
+        out = np.zeros((x.shape[0], self.model.nv))
+        if self._floating:
+            k = self._free_qvel
+            out[:, k:k + 3] = np.einsum("nij,nj->ni", self._rotation(q), x[:, :3])
+            out[:, k + 3:k + 6] = x[:, 3:6]
+        out[:, self.joint_qvel] = x[:, self.robot.actuated_v_slice]
+        return out[0] if single else out
+
+    def _to_pinocchio(self, q: np.ndarray, x: np.ndarray, what: str) -> np.ndarray:
+        """Inverse of :meth:`_to_mujoco`: base linear part rotated from the world frame to the base frame."""
+        q, single = self._rows(q, self.robot.nq, "q")
+        x, _ = self._rows(x, self.model.nv, what)
+        out = np.zeros((x.shape[0], self.robot.nv))
+        if self._floating:
+            k = self._free_qvel
+            out[:, :3] = np.einsum("nji,nj->ni", self._rotation(q), x[:, k:k + 3])
+            out[:, 3:6] = x[:, k + 3:k + 6]
+        out[:, self.robot.actuated_v_slice] = x[:, self.joint_qvel]
+        return out[0] if single else out
+
     def qvel_from_v(self, q: np.ndarray, v: np.ndarray) -> np.ndarray:
         """MuJoCo ``qvel`` from Pinocchio ``(q, ν)``: base linear velocity rotated to the world frame."""
-        q, single = self._rows(q, self.robot.nq, "q")
-        v, _ = self._rows(v, self.robot.nv, "v")
-        out = np.zeros((v.shape[0], self.model.nv))
-        if self._floating:
-            a = self._free_qvel
-            out[:, a:a + 3] = np.einsum("nij,nj->ni", self._rotation(q), v[:, :3])
-            out[:, a + 3:a + 6] = v[:, 3:6]
-        out[:, self.joint_qvel] = v[:, self.robot.actuated_v_slice]
-        return out[0] if single else out
+        return self._to_mujoco(q, v, "v")
 
     def v_from_qvel(self, q: np.ndarray, qvel: np.ndarray) -> np.ndarray:
         """Pinocchio ``ν`` from ``q`` and MuJoCo ``qvel``: base linear velocity in the base frame."""
-        q, single = self._rows(q, self.robot.nq, "q")
-        qvel, _ = self._rows(qvel, self.model.nv, "qvel")
-        out = np.zeros((qvel.shape[0], self.robot.nv))
-        if self._floating:
-            a = self._free_qvel
-            out[:, :3] = np.einsum("nji,nj->ni", self._rotation(q), qvel[:, a:a + 3])
-            out[:, 3:6] = qvel[:, a + 3:a + 6]
-        out[:, self.robot.actuated_v_slice] = qvel[:, self.joint_qvel]
-        return out[0] if single else out
+        return self._to_pinocchio(q, qvel, "qvel")
 
     def qacc_from_a(self, q: np.ndarray, v: np.ndarray, a: np.ndarray) -> np.ndarray:
         """MuJoCo ``qacc`` from Pinocchio ``(q, ν, ν̇)``: base part ``R (v̇_l + ω × v_l)``."""
-        q, single = self._rows(q, self.robot.nq, "q")
         v, _ = self._rows(v, self.robot.nv, "v")
-        a, _ = self._rows(a, self.robot.nv, "a")
-        out = np.zeros((a.shape[0], self.model.nv))
+        a, single = self._rows(a, self.robot.nv, "a")
         if self._floating:
-            k = self._free_qvel
-            lin = a[:, :3] + np.cross(v[:, 3:6], v[:, :3])
-            out[:, k:k + 3] = np.einsum("nij,nj->ni", self._rotation(q), lin)
-            out[:, k + 3:k + 6] = a[:, 3:6]
-        out[:, self.joint_qvel] = a[:, self.robot.actuated_v_slice]
-        return out[0] if single else out
+            a = a.copy()
+            a[:, :3] = a[:, :3] + np.cross(v[:, 3:6], v[:, :3])
+        out = self._to_mujoco(q, a, "a")
+        return out[0] if single and out.ndim == 2 else out
 
     def a_from_qacc(self, q: np.ndarray, v: np.ndarray, qacc: np.ndarray) -> np.ndarray:
         """Pinocchio ``ν̇`` from ``(q, ν)`` and MuJoCo ``qacc``: base part ``Rᵀ p̈ − ω × v_l``."""
-        q, single = self._rows(q, self.robot.nq, "q")
-        v, _ = self._rows(v, self.robot.nv, "v")
-        qacc, _ = self._rows(qacc, self.model.nv, "qacc")
-        out = np.zeros((qacc.shape[0], self.robot.nv))
+        v, single = self._rows(v, self.robot.nv, "v")
+        out = self._to_pinocchio(q, qacc, "qacc")
         if self._floating:
-            k = self._free_qvel
-            out[:, :3] = np.einsum("nji,nj->ni", self._rotation(q), qacc[:, k:k + 3]) - np.cross(v[:, 3:6], v[:, :3])
-            out[:, 3:6] = qacc[:, k + 3:k + 6]
-        out[:, self.robot.actuated_v_slice] = qacc[:, self.joint_qvel]
-        return out[0] if single else out
+            rows = out.reshape(-1, self.robot.nv)
+            rows[:, :3] -= np.cross(v[:, 3:6], v[:, :3])
+        return out
 
     def force_from_qfrc(self, q: np.ndarray, qfrc: np.ndarray) -> np.ndarray:
         """Pinocchio generalised force from a MuJoCo one (``qfrc_*``): base force rotated to the base frame.
 
         The map is the transpose of the velocity map, so power ``fᵀν`` is the same in both conventions.
         """
-        q, single = self._rows(q, self.robot.nq, "q")
-        qfrc, _ = self._rows(qfrc, self.model.nv, "qfrc")
-        out = np.zeros((qfrc.shape[0], self.robot.nv))
-        if self._floating:
-            k = self._free_qvel
-            out[:, :3] = np.einsum("nji,nj->ni", self._rotation(q), qfrc[:, k:k + 3])
-            out[:, 3:6] = qfrc[:, k + 3:k + 6]
-        out[:, self.robot.actuated_v_slice] = qfrc[:, self.joint_qvel]
-        return out[0] if single else out
+        return self._to_pinocchio(q, qfrc, "qfrc")
 
     def qfrc_from_force(self, q: np.ndarray, force: np.ndarray) -> np.ndarray:
         """MuJoCo generalised force from a Pinocchio one (inverse of :meth:`force_from_qfrc`)."""
-        q, single = self._rows(q, self.robot.nq, "q")
-        force, _ = self._rows(force, self.robot.nv, "force")
-        out = np.zeros((force.shape[0], self.model.nv))
-        if self._floating:
-            k = self._free_qvel
-            out[:, k:k + 3] = np.einsum("nij,nj->ni", self._rotation(q), force[:, :3])
-            out[:, k + 3:k + 6] = force[:, 3:6]
-        out[:, self.joint_qvel] = force[:, self.robot.actuated_v_slice]
-        return out[0] if single else out
+        return self._to_mujoco(q, force, "force")
 
     def set_state(self, data: mujoco.MjData, q: np.ndarray, v: np.ndarray | None = None) -> None:
         """Write one Pinocchio state ``(q, ν)`` into ``data`` (``ν`` default zero); no forward call."""

@@ -65,10 +65,10 @@ def main(argv=None) -> int:
         row = {"nmse_per_joint": e.tolist(), "nmse_mean": float(e.mean())}
         if res is not None:
             row.update(consistent=res.certificate.consistent, status=res.certificate.status,
-                       time_s=res.timings["total"], rank=res.identifiability["rank"],
+                       time_s=res.timings["total"], rank=res.identifiability.rank,
                        n_free=int(res.free_indices.size))
         results[name] = row
-    cad_report = models["cad+friction"].cad_consistency
+    cad_report = models["cad+friction"].cad_consistency.to_dict()
     print(f"real Panda: train {len(train)} / test {len(test)} samples (every {step}th of 1 kHz), "
           f"CAD inconsistent bodies: {', '.join(cad_report['inconsistent_bodies'])}")
     print(f"  {'model':<26} " + " ".join(f"{'j' + str(k + 1):>7}" for k in range(7)) + f" {'mean':>7}  consistent")

@@ -27,7 +27,9 @@ from hybrid_felan.calibration import (  # noqa: E402
 from hybrid_felan.calibration.identifiability import analyse  # noqa: E402
 from hybrid_felan.calibration.regressor import build_regressor  # noqa: E402
 from hybrid_felan.conventions import mass_com_inertia_from_parameters  # noqa: E402
-from hybrid_felan.robots import Payload, PerturbationBounds, RobotModel, make_true_robot  # noqa: E402
+from hybrid_felan.data import generalized_force_target  # noqa: E402
+from hybrid_felan.robots import RobotModel  # noqa: E402
+from hybrid_felan.sim.true_robot import Payload, PerturbationBounds, make_true_robot  # noqa: E402
 
 METHODS = ("lmi", "log_cholesky")
 
@@ -49,9 +51,9 @@ def panda_payload(quick: bool, seed: int) -> dict:
         rows[method] = {
             "mass": m, "mass_error_percent": 100 * abs(m - payload.mass) / payload.mass,
             "com": c.tolist(), "com_error_mm": 1e3 * float(np.linalg.norm(c - np.asarray(payload.com))),
-            "consistent": res.certificate.consistent, "min_eigenvalue": res.certificate.min_eigenvalue,
+            "consistent": res.certificate.consistent, "certified": res.certificate.certified, "min_eigenvalue": res.certificate.min_eigenvalue,
             "status": res.certificate.status, "time_s": res.timings["total"], "objective": res.certificate.objective,
-            "identified_payload_mass": res.flag("payload.mass")["identified"],
+            "identified_payload_mass": res.flag("payload.mass").identified,
         }
     return {"robot": "panda", "payload": {"mass": payload.mass, "com": list(payload.com)}, "noise_Nm": noise,
             "samples": len(data), "excitation_condition": cond, "methods": rows}
@@ -75,8 +77,8 @@ def other_payloads(quick: bool, seed: int) -> dict:
         m, c, _ = mass_com_inertia_from_parameters(res.payload)
         rows[name] = {"frame": frame, "mass": m, "mass_error_percent": 100 * abs(m - payload.mass) / payload.mass,
                       "com_error_mm": 1e3 * float(np.linalg.norm(c - np.asarray(payload.com))),
-                      "consistent": res.certificate.consistent, "samples": len(data), "time_s": res.timings["total"],
-                      "payload_mass_identified": res.flag("payload.mass")["identified"]}
+                      "consistent": res.certificate.consistent, "certified": res.certificate.certified, "samples": len(data), "time_s": res.timings["total"],
+                      "payload_mass_identified": res.flag("payload.mass").identified}
     return rows
 
 
@@ -108,7 +110,7 @@ def b1_z1_arm(quick: bool, seed: int) -> dict:
         z = (beta_i - beta_t)[inertial] / sd
         sd_rel = sd / np.maximum(np.abs(beta_t[inertial]), 1e-12)
         pred = res.predict(robot, val.q, val.v, val.a)
-        rmse = np.sqrt(np.mean((pred - val.tau) ** 2, axis=0))
+        rmse = np.sqrt(np.mean((pred - generalized_force_target(val, robot).values) ** 2, axis=0))
         ratio = rmse / noise
         rows[method] = {
             "base_parameters": int(inertial.sum()), "base_rel_error_norm": float(
@@ -121,11 +123,11 @@ def b1_z1_arm(quick: bool, seed: int) -> dict:
             # per base parameter, error relative to the largest base parameter of its body (scale-aware)
             "base_error_over_body_scale_max": float(_body_scaled_max(ident.base.names, beta_i, beta_t, inertial)),
             "validation_rmse_over_noise_max": float(ratio.max()), "validation_rmse_over_noise_mean": float(ratio.mean()),
-            "consistent": res.certificate.consistent, "status": res.certificate.status,
+            "consistent": res.certificate.consistent, "certified": res.certificate.certified, "status": res.certificate.status,
             "time_s": res.timings["total"], "objective": res.certificate.objective,
-            "total_mass_identified": res.flag("total_mass")["identified"],
-            "arm_mass_identified": res.flag("chain:arm.mass")["identified"],
-            "trunk_mass_identified": res.flag("root_joint.mass")["identified"],
+            "total_mass_identified": res.flag("total_mass").identified,
+            "arm_mass_identified": res.flag("chain:arm.mass").identified,
+            "trunk_mass_identified": res.flag("root_joint.mass").identified,
         }
     return {"robot": "b1_z1", "free": "chain:arm + trunk (mount)", "samples": len(data), "excitation_condition": cond,
             "methods": rows}
@@ -152,9 +154,9 @@ def b1_z1_all(quick: bool, seed: int) -> dict:
         t0 = time.perf_counter()
         res = identify(robot, data, free, weights=1.0 / noise, settings=SolverSettings(method=method))
         rows[method] = {"time_s": time.perf_counter() - t0, "timings": res.timings,
-                        "consistent": res.certificate.consistent, "status": res.certificate.status,
+                        "consistent": res.certificate.consistent, "certified": res.certificate.certified, "status": res.certificate.status,
                         "objective": res.certificate.objective, "n_free": int(res.free_indices.size),
-                        "rank": res.identifiability["rank"]}
+                        "rank": res.identifiability.rank}
     return {"robot": "b1_z1", "free": "all bodies + friction + offsets", "samples": len(data), "methods": rows}
 
 
@@ -169,14 +171,16 @@ def main(argv=None) -> int:
     out = {"config": {"quick": args.quick, "seed": args.seed}, "machine": machine_notes()}
     out["panda_payload"] = p = panda_payload(args.quick, args.seed)
     print(f"(1) Panda payload {p['payload']['mass']} kg, noise {p['noise_Nm']} Nm, {p['samples']} samples")
-    print(f"    {'method':<13} {'mass err %':>10} {'CoM err mm':>10} {'consistent':>10} {'time s':>7} {'objective':>12}")
+    print(f"    {'method':<13} {'mass err %':>10} {'CoM err mm':>10} {'consistent':>10} {'certified':>9} {'time s':>7} "
+          f"{'objective':>12}")
     for m, r in p["methods"].items():
         print(f"    {m:<13} {r['mass_error_percent']:>10.4f} {r['com_error_mm']:>10.4f} {str(r['consistent']):>10} "
+              f"{str(r['certified']):>9} "
               f"{r['time_s']:>7.3f} {r['objective']:>12.6g}")
     out["other_payloads"] = o = other_payloads(args.quick, args.seed)
     for name, r in o.items():
         print(f"    {name:<6} payload on {r['frame']:<14} mass err {r['mass_error_percent']:.4f} %  CoM err "
-              f"{r['com_error_mm']:.4f} mm  consistent {r['consistent']}  ({r['samples']} samples, {r['time_s']:.3f} s)")
+              f"{r['com_error_mm']:.4f} mm  consistent {r['consistent']} certified {r['certified']}  ({r['samples']} samples, {r['time_s']:.3f} s)")
     out["b1_z1_arm"] = a = b1_z1_arm(args.quick, args.seed)
     print(f"(2) b1_z1 arm + mount, {a['samples']} samples")
     print(f"    {'method':<13} {'#base':>5} {'base err norm':>13} {'median':>9} {'max':>9} {'<=1%':>6} {'body-scaled':>11} "
@@ -197,7 +201,7 @@ def main(argv=None) -> int:
     print(f"(3) all of b1_z1: {b['methods']['lmi']['n_free']} free parameters, {b['samples']} samples")
     for m, r in b["methods"].items():
         print(f"    {m:<13} time {r['time_s']:.3f} s (solve {r['timings']['solve']:.3f} s) consistent {r['consistent']} "
-              f"objective {r['objective']:.8g} rank {r['rank']}  [{r['status']}]")
+              f"certified {r['certified']} objective {r['objective']:.8g} rank {r['rank']}  [{r['status']}]")
     out["wall_time_s"] = time.perf_counter() - t0
     name = "calibration_sim_quick" if args.quick else "calibration_sim"
     path = write_results(args.output or Path(__file__).resolve().parent / "results" / f"{name}.json", out)

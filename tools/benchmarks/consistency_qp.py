@@ -30,7 +30,6 @@ Run: ``python tools/benchmarks/consistency_qp.py [--quick] [--output PATH]``; wr
 from __future__ import annotations
 
 import argparse
-import sys
 import gc
 import statistics
 import time

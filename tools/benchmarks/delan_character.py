@@ -133,8 +133,11 @@ def make_model(settings: dict, seed: int, n_dof: int = 2):
     if delan is None:
         return OwnDeLaN(n_dof, width=s["width"], depth=s["depth"], diag_eps=s["diag_eps"], seed=seed,
                         training=training)
-    return delan(n_dof=n_dof, width=s["width"], depth=s["depth"], activation=s["activation"],
-                 diag_eps=s["diag_eps"], seed=seed, training=training)
+    from hybrid_felan.models.delan import DeLaNSettings
+
+    settings = DeLaNSettings(n_dof=n_dof, width=s["width"], depth=s["depth"], activation=s["activation"],
+                             diag_eps=s["diag_eps"], seed=seed)
+    return delan(None, settings, training=training)
 
 
 def fit_and_score(settings: dict, train, test, seed: int) -> dict:

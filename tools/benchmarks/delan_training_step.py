@@ -158,10 +158,10 @@ def _step(params, loss):
 def project_network(n: int, width: int, depth: int, seed: int):
     """The project's ``DeLaNNetwork`` (softplus), or (None, reason)."""
     try:
-        from hybrid_felan.models.delan import DeLaNNetwork
+        from hybrid_felan.models.delan import DeLaNNetwork, DeLaNSettings
     except ImportError as err:
         return None, f"hybrid_felan.models.delan not importable: {err}"
-    net = DeLaNNetwork(n, width=width, depth=depth, activation="softplus", seed=seed)
+    net = DeLaNNetwork(n, DeLaNSettings(width=width, depth=depth, activation="softplus", seed=seed))
     x = torch.zeros(2, n, dtype=torch.float64)
     try:  # the project's module must answer the calls the benchmark makes
         net.loss({"q": x, "v": x, "a": x, "tau": x})

@@ -6,14 +6,15 @@ path by path; medians and minima over the blocks reported):
 * ``pinocchio`` — ``pin.crba`` + ``pin.nonLinearEffects`` on the CAD model (the cost the online EKF would
   pay with the nominal model);
 * ``evaluator`` — :meth:`HybridEvaluator.evaluate`: ``H(q)`` and ``nle(q, ν)`` of the hybrid model
-  (crba + nle of the chain-scaled model, then the residual: one forward pass of the stacked chain networks
+  (crba + nle of the corrected model, then the residual: one forward pass of the stacked chain networks
   with one tangent and one reverse pass, the factor ``ΔL``, ``ΔH = ΔLᵀΔL``, ``ΔḢν − ½∂(νᵀΔHν)/∂q`` and
   the base term);
-* ``evaluator_residual`` — the residual part alone (profile).
+* ``evaluator_residual`` — the residual part alone (:meth:`HybridEvaluator.residual_terms`, profile).
 
-The hybrid model has residual networks of width ``--width`` and depth ``--depth`` (default 2 × 16, the
-Table I size) on every chain, randomly initialised with ``--seed``: the cost does not depend on the weights.
-The evaluator's output is checked against the torch model (max abs difference, float64).
+The residual networks have width ``--width`` and depth ``--depth`` (default 2 × 16, the Table I size) on every
+chain, seeded random weights (the cost does not depend on them), as built by
+``tools/benchmarks/inference.py``'s ``hybrid_pair``. The evaluator's output is checked against the torch
+module holding the same weights (``HybridNetwork``; max abs difference, float64).
 
 Target (issue 3): evaluator ≤ 10× Pinocchio.
 
@@ -31,7 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
-from hybrid_felan.tools.benchmarks._common import machine_notes, write_results  # noqa: E402
+from hybrid_felan.tools.benchmarks._common import machine_notes, write_results
+from hybrid_felan.tools.benchmarks.inference import hybrid_pair, hybrid_torch_terms
 
 RESULTS = Path(__file__).resolve().parent / "results" / "hybrid_evaluator.json"
 TARGET_RATIO = 10.0
@@ -50,30 +52,26 @@ def run(quick: bool, robot_name: str, width: int, depth: int, seed: int) -> dict
     import pinocchio as pin
     import torch
 
-    from hybrid_felan.models import HybridModel
     from hybrid_felan.robots import RobotModel
 
     torch.set_num_threads(1)
     cad = RobotModel.from_name(robot_name)
-    model = HybridModel(cad, width=width, depth=depth, residual=True, friction=True, residual_scale=0.5, seed=seed)
-    with torch.no_grad():  # non-trivial body corrections (the projection is evaluated at export time)
-        gen = torch.Generator().manual_seed(seed)
-        for p in model.module_.body_theta.values():
-            p.copy_(0.05 * torch.randn(p.shape, generator=gen, dtype=p.dtype))
-    model.fitted_ = True
-    ev = model.export()
+    ev, net, note = hybrid_pair(cad, width, depth, seed)
     rng = np.random.default_rng(seed)
     n_samples = 20 if quick else 200
     q = cad.random_configurations(n_samples, rng)
     v = rng.standard_normal((n_samples, cad.nv))
     samples = list(zip(q, v))
 
-    # correctness against the torch model (same samples)
-    dec = model.decompose(q[:10], v[:10], np.zeros((10, cad.nv)))
-    H_t = model.mass_matrix(q[:10])
-    err_H = max(float(np.abs(ev.evaluate(q[i], v[i])[0] - H_t[i]).max()) for i in range(10))
-    err_nle = max(float(np.abs(ev.evaluate(q[i], v[i])[1] - dec.coriolis[i] - dec.gravity[i]).max())
-                  for i in range(10))
+    # correctness against the torch module (same samples): H and nle = inverse dynamics at a = 0 − friction
+    err = {"H": None, "nle": None}
+    if net is not None:
+        zero = np.zeros((10, cad.nv))
+        tau_t, H_t = hybrid_torch_terms(ev, net, q[:10], v[:10], zero, mass_matrix=True)
+        nle_t = tau_t - ev.friction(v[:10])
+        out = [ev.evaluate(q[i], v[i]) for i in range(10)]
+        err = {"H": max(float(np.abs(o[0] - H_t[i]).max()) for i, o in enumerate(out)),
+               "nle": max(float(np.abs(o[1] - nle_t[i]).max()) for i, o in enumerate(out))}
 
     model_cad, data_cad = cad.model, cad.new_data()
 
@@ -81,13 +79,7 @@ def run(quick: bool, robot_name: str, width: int, depth: int, seed: int) -> dict
         pin.crba(model_cad, data_cad, qi)
         pin.nonLinearEffects(model_cad, data_cad, qi, vi)
 
-    def evaluator(qi, vi):
-        ev.evaluate(qi, vi)
-
-    def residual(qi, vi):
-        ev._residual(qi, vi, True)
-
-    paths = {"pinocchio": pinocchio, "evaluator": evaluator, "evaluator_residual": residual}
+    paths = {"pinocchio": pinocchio, "evaluator": ev.evaluate, "evaluator_residual": ev.residual_terms}
     # many short interleaved blocks: on a shared machine a long block is often pre-empted, and the
     # longer path (the evaluator) more often than Pinocchio; short blocks treat both alike
     repeats, calls = (40, 50) if quick else (400, 50)
@@ -106,15 +98,15 @@ def run(quick: bool, robot_name: str, width: int, depth: int, seed: int) -> dict
     return {
         "quick": quick,
         "config": {"robot": robot_name, "nv": cad.nv, "chains": [c.name for c in cad.chains], "width": width,
-                   "mass_grouping": model.mass_grouping,
-                   "depth": depth, "activation": model.activation, "seed": seed, "samples": n_samples,
-                   "repeats": repeats, "calls_per_repeat": calls, "torch_threads": 1},
+                   "depth": depth, "activation": ev.activation, "seed": seed, "samples": n_samples,
+                   "repeats": repeats, "calls_per_repeat": calls, "torch_threads": 1,
+                   "torch_check": "HybridNetwork with the same weights" if note is None else f"unavailable ({note})"},
         "rows": rows,
         "ratio_evaluator_to_pinocchio": ratio,
         "ratio_best_to_best": best["evaluator"] / best["pinocchio"],
         "target_ratio": TARGET_RATIO,
         "meets_target": bool(ratio <= TARGET_RATIO),
-        "max_abs_difference_vs_torch": {"H": err_H, "nle": err_nle},
+        "max_abs_difference_vs_torch": err,
         "machine": machine_notes(),
     }
 
@@ -127,9 +119,10 @@ def print_table(result: dict) -> None:
     for r in result["rows"]:
         print(f"{r['path']:<22}{r['median_us']:>12.2f}{r['best_us']:>12.2f}{r['ratio_to_pinocchio_median']:>24.2f}")
     d = result["max_abs_difference_vs_torch"]
+    diff = "unavailable" if d["H"] is None else f"H {d['H']:.1e}, nle {d['nle']:.1e}"
     print(f"evaluator / Pinocchio = {result['ratio_evaluator_to_pinocchio']:.2f}x (target <= "
           f"{result['target_ratio']:.0f}x: {'met' if result['meets_target'] else 'NOT met'}); "
-          f"max |Δ| vs torch model: H {d['H']:.1e}, nle {d['nle']:.1e}")
+          f"max |Δ| vs torch model: {diff}")
 
 
 def main(argv=None) -> int:

@@ -1,4 +1,4 @@
-"""Hybrid corrections side by side: CAD / mass-scale hybrid / parameter hybrid / modular FeLaN, same data.
+"""Hybrid corrections side by side: CAD / parameter hybrid (three variants) / modular FeLaN, same data.
 
 The data: random states (q, ν, ν̇) of ``b1_z1``, generalised forces (base rows included) of a true robot
 that differs from CAD by body masses (±10 %), centres of mass (±1 cm per axis), rotational inertias
@@ -12,7 +12,6 @@ Run: ``python tools/benchmarks/hybrid_parameters.py [--quick] [--output PATH]``.
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 
@@ -30,7 +29,7 @@ QUICK = dict(FULL, n_train=256, n_test=128, epochs=2)
 
 def random_states(robot, truth, n, rng, *, n_traj, v_scale, friction):
     """``n`` random states of ``robot`` and the true robot's generalised forces (+ joint friction)."""
-    from hybrid_felan.data import TrajectoryDataset
+    from hybrid_felan.data import CONTACT_FREE_KEY, TrajectoryDataset
 
     q = robot.random_configurations(n, rng)
     v = v_scale * rng.standard_normal((n, robot.nv))
@@ -41,7 +40,8 @@ def random_states(robot, truth, n, rng, *, n_traj, v_scale, friction):
     t = np.zeros(n)
     for k in range(n_traj):
         t[traj == k] = 0.01 * np.arange(int((traj == k).sum()))
-    return TrajectoryDataset(t=t, q=q, v=v, a=a, tau=tau, robot=robot.name, trajectory=traj)
+    return TrajectoryDataset(t=t, q=q, v=v, a=a, tau=tau, robot=robot.name, trajectory=traj,
+                             metadata={CONTACT_FREE_KEY: True})
 
 
 def main(argv=None) -> int:
@@ -52,11 +52,13 @@ def main(argv=None) -> int:
     cfg = QUICK if args.quick else FULL
     torch.set_num_threads(1)
 
-    from hybrid_felan.models import HybridModel, ModularFeLaN
+    from hybrid_felan.models import HybridModel, ModularFeLaN, ModularFeLaNSettings
+    from hybrid_felan.models.hybrid import HybridSettings
     from hybrid_felan.models.metrics import nmse_per_joint
     from hybrid_felan.models.training import TrainingConfig
     from hybrid_felan.robots import RobotModel
-    from hybrid_felan.robots.true_robot import PerturbationBounds, friction_torque, make_true_robot
+    from hybrid_felan.conventions import friction_torque
+    from hybrid_felan.sim.true_robot import PerturbationBounds, make_true_robot
 
     cad = RobotModel.from_name(cfg["robot"])
     true = make_true_robot(cad, seed=cfg["true_seed"], bounds=PerturbationBounds(**cfg["bounds"]),
@@ -71,14 +73,14 @@ def main(argv=None) -> int:
     total = sum(true_chain.values())
     training = TrainingConfig(epochs=cfg["epochs"], batch_size=cfg["batch_size"], lr=cfg["lr"], seed=0)
 
+    net = {"total_mass_guess": total}
     models = {
-        "mass-scale hybrid": lambda: HybridModel(cad, correction="mass", training=training),
-        "parameter hybrid": lambda: HybridModel(cad, correction="parameters", training=training),
-        "parameter hybrid, total mass given": lambda: HybridModel(cad, correction="parameters", total_mass=total,
+        "parameter hybrid": lambda: HybridModel(cad, HybridSettings(), training=training),
+        "parameter hybrid, total mass given": lambda: HybridModel(cad, HybridSettings(total_mass=total),
                                                                   training=training),
-        "parameter hybrid, Adam only": lambda: HybridModel(cad, correction="parameters", warm_start=False,
-                                                           chain_mass_prior=0.0, training=training),
-        "modular FeLaN": lambda: ModularFeLaN(cad, total_mass_guess=total, training=training),
+        "parameter hybrid, Adam only": lambda: HybridModel(
+            cad, HybridSettings(levenberg_marquardt=False, chain_mass_prior=0.0), training=training),
+        "modular FeLaN": lambda: ModularFeLaN(cad, ModularFeLaNSettings(**net), training=training),
     }
     rows = []
 
@@ -98,15 +100,13 @@ def main(argv=None) -> int:
         model = make().fit(train)
         fit_s = time.perf_counter() - t0
         pred = model.predict(test.q, test.v, test.a)
+        ci = model.chain_inertia(cad.neutral())  # one contract: every family reports its chain masses so
+        masses = {k: float(np.ravel(v.mass)[0]) for k, v in ci.items()}
+        extra = {}
         if isinstance(model, HybridModel):
-            masses = model.chain_masses()
-            extra = {"learned_armature_mean": float(model.corrected_robot().armature.mean())}
-            if model.warm_start_:
-                extra["warm_start_losses"] = [float(x) for x in model.warm_start_["loss"]]
-        else:
-            ci = model.chain_inertia(cad.neutral())
-            masses = {k: float(np.ravel(v.mass)[0]) for k, v in ci.items()}
-            extra = {}
+            extra["learned_armature_mean"] = float(model.corrected_robot().armature.mean())
+            if model.warm_start_ is not None:
+                extra["warm_start_losses"] = list(model.warm_start_.losses)
         add(label, pred, masses, fit_s, extra)
     write_results(args.output, {"benchmark": "hybrid_parameters", "quick": args.quick, "config": cfg,
                                 "true_armature": cfg["armature"], "rows": rows, "machine": machine_notes()})

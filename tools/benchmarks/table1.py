@@ -67,7 +67,7 @@ QUICK = dict(FULL, trajectory_duration=1.0, n_train_traj=2, n_test_traj=1, n_mod
 # ---------------------------------------------------------------------------------------------- robots, data
 def true_robots() -> dict:
     from hybrid_felan.robots import RobotModel
-    from hybrid_felan.robots.true_robot import PerturbationBounds, make_true_robot
+    from hybrid_felan.sim.true_robot import PerturbationBounds, make_true_robot
 
     out = {}
     for name in ROBOTS:
@@ -176,67 +176,64 @@ def training_config(cfg: dict, seed: int, budget: float | None, progress: bool):
 
 def build_models(trues: dict, cfg: dict, seed: int, budget: float | None, progress: bool) -> dict:
     """Row name -> (model factory, training data selector). Factories are called lazily."""
-    from hybrid_felan.models.felan import FeLaN, ModularFeLaN
+    from hybrid_felan.models.felan import FeLaN, FeLaNSettings, ModularFeLaN, ModularFeLaNSettings
 
     cads = {k: t.cad for k, t in trues.items()}
     tc = training_config(cfg, seed, budget, progress)
-    common = {"width": cfg["width"], "depth": cfg["depth"], "seed": seed, "training": tc}
+    net = {"width": cfg["width"], "depth": cfg["depth"], "seed": seed}
     combined_mass = float(np.mean([c.total_mass for c in cads.values()]))
+    both = (cads["b1"], cads["b1_z1"])
+
+    def felan(name):
+        return lambda: FeLaN(cads[name], FeLaNSettings(total_mass_guess=cads[name].total_mass, **net), training=tc)
+
+    def modular(**settings):
+        return lambda: ModularFeLaN(both, ModularFeLaNSettings(total_mass_guess=combined_mass, **net, **settings),
+                                    training=tc)
+
     rows = {
-        "FeLaN b1": (lambda: FeLaN(cads["b1"], total_mass_guess=cads["b1"].total_mass, **common), "b1"),
-        "FeLaN b1_z1": (lambda: FeLaN(cads["b1_z1"], total_mass_guess=cads["b1_z1"].total_mass, **common), "b1_z1"),
-        "Modular FeLaN (w_m = 0)": (lambda: ModularFeLaN([cads["b1"], cads["b1_z1"]], w_m=0.0,
-                                                         total_mass_guess=combined_mass, **common), "combined"),
-        "Modular FeLaN (w_m = 1e-3)": (lambda: ModularFeLaN([cads["b1"], cads["b1_z1"]], w_m=1e-3,
-                                                            total_mass_guess=combined_mass, **common), "combined"),
-        "Modular FeLaN (w_m = 0, CAD mass init)": (
-            lambda: ModularFeLaN([cads["b1"], cads["b1_z1"]], w_m=0.0, total_mass_guess=combined_mass,
-                                 mass_init="cad", **common), "combined"),
+        "FeLaN b1": (felan("b1"), "b1"),
+        "FeLaN b1_z1": (felan("b1_z1"), "b1_z1"),
+        "Modular FeLaN (w_m = 0)": (modular(w_m=0.0), "combined"),
+        "Modular FeLaN (w_m = 1e-3)": (modular(w_m=1e-3), "combined"),
+        "Modular FeLaN (w_m = 0, CAD mass init)": (modular(w_m=0.0, mass_init="cad"), "combined"),
     }
     for name, share in (("Hybrid (CAD prior + modular FeLaN residual + QP)", True),
                         ("Hybrid, per-robot body corrections", False)):
-        hybrid = _hybrid_factory(cads, common, share)
+        hybrid = _hybrid_factory(cads, net, tc, share)
         if hybrid is not None:
             rows[name] = (hybrid, "combined")
     return rows
 
 
-def _hybrid_factory(cads: dict, common: dict, share_bodies: bool):
+def _hybrid_factory(cads: dict, net: dict, training, share_bodies: bool):
     """The project's hybrid model on both robots (total mass learned, not given; CoM boxes from the link
-    geometry), when its module exists. ``share_bodies``: one correction per shared body for both robots
-    (the design error) or one per robot (each unit its own); the residual networks are shared by chain."""
-    try:
-        from hybrid_felan.models.hybrid import HybridModel
-    except ImportError:
-        return None
-    return lambda: HybridModel([cads["b1"], cads["b1_z1"]], total_mass=None, share_bodies=share_bodies, **common)
+    geometry). ``share_bodies``: one correction per shared body for both robots (the design error) or one per
+    robot (each unit its own); the residual networks are shared by chain."""
+    from hybrid_felan.models.hybrid import HybridModel, HybridSettings
+
+    settings = HybridSettings(total_mass=None, share_bodies=share_bodies, **net)
+    return lambda: HybridModel((cads["b1"], cads["b1_z1"]), settings, training=training)
 
 
 def score(model, tests: dict, trues: dict) -> dict:
     from hybrid_felan.models.metrics import evaluate_model, model_parameter_count
 
-    n_params = model_parameter_count(model)
-    module = getattr(model, "module_", None)
-    if module is not None:
-        # evaluation only: frozen parameters (felan.py's chain_inertia returns the base-constant parameters
-        # themselves, and calls .numpy() on them, which fails while they require grad)
-        for p in module.parameters():
-            p.requires_grad_(False)
-    robots = [r.name for r in getattr(model, "robots", ())] or [model.robot.name]
-    out = {"parameter_count": n_params, "per_robot": {}}
-    for name in robots:
-        report = evaluate_model(model, tests[name], true_robot=trues[name])
-        out["per_robot"][name] = report.to_dict()
+    out = {"parameter_count": model_parameter_count(model), "per_robot": {}}
+    for robot in model.robots:
+        report = evaluate_model(model, tests[robot.name], true_robot=trues[robot.name])
+        out["per_robot"][robot.name] = report.to_dict()
     return out
 
 
-def cad_score(trues: dict, tests: dict) -> dict:
+def cad_score(trues: dict, tests: dict, train_sets: dict) -> dict:
     from hybrid_felan.models import NominalModel
     from hybrid_felan.models.metrics import evaluate_model
 
     out = {"parameter_count": 0, "per_robot": {}}
     for name, t in trues.items():
-        out["per_robot"][name] = evaluate_model(NominalModel(t.cad), tests[name], true_robot=t).to_dict()
+        cad = NominalModel(t.cad).fit(train_sets[name])  # nothing to learn: the CAD prior
+        out["per_robot"][name] = evaluate_model(cad, tests[name], true_robot=t).to_dict()
     return out
 
 
@@ -320,7 +317,7 @@ def main(argv=None) -> int:
     for k, v in ident.items():
         named = ", ".join(f"{c} {x:.1e}" for c, x in v.items() if c not in ("regressor_rank", "n_parameters"))
         print(f"  identifiability {k} (null-space component of each chain mass, 0 = identified): {named}")
-    rows = {"CAD model (reference)": cad_score(trues, tests)}
+    rows = {"CAD model (reference)": cad_score(trues, tests, train_sets)}
     previous = {}
     sources = ([args.output] if args.merge and args.output.exists() else []) + list(args.merge_from)
     for source in sources:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -30,10 +31,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--weights", default="ones", choices=["ones", "auto"], help="row weights")
     parser.add_argument("--no-boxes", action="store_true", help="no collision-geometry boxes")
     parser.add_argument("--out", required=True, help="output folder")
+    parser.add_argument("--allow-unconverged", action="store_true",
+                        help="write the result even when the solver did not converge or the result is not consistent "
+                             "(it is marked uncertified); by default such a run writes nothing and exits 2")
 
 
 def run(args: argparse.Namespace) -> int:
     from hybrid_felan.calibration import Box, CalibrationResult, SolverSettings, identify, parse_free, write_calibrated_urdf
+    from hybrid_felan.calibration.solver import IdentificationError
     from hybrid_felan.tools.commands.info import load_robot
 
     robot = load_robot(args.robot, args.floating_base)
@@ -41,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
     data.check_robot(robot)
     free = parse_free(robot, args.free, payload_frame=args.payload_frame, friction=not args.no_friction,
                       offsets=not args.no_friction)
-    prior = CalibrationResult.load(args.prior) if args.prior else None
+    prior = CalibrationResult.load(args.prior, robot=robot) if args.prior else None
     if args.payload_box <= 0:
         raise ConfigError("--payload-box must be positive")
     h = args.payload_box
@@ -50,24 +55,55 @@ def run(args: argparse.Namespace) -> int:
         boxes=None if args.no_boxes else "collision", payload_box=Box((-h, -h, -h), (h, h, h)),
         total_mass=args.total_mass, settings=SolverSettings(method=args.method, regularization=args.regularization),
     )
+    cert = result.certificate
+    if not cert.certified and not args.allow_unconverged:
+        _print_summary(robot, result)
+        raise IdentificationError(f"the identification is not certified ({'not converged: ' if not cert.converged else ''}"
+                               f"{cert.status}, consistent={cert.consistent}); nothing written to {args.out} "
+                               "(--allow-unconverged writes it anyway, marked uncertified)")
+    if not cert.refined:
+        warnings.warn(f"the solver's outer loop stopped at its iteration limit ({cert.status}): the result is "
+                      "consistent and every QP converged, but its objective may still improve", stacklevel=1)
+    if not cert.certified:
+        warnings.warn(f"writing an UNCERTIFIED calibration ({cert.status}, consistent={cert.consistent})",
+                      stacklevel=1)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     result_path = result.save(out / "calibration.json")
     urdf = write_calibrated_urdf(result, robot, out / f"{robot.name}_calibrated.urdf")
     (out / "urdf_report.json").write_text(json.dumps(dict(urdf), indent=1))
+    _print_summary(robot, result)
+    print(f"  wrote {result_path} and {urdf['path']}")
+    return 0
+
+
+def _rows_text(robot, rows) -> str:
+    """``rows 18-23 of 24`` or ``all 24 rows``."""
+    rows = list(rows)
+    if len(rows) == robot.nv:
+        return f"all {robot.nv} rows"
+    spans, start = [], None
+    for k, r in enumerate(rows):
+        if start is None:
+            start = r
+        if k + 1 == len(rows) or rows[k + 1] != r + 1:
+            spans.append(f"{start}" if start == r else f"{start}-{r}")
+            start = None
+    return f"rows {', '.join(spans)} of {robot.nv}"
+
+
+def _print_summary(robot, result) -> None:
     cert = result.certificate
-    print(f"{robot.name}: {len(result.free_indices)} free parameters, rank {result.identifiability['rank']}, "
-          f"{result.n_samples} samples")
-    print(f"  certificate: consistent={cert.consistent} min eig {cert.min_eigenvalue:.3g} max residual "
+    ident = result.identifiability
+    print(f"{robot.name}: {len(result.free_indices)} free parameters, rank {ident.rank}, {result.n_samples} samples")
+    print(f"  generalised force: {_rows_text(robot, result.rows_used)} used; target {result.target_source}")
+    print(f"  certificate: certified={cert.certified} converged={cert.converged} consistent={cert.consistent} min eig {cert.min_eigenvalue:.3g} max residual "
           f"{cert.max_residual:.3g} ({cert.status}, {cert.qp_iterations} QP iterations)")
-    if not result.cad_consistency["consistent"]:
-        print(f"  CAD inconsistent bodies: {', '.join(result.cad_consistency['inconsistent_bodies'])}")
+    if not result.cad_consistency.consistent:
+        print(f"  CAD inconsistent bodies: {', '.join(result.cad_consistency.inconsistent_bodies)}")
     if result.payload is not None:
         p = result.to_dict()["payload"]
         print(f"  payload on {p['frame']}: mass {p['mass']:.4f} kg, CoM {np.round(p['com'], 4).tolist()} m")
-    unid = [q["name"] for q in result.identifiability["quantities"] if not q["identified"]]
-    if unid:
-        print(f"  not identified (prior values): {', '.join(unid)}")
+    if ident.unidentified:
+        print(f"  not identified (prior values): {', '.join(ident.unidentified)}")
     print(f"  fit RMSE per dof: {np.array2string(result.fit_rmse, precision=4)}")
-    print(f"  wrote {result_path} and {urdf['path']}")
-    return 0

@@ -2,19 +2,21 @@
 
 The true robot is the catalogue robot's CAD model perturbed (seeded), with optional payload, armature and
 joint friction. Settings come from a JSON config file and/or flags; flags override the file; unknown keys
-are errors. The data set's metadata carry the full config, including the true robot's inertial parameters
-and friction, so that a data set explains itself.
+are errors. The data set's metadata carry the full config and the :class:`TrueRobotSpec` (``true_robot_spec``,
+which ``true_robot_from_dataset`` rebuilds), so that a data set explains itself.
 
-Config file layout (every key optional)::
+Config file layout (every key optional; ``true_robot`` holds the ``TrueRobotSpec`` keys but ``robot``)::
 
     {
       "robot": "panda",
       "scenario": "excitation",
-      "true_robot": {"seed": 0, "perturb": {"mass": 0.1, "com": 0.01, "inertia": 0.1},
+      "true_robot": {"seed": 0, "bounds": {"mass": 0.1, "com": 0.01, "inertia": 0.1},
                      "payload": {"frame": "panda_link8", "mass": 1.0, "com": [0, 0, 0.05]},
                      "armature": 0.0, "coulomb": 0.0, "viscous": 0.0},
       "simulation": {...the scenario's config keys (ExcitationConfig, FreeFloatingConfig, ContactSimConfig)...}
     }
+
+A payload without a ``frame`` goes on the robot's end effector.
 """
 
 from __future__ import annotations
@@ -24,20 +26,19 @@ import dataclasses
 import json
 import sys
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
-from hybrid_felan.errors import ConfigError, unknown_name_error
-from hybrid_felan.robots import Payload, PerturbationBounds, RobotModel, TrueRobot, make_true_robot
+from hybrid_felan.config import check_keys, read_json, to_jsonable
+from hybrid_felan.errors import ConfigError
+from hybrid_felan.robots import RobotModel
 from hybrid_felan.sim.scenarios import get_scenario, scenario_names
+from hybrid_felan.sim.true_robot import TrueRobot, TrueRobotSpec
 
 HELP = "Simulate a true robot (perturbed CAD, payload, friction) in a scenario and write a data set (.npz)."
 
 _TOP_KEYS = ("robot", "scenario", "true_robot", "simulation")
-_TRUE_ROBOT_KEYS = ("seed", "perturb", "payload", "armature", "coulomb", "viscous")
-_PAYLOAD_KEYS = ("frame", "mass", "com", "inertia")
-_PERTURB_KEYS = ("mass", "com", "inertia")
+_TRUE_ROBOT_KEYS = tuple(k for k in TrueRobotSpec.field_names() if k != "robot")
 # flag -> scenario config field
 _FLAG_FIELDS = {"samples": "n_samples", "duration": "duration", "dt": "dt", "seed": "seed",
                 "trajectories": "n_trajectories"}
@@ -72,26 +73,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     true.add_argument("--viscous", type=float, help="viscous friction of every joint, N·m·s/rad")
 
 
-def _check_keys(values: Any, valid: tuple[str, ...], where: str) -> dict:
-    if not isinstance(values, dict):
-        raise ConfigError(f"{where} must be a JSON object, got {type(values).__name__}")
-    for key in values:
-        if key not in valid:
-            raise unknown_name_error(f"{where} key", key, valid, cls=ConfigError)
-    return dict(values)
-
-
 def _read_config(path: Path | None) -> dict:
     if path is None:
         return {}
     if not path.is_file():
         raise ConfigError(f"config file not found: {path}")
-    try:
-        values = json.loads(path.read_text())
-    except json.JSONDecodeError as err:
-        raise ConfigError(f"config file {path} is not valid JSON: {err}") from err
-    config = _check_keys(values, _TOP_KEYS, "config")
-    config["true_robot"] = _check_keys(config.get("true_robot", {}), _TRUE_ROBOT_KEYS, "true_robot")
+    config = check_keys(read_json(path, "config file"), _TOP_KEYS, "config")
+    config["true_robot"] = check_keys(config.get("true_robot", {}), _TRUE_ROBOT_KEYS, "true_robot")
     if not isinstance(config.get("simulation", {}), dict):
         raise ConfigError("config 'simulation' must be a JSON object of the scenario's settings")
     return config
@@ -110,36 +98,22 @@ def _parse_set(items: list[str]) -> dict:
     return out
 
 
-def build_true_robot(cad: RobotModel, spec: dict) -> TrueRobot:
-    """The true robot from a ``true_robot`` config section (see the module docstring)."""
-    spec = _check_keys(spec, _TRUE_ROBOT_KEYS, "true_robot")
-    perturb = spec.get("perturb", {})
-    if isinstance(perturb, (int, float)):
-        perturb = {"mass": float(perturb), "inertia": float(perturb)}
-    bounds = PerturbationBounds(**_check_keys(perturb, _PERTURB_KEYS, "true_robot.perturb"))
-    payload = None
-    if spec.get("payload") is not None:
-        p = _check_keys(spec["payload"], _PAYLOAD_KEYS, "true_robot.payload")
-        frame = p.get("frame") or cad.end_effector
-        if frame is None:
+def true_robot_spec(cad: RobotModel, section: dict) -> TrueRobotSpec:
+    """The TrueRobotSpec of ``cad`` from a ``true_robot`` config section (see the module docstring)."""
+    section = check_keys(section, _TRUE_ROBOT_KEYS, "true_robot")
+    payload = section.get("payload")
+    if payload is not None and not payload.get("frame"):
+        if cad.end_effector is None:
             raise ConfigError(f"{cad.name} has no end effector: give the payload's frame (--payload-frame)")
-        if "mass" not in p:
-            raise ConfigError("true_robot.payload needs a 'mass'")
-        kwargs = {"frame": frame, "mass": float(p["mass"]), "com": tuple(float(x) for x in p.get("com", (0, 0, 0)))}
-        if "inertia" in p:
-            kwargs["inertia"] = tuple(tuple(float(x) for x in row) for row in p["inertia"])
-        payload = Payload(**kwargs)
-    return make_true_robot(
-        cad, seed=int(spec.get("seed", 0)), bounds=bounds, payload=payload,
-        armature=spec.get("armature", 0.0), coulomb=spec.get("coulomb", 0.0), viscous=spec.get("viscous", 0.0),
-    )
+        section["payload"] = {**payload, "frame": cad.end_effector}
+    return TrueRobotSpec.from_dict({**section, "robot": cad.name})
 
 
 def describe_true_robot(true: TrueRobot) -> dict:
     """JSON-serialisable description of a true robot (parameters in Pinocchio's order, per body)."""
     return {
         "seed": int(true.seed),
-        "bounds": dataclasses.asdict(true.bounds),
+        "bounds": true.bounds.to_dict(),
         "payload": None if true.payload is None else {
             "frame": true.payload.frame, "mass": true.payload.mass, "com": list(true.payload.com),
             "inertia": [list(row) for row in true.payload.inertia],
@@ -192,12 +166,6 @@ def _samples_or_duration(config_class, values: dict, samples: int | None, durati
     return values
 
 
-def _jsonable(obj):
-    if hasattr(obj, "tolist"):
-        return obj.tolist()
-    raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
-
-
 def run(args: argparse.Namespace) -> int:
     config = _read_config(args.config)
     robot_name = args.robot or config.get("robot")
@@ -238,13 +206,12 @@ def run(args: argparse.Namespace) -> int:
         true_spec["seed"] = args.robot_seed
     elif "seed" not in true_spec and args.seed is not None:
         true_spec["seed"] = args.seed
-    perturb = true_spec.get("perturb", {})
-    perturb = {"mass": float(perturb), "inertia": float(perturb)} if isinstance(perturb, (int, float)) else dict(perturb)
+    bounds = dict(true_spec.get("bounds") or {})
     if args.perturb is not None:
-        perturb.update(mass=args.perturb, inertia=args.perturb)
+        bounds.update(mass=args.perturb, inertia=args.perturb)
     if args.perturb_com is not None:
-        perturb["com"] = args.perturb_com
-    true_spec["perturb"] = perturb
+        bounds["com"] = args.perturb_com
+    true_spec["bounds"] = bounds
     if args.payload_mass is not None or args.payload_frame is not None or args.payload_com is not None:
         payload = dict(true_spec.get("payload") or {})
         for key, value in (("mass", args.payload_mass), ("frame", args.payload_frame), ("com", args.payload_com)):
@@ -254,7 +221,8 @@ def run(args: argparse.Namespace) -> int:
     for key in ("armature", "coulomb", "viscous"):
         if getattr(args, key) is not None:
             true_spec[key] = getattr(args, key)
-    true = build_true_robot(cad, true_spec)
+    spec = true_robot_spec(cad, true_spec)
+    true = spec.build(cad)
 
     dataset = scenario.simulate(true, sim_config, progress=not args.no_progress)
     to_dict = getattr(sim_config, "to_dict", None)
@@ -263,11 +231,10 @@ def run(args: argparse.Namespace) -> int:
         "robot": robot_name,
         "scenario": scenario_name,
         "simulation": to_dict() if to_dict else dataclasses.asdict(sim_config),
-        "true_robot_config": true_spec,
         "true_robot": describe_true_robot(true),
         "config_file": None if args.config is None else str(args.config),
     }
-    dataset = dataclasses.replace(dataset, metadata=json.loads(json.dumps(metadata, default=_jsonable)))
+    dataset = dataclasses.replace(dataset, metadata=to_jsonable(metadata))
     path = dataset.save(out)
     print(f"wrote {len(dataset)} samples ({len(dataset.trajectories)} trajectories) of {robot_name!r}, "
           f"scenario {scenario_name!r}, to {path}", file=sys.stdout)

@@ -1,43 +1,33 @@
 """The "true robot": the CAD model perturbed within bounds, a payload, armature and joint friction.
 
 Simulators produce data from a :class:`TrueRobot`; identification and learning start from its ``cad``
-model and are scored against its ``robot``.
+model and are scored against its ``robot``. A :class:`TrueRobotSpec` describes one as plain data; the
+simulators store it in the data set's metadata so that :func:`true_robot_from_dataset` rebuilds the truth.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import zlib
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Mapping
 
 import numpy as np
 import pinocchio as pin
 
-from ..conventions import mass_com_inertia_from_parameters, parameters_from_mass_com_inertia
-from ..errors import RobotModelError
-from .robot_model import RobotModel
+from ..config import Config
+from ..conventions import friction_torque, mass_com_inertia_from_parameters, parameters_from_mass_com_inertia
+from ..data.dataset import TrajectoryDataset
+from ..errors import ConfigError, DatasetError, RobotModelError
+from ..robots.robot_model import RobotModel
+from ..robots.source import RobotSource
 
-__all__ = ["Payload", "PerturbationBounds", "TrueRobot", "make_true_robot", "add_payload", "friction_torque",
-           "COULOMB_VELOCITY_SCALE", "as_true_robot"]
-
-COULOMB_VELOCITY_SCALE = 1e-2
-"""rad/s. Coulomb friction is ``f_c · tanh(q̇ / COULOMB_VELOCITY_SCALE)``: smooth, so simulators and the
-identification regressor share one exact model."""
-
-
-def friction_torque(v: np.ndarray, coulomb: np.ndarray, viscous: np.ndarray) -> np.ndarray:
-    """Joint friction torque ``f_c·tanh(q̇/v_s) + f_v·q̇`` (N·m), opposing motion when subtracted.
-
-    Parameters
-    ----------
-    v : (..., n_actuated) joint velocities, rad/s
-    coulomb, viscous : (n_actuated,) N·m and N·m·s/rad
-    """
-    v = np.asarray(v, dtype=float)
-    return coulomb * np.tanh(v / COULOMB_VELOCITY_SCALE) + viscous * v
-
+__all__ = ["Payload", "PerturbationBounds", "TrueRobot", "TrueRobotSpec", "make_true_robot", "add_payload",
+           "as_true_robot", "true_robot_from_dataset", "truth_metadata"]
 
 @dataclass(frozen=True)
-class Payload:
+class Payload(Config):
     """A rigid payload fixed to a frame.
 
     Attributes
@@ -45,17 +35,22 @@ class Payload:
     frame : str
         Frame it is attached to (e.g. ``panda_link8``, ``gripperStator``, ``base``'s trunk frame).
     mass : float, kg
-    com : (3,) m, in the frame
+    com : (3,) m, in the frame (default: its origin)
     inertia : (3, 3) kg·m², about the payload's CoM, frame axes
     """
 
     frame: str
     mass: float
-    com: tuple[float, float, float]
+    com: tuple[float, float, float] = (0.0, 0.0, 0.0)
     inertia: tuple[tuple[float, ...], ...] = ((1e-3, 0, 0), (0, 1e-3, 0), (0, 0, 1e-3))
 
     def __post_init__(self):
+        object.__setattr__(self, "mass", float(self.mass))
+        object.__setattr__(self, "com", tuple(float(x) for x in np.ravel(self.com)))
+        object.__setattr__(self, "inertia", tuple(tuple(float(x) for x in row) for row in np.asarray(self.inertia)))
         inertia = np.asarray(self.inertia, dtype=float)
+        if len(self.com) != 3:
+            raise RobotModelError(f"payload com must have 3 coordinates, got {self.com}")
         if not self.mass > 0:
             raise RobotModelError(f"payload mass must be positive, got {self.mass}")
         if inertia.shape != (3, 3) or not np.allclose(inertia, inertia.T):
@@ -70,7 +65,7 @@ class Payload:
 
 
 @dataclass(frozen=True)
-class PerturbationBounds:
+class PerturbationBounds(Config):
     """Relative bounds of the CAD perturbation (uniform draws).
 
     Attributes
@@ -87,6 +82,13 @@ class PerturbationBounds:
     mass: float = 0.1
     com: float = 0.01
     inertia: float = 0.1
+
+    def __post_init__(self):
+        for name in ("mass", "com", "inertia"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and np.isfinite(value) and value >= 0):
+                raise ConfigError(f"PerturbationBounds.{name} must be a finite number >= 0, got {value!r}")
+            object.__setattr__(self, name, float(value))
 
 
 @dataclass(frozen=True)
@@ -105,6 +107,8 @@ class TrueRobot:
     bounds : PerturbationBounds
     design_seed : int or None
         Seed of the shared design error, if the error was split into design and unit parts.
+    spec : TrueRobotSpec or None
+        The spec it was built from (:meth:`TrueRobotSpec.build`), which simulators record.
     """
 
     robot: RobotModel
@@ -115,6 +119,7 @@ class TrueRobot:
     seed: int = 0
     bounds: PerturbationBounds = field(default_factory=PerturbationBounds)
     design_seed: int | None = None
+    spec: "TrueRobotSpec | None" = None
 
     def friction(self, v: np.ndarray) -> np.ndarray:
         """(…, n_actuated) friction torque at generalised velocities ``v`` (…, nv)."""
@@ -158,7 +163,7 @@ def add_payload(robot: RobotModel, payload: Payload, *, name: str | None = None)
     model.inertias[joint] = model.inertias[joint] + frame.placement.act(inertia_in_frame)
     at_com = frame.placement * pin.SE3(np.eye(3), np.asarray(payload.com, dtype=float))
     model.addFrame(pin.Frame("payload", joint, fid, at_com, pin.FrameType.OP_FRAME))
-    return robot._derived(model, name or robot.name)
+    return robot.with_model(model, name=name or robot.name)
 
 
 def make_true_robot(
@@ -175,6 +180,8 @@ def make_true_robot(
     unit_bounds: PerturbationBounds | None = None,
 ) -> TrueRobot:
     """Make a physically consistent "true robot" from a CAD model (deterministic for a seed).
+
+    :meth:`TrueRobotSpec.build` calls this with the spec's values and records the spec.
 
     Two kinds of error can be modelled. By default every body gets one draw within ``bounds``, in body order
     from ``seed``. With ``design_seed``, the error is split as it is between two units of one product: a
@@ -250,3 +257,124 @@ def as_true_robot(robot: "TrueRobot | RobotModel") -> TrueRobot:
     if isinstance(robot, RobotModel):
         return make_true_robot(robot, seed=0, bounds=PerturbationBounds(0.0, 0.0, 0.0))
     raise RobotModelError(f"expected a TrueRobot or RobotModel, got {type(robot).__name__}")
+
+
+def _per_joint(value) -> float | tuple[float, ...]:
+    """A scalar stays a float; a sequence becomes a tuple of floats (JSON lists included)."""
+    if np.ndim(value) == 0:
+        return float(value)
+    return tuple(float(x) for x in np.ravel(value))
+
+
+@dataclass(frozen=True)
+class TrueRobotSpec(Config):
+    """Everything :func:`make_true_robot` takes, as plain data that round-trips through JSON.
+
+    Attributes
+    ----------
+    robot : RobotSource
+        The CAD robot; a catalogue name (``"panda"``) or a :class:`~hybrid_felan.robots.source.RobotSource`
+        mapping is accepted.
+    seed, bounds, payload, armature, coulomb, viscous, perturb_bodies, design_seed, unit_bounds
+        As in :func:`make_true_robot`; per-joint values are a float (every joint) or one per actuated joint.
+    """
+
+    config_name = "true_robot"
+
+    robot: RobotSource
+    seed: int = 0
+    bounds: PerturbationBounds = field(default_factory=PerturbationBounds)
+    payload: Payload | None = None
+    armature: float | tuple[float, ...] = 0.0
+    coulomb: float | tuple[float, ...] = 0.0
+    viscous: float | tuple[float, ...] = 0.0
+    perturb_bodies: tuple[str, ...] | None = None
+    design_seed: int | None = None
+    unit_bounds: PerturbationBounds | None = None
+
+    def __post_init__(self):
+        if not isinstance(self.robot, (str, Mapping, RobotSource)):
+            raise ConfigError(f"true_robot.robot must be a catalogue name or a robot source, got {self.robot!r}")
+        object.__setattr__(self, "robot", RobotSource.parse(self.robot))
+        for name in ("seed", "design_seed"):
+            value = getattr(self, name)
+            if value is not None and (isinstance(value, bool) or not isinstance(value, (int, np.integer))):
+                raise ConfigError(f"true_robot.{name} must be an integer, got {value!r}")
+        if isinstance(self.payload, Mapping):
+            object.__setattr__(self, "payload", Payload.from_dict(self.payload, where="true_robot.payload"))
+        for name in ("bounds", "unit_bounds"):
+            if isinstance(getattr(self, name), Mapping):
+                object.__setattr__(self, name, PerturbationBounds.from_dict(getattr(self, name),
+                                                                            where=f"true_robot.{name}"))
+        for name in ("armature", "coulomb", "viscous"):
+            try:
+                object.__setattr__(self, name, _per_joint(getattr(self, name)))
+            except (TypeError, ValueError) as err:
+                raise ConfigError(f"true_robot.{name} must be a number or a list of numbers: {err}") from err
+        if self.perturb_bodies is not None:
+            object.__setattr__(self, "perturb_bodies", tuple(str(b) for b in self.perturb_bodies))
+
+    def to_dict(self) -> dict:
+        """JSON-able dict (the robot in its short form: a catalogue name where it is one)."""
+        return {**super().to_dict(), "robot": self.robot.to_json()}
+
+    @property
+    def robot_name(self) -> str:
+        """Name of the robot it builds."""
+        return self.robot.name or self.robot.catalog or Path(self.robot.urdf).stem
+
+    def cad(self) -> RobotModel:
+        """The CAD robot this spec perturbs."""
+        return self.robot.build()
+
+    def build(self, cad: RobotModel | None = None) -> TrueRobot:
+        """The true robot (deterministic); ``cad`` saves reloading the CAD model when the caller has it.
+
+        Raises
+        ------
+        RobotModelError
+            ``cad`` is not the spec's robot, or :func:`make_true_robot` rejects a value.
+        """
+        if cad is None:
+            cad = self.cad()
+        elif cad.name != self.robot_name:
+            raise RobotModelError(f"the true-robot spec is of robot {self.robot_name!r}, not of {cad.name!r}")
+        true = make_true_robot(
+            cad, seed=int(self.seed), bounds=self.bounds, payload=self.payload, armature=self.armature,
+            coulomb=self.coulomb, viscous=self.viscous, perturb_bodies=self.perturb_bodies,
+            design_seed=self.design_seed, unit_bounds=self.unit_bounds,
+        )
+        return dataclasses.replace(true, spec=self)
+
+
+def truth_metadata(true: TrueRobot) -> dict:
+    """Metadata a simulator records about its truth: the seed and, when known, the spec's dict."""
+    return {"true_robot_seed": int(true.seed),
+            "true_robot_spec": None if true.spec is None else true.spec.to_dict()}
+
+
+def true_robot_from_dataset(dataset) -> TrueRobot:
+    """Rebuild the true robot of a simulated data set from the spec in its metadata.
+
+    Parameters
+    ----------
+    dataset : TrajectoryDataset, or the path of a saved one (.npz)
+
+    Raises
+    ------
+    DatasetError
+        The data set records no true-robot spec (not simulated from a :class:`TrueRobotSpec`).
+    """
+    if isinstance(dataset, (str, Path)):
+        where = str(dataset)
+        dataset = TrajectoryDataset.load(dataset)
+    else:
+        where = f"data set of robot {dataset.robot!r}"
+    spec = dataset.metadata.get("true_robot_spec")
+    if spec is None:
+        raise DatasetError(f"{where} records no true-robot spec (metadata 'true_robot_spec'): it was not "
+                           "simulated from a TrueRobotSpec")
+    spec = TrueRobotSpec.from_dict(spec, where=f"true_robot_spec of {where}")
+    if spec.robot_name != dataset.robot:
+        raise DatasetError(f"{where} is of robot {dataset.robot!r} but its true-robot spec builds {spec.robot_name!r}")
+    return spec.build()

@@ -1,0 +1,165 @@
+"""NumPy evaluator of DeLaN (``hybrid_felan.models.delan``): ``H = LLᵀ + ε·1``, a potential ``V``, friction.
+
+``τ = H q̈ + Ḣq̇ − ½∂(q̇ᵀHq̇)/∂q + ∂V/∂q + friction`` with ``Ḣq̇ = L̇(Lᵀq̇) + L(L̇ᵀq̇)`` from one tangent
+pass of the network (``L̇`` along ``q̇``) and both gradients from one reverse pass of two cotangents
+(``∂(½|Lᵀq̇|²)/∂L = q̇(Lᵀq̇)ᵀ`` on the lower triangle, and ``∂V/∂y``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ...conventions import friction_torque
+from ...errors import ConfigError
+from ._base import NumpyEvaluator
+from ._network import StackedMLP, as_numpy, mv, softplus_and_slope
+
+__all__ = ["DeLaNEvaluator", "export_delan"]
+
+
+class DeLaNEvaluator(NumpyEvaluator):
+    """Torch-free DeLaN of a fixed-base robot with ``n_dof`` joints (``nq = nv = n_dof``).
+
+    Parameters
+    ----------
+    layers : list of (W (out, in), b (out,))
+        The network (``n_dof`` inputs, ``n_dof(n_dof+1)/2 + 1`` outputs: the diagonal of ``L`` (softplus),
+        its strict lower triangle row by row, then ``V``).
+    activation : str
+    diag_eps : float
+        ``ε`` of ``H = LLᵀ + ε·1``, kg·m².
+    coulomb, viscous : (n_dof,) or None
+        Joint friction (N·m and N·m·s/rad); None: no friction.
+    """
+
+    families = ("delan",)
+    family = "delan"
+
+    def __init__(self, layers, *, activation: str, diag_eps: float, coulomb=None, viscous=None):
+        layers = [(np.array(W, float), np.array(b, float)) for W, b in layers]
+        n = layers[0][0].shape[1]
+        if layers[-1][0].shape[0] != n * (n + 1) // 2 + 1:
+            raise ConfigError(f"a DeLaN network on {n} joints has {n * (n + 1) // 2 + 1} outputs, got "
+                              f"{layers[-1][0].shape[0]}")
+        if (coulomb is None) != (viscous is None):
+            raise ConfigError("give both coulomb and viscous friction, or neither")
+        self.n_dof = self.nq = self.nv = n
+        self.layers = layers
+        self.activation = activation
+        self.diag_eps = float(diag_eps)
+        self.net = StackedMLP([(layers, np.arange(n))], n, activation)
+        self.has_friction = coulomb is not None
+        self.coulomb = np.zeros(n) if coulomb is None else np.array(coulomb, float).reshape(n)
+        self.viscous = np.zeros(n) if viscous is None else np.array(viscous, float).reshape(n)
+        rows, cols = np.tril_indices(n, -1)
+        self._diag = np.arange(n) * (n + 1)  # flat index of L[i, i]
+        self._lower = rows * n + cols  # flat index of the strict lower triangle, row by row
+        self._n_tril = n * (n + 1) // 2
+        self._eye_eps = self.diag_eps * np.eye(n)
+        # one-sample work arrays of this instance (scatter targets, the cotangent buffer)
+        self._work = {"L": np.zeros(n * n), "Ld": np.zeros(n * n)}
+        self._ybar = np.zeros((2, self.net.n_out))
+        self._ybar[1, -1] = 1.0
+        self._ybar1 = np.zeros((1, self.net.n_out))
+        self._ybar1[0, -1] = 1.0
+
+    # ------------------------------------------------------------------------------------------ pieces
+    def _factor(self, key: str, y: np.ndarray, diag: np.ndarray) -> np.ndarray:
+        """``L`` (..., n, n) (or its tangent) from outputs (..., n_out) with the given diagonal."""
+        n = self.n_dof
+        shape = y.shape[:-1] + (n * n,)
+        if shape == (n * n,):  # one sample: this instance's own scatter target (off-pattern entries stay 0)
+            L = self._work[key]
+        else:
+            L = np.zeros(shape)
+        L[..., self._diag] = diag
+        L[..., self._lower] = y[..., n:self._n_tril]
+        return L.reshape(y.shape[:-1] + (n, n))
+
+    # ------------------------------------------------------------------------------------------ hooks
+    def _pass(self, q, v):
+        """One tangent pass: ``L``, ``L̇`` (along q̇), ``u = Lᵀq̇``, ``q̇uᵀ`` flattened (the cotangent of ``L``),
+        the diagonal's softplus slopes and the network's slopes."""
+        n = self.n_dof
+        y, yd, slopes = self.net.forward_tangent(q, v)
+        d, s = softplus_and_slope(y[..., :n])
+        L = self._factor("L", y, d)
+        Ld = self._factor("Ld", yd, s * yd[..., :n])
+        u = mv(L.mT, v)
+        G = (v[..., :, None] * u[..., None, :]).reshape(v.shape[:-1] + (n * n,))
+        return L, Ld, u, G, s, slopes
+
+    def _terms(self, q, v, a):
+        n = self.n_dof
+        L, Ld, u, G, s, slopes = self._pass(q, v)
+        Lt = L.mT
+        inertial = mv(L, mv(Lt, a)) + self.diag_eps * a
+        hdot_v = mv(Ld, u) + mv(L, mv(Ld.mT, v))
+        # cotangents ∂(½|Lᵀq̇|²)/∂y and ∂V/∂y, through one reverse pass
+        if v.ndim == 1:
+            ybar = self._ybar  # its second row, ∂V/∂y = [0, …, 0, 1], is set once
+        else:
+            ybar = np.zeros(v.shape[:-1] + (2, self.net.n_out))
+            ybar[..., 1, -1] = 1.0
+        ybar[..., 0, :n] = G[..., self._diag] * s
+        ybar[..., 0, n:self._n_tril] = G[..., self._lower]
+        grads = self.net.reverse(ybar, slopes)
+        return inertial, hdot_v - grads[..., 0, :], grads[..., 1, :], self._friction(v)
+
+    def _inverse_dynamics(self, q, v, a):
+        """``H a + Ḣq̇ − ½∂(q̇ᵀHq̇)/∂q + ∂V/∂q + friction`` with one cotangent ``∂(V − ½|Lᵀq̇|²)/∂y``."""
+        n = self.n_dof
+        L, Ld, u, G, s, slopes = self._pass(q, v)
+        tau = mv(L, mv(L.mT, a) + mv(Ld.mT, v)) + mv(Ld, u) + self.diag_eps * a  # H a + Ḣq̇
+        if v.ndim == 1:
+            ybar = self._ybar1  # its last entry, ∂V/∂V = 1, is set once
+        else:
+            ybar = np.zeros(v.shape[:-1] + (1, self.net.n_out))
+            ybar[..., -1] = 1.0
+        ybar[..., 0, :n] = G[..., self._diag] * -s
+        ybar[..., 0, n:self._n_tril] = -G[..., self._lower]
+        tau += self.net.reverse(ybar, slopes)[..., 0, :]
+        if self.has_friction:
+            tau += friction_torque(v, self.coulomb, self.viscous)
+        return tau
+
+    def _mass_matrix(self, q):
+        y = self.net.forward(q)
+        L = self._factor("L", y, softplus_and_slope(y[..., :self.n_dof])[0])
+        return L @ L.mT + self._eye_eps
+
+    def _friction(self, v):
+        if not self.has_friction:
+            return np.zeros_like(v)
+        return friction_torque(v, self.coulomb, self.viscous)
+
+    def _chain_inertia(self, q):
+        """Empty: DeLaN learns ``H(q)`` and a potential, no body or chain inertia."""
+        return {}
+
+    # ------------------------------------------------------------------------------------------ files
+    def _header(self) -> dict:
+        return {"n_dof": self.n_dof, "activation": self.activation, "diag_eps": self.diag_eps,
+                "n_layers": len(self.layers), "has_friction": self.has_friction}
+
+    def _arrays(self) -> dict:
+        out = {"coulomb": self.coulomb, "viscous": self.viscous}
+        for k, (W, b) in enumerate(self.layers):
+            out[f"net/{k}/W"], out[f"net/{k}/b"] = W, b
+        return out
+
+    @classmethod
+    def _from_file(cls, header, arrays, path):
+        layers = [(arrays[f"net/{k}/W"], arrays[f"net/{k}/b"]) for k in range(header["n_layers"])]
+        fr = header["has_friction"]
+        return cls(layers, activation=header["activation"], diag_eps=header["diag_eps"],
+                   coulomb=arrays["coulomb"] if fr else None, viscous=arrays["viscous"] if fr else None)
+
+
+def export_delan(module) -> DeLaNEvaluator:
+    """The :class:`DeLaNEvaluator` of a ``hybrid_felan.models.delan.DeLaNNetwork`` (weights copied)."""
+    layers = [(as_numpy(layer.weight), as_numpy(layer.bias)) for layer in module.net.layers]
+    f = module.friction
+    return DeLaNEvaluator(layers, activation=module.net.activation, diag_eps=module.diag_eps,
+                          coulomb=None if f is None else as_numpy(f.coulomb),
+                          viscous=None if f is None else as_numpy(f.viscous))
