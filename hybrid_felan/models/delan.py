@@ -161,11 +161,6 @@ class DeLaNNetwork(nn.Module):
             logs["energy"] = float(energy.detach())
         return loss, logs
 
-    @staticmethod
-    def loss_fn(module: "DeLaNNetwork", batch: dict):
-        """``loss_fn(module, batch)`` for :func:`hybrid_felan.models.training.train`."""
-        return module.loss(batch)
-
 
 class DeLaN(TorchInverseDynamicsModel, InverseDynamicsModel):
     """DeLaN inverse-dynamics model of a fixed-base robot (the contract of ``base``).

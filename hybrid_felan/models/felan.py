@@ -618,11 +618,6 @@ class FeLaNNetwork(nn.Module):
             logs["energy"] = float(energy.detach())
         return loss, logs
 
-    @staticmethod
-    def loss_fn(module: "FeLaNNetwork", batch: dict):
-        """``loss_fn(module, batch)`` for :func:`hybrid_felan.models.training.train`."""
-        return module.loss(batch)
-
     def potential(self, robot: str, q: torch.Tensor) -> torch.Tensor:
         """(B,) potential energy ``−gᵀ(m p_B + R_B h)`` (J), world frame."""
         lay = self.layout(robot)

@@ -697,11 +697,6 @@ class HybridNetwork(nn.Module):
         total = sum(w[k] * s for k, s in sq.items() if w[k] > 0)
         return total, {k: float(s.detach()) for k, s in sq.items()}
 
-    @staticmethod
-    def loss_fn(module: "HybridNetwork", batch: dict):
-        """``loss_fn(module, batch)`` for :func:`hybrid_felan.models.training.train`."""
-        return module.loss(batch)
-
 
 # ---------------------------------------------------------------------------------------------- the model
 class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):

@@ -27,6 +27,7 @@ from ..errors import ConfigError, unknown_name_error
 from ..conventions import COULOMB_VELOCITY_SCALE, inv_softplus
 
 __all__ = [
+    "module_loss",
     "perturb_parameters",
     "ACTIVATIONS",
     "MLP",
@@ -327,6 +328,12 @@ class JointFriction(nn.Module):
 
 
 # ---------------------------------------------------------------------------------------------- model wrapper
+def module_loss(module: nn.Module, batch: dict):
+    """``(loss, logs)`` of a Lagrangian model's torch module on a batch: the ``loss_fn`` that
+    :func:`hybrid_felan.models.training.train` calls."""
+    return module.loss(batch)
+
+
 def row_scale(target: torch.Tensor, floor: float = 1e-6) -> torch.Tensor:
     """(nv,) per-row standard deviation of a training target, floored (rows without signal get 1)."""
     std = target.std(0) if target.shape[0] > 1 else torch.ones(target.shape[-1], dtype=target.dtype)
@@ -358,7 +365,7 @@ class TorchInverseDynamicsModel:
         if not isinstance(config, TrainingConfig):
             raise ConfigError(f"training must be a TrainingConfig, got {type(config).__name__}")
         module = self.module_
-        self.history_ = train(module, type(module).loss_fn, train_data, val_data, config)
+        self.history_ = train(module, module_loss, train_data, val_data, config)
         module.to(torch.float64)
 
     def parameter_count(self) -> int:

@@ -8,7 +8,9 @@ import os
 import platform
 from pathlib import Path
 
-__all__ = ["machine_notes", "write_results"]
+__all__ = ["machine_notes", "write_results", "save_results", "RESULTS_DIR"]
+
+RESULTS_DIR = Path(__file__).resolve().parent / "results"
 
 _PACKAGES = ("numpy", "scipy", "pin", "proxsuite", "torch", "mujoco", "coal")
 
@@ -45,4 +47,13 @@ def write_results(path: Path, payload: dict) -> Path:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(payload, indent=2, default=float))
     tmp.replace(path)
+    return path
+
+
+def save_results(name: str, payload: dict, *, quick: bool, output: Path | None = None) -> Path:
+    """Write ``payload`` to ``output`` (default ``results/<name>.json``, ``<name>_quick.json`` for a quick run),
+    say where, and return the path."""
+    path = Path(output) if output is not None else RESULTS_DIR / f"{name}{'_quick' if quick else ''}.json"
+    write_results(path, payload)
+    print(f"wrote {path}")
     return path

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 
-from hybrid_felan.tools.benchmarks._common import machine_notes, write_results  # noqa: E402
+from hybrid_felan.tools.benchmarks._common import machine_notes, save_results  # noqa: E402
 from hybrid_felan.calibration import SolverSettings, collision_boxes, identify, parse_free  # noqa: E402
 from hybrid_felan.data.loaders import load_panda_gaz2019  # noqa: E402
 from hybrid_felan.robots import RobotModel  # noqa: E402
@@ -79,9 +79,7 @@ def main(argv=None) -> int:
                       "box_margin_m": 0.02, "regularization": 1e-4, "weights": "auto"},
            "machine": machine_notes(), "robot": "panda", "train_samples": len(train), "test_samples": len(test),
            "cad_consistency": cad_report, "results": results, "wall_time_s": time.perf_counter() - t0}
-    name = "calibration_panda_real_quick" if args.quick else "calibration_panda_real"
-    path = write_results(args.output or Path(__file__).resolve().parent / "results" / f"{name}.json", out)
-    print(f"wrote {path}")
+    save_results("calibration_panda_real", out, quick=args.quick, output=args.output)
     return 0
 
 

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 
-from hybrid_felan.tools.benchmarks._common import machine_notes, write_results  # noqa: E402
+from hybrid_felan.tools.benchmarks._common import machine_notes, save_results  # noqa: E402
 from hybrid_felan.calibration import (  # noqa: E402
     SolverSettings, design_excitation, identify, parse_free, sample_dataset,
 )
@@ -203,9 +203,7 @@ def main(argv=None) -> int:
         print(f"    {m:<13} time {r['time_s']:.3f} s (solve {r['timings']['solve']:.3f} s) consistent {r['consistent']} "
               f"certified {r['certified']} objective {r['objective']:.8g} rank {r['rank']}  [{r['status']}]")
     out["wall_time_s"] = time.perf_counter() - t0
-    name = "calibration_sim_quick" if args.quick else "calibration_sim"
-    path = write_results(args.output or Path(__file__).resolve().parent / "results" / f"{name}.json", out)
-    print(f"wrote {path}")
+    save_results("calibration_sim", out, quick=args.quick, output=args.output)
     return 0
 
 

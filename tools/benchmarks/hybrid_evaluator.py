@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hybrid_felan.tools.benchmarks._common import machine_notes, write_results
+from hybrid_felan.tools.benchmarks._common import machine_notes, save_results
 from hybrid_felan.tools.benchmarks.inference import hybrid_pair, hybrid_torch_terms
 
 RESULTS = Path(__file__).resolve().parent / "results" / "hybrid_evaluator.json"
@@ -128,7 +128,8 @@ def print_table(result: dict) -> None:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="small run (< 1 min) for the smoke test")
-    parser.add_argument("--output", type=Path, default=RESULTS)
+    parser.add_argument("--output", type=Path, default=None,
+                        help=f"results JSON (default results/{RESULTS.stem}[_quick].json)")
     parser.add_argument("--robot", default="b1_z1")
     parser.add_argument("--width", type=int, default=16)
     parser.add_argument("--depth", type=int, default=2)
@@ -136,8 +137,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     result = run(args.quick, args.robot, args.width, args.depth, args.seed)
     print_table(result)
-    write_results(args.output, result)
-    print(f"wrote {args.output}")
+    save_results("hybrid_evaluator", result, quick=args.quick, output=args.output)
     return 0
 
 

@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hybrid_felan.tools.benchmarks._common import machine_notes, write_results
+from hybrid_felan.tools.benchmarks._common import machine_notes, save_results
 
 RESULTS = Path(__file__).resolve().parent / "results" / "inference.json"
 REFERENCE_DELAN_US = 960.0  # the reference DeLaN, 2-DOF robot, one sample (issue 8)
@@ -256,13 +256,13 @@ def print_table(result: dict) -> None:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="small run (< 1 min) for the smoke test")
-    parser.add_argument("--output", type=Path, default=RESULTS)
+    parser.add_argument("--output", type=Path, default=None,
+                        help=f"results JSON (default results/{RESULTS.stem}[_quick].json)")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     result = run(args.quick, args.seed)
     print_table(result)
-    write_results(args.output, result)
-    print(f"wrote {args.output}")
+    save_results("inference", result, quick=args.quick, output=args.output)
     return 0
 
 
