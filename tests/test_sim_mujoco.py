@@ -22,7 +22,7 @@ from hybrid_felan.robots import RobotModel
 from hybrid_felan.sim.true_robot import Payload, PerturbationBounds, make_true_robot
 from hybrid_felan.sim.excitation import decomposition_truth
 from hybrid_felan.sim.contact import ContactSimConfig, simulate_contact, stance_configuration
-from hybrid_felan.sim.mujoco_model import build_mujoco_model, foot_geometries
+from hybrid_felan.sim.mujoco_model import MjcfOptions, build_mujoco_model, foot_geometries
 
 SHORT = dict(duration=0.6, settle=0.2, ramp=0.1)
 
@@ -151,7 +151,7 @@ def test_contact_cross_check_mujoco_and_pinocchio_agree(robots):
     # Pinocchio rnea = Sᵀτ − friction + push + Σ Jᵀ(contact wrench) from MuJoCo's contact forces
     assert _relative(rnea - full, rnea) < 1e-10
     # MuJoCo's inverse dynamics at the recorded states
-    mjr = build_mujoco_model(true, timestep=config.timestep, solver_tolerance=config.solver_tolerance)
+    mjr = build_mujoco_model(true, MjcfOptions(timestep=config.timestep, solver_tolerance=config.solver_tolerance))
     inverse = mjr.inverse_dynamics(ds.q, ds.v, ds.a)
     assert _relative(inverse["rigid_body"] - rnea, rnea) < 1e-12
     # forward (iterative solver) and inverse (analytic soft contacts) agree where the solver converged; the
@@ -272,3 +272,10 @@ def test_config_rejects_unknown_keys_and_bad_values():
                 {"foot_radius": -0.01}):
         with pytest.raises(ConfigError, match=next(iter(bad))):
             ContactSimConfig(**bad)
+
+
+def test_mjcf_options_are_checked():
+    with pytest.raises(ConfigError, match=r"MjcfOptions.timestep must be a number > 0"):
+        MjcfOptions(timestep=0.0)
+    with pytest.raises(ConfigError, match=r"unknown keys \['time_step'\] in MjcfOptions"):
+        MjcfOptions.from_dict({"time_step": 1e-3})

@@ -48,7 +48,7 @@ from ..data.dataset import TrajectoryDataset
 from ..errors import ConfigError, SimulationError, unknown_name_error
 from ..robots.robot_model import RobotModel
 from .true_robot import as_true_robot, truth_metadata
-from .mujoco_model import MujocoRobot, build_mujoco_model, foot_geometries, quat_xyzw_to_matrix
+from .mujoco_model import MjcfOptions, MujocoRobot, build_mujoco_model, foot_geometries, quat_xyzw_to_matrix
 
 __all__ = [
     "ContactSimConfig",
@@ -596,10 +596,9 @@ def simulate_contact(true_robot, config: ContactSimConfig | None = None, *,
     true = as_true_robot(true_robot)
     robot = true.robot
     _check_can_stand(robot)
-    mjr: MujocoRobot = build_mujoco_model(
-        robot, timestep=config.timestep, floor=robot.floating_base, friction=config.floor_friction,
-        foot_radius=config.foot_radius, solver_tolerance=config.solver_tolerance,
-    )
+    mjr: MujocoRobot = build_mujoco_model(robot, MjcfOptions(
+        timestep=config.timestep, floor=robot.floating_base, friction=config.floor_friction,
+        foot_radius=config.foot_radius, solver_tolerance=config.solver_tolerance))
     plan = _control_plan(robot, true.cad, config, np.random.default_rng(config.seed))
     d = mjr.new_data()
     mjr.set_state(d, plan.q_stance)

@@ -36,10 +36,12 @@ import mujoco
 import numpy as np
 import pinocchio as pin
 
+from ..config import Config, is_integer, is_number
 from ..errors import RobotModelError, SimulationError
 from ..robots.robot_model import RobotModel
 
 __all__ = [
+    "MjcfOptions",
     "FootGeometry",
     "MujocoRobot",
     "build_mujoco_model",
@@ -177,37 +179,47 @@ def _inertial_xml(inertia: pin.Inertia, body: str) -> str:
     return f'<inertial pos="{_fmt(inertia.lever)}" mass="{mass!r}" fullinertia="{_fmt(full)}"/>'
 
 
-def mjcf_from_robot(
-    robot: RobotModel,
-    *,
-    timestep: float = 1e-3,
-    floor: bool | None = None,
-    friction: float = 1.0,
-    foot_radius: float | None = None,
-    solver_tolerance: float = 1e-10,
-    solver_iterations: int = 100,
-) -> str:
-    """The MJCF text of ``robot`` (see the module docstring for what is and is not modelled).
+@dataclass(frozen=True)
+class MjcfOptions(Config):
+    """What the generated MuJoCo model adds to the robot.
 
-    Parameters
+    Attributes
     ----------
-    robot : RobotModel
-        Its Pinocchio model (inertias, armature, joint placements) is converted body by body.
     timestep : float, s
         Physics time step (semi-implicit Euler integrator).
-    floor : bool, optional
-        Add the floor plane ``z = 0`` (default: when the robot has a floating base and contact frames).
+    floor : bool or None
+        Add the floor plane ``z = 0`` (None: when the robot has a floating base and contact frames).
     friction : float
         Floor / foot Coulomb friction coefficient.
-    foot_radius : float, optional, m
+    foot_radius : float or None, m
         See :func:`foot_geometries`.
     solver_tolerance, solver_iterations
         MuJoCo's constraint solver (Newton) settings; a tight tolerance keeps the recorded accelerations
         consistent with the recorded contact forces.
     """
+
+    timestep: float = 1e-3
+    floor: bool | None = None
+    friction: float = 1.0
+    foot_radius: float | None = None
+    solver_tolerance: float = 1e-10
+    solver_iterations: int = 100
+
+    def __post_init__(self):
+        self.require(is_number(self.timestep) and self.timestep > 0, "timestep", "a number > 0 (s)")
+        self.require(is_number(self.friction) and self.friction >= 0, "friction", "a number >= 0")
+        self.require(is_integer(self.solver_iterations) and self.solver_iterations >= 1, "solver_iterations",
+                     "an integer >= 1")
+
+
+def mjcf_from_robot(robot: RobotModel, options: MjcfOptions | None = None) -> str:
+    """The MJCF text of ``robot`` (see the module docstring for what is and is not modelled): its Pinocchio model
+    (inertias, armature, joint placements) converted body by body, with ``options``."""
+    o = options or MjcfOptions()
+    floor, friction = o.floor, o.friction
     model = robot.model
     floor = bool(robot.floating_base and robot.contact_frames) if floor is None else floor
-    feet = foot_geometries(robot, foot_radius=foot_radius) if floor else ()
+    feet = foot_geometries(robot, foot_radius=o.foot_radius) if floor else ()
     geoms: dict[int, list[str]] = {}
     for foot in feet:
         geoms.setdefault(foot.joint_id, []).append(
@@ -252,8 +264,8 @@ def mjcf_from_robot(
         f'<mujoco model="{robot.name}">',
         '  <compiler angle="radian" inertiafromgeom="false" balanceinertia="false" boundmass="0" '
         'boundinertia="0" autolimits="true"/>',
-        f'  <option timestep="{timestep!r}" gravity="{_fmt(gravity)}" integrator="Euler" solver="Newton" '
-        f'tolerance="{solver_tolerance!r}" iterations="{int(solver_iterations)}" cone="pyramidal"/>',
+        f'  <option timestep="{o.timestep!r}" gravity="{_fmt(gravity)}" integrator="Euler" solver="Newton" '
+        f'tolerance="{o.solver_tolerance!r}" iterations="{int(o.solver_iterations)}" cone="pyramidal"/>',
         "  <worldbody>",
         *("    " + line if line.startswith("<geom") else line for line in world),
         "  </worldbody>",
@@ -481,24 +493,14 @@ class MujocoRobot:
         return {k: x[0] for k, x in out.items()} if single else out
 
 
-def build_mujoco_model(
-    robot,
-    *,
-    timestep: float = 1e-3,
-    floor: bool | None = None,
-    friction: float = 1.0,
-    foot_radius: float | None = None,
-    solver_tolerance: float = 1e-10,
-    solver_iterations: int = 100,
-) -> MujocoRobot:
+def build_mujoco_model(robot, options: MjcfOptions | None = None) -> MujocoRobot:
     """Compile the MuJoCo model of a robot.
 
     Parameters
     ----------
     robot : RobotModel or TrueRobot
         A TrueRobot is simulated with its true bodies and armature (``true_robot.robot``).
-    timestep, floor, friction, foot_radius, solver_tolerance, solver_iterations
-        See :func:`mjcf_from_robot`.
+    options : MjcfOptions, optional
 
     Raises
     ------
@@ -507,19 +509,15 @@ def build_mujoco_model(
     SimulationError
         MuJoCo rejected the generated model (the message names MuJoCo's reason).
     """
+    options = options or MjcfOptions()
     robot = getattr(robot, "robot", robot)
     if not isinstance(robot, RobotModel):
         raise RobotModelError(f"expected a RobotModel or TrueRobot, got {type(robot).__name__}")
-    if not timestep > 0:
-        raise SimulationError(f"timestep must be positive, got {timestep}")
-    xml = mjcf_from_robot(
-        robot, timestep=timestep, floor=floor, friction=friction, foot_radius=foot_radius,
-        solver_tolerance=solver_tolerance, solver_iterations=solver_iterations,
-    )
+    xml = mjcf_from_robot(robot, options)
     try:
         model = mujoco.MjModel.from_xml_string(xml)
     except ValueError as err:
         raise SimulationError(f"MuJoCo rejected the model generated for {robot.name!r}: {err}") from err
-    floor = bool(robot.floating_base and robot.contact_frames) if floor is None else floor
-    feet = foot_geometries(robot, foot_radius=foot_radius) if floor else ()
+    floor = bool(robot.floating_base and robot.contact_frames) if options.floor is None else options.floor
+    feet = foot_geometries(robot, foot_radius=options.foot_radius) if floor else ()
     return MujocoRobot(robot, model, xml, feet)
