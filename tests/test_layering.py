@@ -10,6 +10,7 @@ and ``estimators`` do not import each other nor ``tools``.
 from __future__ import annotations
 
 import ast
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -75,6 +76,25 @@ def _imports(module: str) -> list[tuple[str, tuple[str, ...], int]]:
     return out
 
 
+_MODULE_STRING = re.compile(r"^(\.[A-Za-z_][\w.]*|hybrid_felan(\.\w+)+)(:\w+)?$")
+
+
+def _dynamic_imports(module: str) -> set[str]:
+    """Project modules named by string constants (``importlib.import_module`` targets such as ``".delan"``,
+    ``".felan:FeLaN"`` or ``"hybrid_felan.tools.commands.info"``): the lazy imports no import statement shows."""
+    tree = ast.parse(MODULES[module].read_text())
+    out = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Constant) and isinstance(node.value, str) and _MODULE_STRING.match(node.value):
+            target = node.value.split(":")[0]
+            if target.startswith("."):
+                level = len(target) - len(target.lstrip("."))
+                target = _resolve(module, level, target.lstrip(".") or None)
+            if target in MODULES:
+                out.add(target)
+    return out
+
+
 def _edges() -> dict[str, set[str]]:
     graph: dict[str, set[str]] = {m: set() for m in MODULES}
     for module in MODULES:
@@ -84,6 +104,7 @@ def _edges() -> dict[str, set[str]]:
                 found = _project_module(t)
                 if found is not None and found != module:
                     graph[module].add(found)
+        graph[module] |= _dynamic_imports(module) - {module}
     return graph
 
 
@@ -104,6 +125,8 @@ def test_the_module_map_covers_the_three_mapped_folders():
     assert "hybrid_felan.models.base" in MODULES
     assert _resolve("hybrid_felan.models.base", 2, "errors") == "hybrid_felan.errors"
     assert _resolve("hybrid_felan.models", 1, "base") == "hybrid_felan.models.base"
+    assert "hybrid_felan.models.delan" in _dynamic_imports("hybrid_felan.models.registry")
+    assert "hybrid_felan.tools.commands.info" in _dynamic_imports("hybrid_felan.tools.cli")
 
 
 def test_layers_import_only_downwards():

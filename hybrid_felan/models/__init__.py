@@ -1,7 +1,7 @@
 """Inverse-dynamics models behind one contract (see ``base``), registered by family name, saved in one format.
 
 ``MODELS`` maps a family name to its class and :func:`model_family` looks one up (``registry``); :func:`save`
-and :func:`load` write and read every family (``persistence``). The torch families are imported lazily, on
+and :func:`load` write and read every family (``persistence``, ``loader``). The torch families are imported lazily, on
 first access: importing this package (or ``hybrid_felan.models.export``, the NumPy evaluators of the online
 path) never imports torch.
 """
@@ -12,7 +12,8 @@ import importlib
 
 from .base import InverseDynamicsModel, RobotView, TorqueDecomposition, as_batch
 from .nominal import NominalModel, NominalSettings
-from .persistence import RobotSource, build_robot, load, robot_source, save
+from .loader import load
+from .persistence import RobotSource, build_robot, robot_source, save
 from .registry import MODELS, model_family
 
 __all__ = [

@@ -9,7 +9,8 @@ A saved model is a folder with ``model.json`` and, for the torch families, ``wei
 
 Each robot is written as its :class:`hybrid_felan.robots.source.RobotSource` (a catalogue name such as
 ``"b1_z1"``, or a URDF path with its base and locked joints, plus the inertial parameters / armature where
-they differ from the file's, so an identified or perturbed robot round-trips). :func:`load` reads the family from the file and rebuilds the model.
+they differ from the file's, so an identified or perturbed robot round-trips). :func:`hybrid_felan.models.loader.load`
+reads the family from the file and rebuilds the model.
 """
 
 from __future__ import annotations
@@ -17,18 +18,16 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from ..config import check_keys, read_json, to_jsonable
-from ..errors import ConfigError, NotFittedError
+from ..config import to_jsonable
+from ..errors import NotFittedError
 from ..robots.source import RobotSource, build_robot, robot_source
-from .registry import model_family
 
-__all__ = ["FORMAT", "FORMAT_VERSION", "MODEL_FILE", "RobotSource", "robot_source", "build_robot", "save",
-           "load"]
+__all__ = ["FORMAT", "FORMAT_VERSION", "MODEL_FILE", "MODEL_KEYS", "RobotSource", "robot_source", "build_robot", "save"]
 
 FORMAT = "hybrid_felan.model"
 FORMAT_VERSION = 2
 MODEL_FILE = "model.json"
-_MODEL_KEYS = ("format", "version", "family", "robots", "settings", "training", "state", "weights")
+MODEL_KEYS = ("format", "version", "family", "robots", "settings", "training", "state", "weights")
 
 
 def save(model, folder) -> Path:
@@ -57,45 +56,3 @@ def save(model, folder) -> Path:
     tmp.write_text(json.dumps(meta, indent=2, sort_keys=True))
     tmp.replace(folder / MODEL_FILE)
     return folder
-
-
-def load(path):
-    """The model saved in the folder ``path`` (any family: the family is read from ``model.json``), or the NumPy
-    evaluator saved in the file ``path`` (``.npz``, any family: :func:`hybrid_felan.models.export.load_evaluator`).
-
-    Raises
-    ------
-    ConfigError
-        No ``model.json``, another format or version, an unknown family, settings or weights that do not fit;
-        an evaluator file that is not one.
-    """
-    folder = Path(path)
-    if folder.is_file():
-        from .export import load_evaluator  # torch-free
-
-        return load_evaluator(folder)
-    path = folder / MODEL_FILE
-    if not path.is_file():
-        raise ConfigError(f"no saved model in {folder}: {MODEL_FILE} is missing")
-    meta = check_keys(read_json(path, "model file"), _MODEL_KEYS, str(path), required=_MODEL_KEYS)
-    if meta["format"] != FORMAT or meta["version"] != FORMAT_VERSION:
-        raise ConfigError(f"{path} is format {meta['format']!r} version {meta['version']!r}; this toolkit reads "
-                          f"{FORMAT!r} version {FORMAT_VERSION}")
-    cls = model_family(meta["family"])
-    robots = tuple(build_robot(s) for s in meta["robots"])
-    if cls.multi_robot:
-        robot = robots
-    elif len(robots) > 1:
-        raise ConfigError(f"{path}: a {meta['family']!r} model has one robot, the file names {len(robots)}")
-    else:
-        robot = robots[0] if robots else None
-    settings = cls.Settings.from_dict(meta["settings"], where=f"{path} settings")
-    training = None
-    if meta["training"] is not None:
-        from .training import TrainingConfig
-
-        training = TrainingConfig.from_dict(meta["training"], where=f"{path} training")
-    model = cls(robot, settings, training=training)
-    model._read_state(folder, meta)
-    model.fitted_ = True
-    return model

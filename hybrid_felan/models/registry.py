@@ -35,7 +35,7 @@ class _Registry(Mapping):
             raise KeyError(name)
         if name not in self._cache:
             module, attr = self._targets[name].split(":")
-            self._cache[name] = getattr(importlib.import_module(module, "hybrid_felan.models"), attr)
+            self._cache[name] = getattr(importlib.import_module(module, __package__), attr)
         return self._cache[name]
 
     def __iter__(self):
