@@ -307,27 +307,30 @@ class ContactEKF:
     def _update(self, q, Hinv_b, Hinv_JT, v_joints, gyro, acc):
         f = self.filter
         groups = self._groups(q, Hinv_b, Hinv_JT, v_joints, gyro, acc)
-        rejected = []
-        if self._gate is not None:
-            kept = []
-            for g in groups:
-                name, z, hx, Hm, r = g
-                y = z - hx
-                S = Hm @ f.P @ Hm.T + np.diag(r)
-                if y @ np.linalg.solve(S, y) > self._gate[len(y)]:
-                    rejected.append(name)
-                else:
-                    kept.append(g)
-            groups = kept
-            self.rejections += len(rejected)
-        if not groups:
-            return tuple(rejected), 0.0, 0
         z = np.concatenate([g[1] for g in groups])
         hx = np.concatenate([g[2] for g in groups])
         Hm = np.vstack([g[3] for g in groups])
-        R = np.diag(np.concatenate([g[4] for g in groups]))
+        r = np.concatenate([g[4] for g in groups])
+        rejected = []
+        if self._gate is not None:  # each group's NIS from its block of the stacked innovation covariance
+            S = Hm @ f.P @ Hm.T
+            S[np.diag_indices_from(S)] += r
+            y = z - hx
+            keep = np.ones(len(z), dtype=bool)
+            start = 0
+            for name, zg, *_ in groups:
+                sl = slice(start, start + len(zg))
+                start = sl.stop
+                if y[sl] @ np.linalg.solve(S[sl, sl], y[sl]) > self._gate[len(zg)]:
+                    rejected.append(name)
+                    keep[sl] = False
+            self.rejections += len(rejected)
+            if not keep.any():
+                return tuple(rejected), 0.0, 0
+            if rejected:
+                z, hx, Hm, r = z[keep], hx[keep], Hm[keep], r[keep]
         f.dim_z = len(z)
-        f.update(z, lambda _x: Hm, lambda _x: hx, R=R)
+        f.update(z, lambda _x: Hm, lambda _x: hx, R=np.diag(r))
         nis = float(f.y @ f.SI @ f.y)
         return tuple(rejected), nis, len(z)
 
