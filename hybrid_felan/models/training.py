@@ -380,55 +380,27 @@ def train(
         raise ConfigError(f"config must be a TrainingConfig, got {type(config).__name__}")
     dt = torch_dtype(config.dtype)
     module.to(dt)
-    train_data = _cast(train_data, dt)
-    if val_data is None and config.val_fraction > 0:
-        train_data, val_data = split_tensors_by_trajectory(train_data, config.val_fraction, seed=config.seed)
-    n_train = _n_rows(train_data, "training")
-    val_data = None if val_data is None else _cast(val_data, dt)
-    n_val = None if val_data is None else _n_rows(val_data, "validation")
-
+    train_data, val_data = _prepare_data(train_data, val_data, config, dt)
     torch.manual_seed(config.seed)
     gen = torch.Generator().manual_seed(config.seed)
     optimizer = _make_optimizer(module, config)
-    state = {"epoch": 0, "train_loss": [], "val_loss": [], "logs": [], "lr": [], "best_val": math.inf,
-             "best_epoch": -1, "best_state": None, "bad_epochs": 0, "wall_time": 0.0}
-    resumed_from = None
     ckpt_path = None if config.checkpoint_path is None else Path(config.checkpoint_path)
-    if config.resume and ckpt_path is not None and ckpt_path.exists():
-        try:
-            ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=True)
-        except Exception as err:  # noqa: BLE001 - any unreadable file is the user's problem to see
-            raise ConfigError(f"cannot read checkpoint {ckpt_path}: {err}") from err
-        if ckpt.get("version") != _CHECKPOINT_VERSION:
-            raise ConfigError(f"checkpoint {ckpt_path} has version {ckpt.get('version')!r}, "
-                              f"expected {_CHECKPOINT_VERSION}")
-        _check_resumable(ckpt["config"], config, ckpt_path)
-        module.load_state_dict(ckpt["module"])
-        optimizer.load_state_dict(ckpt["optimizer"])
-        torch.set_rng_state(ckpt["torch_rng"])
-        gen.set_state(ckpt["shuffle_rng"])
-        state = ckpt["state"]
-        resumed_from = state["epoch"]
+    state, resumed_from = _resume(ckpt_path, config, module, optimizer, gen)
 
     def checkpoint():
-        if ckpt_path is None:
-            return
-        _atomic_save({
-            "version": _CHECKPOINT_VERSION, "config": config.to_dict(), "module": module.state_dict(),
-            "optimizer": optimizer.state_dict(), "torch_rng": torch.get_rng_state(),
-            "shuffle_rng": gen.get_state(), "state": state,
-        }, ckpt_path)
+        if ckpt_path is not None:
+            _atomic_save({
+                "version": _CHECKPOINT_VERSION, "config": config.to_dict(), "module": module.state_dict(),
+                "optimizer": optimizer.state_dict(), "torch_rng": torch.get_rng_state(),
+                "shuffle_rng": gen.get_state(), "state": state,
+            }, ckpt_path)
 
     stopped = "epochs"
     if state["epoch"] >= config.epochs:
         stopped = "nothing_to_do" if resumed_from is None else "epochs"
     if config.patience is not None and val_data is not None and state["bad_epochs"] >= config.patience:
         stopped = "patience"
-    bar = None
-    if config.progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=config.epochs, initial=state["epoch"], desc="train", unit="epoch", leave=False)
+    bar = _progress_bar(config, state)
     run_start = time.perf_counter()
     module.train()
     try:
@@ -437,56 +409,17 @@ def train(
                 t0 = time.perf_counter()
                 epoch = state["epoch"]
                 lr = _lr_at(config, epoch)
-                for group in optimizer.param_groups:
-                    group["lr"] = lr
-                order = torch.randperm(n_train, generator=gen) if config.shuffle else torch.arange(n_train)
-                total, logs = 0.0, {}
-                for start in range(0, n_train, config.batch_size):
-                    idx = order[start:start + config.batch_size]
-                    batch = {k: x[idx] for k, x in train_data.items()}
-                    optimizer.zero_grad(set_to_none=True)
-                    loss, batch_logs = loss_fn(module, batch)
-                    if not torch.isfinite(loss):
-                        raise FloatingPointError(f"training loss became {float(loss)} in epoch {epoch}")
-                    loss.backward()
-                    if config.grad_clip is not None:
-                        torch.nn.utils.clip_grad_norm_(module.parameters(), config.grad_clip, foreach=False)
-                    optimizer.step()
-                    w = int(idx.numel())
-                    total += float(loss.detach()) * w
-                    for k, v in batch_logs.items():
-                        logs[k] = logs.get(k, 0.0) + float(v) * w
-                logs = {k: v / n_train for k, v in logs.items()}
-                state["train_loss"].append(total / n_train)
+                mean_loss, logs = _train_epoch(module, loss_fn, optimizer, train_data, gen, config, epoch, lr)
+                state["train_loss"].append(mean_loss)
                 state["lr"].append(lr)
-                if val_data is not None:
-                    val_loss, val_logs = _evaluate(module, loss_fn, val_data, n_val, config.batch_size)
-                    logs.update({f"val/{k}": v for k, v in val_logs.items()})
-                    state["val_loss"].append(val_loss)
-                    if val_loss < state["best_val"] - config.min_delta:
-                        state["best_val"], state["best_epoch"], state["bad_epochs"] = val_loss, epoch, 0
-                        state["best_state"] = {k: v.detach().clone() for k, v in module.state_dict().items()}
-                    else:
-                        state["bad_epochs"] += 1
-                else:
-                    state["best_epoch"] = epoch
+                _validate(module, loss_fn, val_data, config, state, epoch, logs)
                 state["logs"].append(logs)
                 state["epoch"] = epoch + 1
                 state["wall_time"] += time.perf_counter() - t0
-                stopped = "epochs"
-                if config.patience is not None and val_data is not None and state["bad_epochs"] >= config.patience:
-                    stopped = "patience"
-                elif config.max_seconds is not None and time.perf_counter() - run_start >= config.max_seconds:
-                    stopped = "max_seconds"
+                stopped = _stop_reason(config, state, val_data is not None, run_start)
                 if config.checkpoint_every and state["epoch"] % config.checkpoint_every == 0:
                     checkpoint()
-                if bar is not None:
-                    post = {"loss": f"{state['train_loss'][-1]:.3e}"}
-                    if val_data is not None:
-                        post["val"] = f"{state['val_loss'][-1]:.3e}"
-                        post["best"] = f"{state['best_val']:.3e}"
-                    bar.set_postfix(post, refresh=False)
-                    bar.update(1)
+                _advance_bar(bar, state, val_data is not None)
                 if stopped != "epochs":
                     break
     finally:
@@ -495,13 +428,118 @@ def train(
     checkpoint()  # the un-restored state: a resume continues the run, not the best epoch
     if val_data is not None and state["best_state"] is not None:
         module.load_state_dict(state["best_state"])
+    return _history(state, val_data is not None, stopped, resumed_from)
+
+
+def _prepare_data(train_data, val_data, config: TrainingConfig, dt: torch.dtype) -> tuple[dict, dict | None]:
+    """Cast to the training dtype, split the validation trajectories off when asked, check the row counts."""
+    train_data = _cast(train_data, dt)
+    if val_data is None and config.val_fraction > 0:
+        train_data, val_data = split_tensors_by_trajectory(train_data, config.val_fraction, seed=config.seed)
+    _n_rows(train_data, "training")
+    if val_data is not None:
+        val_data = _cast(val_data, dt)
+        _n_rows(val_data, "validation")
+    return train_data, val_data
+
+
+def _resume(ckpt_path: Path | None, config: TrainingConfig, module, optimizer, gen) -> tuple[dict, int | None]:
+    """The run's state: fresh, or restored (module, optimizer, RNGs) from the checkpoint when resuming."""
+    state = {"epoch": 0, "train_loss": [], "val_loss": [], "logs": [], "lr": [], "best_val": math.inf,
+             "best_epoch": -1, "best_state": None, "bad_epochs": 0, "wall_time": 0.0}
+    if not (config.resume and ckpt_path is not None and ckpt_path.exists()):
+        return state, None
+    try:
+        ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=True)
+    except Exception as err:  # noqa: BLE001 - any unreadable file is the user's problem to see
+        raise ConfigError(f"cannot read checkpoint {ckpt_path}: {err}") from err
+    if ckpt.get("version") != _CHECKPOINT_VERSION:
+        raise ConfigError(f"checkpoint {ckpt_path} has version {ckpt.get('version')!r}, expected {_CHECKPOINT_VERSION}")
+    _check_resumable(ckpt["config"], config, ckpt_path)
+    module.load_state_dict(ckpt["module"])
+    optimizer.load_state_dict(ckpt["optimizer"])
+    torch.set_rng_state(ckpt["torch_rng"])
+    gen.set_state(ckpt["shuffle_rng"])
+    return ckpt["state"], ckpt["state"]["epoch"]
+
+
+def _train_epoch(module, loss_fn, optimizer, train_data: dict, gen, config: TrainingConfig, epoch: int,
+                 lr: float) -> tuple[float, dict]:
+    """One pass over the (shuffled) training rows; the sample-weighted mean loss and logs of the epoch."""
+    n_train = _n_rows(train_data, "training")
+    for group in optimizer.param_groups:
+        group["lr"] = lr
+    order = torch.randperm(n_train, generator=gen) if config.shuffle else torch.arange(n_train)
+    total, logs = 0.0, {}
+    for start in range(0, n_train, config.batch_size):
+        idx = order[start:start + config.batch_size]
+        batch = {k: x[idx] for k, x in train_data.items()}
+        optimizer.zero_grad(set_to_none=True)
+        loss, batch_logs = loss_fn(module, batch)
+        if not torch.isfinite(loss):
+            raise FloatingPointError(f"training loss became {float(loss)} in epoch {epoch}")
+        loss.backward()
+        if config.grad_clip is not None:
+            torch.nn.utils.clip_grad_norm_(module.parameters(), config.grad_clip, foreach=False)
+        optimizer.step()
+        w = int(idx.numel())
+        total += float(loss.detach()) * w
+        for k, v in batch_logs.items():
+            logs[k] = logs.get(k, 0.0) + float(v) * w
+    return total / n_train, {k: v / n_train for k, v in logs.items()}
+
+
+def _validate(module, loss_fn, val_data: dict | None, config: TrainingConfig, state: dict, epoch: int,
+              logs: dict) -> None:
+    """Score the validation set (keeping the best weights and the patience count in ``state``)."""
+    if val_data is None:
+        state["best_epoch"] = epoch
+        return
+    val_loss, val_logs = _evaluate(module, loss_fn, val_data, _n_rows(val_data, "validation"), config.batch_size)
+    logs.update({f"val/{k}": v for k, v in val_logs.items()})
+    state["val_loss"].append(val_loss)
+    if val_loss < state["best_val"] - config.min_delta:
+        state["best_val"], state["best_epoch"], state["bad_epochs"] = val_loss, epoch, 0
+        state["best_state"] = {k: v.detach().clone() for k, v in module.state_dict().items()}
+    else:
+        state["bad_epochs"] += 1
+
+
+def _stop_reason(config: TrainingConfig, state: dict, has_val: bool, run_start: float) -> str:
+    if config.patience is not None and has_val and state["bad_epochs"] >= config.patience:
+        return "patience"
+    if config.max_seconds is not None and time.perf_counter() - run_start >= config.max_seconds:
+        return "max_seconds"
+    return "epochs"
+
+
+def _progress_bar(config: TrainingConfig, state: dict):
+    if not config.progress:
+        return None
+    from tqdm.auto import tqdm
+
+    return tqdm(total=config.epochs, initial=state["epoch"], desc="train", unit="epoch", leave=False)
+
+
+def _advance_bar(bar, state: dict, has_val: bool) -> None:
+    if bar is None:
+        return
+    post = {"loss": f"{state['train_loss'][-1]:.3e}"}
+    if has_val:
+        post["val"] = f"{state['val_loss'][-1]:.3e}"
+        post["best"] = f"{state['best_val']:.3e}"
+    bar.set_postfix(post, refresh=False)
+    bar.update(1)
+
+
+def _history(state: dict, has_val: bool, stopped: str, resumed_from: int | None) -> TrainingHistory:
     return TrainingHistory(
         train_loss=tuple(state["train_loss"]),
-        val_loss=None if val_data is None else tuple(state["val_loss"]),
+        val_loss=None if not has_val else tuple(state["val_loss"]),
         logs=tuple(dict(x) for x in state["logs"]),
         lr=tuple(state["lr"]),
         best_epoch=int(state["best_epoch"]),
-        best_val_loss=None if val_data is None or state["best_epoch"] < 0 else float(state["best_val"]),
+        best_val_loss=None if not has_val or state["best_epoch"] < 0 else float(state["best_val"]),
         epochs_run=int(state["epoch"]),
         wall_time=float(state["wall_time"]),
         stopped_reason="nothing_to_do" if state["epoch"] == 0 else stopped,
