@@ -166,3 +166,45 @@ def test_mapping_file_round_trips_and_rejects_unknown_keys(b1, tmp_path):
 def test_reply_bits_match_the_dbc():
     reply = load_dbc().get_message_by_name("MotorReply")
     assert {s.name: s.length for s in reply.signals if s.name in REPLY_BITS} == REPLY_BITS
+
+
+@pytest.fixture(scope="module")
+def reference_codec(b1):
+    return CanCodec(default_mapping(b1), b1, decoder="cantools")
+
+
+@given(st.sampled_from(["can0", "can1", "can2", "can3", "can_imu", "can9"]),
+       st.one_of(st.just(0), st.sampled_from([0x100, 0x101, 0x102]), st.integers(0, 0x7FF)),
+       st.binary(min_size=0, max_size=8))
+@settings(max_examples=3000, deadline=None)
+def test_fast_decoder_is_bit_exact_against_cantools_on_random_frames(codec, reference_codec, bus, frame_id, payload):
+    """Every frame: the same values to the bit, or the same refusal."""
+    try:
+        expected = reference_codec.decode(bus, frame_id, payload)
+    except FrameError as err:
+        with pytest.raises(FrameError) as got:
+            codec.decode(bus, frame_id, payload)
+        assert got.value.reason == err.reason and str(got.value) == str(err)
+        return
+    frame = codec.decode(bus, frame_id, payload)
+    assert (frame.kind, frame.index) == (expected.kind, expected.index)
+    assert frame.values.tobytes() == expected.values.tobytes()
+
+
+def test_fast_decoder_is_bit_exact_on_every_frame_of_a_stream(b1):
+    chans = list(default_mapping(b1).joints)
+    chans[4] = replace(chans[4], sign=-1, gear_ratio=6.33, offset=0.1)
+    mapping = replace(default_mapping(b1), joints=tuple(chans))
+    fast, ref = CanCodec(mapping, b1), CanCodec(mapping, b1, decoder="cantools")
+    rng = np.random.default_rng(0)
+    frames = [fast.encode_reply(j, *rng.uniform(-1, 1, 3) * (1.5, 20, 15)) for _ in range(100) for j in range(12)]
+    frames += [f for _ in range(100) for f in fast.encode_imu(rng.normal(size=3), rng.normal(size=3) * 5,
+                                                               rng.uniform(-1, 1, 4))]
+    for bus, frame_id, payload in frames:
+        assert fast.decode(bus, frame_id, payload).values.tobytes() == ref.decode(bus, frame_id, payload).values.tobytes()
+
+
+
+def test_unknown_decoder_is_named(b1):
+    with pytest.raises(ConfigError, match="unknown frame decoder 'numba'.*cantools, fast"):
+        CanCodec(default_mapping(b1), b1, decoder="numba")

@@ -9,6 +9,7 @@ unknown-motor, unknown-bus and error frames are counted in :class:`StreamStats`.
 
 from __future__ import annotations
 
+import math
 import threading
 from dataclasses import dataclass
 from typing import Mapping
@@ -168,7 +169,7 @@ class StreamAssembler(can.Listener):
             counts["duplicated"] += 1
             return False
         gap = timestamp - previous
-        if np.isfinite(previous) and gap > self.limits.drop_factor * period:
+        if previous != -math.inf and gap > self.limits.drop_factor * period:
             counts["dropped"] += int(round(gap / period)) - 1
         times[key] = timestamp
         last[key] = payload

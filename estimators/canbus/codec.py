@@ -8,18 +8,19 @@ simulator side), truncating the motor fields as the firmware does.
 
 from __future__ import annotations
 
+import struct
 from dataclasses import dataclass
 
 import numpy as np
 
-from ...errors import HybridFelanError
+from ...errors import ConfigError, HybridFelanError, unknown_name_error
 from .mapping import CanMapping
 from .protocol import (
-    COMMAND_BITS, IMU_ACCEL, IMU_GYRO, IMU_QUATERNION, MOTOR_COMMAND, MOTOR_REPLY, REPLY_BITS, dequantize, load_dbc,
+    COMMAND_BITS, IMU_ACCEL, IMU_GYRO, IMU_QUATERNION, MOTOR_COMMAND, MOTOR_REPLY, REPLY_BITS, load_dbc,
     quantize,
 )
 
-__all__ = ["FrameError", "DecodedFrame", "CanCodec", "JOINT", "GYRO", "ACCEL", "QUATERNION"]
+__all__ = ["FrameError", "DecodedFrame", "CanCodec", "FRAME_DECODERS", "JOINT", "GYRO", "ACCEL", "QUATERNION"]
 
 JOINT, GYRO, ACCEL, QUATERNION = "joint", "gyro", "accel", "quaternion"
 _IMU_FIELDS = {IMU_GYRO: (GYRO, ("gyro_x", "gyro_y", "gyro_z")),
@@ -47,6 +48,50 @@ class DecodedFrame:
     values: np.ndarray
 
 
+#: the frame decoders by name: cantools (the reference) and byte operations on the same layout
+FRAME_DECODERS = ("fast", "cantools")
+
+
+@dataclass(frozen=True)
+class _JointMap:
+    """Raw motor fields to joint-side ``[q, q̇, τ]`` of one channel, as Python-float arithmetic (one formula for
+    both decoders): ``x_m = u·scale + lo``, then sign, gear ratio and offset."""
+
+    sp: float
+    lp: float
+    sv: float
+    lv: float
+    st: float
+    lt: float
+    sign: int
+    gear: float
+    offset: float
+
+    @classmethod
+    def of(cls, ch) -> "_JointMap":
+        m = ch.model
+        scale = {f: (getattr(m, f).hi - getattr(m, f).lo) / (2 ** REPLY_BITS[f] - 1) for f in REPLY_BITS}
+        return cls(scale["position"], m.position.lo, scale["velocity"], m.velocity.lo, scale["torque"], m.torque.lo,
+                   ch.sign, ch.gear_ratio, ch.offset)
+
+    def values(self, p: int, v: int, t: int) -> np.ndarray:
+        return np.array([self.sign * (p * self.sp + self.lp) / self.gear + self.offset,
+                         self.sign * (v * self.sv + self.lv) / self.gear,
+                         self.sign * (t * self.st + self.lt) * self.gear])
+
+
+def _check_fast_layout(reply, imu: dict) -> None:
+    """The byte layout the fast decoder assumes is the DBC's (MIT reply; IMU little-endian signed int16s)."""
+    expected = {"motor_id": (7, 8), "position": (15, 16), "velocity": (31, 12), "torque": (35, 12)}
+    got = {s.name: (s.start, s.length) for s in reply.signals}
+    ok = got == expected and all(s.byte_order == "big_endian" and not s.is_signed for s in reply.signals)
+    for message in imu.values():
+        ok &= all(s.byte_order == "little_endian" and s.is_signed and s.length == 16 and s.start == 16 * k
+                  and s.offset == 0 for k, s in enumerate(message.signals))
+    if not ok:
+        raise ConfigError("the DBC's layout is not the one the fast decoder unpacks: use decoder='cantools'")
+
+
 class CanCodec:
     """Decoder and encoder of one robot's CAN traffic.
 
@@ -56,24 +101,38 @@ class CanCodec:
         Validated against ``robot`` here.
     robot : RobotModel
         Gives the actuated joint order (``index`` of decoded joint frames).
+    decoder : {"fast", "cantools"}
+        How frames are unpacked (the same values to the bit).
     """
 
-    def __init__(self, mapping: CanMapping, robot):
+    def __init__(self, mapping: CanMapping, robot, *, decoder: str = "fast"):
+        if decoder not in FRAME_DECODERS:
+            raise unknown_name_error("frame decoder", decoder, FRAME_DECODERS, ConfigError)
         self.mapping = mapping.validate(robot)
+        self.decoder = decoder
         self.db = load_dbc()
         self.reply = self.db.get_message_by_name(MOTOR_REPLY)
         self.command = self.db.get_message_by_name(MOTOR_COMMAND)
         self.imu = {name: self.db.get_message_by_name(name) for name in _IMU_FIELDS}
         self.imu_by_id = {m.frame_id: (m, *_IMU_FIELDS[name]) for name, m in self.imu.items()}
         order = {name: i for i, name in enumerate(robot.joint_names)}
-        self.channels = {(ch.bus, ch.motor_id): (order[ch.joint], ch) for ch in mapping.joints}
+        self.channels = {(ch.bus, ch.motor_id): (order[ch.joint], ch, _JointMap.of(ch)) for ch in mapping.joints}
         self.joint_channel = {order[ch.joint]: ch for ch in mapping.joints}
         self.imu_bus = None if mapping.imu is None else mapping.imu.bus
         self.buses = frozenset(mapping.buses)
+        if decoder == "fast":
+            _check_fast_layout(self.reply, self.imu)
+            self._imu_fast = {m.frame_id: (kind, m.name, m.length, f"<{len(fields)}h",
+                                           tuple(m.get_signal_by_name(f).scale for f in fields))
+                              for m, kind, fields in self.imu_by_id.values()}
 
     # ------------------------------------------------------------------------------------------ decode
     def decode(self, bus: str, arbitration_id: int, data: bytes) -> DecodedFrame:
-        """The frame's content, joint side; raise :class:`FrameError` for a frame that cannot be used."""
+        """The frame's content, joint side; raise :class:`FrameError` for a frame that cannot be used.
+
+        The ``"fast"`` decoder unpacks the DBC's fixed layout with byte operations (checked against the DBC at
+        construction, and bit-exact against the ``"cantools"`` decoder on every frame in the tests).
+        """
         if bus not in self.buses:
             raise FrameError("unknown_bus", f"frame on bus {bus!r}, which the mapping does not have")
         if arbitration_id == self.mapping.reply_id:
@@ -85,6 +144,10 @@ class CanCodec:
         if len(data) < message.length:
             raise FrameError("truncated", f"{message.name} frame on bus {bus!r} has {len(data)} bytes, expected "
                                           f"{message.length}")
+        if self.decoder == "fast":
+            _, _, length, fmt, scales = self._imu_fast[arbitration_id]
+            raw = struct.unpack_from(fmt, bytes(data[:length]))
+            return DecodedFrame(kind, -1, np.array([r * s for r, s in zip(raw, scales)], dtype=float))
         decoded = message.decode(bytes(data[:message.length]), decode_choices=False)
         return DecodedFrame(kind, -1, np.array([decoded[f] for f in fields], dtype=float))
 
@@ -92,19 +155,18 @@ class CanCodec:
         if len(data) < self.reply.length:
             raise FrameError("truncated", f"motor reply on bus {bus!r} has {len(data)} bytes, expected "
                                           f"{self.reply.length}")
-        raw = self.reply.decode(bytes(data[:self.reply.length]), decode_choices=False, scaling=False)
-        found = self.channels.get((bus, raw["motor_id"]))
+        if self.decoder == "fast":
+            b = data
+            motor_id, p, v, t = b[0], (b[1] << 8) | b[2], (b[3] << 4) | (b[4] >> 4), ((b[4] & 0xF) << 8) | b[5]
+        else:
+            raw = self.reply.decode(bytes(data[:self.reply.length]), decode_choices=False, scaling=False)
+            motor_id, p, v, t = raw["motor_id"], raw["position"], raw["velocity"], raw["torque"]
+        found = self.channels.get((bus, motor_id))
         if found is None:
-            raise FrameError("unknown_motor", f"reply of motor id {raw['motor_id']} on bus {bus!r}, which the "
+            raise FrameError("unknown_motor", f"reply of motor id {motor_id} on bus {bus!r}, which the "
                                               "mapping does not have")
-        index, ch = found
-        model = ch.model
-        motor = [dequantize(raw[f], getattr(model, f), REPLY_BITS[f]) for f in ("position", "velocity", "torque")]
-        q = ch.sign * motor[0] / ch.gear_ratio + ch.offset
-        v = ch.sign * motor[1] / ch.gear_ratio
-        tau = ch.sign * motor[2] * ch.gear_ratio
-        return DecodedFrame(JOINT, index, np.array([q, v, tau], dtype=float))
-
+        index, _, joint_map = found
+        return DecodedFrame(JOINT, index, joint_map.values(p, v, t))
     # ------------------------------------------------------------------------------------------ encode
     def encode_reply(self, index: int, q: float, v: float, tau: float) -> tuple[str, int, bytes]:
         """``(bus, id, payload)`` of the reply of the motor of joint ``index`` (robot order), joint-side values
