@@ -169,6 +169,7 @@ class ContactEKF:
         self._started = False
         self.contact = np.ones(nf, dtype=bool)
         self.airborne = np.zeros(nf, dtype=bool)
+        self._measurement_buffers()
         self.ticks = 0
         self.rejections = 0
 
@@ -268,40 +269,52 @@ class ContactEKF:
         mid, width = 0.5 * (s.contact_on + s.contact_off) * share, 0.25 * (s.contact_on - s.contact_off) * share
         return 1.0 / (1.0 + np.exp(-(forces[:, 2] - mid) / width))
 
+    def _measurement_buffers(self):
+        """The constant parts of the measurement model, built once: Jacobian rows and noise of each group."""
+        s, nv, nf, dim = self.settings, self.nv, self.n_feet, self.dim
+        Hj = np.zeros((self.nj, dim))
+        Hj[:, 6:nv] = np.eye(self.nj)
+        Hg = np.zeros((3, dim))
+        Hg[:, 3:6] = self.R_bi.T
+        swing = []
+        for k in range(nf):
+            Hf = np.zeros((3, dim))
+            Hf[:, nv + 3 * k:nv + 3 * k + 3] = np.eye(3)
+            swing.append(Hf)
+        self._meas = {
+            "Hj": Hj, "rj": np.full(self.nj, s.joint_velocity_noise ** 2), "Hg": Hg, "rg": np.full(3, s.gyro_noise ** 2),
+            "Ha": np.zeros((3, dim)), "ra": np.full(3, s.acc_noise ** 2),
+            "Hs": [np.zeros((3, dim)) for _ in range(nf)], "rs": np.full(3, s.stance_velocity_noise ** 2),
+            "Hf": swing, "rf": np.full(3, s.swing_force_noise ** 2), "zero": np.zeros(3),
+            "stance": [f"stance_{f.frame}" for f in self.contacts.feet],
+            "swing": [f"swing_{f.frame}" for f in self.contacts.feet],
+            "g_base": -GRAVITY, "eye": np.eye(3), "skew_r": skew(self.r_imu),
+        }
+
     def _groups(self, q, Hinv_b, Hinv_JT, v_joints, gyro, acc):
         """Measurement groups ``(name, z, h(x), H, R diagonal)`` at the prior state."""
-        s, nv, nf = self.settings, self.nv, self.n_feet
+        nv, nf, m = self.nv, self.n_feet, self._meas
         x = self.filter.x
         v, w = x[:3], x[3:6]
         Rt = self.R_bi.T
-        groups = []
-        Hj = np.zeros((self.nj, self.dim))
-        Hj[:, 6:nv] = np.eye(self.nj)
-        groups.append(("joint_velocity", v_joints, x[6:nv], Hj, np.full(self.nj, s.joint_velocity_noise ** 2)))
-        Hg = np.zeros((3, self.dim))
-        Hg[:, 3:6] = Rt
-        groups.append(("gyro", gyro, Rt @ w, Hg, np.full(3, s.gyro_noise ** 2)))
+        groups = [("joint_velocity", v_joints, x[6:nv], m["Hj"], m["rj"]), ("gyro", gyro, Rt @ w, m["Hg"], m["rg"])]
         a = Hinv_b + Hinv_JT @ x[nv:]
         r = self.r_imu
         R_wb = pin.Quaternion(q[3:7]).toRotationMatrix()
-        h_acc = Rt @ (a[:3] + _cross(a[3:6], r) + _cross(w, v) + _cross(w, _cross(w, r)) - R_wb.T @ GRAVITY)
-        Ha = np.zeros((3, self.dim))
-        Ha[:, nv:] = Rt @ (Hinv_JT[:3] - skew(r) @ Hinv_JT[3:6])
+        h_acc = Rt @ (a[:3] + _cross(a[3:6], r) + _cross(w, v) + _cross(w, _cross(w, r)) + R_wb.T @ m["g_base"])
+        Ha = m["Ha"]
+        Ha[:, nv:] = Rt @ (Hinv_JT[:3] - m["skew_r"] @ Hinv_JT[3:6])
         Ha[:, :3] = Rt @ skew(w)
-        Ha[:, 3:6] = Rt @ (-skew(v) + np.dot(w, r) * np.eye(3) + np.outer(w, r) - 2 * np.outer(r, w))
-        groups.append(("accelerometer", acc, h_acc, Ha, np.full(3, s.acc_noise ** 2)))
+        Ha[:, 3:6] = Rt @ (-skew(v) + np.dot(w, r) * m["eye"] + np.outer(w, r) - 2 * np.outer(r, w))
+        groups.append(("accelerometer", acc, h_acc, Ha, m["ra"]))
         for k in range(nf):
             if self.contact[k]:
                 J = self.contacts.jacobians[k]
-                Hs = np.zeros((3, self.dim))
+                Hs = m["Hs"][k]
                 Hs[:, :nv] = J
-                groups.append((f"stance_{self.contacts.feet[k].frame}", np.zeros(3), J @ x[:nv], Hs,
-                               np.full(3, s.stance_velocity_noise ** 2)))
+                groups.append((m["stance"][k], m["zero"], J @ x[:nv], Hs, m["rs"]))
             elif self.airborne[k]:  # clearly in the air: no force; near the floor the force stays free
-                Hf = np.zeros((3, self.dim))
-                Hf[:, nv + 3 * k:nv + 3 * k + 3] = np.eye(3)
-                groups.append((f"swing_{self.contacts.feet[k].frame}", np.zeros(3), x[nv + 3 * k:nv + 3 * k + 3],
-                               Hf, np.full(3, s.swing_force_noise ** 2)))
+                groups.append((m["swing"][k], m["zero"], x[nv + 3 * k:nv + 3 * k + 3], m["Hf"][k], m["rf"]))
         return groups
 
     def _update(self, q, Hinv_b, Hinv_JT, v_joints, gyro, acc):
