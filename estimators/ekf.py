@@ -165,6 +165,7 @@ class ContactEKF:
         self._Q = np.diag(np.r_[np.full(nv, s.velocity_process ** 2 * s.dt), np.full(3 * nf, s.force_process ** 2 * s.dt)])
         self._gate = None if s.gate_probability is None else {k: chi2.ppf(s.gate_probability, k) for k in range(1, 64)}
         self.q = robot.neutral()
+        self.R_wb = np.eye(3)  # base to world, set by each tick's IMU quaternion
         self._cached = None  # (Hinv_b, Hinv_JT) of the previous tick, for the predict
         self._started = False
         self.contact = np.ones(nf, dtype=bool)
@@ -181,6 +182,7 @@ class ContactEKF:
             raise EstimationError(f"IMU quaternion {list(quat_wxyz)} is not a rotation")
         R_wi = pin.Quaternion(w / norm, x / norm, y / norm, z / norm).toRotationMatrix()
         R_wb = R_wi @ self.R_bi.T
+        self.R_wb = R_wb
         q = self.q
         q[:3] = 0.0
         q[3:7] = pin.Quaternion(R_wb).coeffs()  # xyzw
@@ -218,15 +220,15 @@ class ContactEKF:
         f = self.filter
         q = self._configuration(q_joints, quat_wxyz)
         if not self._started:
-            self._start(q, v_joints, gyro)
+            self._start(v_joints, gyro)
         else:
             f.F = self._transition()
             f.Q = self._Q
             f.predict()
         factor, Hinv_JT = self._kinematics(q)
         Hinv_b = self._drift(q, f.x[:nv], tau_joints, factor)
-        self._update_contacts(q)
-        rejected, nis, dof = self._update(q, Hinv_b, Hinv_JT, np.asarray(v_joints, float), np.asarray(gyro, float),
+        self._update_contacts()
+        rejected, nis, dof = self._update(Hinv_b, Hinv_JT, np.asarray(v_joints, float), np.asarray(gyro, float),
                                           np.asarray(acc, float))
         self._check_covariance(t)
         self._cached = (self._drift(q, f.x[:nv], tau_joints, factor), Hinv_JT)
@@ -236,7 +238,7 @@ class ContactEKF:
         return EKFOutput(float(t), forces, cov, self.contact.copy(), self._probability(forces), f.x[:nv].copy(),
                          nis, dof, rejected)
 
-    def _start(self, q, v_joints, gyro):
+    def _start(self, v_joints, gyro):
         s, nv, nf = self.settings, self.nv, self.n_feet
         x = np.zeros(self.dim)
         x[3:6] = self.R_bi @ np.asarray(gyro, float)
@@ -253,7 +255,7 @@ class ContactEKF:
         F[:self.nv, self.nv:] = self.settings.dt * Hinv_JT
         return F
 
-    def _update_contacts(self, q):
+    def _update_contacts(self):
         s, nv = self.settings, self.nv
         fz = self.filter.x[nv + 2::3]
         share = self.weight / self.n_feet
@@ -291,7 +293,7 @@ class ContactEKF:
             "g_base": -GRAVITY, "eye": np.eye(3), "skew_r": skew(self.r_imu),
         }
 
-    def _groups(self, q, Hinv_b, Hinv_JT, v_joints, gyro, acc):
+    def _groups(self, Hinv_b, Hinv_JT, v_joints, gyro, acc):
         """Measurement groups ``(name, z, h(x), H, R diagonal)`` at the prior state."""
         nv, nf, m = self.nv, self.n_feet, self._meas
         x = self.filter.x
@@ -300,8 +302,7 @@ class ContactEKF:
         groups = [("joint_velocity", v_joints, x[6:nv], m["Hj"], m["rj"]), ("gyro", gyro, Rt @ w, m["Hg"], m["rg"])]
         a = Hinv_b + Hinv_JT @ x[nv:]
         r = self.r_imu
-        R_wb = pin.Quaternion(q[3:7]).toRotationMatrix()
-        h_acc = Rt @ (a[:3] + _cross(a[3:6], r) + _cross(w, v) + _cross(w, _cross(w, r)) + R_wb.T @ m["g_base"])
+        h_acc = Rt @ (a[:3] + _cross(a[3:6], r) + _cross(w, v) + _cross(w, _cross(w, r)) + self.R_wb.T @ m["g_base"])
         Ha = m["Ha"]
         Ha[:, nv:] = Rt @ (Hinv_JT[:3] - m["skew_r"] @ Hinv_JT[3:6])
         Ha[:, :3] = Rt @ skew(w)
@@ -317,9 +318,9 @@ class ContactEKF:
                 groups.append((m["swing"][k], m["zero"], x[nv + 3 * k:nv + 3 * k + 3], m["Hf"][k], m["rf"]))
         return groups
 
-    def _update(self, q, Hinv_b, Hinv_JT, v_joints, gyro, acc):
+    def _update(self, Hinv_b, Hinv_JT, v_joints, gyro, acc):
         f = self.filter
-        groups = self._groups(q, Hinv_b, Hinv_JT, v_joints, gyro, acc)
+        groups = self._groups(Hinv_b, Hinv_JT, v_joints, gyro, acc)
         z = np.concatenate([g[1] for g in groups])
         hx = np.concatenate([g[2] for g in groups])
         Hm = np.vstack([g[3] for g in groups])

@@ -85,39 +85,29 @@ def to_jsonable(value: Any) -> Any:
     return value
 
 
+def _alternatives(tp) -> tuple:
+    """The members of a union annotation (``X | None``, ``Optional[X]``; typing flattens nested unions), or ``(tp,)``."""
+    if typing.get_origin(tp) in (typing.Union, types.UnionType):
+        return typing.get_args(tp)
+    return (tp,)
+
+
 def _config_type(tp) -> type | None:
     """The Config subclass named by an annotation (``X``, ``X | None``, ``Optional[X]``), else None."""
-    if isinstance(tp, type) and issubclass(tp, Config):
-        return tp
-    if typing.get_origin(tp) in (typing.Union, types.UnionType):
-        for arg in typing.get_args(tp):
-            found = _config_type(arg)
-            if found is not None:
-                return found
-    return None
+    return next((a for a in _alternatives(tp) if isinstance(a, type) and issubclass(a, Config)), None)
 
 
 def _tuple_item_config(tp) -> type | None:
     """The Config subclass of a ``tuple[X, ...]`` annotation's items, else None."""
-    if typing.get_origin(tp) in (typing.Union, types.UnionType):
-        for arg in typing.get_args(tp):
-            found = _tuple_item_config(arg)
-            if found is not None:
-                return found
-        return None
-    if typing.get_origin(tp) is tuple:
-        args = [a for a in typing.get_args(tp) if a is not Ellipsis]
-        if len(args) == 1:
+    for a in _alternatives(tp):
+        args = [x for x in typing.get_args(a) if x is not Ellipsis] if typing.get_origin(a) is tuple else []
+        if len(args) == 1 and _config_type(args[0]) is not None:
             return _config_type(args[0])
     return None
 
 
 def _is_tuple(tp) -> bool:
-    if tp is tuple or typing.get_origin(tp) is tuple:
-        return True
-    if typing.get_origin(tp) in (typing.Union, types.UnionType):
-        return any(_is_tuple(a) for a in typing.get_args(tp))
-    return False
+    return any(a is tuple or typing.get_origin(a) is tuple for a in _alternatives(tp))
 
 
 class Config:
@@ -155,11 +145,10 @@ class Config:
         kwargs = {}
         for name, value in d.items():
             tp = hints.get(name)
-            sub = _config_type(tp)
+            sub, item = _config_type(tp), _tuple_item_config(tp)
             if sub is not None and isinstance(value, Mapping):
                 value = sub.from_dict(value, where=f"{where}.{name}")
-            elif _tuple_item_config(tp) is not None and isinstance(value, (list, tuple)):
-                item = _tuple_item_config(tp)
+            elif item is not None and isinstance(value, (list, tuple)):
                 value = tuple(item.from_dict(v, where=f"{where}.{name}[{i}]") if isinstance(v, Mapping) else v
                               for i, v in enumerate(value))
             elif _is_tuple(tp) and isinstance(value, list):

@@ -20,8 +20,6 @@ from hybrid_felan.models.delan import DeLaNNetwork, DeLaNSettings
 from hybrid_felan.models.export import (
     EVALUATORS,
     NUMPY_ACTIVATIONS,
-    DeLaNEvaluator,
-    FeLaNEvaluator,
     HybridEvaluator,
     export_delan,
     export_felan,

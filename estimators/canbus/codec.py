@@ -116,15 +116,14 @@ class CanCodec:
         self.imu = {name: self.db.get_message_by_name(name) for name in _IMU_FIELDS}
         self.imu_by_id = {m.frame_id: (m, *_IMU_FIELDS[name]) for name, m in self.imu.items()}
         order = {name: i for i, name in enumerate(robot.joint_names)}
-        self.channels = {(ch.bus, ch.motor_id): (order[ch.joint], ch, _JointMap.of(ch)) for ch in mapping.joints}
+        self.channels = {(ch.bus, ch.motor_id): (order[ch.joint], _JointMap.of(ch)) for ch in mapping.joints}
         self.joint_channel = {order[ch.joint]: ch for ch in mapping.joints}
         self.imu_bus = None if mapping.imu is None else mapping.imu.bus
         self.buses = frozenset(mapping.buses)
         if decoder == "fast":
             _check_fast_layout(self.reply, self.imu)
-            self._imu_fast = {m.frame_id: (kind, m.name, m.length, f"<{len(fields)}h",
-                                           tuple(m.get_signal_by_name(f).scale for f in fields))
-                              for m, kind, fields in self.imu_by_id.values()}
+            self._imu_fast = {m.frame_id: (f"<{len(fields)}h", tuple(m.get_signal_by_name(f).scale for f in fields))
+                              for m, _, fields in self.imu_by_id.values()}
 
     # ------------------------------------------------------------------------------------------ decode
     def decode(self, bus: str, arbitration_id: int, data: bytes) -> DecodedFrame:
@@ -145,8 +144,8 @@ class CanCodec:
             raise FrameError("truncated", f"{message.name} frame on bus {bus!r} has {len(data)} bytes, expected "
                                           f"{message.length}")
         if self.decoder == "fast":
-            _, _, length, fmt, scales = self._imu_fast[arbitration_id]
-            raw = struct.unpack_from(fmt, bytes(data[:length]))
+            fmt, scales = self._imu_fast[arbitration_id]
+            raw = struct.unpack_from(fmt, bytes(data[:message.length]))
             return DecodedFrame(kind, -1, np.array([r * s for r, s in zip(raw, scales)], dtype=float))
         decoded = message.decode(bytes(data[:message.length]), decode_choices=False)
         return DecodedFrame(kind, -1, np.array([decoded[f] for f in fields], dtype=float))
@@ -165,7 +164,7 @@ class CanCodec:
         if found is None:
             raise FrameError("unknown_motor", f"reply of motor id {motor_id} on bus {bus!r}, which the "
                                               "mapping does not have")
-        index, _, joint_map = found
+        index, joint_map = found
         return DecodedFrame(JOINT, index, joint_map.values(p, v, t))
     # ------------------------------------------------------------------------------------------ encode
     def encode_reply(self, index: int, q: float, v: float, tau: float) -> tuple[str, int, bytes]:
