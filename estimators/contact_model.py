@@ -17,6 +17,10 @@ from ..errors import RobotModelError
 
 __all__ = ["FootSphere", "foot_spheres", "PointContacts"]
 
+_SKEW_ENTRIES = np.array([1, 2, 3, 5, 6, 7])
+_SKEW_SOURCES = np.array([2, 1, 2, 0, 1, 0])
+_SKEW_SIGNS = np.array([-1.0, 1.0, 1.0, -1.0, -1.0, 1.0])
+
 
 @dataclass(frozen=True)
 class FootSphere:
@@ -73,34 +77,52 @@ def foot_spheres(robot, *, radius: float | None = None) -> tuple[FootSphere, ...
 class PointContacts:
     """World positions and world-aligned point Jacobians of the feet's lowest sphere points at one ``q``.
 
-    Preallocated: :meth:`update` fills ``points`` (n_feet, 3) and ``jacobians`` (n_feet, 3, nv) in place using
-    its own ``pin.Data``. ``J_p = J_lin − [p − o_j]× J_ang`` with ``J`` the joint's world-aligned Jacobian.
+    Preallocated: :meth:`update` fills ``points`` (n_feet, 3) m, ``centers`` (n_feet, 3) m and ``jacobians``
+    (n_feet, 3, nv) in place using its own ``pin.Data``, from one kinematics pass: with ``J`` the WORLD-frame
+    Jacobian of all joints (spatial velocity at the world origin), ``J_p = (J_lin − [p]× J_ang)`` on the columns
+    of the foot's kinematic chain (``support``), zero elsewhere.
+
+    Attributes
+    ----------
+    support : (n_feet, nv) bool
+        The velocity columns that move each foot (base and its chain's joints).
     """
 
     def __init__(self, robot, feet: tuple[FootSphere, ...]):
-        self.model = robot.model
-        self.data = robot.model.createData()
+        model = robot.model
+        self.model = model
+        self.data = model.createData()
         self.feet = feet
-        self.n = len(feet)
-        self.points = np.zeros((self.n, 3))
-        self.centers = np.zeros((self.n, 3))
-        self.jacobians = np.zeros((self.n, 3, robot.nv))
-        self._centers_local = np.array([f.center for f in feet], dtype=float).reshape(self.n, 3)
+        self.n = n = len(feet)
+        self.points = np.zeros((n, 3))
+        self.centers = np.zeros((n, 3))
+        self.jacobians = np.zeros((n, 3, robot.nv))
+        self._centers_local = np.array([f.center for f in feet], dtype=float).reshape(n, 3)
         self._radius = np.array([f.radius for f in feet], dtype=float)
         self._joints = [f.joint for f in feet]
+        self.support = np.zeros((n, robot.nv), dtype=bool)
+        for k, j in enumerate(self._joints):
+            for i in model.supports[j]:
+                joint = model.joints[i]
+                if joint.nv > 0:
+                    self.support[k, joint.idx_v:joint.idx_v + joint.nv] = True
+        self._mask = self.support[:, None, :].astype(float)
+        self._skew = np.zeros((n, 3, 3))
+        self._work = np.zeros((n, 3, robot.nv))
 
     def update(self, q: np.ndarray) -> None:
+        """Fill ``points``, ``centers`` and ``jacobians`` at configuration ``q`` (nq,)."""
         model, data = self.model, self.data
         pin.computeJointJacobians(model, data, q)
+        centers = self.centers
         for k, j in enumerate(self._joints):
-            placement = data.oMi[j]
-            center = placement.act(self._centers_local[k])
-            self.centers[k] = center
-            point = center.copy()
-            point[2] -= self._radius[k]
-            self.points[k] = point
-            J = pin.getJointJacobian(model, data, j, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
-            r = point - placement.translation
-            lin, ang = J[:3], J[3:]
-            # ω × r = −[r]× ω
-            self.jacobians[k] = lin - np.array([[0.0, -r[2], r[1]], [r[2], 0.0, -r[0]], [-r[1], r[0], 0.0]]) @ ang
+            centers[k] = data.oMi[j].act(self._centers_local[k])
+        p = self.points
+        np.copyto(p, centers)
+        p[:, 2] -= self._radius
+        J = data.J  # (6, nv), WORLD frame
+        S = self._skew  # [p]× per foot: entries (0,1) (0,2) (1,0) (1,2) (2,0) (2,1) = −p_z p_y p_z −p_x −p_y p_x
+        S.reshape(self.n, 9)[:, _SKEW_ENTRIES] = p[:, _SKEW_SOURCES] * _SKEW_SIGNS
+        np.matmul(S, J[3:], out=self._work)
+        np.subtract(J[:3], self._work, out=self.jacobians)
+        self.jacobians *= self._mask

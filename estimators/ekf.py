@@ -9,31 +9,49 @@ with the base orientation from the IMU quaternion and the joints from the encode
 velocities, gyro ``R_biᵀω``, accelerometer ``R_biᵀ(ν̇_lin + ω̇×r + ω×v + ω×(ω×r) − R_wbᵀg)`` (``ν̇`` the same
 ``H⁻¹(…)`` at this tick's torques: the local-frame derivative, Pinocchio's convention), zero velocity of stance
 feet, zero force of feet clearly in the air (higher than ``air_height`` above the lowest foot; a foot near the
-floor whose force fell below the contact threshold keeps a free force estimate, so that it can come back). The covariance propagation neglects ``∂(nle + friction)/∂ν`` (the mean
-propagation is exact). filterpy's ``ExtendedKalmanFilter`` does the update (Joseph form); its linear predict is
-replaced by the process above (``predict_x`` and ``F``).
+floor whose force fell below the contact threshold keeps a free force estimate, so that it can come back). The
+covariance propagation neglects ``∂(nle + friction)/∂ν`` (the mean propagation is exact).
+
+filterpy's ``ExtendedKalmanFilter`` carries the state and covariance. Its linear predict is replaced by the
+process above (``predict_x``; ``predict`` forms ``F P Fᵀ + Q`` from the block structure of ``F``), and the
+update is filterpy's Joseph form on the innovation covariance ``S`` that the χ² gate already built
+(``joseph_update``; filterpy's ``update`` would rebuild ``S`` and take a general inverse). Per tick the
+dynamics are asked for ``(H, nle)`` once at the prior velocity (``evaluate(q, v)`` when the model has it, as the
+exported evaluators and ``RobotModel`` do) and for ``nle`` once at the posterior velocity (next tick's drift).
+
+Stale inputs: a joint marked invalid (its CAN frame is old) gives no velocity measurement; its angle is held,
+so its chain is taken as locked (its rows drop out of ``H⁻¹(…)``: zero acceleration, its held torque unused) and
+a weak zero-velocity prior (``stale_velocity_noise``) replaces the measurement. A foot whose chain holds such a
+joint gets neither a stance nor a swing update (its force is a free random walk, seen only through the base;
+its contact state frozen). An invalid IMU gives no gyro or accelerometer update and the orientation stays the
+last valid one. Non-finite values are refused in valid channels and replaced by the last used value in invalid
+ones.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 import pinocchio as pin
-import scipy.linalg
 from filterpy.kalman import ExtendedKalmanFilter
+from scipy.linalg import lapack
 from scipy.stats import chi2
 
 from ..config import Config
 from ..conventions import GRAVITY
 from ..errors import ConfigError, HybridFelanError
+from ..robots.robot_model import RobotModel
 from .contact_model import PointContacts, foot_spheres
 
-__all__ = ["EstimationError", "ContactEKFSettings", "EKFOutput", "ContactEKF", "skew"]
+__all__ = ["EstimationError", "ContactEKFSettings", "EKFOutput", "ContactEKF", "ContactKalmanFilter", "skew"]
+
+_IMU_FIELDS = ((slice(0, 3), "gyro", 3), (slice(3, 6), "acc", 3), (slice(6, 10), "quat_wxyz", 4))
 
 
 class EstimationError(HybridFelanError, RuntimeError):
-    """The filter cannot go on (its covariance lost definiteness, a non-finite input or state)."""
+    """The filter cannot go on (its covariance lost definiteness, a non-finite input or state, a bad input)."""
 
 
 def skew(x: np.ndarray) -> np.ndarray:
@@ -46,35 +64,52 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
+def _quat_matrix(w: float, x: float, y: float, z: float) -> np.ndarray:
+    """(3, 3) rotation of the unit quaternion ``w + xi + yj + zk``."""
+    return np.array([[1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y)],
+                     [2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x)],
+                     [2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)]])
+
+
 @dataclass(frozen=True)
 class ContactEKFSettings(Config):
     """Noise densities and thresholds of :class:`ContactEKF` (SI units).
 
-    ``velocity_process`` (m/s/√s, rad/s/√s) and ``force_process`` (N/√s) are process-noise densities
+    ``velocity_process`` (m/s/√s, rad/s/√s) of the joints, ``base_velocity_process`` of the base twist and
+    ``force_process`` (N/√s) are process-noise densities
     (``Q = σ²·dt``); the ``*_noise`` fields are measurement standard deviations; a foot enters contact when its
     estimated normal force exceeds ``contact_on`` times its share of the weight and leaves below ``contact_off``;
     a foot higher than ``air_height`` above the lowest foot is taken as in the air. An update group whose
-    innovation exceeds the ``gate_probability`` quantile of χ² is rejected (None: no gating).
+    innovation exceeds the ``gate_probability`` quantile of χ² is rejected (None: no gating); a group rejected
+    ``gate_reset`` ticks in a row is taken again (the state, not the sensor, has gone wrong: a gate that kept
+    refusing it would lock the filter out; each reset is counted in ``gate_resets``). The joint encoders are
+    never gated: they measure the state directly, and a rejected encoder group only lets the state run away.
+    ``stale_velocity_noise`` (rad/s) is the standard deviation of the zero-velocity prior that replaces the
+    velocity measurement of a stale (locked) joint; loose, so that the joint's first fresh reading passes the
+    gate.
     """
 
     dt: float = 0.001
     velocity_process: float = 0.5
+    base_velocity_process: float = 0.5
     force_process: float = 5000.0
     joint_velocity_noise: float = 0.02
     gyro_noise: float = 0.005
     acc_noise: float = 0.05
     stance_velocity_noise: float = 0.01
     swing_force_noise: float = 0.5
+    stale_velocity_noise: float = 3.0
     contact_on: float = 0.15
     contact_off: float = 0.05
     air_height: float = 0.03
     gate_probability: float | None = 0.99999
+    gate_reset: int = 20
     initial_velocity_std: float = 0.1
     initial_force_std: float = 50.0
 
     def __post_init__(self):
-        for name in ("dt", "velocity_process", "force_process", "joint_velocity_noise", "gyro_noise",
-                     "acc_noise", "stance_velocity_noise", "swing_force_noise", "air_height",
+        for name in ("dt", "velocity_process", "base_velocity_process", "force_process", "joint_velocity_noise", "gyro_noise",
+                     "acc_noise", "stance_velocity_noise", "swing_force_noise", "stale_velocity_noise", "air_height",
                      "initial_velocity_std", "initial_force_std"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and np.isfinite(value) and value > 0):
@@ -82,6 +117,9 @@ class ContactEKFSettings(Config):
         if not 0 <= self.contact_off < self.contact_on:
             raise ConfigError(f"EKF settings need 0 <= contact_off < contact_on, got {self.contact_off!r}, "
                               f"{self.contact_on!r}")
+        if not (isinstance(self.gate_reset, (int, np.integer)) and not isinstance(self.gate_reset, bool)
+                and self.gate_reset >= 1):
+            raise ConfigError(f"EKF setting gate_reset must be an integer >= 1 (ticks), got {self.gate_reset!r}")
         if self.gate_probability is not None and not 0 < self.gate_probability < 1:
             raise ConfigError(f"gate_probability must be in (0, 1) or None, got {self.gate_probability!r}")
 
@@ -96,9 +134,12 @@ class EKFOutput:
     forces : (n_feet, 3) N, world frame, on each foot at its sphere's lowest point
     force_cov : (n_feet, 3, 3) N²
     contact : (n_feet,) bool; contact_probability : (n_feet,)
-    velocity : (nv,) the estimated generalised velocity
+    velocity : (nv,) the estimated generalised velocity (m/s, rad/s; base twist in the base frame)
     nis : float, normalised innovation squared of the accepted measurements; dof : int, their number
     rejected : tuple of str, measurement groups rejected by the gate this tick
+    valid : bool, every joint and the IMU were fresh this tick (False: a degraded tick)
+    foot_valid : (n_feet,) bool, the foot's chain had no stale joint (False: its force was not measured this
+        tick, a free random walk, and its contact state is the last one)
     """
 
     t: float
@@ -110,18 +151,102 @@ class EKFOutput:
     nis: float
     dof: int
     rejected: tuple[str, ...]
+    valid: bool
+    foot_valid: np.ndarray
 
 
-class _Filter(ExtendedKalmanFilter):
-    """filterpy's EKF with the nonlinear process: ``x⁺ = x + dt·[A(x); 0]`` (A set by the estimator)."""
+class ContactKalmanFilter(ExtendedKalmanFilter):
+    """filterpy's EKF with the nonlinear process ``x⁺ = x + dt·[d + A f; 0]`` and in-place algebra.
 
-    def __init__(self, dim_x: int, dim_z: int, process):
-        super().__init__(dim_x, dim_z)
+    ``drift`` (nv,) ``d = H⁻¹(Sᵀτ − nle − friction)`` and ``coupling`` (nv, n_f) ``A = H⁻¹J_cᵀ`` are set by the
+    estimator before each :meth:`predict`; ``F = [[I, dt·A], [0, I]]``.
+    """
+
+    def __init__(self, dim_x: int, nv: int, dt: float, q_diag: np.ndarray, max_z: int):
+        super().__init__(dim_x, 1)
+        self.nv, self.dt = nv, dt
         self.x = np.zeros(dim_x)
-        self.process = process
+        self.P = np.eye(dim_x)
+        self.Q = np.diag(q_diag)
+        self._q_diag = q_diag
+        self.drift = np.zeros(nv)
+        self.coupling = np.zeros((nv, dim_x - nv))
+        self.F = np.eye(dim_x)
+        self._dtA = np.zeros((nv, dim_x - nv))
+        self._AP = np.zeros((nv, dim_x))
+        self._PA = np.zeros((dim_x, nv))
+        self._T = np.zeros((dim_x, dim_x))
+        self._KH = np.zeros((dim_x, dim_x))
+        self._KRK = np.zeros((dim_x, dim_x))
+        self._flat = {name: np.zeros(size) for name, size in
+                      (("K", dim_x * max_z), ("KR", dim_x * max_z), ("SI", max_z * max_z))}
+        self.x_prior, self.P_prior = self.x.copy(), self.P.copy()
+        self.x_post, self.P_post = self.x.copy(), self.P.copy()
 
     def predict_x(self, u=0):
-        self.x = self.process(self.x)
+        nv = self.nv
+        self.x[:nv] += self.dt * (self.drift + self.coupling @ self.x[nv:])
+
+    def predict(self, u=0):
+        """filterpy's predict, ``P ← F P Fᵀ + Q``, using ``F = I + E`` with ``E`` only in the (ν, f) block."""
+        self.predict_x(u)
+        nv, P = self.nv, self.P
+        dtA = np.multiply(self.dt, self.coupling, out=self._dtA)
+        self.F[:nv, nv:] = dtA
+        P[:nv] += np.dot(dtA, P[nv:], out=self._AP)  # F P
+        P[:, :nv] += np.dot(P[:, nv:], dtA.T, out=self._PA)  # (F P) Fᵀ
+        P.reshape(-1)[::P.shape[0] + 1] += self._q_diag
+        np.copyto(self.x_prior, self.x)
+        np.copyto(self.P_prior, P)
+
+    def joseph_update(self, Hm: np.ndarray, y: np.ndarray, r: np.ndarray, PHT: np.ndarray, S: np.ndarray,
+                      factor: np.ndarray | None = None):
+        """filterpy's update with the innovation ``y = z − h(x)`` (m,), ``H`` (m, dim_x), ``R = diag(r)`` and the
+        already formed ``PHT = P Hᵀ`` and ``S = H P Hᵀ + R``: ``K = P Hᵀ S⁻¹``, ``x ← x + K y``,
+        ``P ← (I − K H) P (I − K H)ᵀ + K R Kᵀ`` (Joseph form). ``S⁻¹`` from the Cholesky factor of ``S``
+        (``factor``: the upper one, ``S = UᵀU``, lower triangle zero, when already computed; it is overwritten).
+
+        Raises
+        ------
+        EstimationError
+            ``S`` is not positive definite.
+        """
+        m, n = len(y), self.dim_x
+        c, info = (factor, 0) if factor is not None else lapack.dpotrf(S, lower=False, clean=True)
+        if info == 0:
+            c, info = lapack.dpotri(c, lower=False, overwrite_c=True)
+        if info != 0:
+            raise EstimationError(f"the innovation covariance of {m} measurements is not positive definite")
+        SI = np.add(c, c.T, out=self._flat["SI"][:m * m].reshape(m, m))
+        SI.reshape(-1)[::m + 1] *= 0.5  # c is upper triangular: c + cᵀ doubles the diagonal
+        K = np.dot(PHT, SI, out=self._flat["K"][:n * m].reshape(n, m))
+        self.x += K @ y
+        I_KH = np.subtract(self._I, np.dot(K, Hm, out=self._KH), out=self._KH)
+        np.dot(I_KH, self.P, out=self._T)
+        np.dot(self._T, I_KH.T, out=self.P)
+        KR = np.multiply(K, r, out=self._flat["KR"][:n * m].reshape(n, m))
+        self.P += np.dot(KR, K.T, out=self._KRK)
+        self.y, self.S, self.SI, self.K = y, S, SI, K
+        self.dim_z = m
+        np.copyto(self.x_post, self.x)
+        np.copyto(self.P_post, self.P)
+
+
+@dataclass(frozen=True)
+class _Layout:
+    """The measured rows of one pattern (which joints, IMU, stance and swing feet), in stack order.
+
+    The joint-velocity group takes the first ``n_joint`` rows, 3-row groups (``names``) follow, then the stale
+    joints' zero-velocity prior (never gated); ``blocks`` is a zero (3g, 3g) work matrix whose diagonal 3×3
+    blocks (``block_mask``) receive the 3-row groups' blocks of ``S``.
+    """
+
+    rows: np.ndarray  # (m,) indices into the full measurement stack
+    r: np.ndarray  # (m,) noise variances
+    n_joint: int
+    names: tuple[str, ...]
+    blocks: np.ndarray
+    block_mask: np.ndarray
 
 
 class ContactEKF:
@@ -130,7 +255,8 @@ class ContactEKF:
     Parameters
     ----------
     dynamics : Dynamics
-        The model (``RobotModel`` — the CAD prior —, a fitted model's view, an exported evaluator).
+        The model (``RobotModel`` — the CAD prior —, a fitted model's view, an exported evaluator). When it has
+        ``evaluate(q, v) -> (H, nle)`` that one call serves each tick's prior.
     robot : RobotModel
         Kinematics: contact frames, foot spheres (collision geometry), the IMU frame.
     imu_frame : str
@@ -138,6 +264,11 @@ class ContactEKF:
     settings : ContactEKFSettings, optional
     foot_radius : float, optional
         Spheres of this radius at the contact frames instead of the URDF's collision spheres.
+
+    Raises
+    ------
+    ConfigError
+        A fixed-base robot, a dynamics model of another size, an IMU frame off the base body.
     """
 
     def __init__(self, dynamics, robot, *, imu_frame: str, settings: ContactEKFSettings | None = None,
@@ -152,118 +283,211 @@ class ContactEKF:
         self.contacts = PointContacts(robot, foot_spheres(robot, radius=foot_radius))
         self.n_feet = nf = self.contacts.n
         self.nv = nv = robot.nv
-        self.nj = robot.n_actuated
+        self.nj = nj = robot.n_actuated
         self.dim = nv + 3 * nf
         frame = robot.model.frames[robot.frame_id(imu_frame)]
         if frame.parentJoint != 1:
             raise ConfigError(f"IMU frame {imu_frame!r} is not on the base body of {robot.name}")
         self.R_bi = np.array(frame.placement.rotation)
         self.r_imu = np.array(frame.placement.translation)
+        self._q_bi = _matrix_quat(self.R_bi)
         self.weight = robot.total_mass * abs(GRAVITY[2])
-        self.filter = _Filter(self.dim, 1, self._process)
-        self._I = np.eye(self.dim)
-        self._Q = np.diag(np.r_[np.full(nv, s.velocity_process ** 2 * s.dt), np.full(3 * nf, s.force_process ** 2 * s.dt)])
-        self._gate = None if s.gate_probability is None else {k: chi2.ppf(s.gate_probability, k) for k in range(1, 64)}
+        evaluate = getattr(dynamics, "evaluate", None)
+        self._evaluate = evaluate if callable(evaluate) else (
+            lambda q, v: (dynamics.mass_matrix(q), dynamics.nonlinear_effects(q, v)))
+        # RobotModel.friction is zero by definition (the CAD model knows none): not asked for twice a tick
+        self._frictionless = getattr(type(dynamics), "friction", None) is RobotModel.friction
+        self.joint_names = robot.joint_names
+        self._foot_joints = self.contacts.support[:, nv - nj:]  # (n_feet, nj): the joints of each foot's chain
+        self._measurement_buffers()
+        q_diag = np.r_[np.full(6, s.base_velocity_process ** 2 * s.dt), np.full(nv - 6, s.velocity_process ** 2 * s.dt),
+                       np.full(3 * nf, s.force_process ** 2 * s.dt)]
+        self.filter = ContactKalmanFilter(self.dim, nv, s.dt, q_diag, len(self._z))
+        self._gate = None if s.gate_probability is None else chi2.ppf(s.gate_probability, np.arange(nj + 4))
         self.q = robot.neutral()
-        self.R_wb = np.eye(3)  # base to world, set by each tick's IMU quaternion
-        self._cached = None  # (Hinv_b, Hinv_JT) of the previous tick, for the predict
+        self.R_wb = np.eye(3)  # base to world, set by each valid tick's IMU quaternion
+        self._joints_in = np.zeros((3, nj))  # this tick's q, v, tau (rad, rad/s, N·m)
+        self._joints_last = np.zeros((3, nj))
+        self._joints_last[0] = self.q[7:]
+        self._imu_in = np.zeros(10)  # gyro, acc, quaternion wxyz
+        self._all_valid = np.ones(nj, dtype=bool)
         self._started = False
         self.contact = np.ones(nf, dtype=bool)
         self.airborne = np.zeros(nf, dtype=bool)
-        self._measurement_buffers()
         self.ticks = 0
         self.rejections = 0
+        self.gate_resets = 0
+        self._rejected_run: dict[str, int] = {}  # group -> consecutive rejected ticks
+
+    # ------------------------------------------------------------------------------------------ inputs
+    def _joint_inputs(self, t, q_joints, v_joints, tau_joints, joint_valid) -> np.ndarray:
+        """Copy the joint channels into ``_joints_in`` (3, nj); returns the (nj,) bool validity."""
+        nj, buf = self.nj, self._joints_in
+        for row, (name, value) in enumerate((("q_joints", q_joints), ("v_joints", v_joints),
+                                             ("tau_joints", tau_joints))):
+            value = np.asarray(value, dtype=float)
+            if value.shape != (nj,):
+                raise EstimationError(f"{name} must have shape ({nj},) (the robot's actuated joints), got "
+                                      f"{value.shape}")
+            buf[row] = value
+        if joint_valid is None:
+            valid = self._all_valid
+        else:
+            valid = np.asarray(joint_valid)
+            if valid.shape != (nj,) or valid.dtype != bool:
+                raise EstimationError(f"joint_valid must be a ({nj},) bool array, got {valid.dtype} "
+                                      f"{valid.shape}")
+            if valid.all():
+                valid = self._all_valid
+        flat = buf.reshape(-1)
+        if not math.isfinite(flat @ flat):  # finite iff every entry is (for |values| < 1e150)
+            finite = np.isfinite(buf)
+            bad = ~finite & valid
+            if bad.any():
+                row, j = (int(i[0]) for i in np.nonzero(bad))
+                channel = ("q_joints", "v_joints", "tau_joints")[row]
+                raise EstimationError(f"{channel}[{j}] ({self.joint_names[j]}) is {buf[row, j]} at t={t:.4f} s, "
+                                      "and joint_valid marks the joint valid")
+            np.copyto(buf, self._joints_last, where=~finite)  # before a joint's first frame: the last value
+        np.copyto(self._joints_last, buf)
+        return valid
+
+    def _imu_inputs(self, t, gyro, acc, quat_wxyz) -> None:
+        """Copy the IMU channels into ``_imu_in`` and set the base orientation (``R_wb``, ``q[3:7]``)."""
+        buf = self._imu_in
+        for (sl, name, n), value in zip(_IMU_FIELDS, (gyro, acc, quat_wxyz)):
+            value = np.asarray(value, dtype=float)
+            if value.shape != (n,):
+                raise EstimationError(f"{name} must have shape ({n},), got {value.shape}")
+            buf[sl] = value
+        if not math.isfinite(buf @ buf):  # finite iff every entry is (for |values| < 1e150)
+            names = [name for sl, name, _ in _IMU_FIELDS if not np.isfinite(buf[sl]).all()]
+            if names:
+                raise EstimationError(f"IMU {', '.join(names)} not finite at t={t:.4f} s, and imu_valid marks the "
+                                      "IMU valid")
+        w, x, y, z = buf[6:].tolist()
+        norm = math.sqrt(w * w + x * x + y * y + z * z)
+        if not 0.5 < norm < 2.0:
+            raise EstimationError(f"IMU quaternion {buf[6:].tolist()} at t={t:.4f} s is not a rotation")
+        w, x, y, z = w / norm, x / norm, y / norm, z / norm
+        if self._q_bi is not None:  # q_wb = q_wi ⊗ q_biᶜ
+            bw, bx, by, bz = self._q_bi
+            w, x, y, z = (w * bw + x * bx + y * by + z * bz, -w * bx + x * bw - y * bz + z * by,
+                          -w * by + x * bz + y * bw - z * bx, -w * bz - x * by + y * bx + z * bw)
+        self.R_wb = _quat_matrix(w, x, y, z)
+        self.q[3:7] = x, y, z, w
 
     # ------------------------------------------------------------------------------------------ model
-    def _configuration(self, q_joints, quat_wxyz) -> np.ndarray:
-        w, x, y, z = (float(c) for c in quat_wxyz)
-        norm = np.sqrt(w * w + x * x + y * y + z * z)
-        if not np.isfinite(norm) or norm < 0.5:
-            raise EstimationError(f"IMU quaternion {list(quat_wxyz)} is not a rotation")
-        R_wi = pin.Quaternion(w / norm, x / norm, y / norm, z / norm).toRotationMatrix()
-        R_wb = R_wi @ self.R_bi.T
-        self.R_wb = R_wb
-        q = self.q
-        q[:3] = 0.0
-        q[3:7] = pin.Quaternion(R_wb).coeffs()  # xyzw
-        q[7:] = q_joints
-        return q
+    def _factor(self, H, t) -> np.ndarray:
+        c, info = lapack.dpotrf(H, lower=False, clean=False)
+        if info != 0:
+            raise EstimationError(f"the dynamics model's mass matrix is not positive definite at t={t:.4f} s")
+        return c
 
-    def _kinematics(self, q):
-        """Cholesky factor of ``H(q)`` and ``H⁻¹J_cᵀ`` (nv, 3·n_feet) at this tick's configuration."""
-        factor = scipy.linalg.cho_factor(self.dynamics.mass_matrix(q), check_finite=False)
-        self.contacts.update(q)
-        JT = self.contacts.jacobians.reshape(3 * self.n_feet, self.nv).T
-        return factor, scipy.linalg.cho_solve(factor, JT, check_finite=False)
-
-    def _drift(self, q, v, tau_joints, factor):
-        """``H⁻¹b`` with ``b = Sᵀτ − nle(q, ν) − friction(ν)``."""
-        d = self.dynamics
-        b = -(d.nonlinear_effects(q, v) + d.friction(v))
-        b[6:] += tau_joints
-        return scipy.linalg.cho_solve(factor, b, check_finite=False)
-
-    def _process(self, x):
-        Hinv_b, Hinv_JT = self._cached
-        out = x.copy()
-        out[:self.nv] += self.settings.dt * (Hinv_b + Hinv_JT @ x[self.nv:])
+    @staticmethod
+    def _solve(c, rhs, free):
+        """``H⁻¹ rhs`` from the Cholesky factor ``c``; with ``free`` (nv,) bool, of ``H`` on the free rows only
+        (the stale joints locked: zero rows)."""
+        if free is None:
+            return lapack.dpotrs(c, rhs, lower=False)[0]
+        out = np.zeros(rhs.shape)
+        out[free] = lapack.dpotrs(c, rhs[free], lower=False)[0]
         return out
 
+    def _drift(self, c, effects, tau_joints, free) -> np.ndarray:
+        """``H⁻¹b`` (nv,) with ``b = Sᵀτ − effects`` (``effects = nle(q, ν) + friction(ν)``)."""
+        b = np.negative(effects, out=self._b)
+        b[self.nv - self.nj:] += tau_joints
+        return self._solve(c, b, free)
+
     # ------------------------------------------------------------------------------------------ step
-    def step(self, t: float, q_joints, v_joints, tau_joints, gyro, acc, quat_wxyz) -> EKFOutput:
+    def step(self, t: float, q_joints, v_joints, tau_joints, gyro, acc, quat_wxyz, *,
+             joint_valid=None, imu_valid: bool = True) -> EKFOutput:
         """One tick: predict with the previous tick's torques, update with this tick's measurements.
 
-        Parameters are joint side (robot order, rad, rad/s, N·m) and IMU frame (rad/s, m/s², ``[w, x, y, z]``
-        IMU to world).
-        """
-        nv, nf = self.nv, self.n_feet
-        f = self.filter
-        q = self._configuration(q_joints, quat_wxyz)
-        if not self._started:
-            self._start(v_joints, gyro)
-        else:
-            f.F = self._transition()
-            f.Q = self._Q
-            f.predict()
-        factor, Hinv_JT = self._kinematics(q)
-        Hinv_b = self._drift(q, f.x[:nv], tau_joints, factor)
-        self._update_contacts()
-        rejected, nis, dof = self._update(Hinv_b, Hinv_JT, np.asarray(v_joints, float), np.asarray(gyro, float),
-                                          np.asarray(acc, float))
-        self._check_covariance(t)
-        self._cached = (self._drift(q, f.x[:nv], tau_joints, factor), Hinv_JT)
-        self.ticks += 1
-        forces = f.x[nv:].reshape(nf, 3).copy()
-        cov = np.stack([f.P[nv + 3 * k:nv + 3 * k + 3, nv + 3 * k:nv + 3 * k + 3] for k in range(nf)])
-        return EKFOutput(float(t), forces, cov, self.contact.copy(), self._probability(forces), f.x[:nv].copy(),
-                         nis, dof, rejected)
+        Parameters
+        ----------
+        t : float, s
+        q_joints, v_joints, tau_joints : (n_act,) rad, rad/s, N·m, robot order
+        gyro, acc : (3,) rad/s, m/s², IMU frame; quat_wxyz : (4,) IMU to world ``[w, x, y, z]``
+        joint_valid : (n_act,) bool, optional
+            False: the joint's values are stale (its bus dropped out: the last received ones, NaN before the
+            first); default all True.
+        imu_valid : bool
+            False: the IMU values are stale (ignored; the orientation stays the last valid one).
 
-    def _start(self, v_joints, gyro):
+        Raises
+        ------
+        EstimationError
+            A non-finite value in a valid channel, an input of the wrong shape, a quaternion that is no
+            rotation, or the filter lost positive definiteness.
+        """
+        t = float(t)
+        nv, nf, dyn = self.nv, self.n_feet, self.dynamics
+        joint_valid = self._joint_inputs(t, q_joints, v_joints, tau_joints, joint_valid)
+        imu_valid = bool(imu_valid)
+        if imu_valid:
+            self._imu_inputs(t, gyro, acc, quat_wxyz)
+        qj, vj, tau = self._joints_in
+        q = self.q
+        q[7:] = qj
+        f = self.filter
+        if not self._started:
+            self._start(vj, imu_valid)
+        else:
+            f.predict()
+        x = f.x
+        v = x[:nv]
+        H, nle = self._evaluate(q, v)
+        free = None if joint_valid is self._all_valid else np.r_[np.ones(nv - self.nj, dtype=bool), joint_valid]
+        c = self._factor(H if free is None else H[np.ix_(free, free)], t)
+        self.contacts.update(q)
+        JT = self.contacts.jacobians.reshape(3 * nf, nv).T
+        Hinv_JT = self._solve(c, JT, free)
+        Hinv_b = self._drift(c, nle if self._frictionless else nle + dyn.friction(v), tau, free)
+        stale = None if free is None else (self._foot_joints & ~joint_valid).any(axis=1)
+        self._update_contacts(stale)
+        rejected, nis, dof = self._update(Hinv_b, Hinv_JT, vj, joint_valid, imu_valid, stale)
+        self._check_covariance(t)
+        v = x[:nv]
+        effects = dyn.nonlinear_effects(q, v)
+        f.drift = self._drift(c, effects if self._frictionless else effects + dyn.friction(v), tau, free)
+        f.coupling = Hinv_JT
+        self.ticks += 1
+        forces = x[nv:].reshape(nf, 3).copy()
+        cov = f.P[nv:, nv:].reshape(nf, 3, nf, 3).diagonal(axis1=0, axis2=2).transpose(2, 0, 1).copy()
+        foot_valid = np.ones(nf, dtype=bool) if stale is None else ~stale
+        return EKFOutput(t, forces, cov, self.contact.copy(), self._probability(forces), x[:nv].copy(), nis, dof,
+                         rejected, imu_valid and (stale is None or bool(joint_valid.all())), foot_valid)
+
+    def _start(self, v_joints, imu_valid):
         s, nv, nf = self.settings, self.nv, self.n_feet
-        x = np.zeros(self.dim)
-        x[3:6] = self.R_bi @ np.asarray(gyro, float)
-        x[6:nv] = v_joints
+        x = self.filter.x
+        x[:] = 0.0
+        if imu_valid:
+            x[3:6] = self.R_bi @ self._imu_in[:3]
+        x[nv - self.nj:nv] = v_joints
         x[nv + 2::3] = self.weight / nf
-        self.filter.x = x
-        self.filter.P = np.diag(np.r_[np.full(nv, s.initial_velocity_std ** 2),
-                                      np.full(3 * nf, s.initial_force_std ** 2)])
+        P = self.filter.P
+        P[:] = 0.0
+        P.reshape(-1)[::self.dim + 1] = np.r_[np.full(nv, s.initial_velocity_std ** 2),
+                                              np.full(3 * nf, s.initial_force_std ** 2)]
         self._started = True
 
-    def _transition(self) -> np.ndarray:
-        _, Hinv_JT = self._cached
-        F = self._I.copy()
-        F[:self.nv, self.nv:] = self.settings.dt * Hinv_JT
-        return F
-
-    def _update_contacts(self):
+    def _update_contacts(self, stale):
         s, nv = self.settings, self.nv
         fz = self.filter.x[nv + 2::3]
         share = self.weight / self.n_feet
         on = fz > s.contact_on * share
         off = fz < s.contact_off * share
         heights = self.contacts.points[:, 2]
-        self.airborne = heights - heights.min() > s.air_height
-        self.contact = np.where(on & ~self.airborne, True, np.where(off | self.airborne, False, self.contact))
+        airborne = heights - heights.min() > s.air_height
+        # on: in contact unless in the air; off or in the air: not in contact; in between: unchanged
+        contact = (on & ~airborne) | (self.contact & ~(off | airborne))
+        if stale is not None:  # a foot on a stale chain keeps its last state
+            airborne = np.where(stale, self.airborne, airborne)
+            contact = np.where(stale, self.contact, contact)
+        self.airborne, self.contact = airborne, contact
 
     def _probability(self, forces) -> np.ndarray:
         share = self.weight / self.n_feet
@@ -271,90 +495,212 @@ class ContactEKF:
         mid, width = 0.5 * (s.contact_on + s.contact_off) * share, 0.25 * (s.contact_on - s.contact_off) * share
         return 1.0 / (1.0 + np.exp(-(forces[:, 2] - mid) / width))
 
+    # ------------------------------------------------------------------------------------------ measurements
     def _measurement_buffers(self):
-        """The constant parts of the measurement model, built once: Jacobian rows and noise of each group."""
-        s, nv, nf, dim = self.settings, self.nv, self.n_feet, self.dim
-        Hj = np.zeros((self.nj, dim))
-        Hj[:, 6:nv] = np.eye(self.nj)
-        Hg = np.zeros((3, dim))
-        Hg[:, 3:6] = self.R_bi.T
-        swing = []
+        """The full measurement stack, built once: rows ``[joint velocities (nj), gyro (3), accelerometer (3),
+        per foot: stance velocity (3), swing force (3), stale joints' zero velocity (nj)]``; constant Jacobian
+        rows, measured values and noises filled here."""
+        s, nv, nf, nj, dim = self.settings, self.nv, self.n_feet, self.nj, self.dim
+        n = nj + 6 + 6 * nf + nj
+        self._H = np.zeros((n, dim))
+        self._z = np.zeros(n)
+        self._hx = np.zeros(n)
+        self._y = np.zeros(n)
+        self._r = np.zeros(n)
+        self._H[:nj, nv - nj:nv] = np.eye(nj)
+        self._r[:nj] = s.joint_velocity_noise ** 2
+        self._H[nj:nj + 3, 3:6] = self.R_bi.T
+        self._r[nj:nj + 3] = s.gyro_noise ** 2
+        self._r[nj + 3:nj + 6] = s.acc_noise ** 2
+        feet = self._H[nj + 6:nj + 6 + 6 * nf].reshape(nf, 6, dim)
         for k in range(nf):
-            Hf = np.zeros((3, dim))
-            Hf[:, nv + 3 * k:nv + 3 * k + 3] = np.eye(3)
-            swing.append(Hf)
-        self._meas = {
-            "Hj": Hj, "rj": np.full(self.nj, s.joint_velocity_noise ** 2), "Hg": Hg, "rg": np.full(3, s.gyro_noise ** 2),
-            "Ha": np.zeros((3, dim)), "ra": np.full(3, s.acc_noise ** 2),
-            "Hs": [np.zeros((3, dim)) for _ in range(nf)], "rs": np.full(3, s.stance_velocity_noise ** 2),
-            "Hf": swing, "rf": np.full(3, s.swing_force_noise ** 2), "zero": np.zeros(3),
-            "stance": [f"stance_{f.frame}" for f in self.contacts.feet],
-            "swing": [f"swing_{f.frame}" for f in self.contacts.feet],
-            "g_base": -GRAVITY, "eye": np.eye(3), "skew_r": skew(self.r_imu),
-        }
+            feet[k, 3:, nv + 3 * k:nv + 3 * k + 3] = np.eye(3)
+        self._r[nj + 6:n - nj].reshape(nf, 6)[:, :3] = s.stance_velocity_noise ** 2
+        self._r[nj + 6:n - nj].reshape(nf, 6)[:, 3:] = s.swing_force_noise ** 2
+        self._H[n - nj:, nv - nj:nv] = np.eye(nj)
+        self._r[n - nj:] = s.stale_velocity_noise ** 2
+        self._feet_H = feet  # views of the stack
+        self._feet_hx = self._hx[nj + 6:n - nj].reshape(nf, 6)
+        self._layouts: dict[tuple, _Layout] = {}
+        Rt = self.R_bi.T
+        self._acc_map = np.hstack([Rt, -Rt @ skew(self.r_imu)])  # R_biᵀ(a_lin + a_ang × r) = M a[:6]
+        self._g = abs(GRAVITY[2])
+        self._Rt = None if self._q_bi is None else Rt
+        self._r_list = self.r_imu.tolist()
+        self._b = np.zeros(nv)
+        self._PHT = np.zeros(dim * n)
+        self._S = np.zeros(n * n)
+        self._Hm = np.zeros(n * dim)
+        self._ym = np.zeros(n)
 
-    def _groups(self, Hinv_b, Hinv_JT, v_joints, gyro, acc):
-        """Measurement groups ``(name, z, h(x), H, R diagonal)`` at the prior state."""
-        nv, nf, m = self.nv, self.n_feet, self._meas
+    def _layout(self, joint_valid, imu_valid, stance, swing) -> _Layout:
+        """The rows measured with these joints, IMU and stance / swing feet (cached per pattern)."""
+        key = (joint_valid.tobytes(), imu_valid, stance.tobytes(), swing.tobytes())
+        layout = self._layouts.get(key)
+        if layout is not None:
+            return layout
+        if len(self._layouts) > 512:
+            self._layouts.clear()
+        nj, nf = self.nj, self.n_feet
+        active = np.zeros(len(self._z), dtype=bool)
+        active[:nj] = joint_valid
+        active[nj:nj + 6] = imu_valid
+        feet = active[nj + 6:nj + 6 + 6 * nf].reshape(nf, 2, 3)
+        feet[:, 0] = stance[:, None]
+        feet[:, 1] = swing[:, None]
+        active[nj + 6 + 6 * nf:] = ~joint_valid
+        rows = np.flatnonzero(active)
+        n_joint = int(np.count_nonzero(rows < nj))
+        n_prior = int(np.count_nonzero(~joint_valid))
+        names = []
+        for row in rows[n_joint:len(rows) - n_prior:3].tolist():
+            if row == nj:
+                names.append("gyro")
+            elif row == nj + 3:
+                names.append("accelerometer")
+            else:
+                k, kind = divmod(row - nj - 6, 6)
+                names.append(f"{'stance' if kind == 0 else 'swing'}_{self.contacts.feet[k].frame}")
+        g = len(names)
+        mask = np.kron(np.eye(g, dtype=bool), np.ones((3, 3), dtype=bool))
+        layout = self._layouts[key] = _Layout(rows, self._r[rows], n_joint, tuple(names), np.zeros((3 * g, 3 * g)),
+                                              mask)
+        return layout
+
+    def _fill(self, Hinv_b, Hinv_JT, v_joints, joint_valid, imu_valid):
+        """This tick's rows of the full stack: ``z − h(x)`` into ``_y`` and the state-dependent Jacobian rows."""
+        nv, nj = self.nv, self.nj
         x = self.filter.x
         v, w = x[:3], x[3:6]
-        Rt = self.R_bi.T
-        groups = [("joint_velocity", v_joints, x[6:nv], m["Hj"], m["rj"]), ("gyro", gyro, Rt @ w, m["Hg"], m["rg"])]
-        a = Hinv_b + Hinv_JT @ x[nv:]
-        r = self.r_imu
-        h_acc = Rt @ (a[:3] + _cross(a[3:6], r) + _cross(w, v) + _cross(w, _cross(w, r)) + self.R_wb.T @ m["g_base"])
-        Ha = m["Ha"]
-        Ha[:, nv:] = Rt @ (Hinv_JT[:3] - m["skew_r"] @ Hinv_JT[3:6])
-        Ha[:, :3] = Rt @ skew(w)
-        Ha[:, 3:6] = Rt @ (-skew(v) + np.dot(w, r) * m["eye"] + np.outer(w, r) - 2 * np.outer(r, w))
-        groups.append(("accelerometer", acc, h_acc, Ha, m["ra"]))
-        for k in range(nf):
-            if self.contact[k]:
-                J = self.contacts.jacobians[k]
-                Hs = m["Hs"][k]
-                Hs[:, :nv] = J
-                groups.append((m["stance"][k], m["zero"], J @ x[:nv], Hs, m["rs"]))
-            elif self.airborne[k]:  # clearly in the air: no force; near the floor the force stays free
-                groups.append((m["swing"][k], m["zero"], x[nv + 3 * k:nv + 3 * k + 3], m["Hf"][k], m["rf"]))
-        return groups
+        Hm, z, hx = self._H, self._z, self._hx
+        z[:nj] = v_joints
+        hx[:nj] = x[nv - nj:nv]
+        if joint_valid is not self._all_valid:
+            hx[len(hx) - nj:] = x[nv - nj:nv]  # the stale joints' zero-velocity prior
+        if imu_valid:
+            Rt = self._Rt  # None: the IMU axes are the base's
+            z[nj:nj + 6] = self._imu_in[:6]
+            hx[nj:nj + 3] = w if Rt is None else Rt @ w
+            a6 = Hinv_b[:6] + Hinv_JT[:6] @ x[nv:]
+            local, Ha6 = self._acc_terms(v.tolist(), w.tolist())
+            hx[nj + 3:nj + 6] = self._acc_map @ a6 + (local if Rt is None else Rt @ local)
+            Ha = Hm[nj + 3:nj + 6]
+            Ha[:, nv:] = self._acc_map @ Hinv_JT[:6]
+            Ha[:, :6] = Ha6 if Rt is None else Rt @ Ha6
+        J = self.contacts.jacobians
+        self._feet_H[:, :3, :nv] = J
+        self._feet_hx[:, :3] = J @ x[:nv]
+        self._feet_hx[:, 3:] = x[nv:].reshape(-1, 3)
+        np.subtract(z, hx, out=self._y)
 
-    def _update(self, Hinv_b, Hinv_JT, v_joints, gyro, acc):
-        f = self.filter
-        groups = self._groups(Hinv_b, Hinv_JT, v_joints, gyro, acc)
-        z = np.concatenate([g[1] for g in groups])
-        hx = np.concatenate([g[2] for g in groups])
-        Hm = np.vstack([g[3] for g in groups])
-        r = np.concatenate([g[4] for g in groups])
-        rejected = []
-        if self._gate is not None:  # each group's NIS from its block of the stacked innovation covariance
-            S = Hm @ f.P @ Hm.T
-            S[np.diag_indices_from(S)] += r
-            y = z - hx
-            keep = np.ones(len(z), dtype=bool)
-            start = 0
-            for name, zg, *_ in groups:
-                sl = slice(start, start + len(zg))
-                start = sl.stop
-                if y[sl] @ np.linalg.solve(S[sl, sl], y[sl]) > self._gate[len(zg)]:
-                    rejected.append(name)
-                    keep[sl] = False
-            self.rejections += len(rejected)
-            if not keep.any():
-                return tuple(rejected), 0.0, 0
-            if rejected:
-                z, hx, Hm, r = z[keep], hx[keep], Hm[keep], r[keep]
-        f.dim_z = len(z)
-        f.update(z, lambda _x: Hm, lambda _x: hx, R=np.diag(r))
-        nis = float(f.y @ f.SI @ f.y)
-        return tuple(rejected), nis, len(z)
+    def _acc_terms(self, v, w):
+        """The base-frame accelerometer terms that ``ν̇`` does not carry, ``ω×v + ω×(ω×r) − R_wbᵀg`` (3,), and
+        their Jacobian (3, 6) in ``(v, ω)``: ``[[ω]×, −[v]× + (ω·r)I + ω rᵀ − 2 r ωᵀ]`` (lists of floats in)."""
+        r0, r1, r2 = self._r_list
+        v0, v1, v2 = v
+        w0, w1, w2 = w
+        c0, c1, c2 = w1 * r2 - w2 * r1, w2 * r0 - w0 * r2, w0 * r1 - w1 * r0  # ω × r
+        g0, g1, g2 = (self._g * self.R_wb[2]).tolist()
+        local = np.array([w1 * v2 - w2 * v1 + w1 * c2 - w2 * c1 + g0,
+                          w2 * v0 - w0 * v2 + w2 * c0 - w0 * c2 + g1,
+                          w0 * v1 - w1 * v0 + w0 * c1 - w1 * c0 + g2])
+        wr = w0 * r0 + w1 * r1 + w2 * r2
+        J = np.array([[0.0, -w2, w1, wr + w0 * r0 - 2.0 * r0 * w0, v2 + w0 * r1 - 2.0 * r0 * w1,
+                       -v1 + w0 * r2 - 2.0 * r0 * w2],
+                      [w2, 0.0, -w0, -v2 + w1 * r0 - 2.0 * r1 * w0, wr + w1 * r1 - 2.0 * r1 * w1,
+                       v0 + w1 * r2 - 2.0 * r1 * w2],
+                      [-w1, w0, 0.0, v1 + w2 * r0 - 2.0 * r2 * w0, -v0 + w2 * r1 - 2.0 * r2 * w1,
+                       wr + w2 * r2 - 2.0 * r2 * w2]])
+        return local, J
+
+    def _update(self, Hinv_b, Hinv_JT, v_joints, joint_valid, imu_valid, stale):
+        """Measure, gate each group on its block of the stacked ``S``, update; returns (rejected, nis, dof)."""
+        f, dim = self.filter, self.dim
+        self._fill(Hinv_b, Hinv_JT, v_joints, joint_valid, imu_valid)
+        stance = self.contact
+        swing = ~self.contact & self.airborne  # near the floor, out of contact: the force stays free
+        if stale is not None:
+            stance, swing = stance & ~stale, swing & ~stale
+        layout = self._layout(joint_valid, imu_valid, stance, swing)
+        m = len(layout.rows)
+        if m == 0:
+            return (), 0.0, 0
+        Hm = np.take(self._H, layout.rows, axis=0, out=self._Hm[:m * dim].reshape(m, dim))
+        y = np.take(self._y, layout.rows, out=self._ym[:m])
+        r = layout.r
+        PHT = np.dot(f.P, Hm.T, out=self._PHT[:dim * m].reshape(dim, m))
+        S = np.dot(Hm, PHT, out=self._S[:m * m].reshape(m, m))
+        S.reshape(-1)[::m + 1] += r
+        factor, info = lapack.dpotrf(S, lower=False, clean=True)
+        if info != 0:
+            raise EstimationError(f"the innovation covariance of {m} measurements is not positive definite")
+        rejected = ()
+        if self._gate is not None:
+            keep = self._gated(layout, y, S, factor)
+            if keep is not None:
+                rejected, keep = keep
+                self.rejections += len(rejected)
+                if not keep.any():
+                    return rejected, 0.0, 0
+                Hm, y, r, PHT, S = Hm[keep], y[keep], r[keep], PHT[:, keep], S[np.ix_(keep, keep)]
+                factor = None
+        f.joseph_update(Hm, y, r, PHT, S, factor)
+        nis = float(y @ (f.SI @ y))
+        return rejected, nis, len(y)
+
+    def _gated(self, layout: _Layout, y, S, factor):
+        """None when every group passes the χ² gate, else (rejected group names, (m,) bool rows to keep).
+
+        The joint group comes first: its NIS is ``|U₁₁⁻ᵀ y₁|²`` with ``U₁₁`` the leading block of the Cholesky
+        factor ``U`` of the whole ``S`` (the first entries of ``U⁻ᵀ y``). The 3-row groups solve one
+        block-diagonal system made of their blocks of ``S``.
+        """
+        n0, m, gate = layout.n_joint, len(y), self._gate
+        n3 = n0 + 3 * len(layout.names)
+        if n3 == n0:
+            return None
+        blocks = layout.blocks
+        np.copyto(blocks, S[n0:n3, n0:n3], where=layout.block_mask)
+        y3 = y[n0:n3]
+        _, sol, info = lapack.dposv(blocks, y3)
+        if info != 0:
+            raise EstimationError("a measurement group's innovation covariance is not positive definite")
+        nis = (y3 * sol).reshape(-1, 3).sum(axis=1)
+        bad = ~(nis <= gate[3])
+        runs = self._rejected_run
+        if not bad.any():
+            if runs:
+                runs.clear()
+            return None
+        for k, name in enumerate(layout.names):
+            if not bad[k]:
+                runs.pop(name, None)
+                continue
+            runs[name] = runs.get(name, 0) + 1
+            if runs[name] > self.settings.gate_reset:  # refused too long: take it, the state has gone wrong
+                bad[k] = False
+                runs[name] = 0
+                self.gate_resets += 1
+        if not bad.any():
+            return None
+        keep = np.ones(m, dtype=bool)
+        keep[n0:n3] = np.repeat(~bad, 3)
+        return tuple(name for name, b in zip(layout.names, bad) if b), keep
 
     def _check_covariance(self, t):
-        P = self.filter.P
-        P = 0.5 * (P + P.T)
-        self.filter.P = P
-        try:
-            np.linalg.cholesky(P)
-        except np.linalg.LinAlgError as err:
-            raise EstimationError(f"the EKF covariance lost positive definiteness at t={t:.4f} s") from err
-        if not np.all(np.isfinite(self.filter.x)):
+        f = self.filter
+        P = f.P
+        np.add(P, P.T, out=f._T)
+        np.multiply(f._T, 0.5, out=P)
+        if lapack.dpotrf(P, lower=False, clean=False)[1] != 0:
+            raise EstimationError(f"the EKF covariance lost positive definiteness at t={t:.4f} s")
+        if not np.isfinite(f.x).all():
             raise EstimationError(f"the EKF state became non-finite at t={t:.4f} s")
+
+
+def _matrix_quat(R: np.ndarray):
+    """``(w, x, y, z)`` of rotation ``R`` (3, 3), None for the identity."""
+    if np.allclose(R, np.eye(3), rtol=0.0, atol=1e-15):
+        return None
+    quat = pin.Quaternion(np.asarray(R, float))
+    return float(quat.w), float(quat.x), float(quat.y), float(quat.z)

@@ -41,7 +41,7 @@ def panda():
 
 @pytest.fixture(scope="module")
 def codec(b1):
-    return CanCodec(default_mapping(b1), b1)
+    return CanCodec(default_mapping(b1, geared=False), b1)
 
 
 @given(st.integers(0, 255), st.integers(0, 2 ** 16 - 1), st.integers(0, 4095), st.integers(0, 4095))
@@ -170,7 +170,7 @@ def test_reply_bits_match_the_dbc():
 
 @pytest.fixture(scope="module")
 def reference_codec(b1):
-    return CanCodec(default_mapping(b1), b1, decoder="cantools")
+    return CanCodec(default_mapping(b1, geared=False), b1, decoder="cantools")
 
 
 @given(st.sampled_from(["can0", "can1", "can2", "can3", "can_imu", "can9"]),
@@ -208,3 +208,21 @@ def test_fast_decoder_is_bit_exact_on_every_frame_of_a_stream(b1):
 def test_unknown_decoder_is_named(b1):
     with pytest.raises(ConfigError, match="unknown frame decoder 'numba'.*cantools, fast"):
         CanCodec(default_mapping(b1), b1, decoder="numba")
+
+
+def test_the_default_mapping_gears_each_motor_to_its_joint(b1):
+    """The MIT motor carries ±18 N·m and ±12.5 rad motor side: the default gear fits each joint's URDF effort
+    limit into the torque field (b1's knees: 140 N·m) and its offset centres the joint limits in the position
+    field (independent check from the URDF's limits)."""
+    mapping = default_mapping(b1)
+    model = b1.model
+    for ch in mapping.joints:
+        j = model.getJointId(ch.joint)
+        effort = model.effortLimit[model.joints[j].idx_v]
+        lo, hi = model.lowerPositionLimit[model.joints[j].idx_q], model.upperPositionLimit[model.joints[j].idx_q]
+        assert effort / ch.gear_ratio <= 18.0 < 1.05 * effort / ch.gear_ratio
+        assert ch.gear_ratio * max(hi - ch.offset, ch.offset - lo) <= 12.5
+    knee = next(ch for ch in mapping.joints if ch.joint == "FL_calf_joint")
+    assert knee.gear_ratio == pytest.approx(1.02 * 140 / 18, abs=0.01) and knee.offset == pytest.approx(-1.6)
+    assert {ch.gear_ratio for ch in default_mapping(b1, geared=False).joints} == {1.0}
+

@@ -31,7 +31,7 @@ def b1():
 
 @pytest.fixture(scope="module")
 def codec(b1):
-    return CanCodec(default_mapping(b1), b1)
+    return CanCodec(default_mapping(b1, geared=False), b1)
 
 
 def joint_state(k: int, n: int) -> np.ndarray:

@@ -9,7 +9,9 @@ import pytest
 
 from hybrid_felan.errors import ConfigError, RobotModelError
 from hybrid_felan.estimators.contact_model import PointContacts, foot_spheres
-from hybrid_felan.estimators.ekf import ContactEKF, ContactEKFSettings
+from filterpy.kalman import ExtendedKalmanFilter
+
+from hybrid_felan.estimators.ekf import ContactEKF, ContactEKFSettings, EstimationError
 from hybrid_felan.robots import RobotModel
 from hybrid_felan.sim.contact import ContactSimConfig, simulate_contact
 from hybrid_felan.sim.mujoco_model import foot_geometries
@@ -76,12 +78,23 @@ def test_a_fixed_base_robot_and_an_off_base_imu_are_refused(b1):
         ContactEKF(b1, b1, imu_frame="FL_foot")
 
 
-def run(ekf, data):
+def run(ekf, data, stale_joints=(), stale=(np.inf, np.inf)):
+    """Every tick of ``data`` through ``ekf``; ``stale_joints`` frozen at their last values (joint_valid False)
+    for ``stale[0] <= t < stale[1]``, as a CAN bus drop-out leaves them."""
     out = []
+    held = None
+    stale_joints = np.asarray(stale_joints, dtype=int)
     for i in range(len(data)):
         q = data.q[i]
-        out.append(ekf.step(data.t[i], q[7:], data.v[i, 6:], data.tau[i, 6:], data.extras["imu_gyro"][i],
-                            data.extras["imu_acc"][i], np.r_[q[6], q[3:6]]))
+        qj, vj, tj = q[7:].copy(), data.v[i, 6:].copy(), data.tau[i, 6:].copy()
+        valid = np.ones(len(qj), dtype=bool)
+        if stale[0] <= data.t[i] < stale[1]:
+            if held is None:
+                held = qj[stale_joints], vj[stale_joints], tj[stale_joints]
+            qj[stale_joints], vj[stale_joints], tj[stale_joints] = held
+            valid[stale_joints] = False
+        out.append(ekf.step(data.t[i], qj, vj, tj, data.extras["imu_gyro"][i], data.extras["imu_acc"][i],
+                            np.r_[q[6], q[3:6]], joint_valid=valid))
     return out
 
 
@@ -133,3 +146,149 @@ def test_a_wrong_model_gives_a_worse_force_estimate(b1, standing):
     right = np.stack([o.forces for o in run(ContactEKF(b1, b1, imu_frame="base", settings=settings), standing)])
     wrong = np.stack([o.forces for o in run(ContactEKF(light, b1, imu_frame="base", settings=settings), standing)])
     assert force_rmse(wrong, standing, b1.contact_frames) > 1.5 * force_rmse(right, standing, b1.contact_frames)
+
+
+@pytest.fixture(scope="module")
+def undisturbed(b1, standing):
+    dt = float(np.median(np.diff(standing.t)))
+    settings = ContactEKFSettings(dt=dt, stance_velocity_noise=0.03)
+    return settings, run(ContactEKF(b1, b1, imu_frame="base", settings=settings), standing)
+
+
+def per_foot_rmse(est, data, frames, window) -> np.ndarray:
+    truth = np.stack([data.contact_forces[f] for f in frames], 1)
+    mask = steady(data.extras["contact_state"]) & ((data.t >= window[0]) & (data.t < window[1]))[:, None]
+    return np.array([np.sqrt(np.mean((est[mask[:, k], k] - truth[mask[:, k], k]) ** 2)) for k in range(len(frames))])
+
+
+def test_a_leg_bus_drop_out_degrades_that_foot_and_the_filter_recovers(b1, standing, undisturbed):
+    """The FL leg's three joints frozen (last q, v, τ; joint_valid False) for 200 ms: no exception, every tick's
+    force covariance symmetric positive definite, the FL force flagged (``foot_valid``) on exactly those ticks,
+    and 100 ms after the bus returns each foot's force RMSE (to the end of the run) is within 5 % of the
+    undisturbed run's (measured: equal to 0.01 N, 4.5-5.3 N, below 1 % of the weight; during the drop-out
+    3.6-5.7 N)."""
+    settings, base = undisturbed
+    ekf = ContactEKF(b1, b1, imu_frame="base", settings=settings)
+    leg = np.flatnonzero(ekf.contacts.support[0, 6:])
+    assert [b1.joint_names[j] for j in leg] == ["FL_hip_joint", "FL_thigh_joint", "FL_calf_joint"]
+    out = run(ekf, standing, leg, stale=(0.4, 0.6))
+    dropped = (standing.t >= 0.4) & (standing.t < 0.6)
+    np.testing.assert_array_equal([not o.foot_valid[0] for o in out], dropped)
+    np.testing.assert_array_equal([not o.valid for o in out], dropped)
+    assert all(o.foot_valid[1:].all() for o in out)
+    cov = np.stack([o.force_cov for o in out])
+    assert np.all(np.linalg.eigvalsh(cov) > 0) and np.allclose(cov, np.swapaxes(cov, -1, -2))
+    est = np.stack([o.forces for o in out])
+    after = per_foot_rmse(est, standing, b1.contact_frames, (0.7, 1.0))
+    reference = per_foot_rmse(np.stack([o.forces for o in base]), standing, b1.contact_frames, (0.7, 1.0))
+    assert np.all(after <= 1.05 * reference), (after, reference)
+    assert np.all(per_foot_rmse(est, standing, b1.contact_frames, (0.4, 0.6)) < 0.02 * b1.total_mass * 9.81)
+
+
+def test_stale_imu_and_not_yet_received_joints(b1, standing, undisturbed):
+    """An IMU stale for 100 ms (its readings garbage) changes nothing after 200 ms more (measured: < 0.01 N); NaN
+    is accepted in channels marked invalid (a joint before its first frame) and refused in valid ones."""
+    settings, base = undisturbed
+    ekf = ContactEKF(b1, b1, imu_frame="base", settings=settings)
+    valid = np.zeros(b1.n_actuated, dtype=bool)
+    nan = np.full(b1.n_actuated, np.nan)
+    first = ekf.step(0.0, nan, nan, nan, np.zeros(3), np.r_[0, 0, 9.81], [1.0, 0, 0, 0], joint_valid=valid)
+    assert not first.valid and not first.foot_valid.any() and np.all(np.isfinite(first.forces))
+    ekf = ContactEKF(b1, b1, imu_frame="base", settings=settings)
+    out = []
+    for i in range(len(standing)):
+        q = standing.q[i]
+        bad = 0.3 <= standing.t[i] < 0.4
+        imu = (np.full(3, np.nan), np.full(3, 1e3), np.full(4, np.nan)) if bad else (
+            standing.extras["imu_gyro"][i], standing.extras["imu_acc"][i], np.r_[q[6], q[3:6]])
+        out.append(ekf.step(standing.t[i], q[7:], standing.v[i, 6:], standing.tau[i, 6:], *imu, imu_valid=not bad))
+    late = standing.t >= 0.6
+    gap = np.abs(np.stack([o.forces for o in out]) - np.stack([o.forces for o in base]))[late]
+    assert gap.max() < 0.5, gap.max()
+    assert [o.valid for o in out] == list(~((standing.t >= 0.3) & (standing.t < 0.4)))
+    q = standing.q[0]
+    args = [q[7:].copy(), standing.v[0, 6:].copy(), standing.tau[0, 6:], np.zeros(3), np.r_[0, 0, 9.81],
+            [1.0, 0, 0, 0]]
+    args[1][3] = np.nan
+    with pytest.raises(EstimationError, match=r"v_joints\[3\] \(FR_hip_joint\) is nan .* marks the joint valid"):
+        ContactEKF(b1, b1, imu_frame="base").step(0.0, *args)
+    args[1][3] = 0.0
+    args[3] = [0.0, np.nan, 0.0]
+    with pytest.raises(EstimationError, match="IMU gyro not finite"):
+        ContactEKF(b1, b1, imu_frame="base").step(0.0, *args)
+    with pytest.raises(EstimationError, match=r"q_joints must have shape \(12,\)"):
+        ContactEKF(b1, b1, imu_frame="base").step(0.0, args[0][:5], *args[1:])
+    with pytest.raises(EstimationError, match="joint_valid must be a"):
+        ContactEKF(b1, b1, imu_frame="base").step(0.0, *args[:3], np.zeros(3), *args[4:], joint_valid=[1] * 12)
+
+
+def test_a_long_run_keeps_the_covariance_positive_definite_and_the_nis_bounded(b1):
+    """10 s simulated standing (no pushes: with pushes at 0.5/s on this seed the filter diverges after 8.7 s, the
+    previous implementation identically — an open problem): every tick's covariance is symmetric positive
+    definite (the filter checks P by Cholesky each tick and raises otherwise; the force blocks are checked here)
+    and the NIS per degree of freedom does not grow: its 99th percentile over the last 5 s is below 1.5 times
+    the first 5 s's (measured: 21.5 against 17.9) and its maximum below 50 (measured 29.8; the streams are
+    noiseless, MuJoCo's soft contacts are the innovation)."""
+    data = simulate_contact(b1, ContactSimConfig(duration=10.0, push_rate=0.0, seed=5))
+    dt = float(np.median(np.diff(data.t)))
+    ekf = ContactEKF(b1, b1, imu_frame="base", settings=ContactEKFSettings(dt=dt, stance_velocity_noise=0.03))
+    out = run(ekf, data)
+    P = ekf.filter.P
+    assert np.array_equal(P, P.T) and np.linalg.eigvalsh(P).min() > 0
+    cov = np.stack([o.force_cov for o in out])
+    assert np.all(np.linalg.eigvalsh(cov) > 0) and np.array_equal(cov, np.swapaxes(cov, -1, -2))
+    ratio = np.array([o.nis / max(o.dof, 1) for o in out])
+    half = len(out) // 2
+    early, late = np.percentile(ratio[50:half], 99), np.percentile(ratio[half:], 99)
+    assert late < 1.5 * early, (early, late)
+    assert ratio[50:].max() < 50
+
+
+def test_the_update_and_predict_are_filterpys(rng):
+    """The filter's in-place predict and Joseph update against filterpy's own (explicit ``F``, ``update`` with
+    ``R = diag(r)``) on a random problem: equal to 1e-12 relative."""
+    from hybrid_felan.estimators.ekf import ContactKalmanFilter
+
+    nv, nfc, m = 8, 6, 9
+    dim = nv + nfc
+    A = rng.standard_normal((dim, dim))
+    P0 = A @ A.T + np.eye(dim)
+    q_diag = rng.random(dim)
+    f = ContactKalmanFilter(dim, nv, 0.01, q_diag, m)
+    f.P[:] = P0
+    f.x[:] = rng.standard_normal(dim)
+    f.drift, f.coupling = rng.standard_normal(nv), rng.standard_normal((nv, nfc))
+    ref = ExtendedKalmanFilter(dim, m)
+    ref.x, ref.P, ref.Q = f.x.copy(), P0.copy(), np.diag(q_diag)
+    ref.F = np.eye(dim)
+    ref.F[:nv, nv:] = 0.01 * f.coupling
+    x_next = f.x.copy()
+    x_next[:nv] += 0.01 * (f.drift + f.coupling @ f.x[nv:])
+    f.predict()
+    ref.predict()
+    np.testing.assert_allclose(f.P, ref.P, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(f.x, x_next, rtol=1e-14)
+    ref.x = f.x.copy()
+    Hm = rng.standard_normal((m, dim))
+    r = rng.random(m) + 0.1
+    z = rng.standard_normal(m)
+    y = z - Hm @ f.x
+    PHT = f.P @ Hm.T
+    S = Hm @ PHT + np.diag(r)
+    f.joseph_update(Hm, y, r, PHT, S)
+    ref.update(z, lambda _x: Hm, lambda x: Hm @ x, R=np.diag(r))
+    for name in ("x", "P", "y", "S", "SI", "K"):
+        np.testing.assert_allclose(getattr(f, name), getattr(ref, name), rtol=1e-10, atol=1e-12, err_msg=name)
+    with pytest.raises(EstimationError, match="not positive definite"):
+        f.joseph_update(Hm, y, r, PHT, -S)
+
+
+def test_the_fused_dynamics_call_is_the_two_separate_ones(b1, rng):
+    """``RobotModel.evaluate`` (one call per tick in the EKF) gives ``mass_matrix`` and ``nonlinear_effects``
+    exactly, for one sample and a batch."""
+    q = b1.random_configurations(3, rng)
+    v = rng.standard_normal((3, b1.nv))
+    H, nle = b1.evaluate(q[0], v[0])
+    assert np.array_equal(H, b1.mass_matrix(q[0])) and np.array_equal(nle, b1.nonlinear_effects(q[0], v[0]))
+    H, nle = b1.evaluate(q, v)
+    assert H.shape == (3, b1.nv, b1.nv) and np.array_equal(nle, b1.nonlinear_effects(q, v))

@@ -22,6 +22,9 @@ COMMANDS = {
     "evaluate": "hybrid_felan.tools.commands.evaluate",
     "calibrate": "hybrid_felan.tools.commands.calibrate",
     "compare": "hybrid_felan.tools.commands.compare",
+    "encode-can": "hybrid_felan.tools.commands.encode_can",
+    "simulate-can": "hybrid_felan.tools.commands.simulate_can",
+    "estimate": "hybrid_felan.tools.commands.estimate",
 }
 
 

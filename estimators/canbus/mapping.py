@@ -138,13 +138,33 @@ def _default_imu_frame(robot) -> str:
     return bodies[0]
 
 
-def default_mapping(robot, *, imu_frame: str | None = None) -> CanMapping:
+def _gear_and_offset(robot, name: str, model: MotorModel) -> tuple[float, float]:
+    """A gear ratio that fits the joint's effort limit into the motor's torque field (2 % margin, at least 1) and
+    the offset of the middle of its position limits (0 without finite limits), so that its range fits."""
+    j = robot.model.getJointId(name)
+    iv, iq = robot.model.joints[j].idx_v, robot.model.joints[j].idx_q
+    effort = float(robot.model.effortLimit[iv])
+    gear = 1.0
+    if np.isfinite(effort) and 0 < effort < 1e6:
+        gear = max(1.0, round(1.02 * effort / model.torque.hi, 2))
+    lo, hi = float(robot.model.lowerPositionLimit[iq]), float(robot.model.upperPositionLimit[iq])
+    offset = round(0.5 * (lo + hi), 4) if np.isfinite(lo) and np.isfinite(hi) and hi - lo < 1e6 else 0.0
+    return gear, offset
+
+
+def default_mapping(robot, *, imu_frame: str | None = None, geared: bool = True) -> CanMapping:
     """One bus per chain (``can0``, ``can1``, …: a bus per leg, as quadrupeds are wired), motor ids 1, 2, … along
-    each chain, unit gear and sign; the IMU on the base's ``imu`` frame (or its first body) on its own bus
-    ``can_imu`` for a floating base (none on a fixed base unless ``imu_frame`` is given)."""
-    channels = tuple(JointChannel(joint=name, bus=f"can{b}", motor_id=k + 1)
-                     for b, chain in enumerate(robot.chains) for k, name in enumerate(chain.joint_names))
+    each chain, unit sign, MIT mini-cheetah motors geared to the URDF's effort limits (gear ratio ``≥ 1.02 ×
+    effort / 18 N·m``) and centred on the joint limits (offset); the IMU on the base's ``imu`` frame (or its
+    first body) on its own bus ``can_imu`` for a floating base (none on a fixed base unless ``imu_frame`` is
+    given). ``geared=False``: direct drive (gear ratio 1, no offset)."""
+    motor = motor_model("mit_mini_cheetah")
+    channels = []
+    for b, chain in enumerate(robot.chains):
+        for k, name in enumerate(chain.joint_names):
+            gear, offset = _gear_and_offset(robot, name, motor) if geared else (1.0, 0.0)
+            channels.append(JointChannel(joint=name, bus=f"can{b}", motor_id=k + 1, gear_ratio=gear, offset=offset))
     imu = None
     if robot.floating_base or imu_frame is not None:
         imu = ImuChannel(bus="can_imu", frame=imu_frame or _default_imu_frame(robot))
-    return CanMapping(robot=robot.name, joints=channels, imu=imu)
+    return CanMapping(robot=robot.name, joints=tuple(channels), imu=imu)

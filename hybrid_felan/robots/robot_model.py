@@ -338,6 +338,20 @@ class RobotModel:
             out[i] = pin.nonLinearEffects(model, data, q[i], v[i])
         return out[0] if single else out
 
+    def evaluate(self, q: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(H(q), nle(q, ν))`` in one call, (nv, nv) and (nv,) (or batched): the online path's query.
+
+        The exported evaluators' ``evaluate``; a single sample skips the batch bookkeeping of
+        :meth:`mass_matrix` and :meth:`nonlinear_effects` (same values).
+        """
+        q = np.asarray(q, dtype=float)
+        v = np.asarray(v, dtype=float)
+        if q.shape != (self.nq,) or v.shape != (self.nv,):
+            return self.mass_matrix(q), self.nonlinear_effects(q, v)
+        model, data = self._model, self._data()
+        q, v = np.ascontiguousarray(q), np.ascontiguousarray(v)
+        return pin.crba(model, data, q), pin.nonLinearEffects(model, data, q, v)
+
     def gravity(self, q: np.ndarray) -> np.ndarray:
         """Generalised gravity ``g(q)``, (nv,) or (N, nv)."""
         (q,), single = self._batch(q=q)

@@ -5,6 +5,27 @@ kinematics so that the feet touch the floor) under joint PD control with a stati
 model, plus a sum-of-sinusoids excitation of every joint (legs and arms) and random pushes on the base.
 Joint friction of the true robot (:meth:`TrueRobot.friction`) opposes the motion.
 
+Scripted motions of the legs (``ContactSimConfig.motion``, see :data:`MOTIONS`), on top of which the leg and
+arm excitations and the pushes still act:
+
+- ``"excite"``: the legs' references are the stance (plus their excitation);
+- ``"weight_shift"``: the base moves on a horizontal circle (radius ``shift_amplitude``, period
+  ``shift_period``, radius ramped in over ``ramp``; ``ramp = 0`` starts with a step) with its orientation
+  and every foot fixed in the world;
+- ``"foot_lift"``: the base shifts until the whole-body centre of mass is ``support_margin`` inside the
+  support polygon of the other feet, the load leaves the chosen foot, the foot rises straight up by
+  ``lift_height``, holds, comes back down, takes its load again and the base shifts back (quintic
+  profiles, timing in :class:`ContactSimConfig`).
+
+Their leg references come from a damped least-squares inverse kinematics of the CAD model (base at its
+commanded position, each foot's rolling point, see :class:`_LegKinematics`, on its world target), solved
+every 5 ms and joined by cubic splines that also give the reference velocities. The feed-forward is the
+CAD model's inverse dynamics along the reference with the base rows balanced by minimum-norm foot forces;
+while the lifted foot is unloaded and loaded again it blends between the split over all feet and over the
+others (a blend of two balanced splits is one), so that no foot is asked for a force it cannot give. The
+leg excitation acts on top: its default amplitude (0.15 rad) makes the robot shuffle; a clean scripted
+motion wants ``leg_amplitude`` of a few hundredths of a radian or 0.
+
 What is recorded, per sample (Pinocchio conventions, see :mod:`hybrid_felan.sim.mujoco_model`):
 
 - ``q, v, a``: state and acceleration at the sample; ``a = M⁻¹(applied + Jᵀ·contact forces − bias)`` from
@@ -41,8 +62,9 @@ from pathlib import Path
 import mujoco
 import numpy as np
 import pinocchio as pin
+from scipy.interpolate import CubicSpline
 
-from ..config import Config
+from ..config import Config, is_number
 from ..conventions import GRAVITY, friction_torque
 from ..data.dataset import TrajectoryDataset
 from ..errors import ConfigError, SimulationError, unknown_name_error
@@ -52,6 +74,7 @@ from .mujoco_model import MjcfOptions, MujocoRobot, build_mujoco_model, foot_geo
 
 __all__ = [
     "ContactSimConfig",
+    "MOTIONS",
     "simulate_contact",
     "stance_configuration",
     "srdf_states",
@@ -62,7 +85,14 @@ __all__ = [
 STANCE_PREFERENCE = ("standing_with_arm_up", "standing", "standing_with_arm_home", "default")
 """SRDF ``group_state`` names tried in this order when no stance is named."""
 
+MOTIONS = ("excite", "weight_shift", "foot_lift")
+"""Scripted leg motions of :func:`simulate_contact` (``ContactSimConfig.motion``)."""
+
 _LIMIT_MARGIN = 0.02  # rad, references stay this far inside finite joint limits
+_IK_TOLERANCE = 1e-9  # m, foot position error at which the inverse kinematics stops
+_IK_ITERATIONS = 50
+_IK_DAMPING = 1e-6  # squared damping λ² of the least-squares steps, m²
+_KNOT_SPACING = 0.005  # s, scripted motions: inverse kinematics every 5 ms, cubic splines in between
 
 
 @dataclass(frozen=True)
@@ -93,6 +123,28 @@ class ContactSimConfig(Config):
         Sinusoids per joint.
     frequency_band : (float, float), Hz
         Their frequencies are uniform in this band.
+    motion : str
+        Scripted leg motion, one of :data:`MOTIONS` (see the module docstring).
+    shift_amplitude : float, m
+        ``"weight_shift"``: radius of the base's horizontal circle (its centre of mass moves with it).
+    shift_period : float, s
+        ``"weight_shift"``: time of one turn of the circle.
+    lift_foot : str or None
+        ``"foot_lift"``: contact frame of the lifted foot; ``None``: the first contact frame.
+    lift_height : float, m
+        ``"foot_lift"``: how high the foot rises above its stance position.
+    lift_start : float, s
+        ``"foot_lift"``: recorded time at which the base starts shifting.
+    lift_duration : float, s
+        ``"foot_lift"``: the foot's swing, from leaving its stance position to being back: up, hold and down
+        take a third each.
+    lift_transition : float, s
+        ``"foot_lift"``: duration of each base shift; the load leaves the foot (and comes back) in half of it.
+        The sequence lasts ``3·lift_transition + lift_duration`` from ``lift_start`` and must end within
+        ``duration``.
+    support_margin : float, m
+        ``"foot_lift"``: distance of the centre of mass (its horizontal projection, with the foot up) inside
+        the support polygon of the other feet.
     push_rate : float, 1/s
         Mean number of pushes per second (Poisson); 0 disables pushes.
     push_force_ratio : float
@@ -126,6 +178,15 @@ class ContactSimConfig(Config):
     arm_amplitude: float = 0.4
     n_sines: int = 5
     frequency_band: tuple[float, float] = (0.2, 2.0)
+    motion: str = "excite"
+    shift_amplitude: float = 0.03
+    shift_period: float = 2.0
+    lift_foot: str | None = None
+    lift_height: float = 0.08
+    lift_start: float = 0.2
+    lift_duration: float = 0.6
+    lift_transition: float = 0.4
+    support_margin: float = 0.04
     push_rate: float = 0.5
     push_force_ratio: float = 0.1
     push_duration: float = 0.1
@@ -153,20 +214,40 @@ class ContactSimConfig(Config):
             "foot_radius": self.foot_radius is None or self.foot_radius > 0,
             "base_clearance": self.base_clearance >= 0, "solver_tolerance": self.solver_tolerance > 0,
             "seed": isinstance(self.seed, (int, np.integer)),
+            "motion": isinstance(self.motion, str) and self.motion in MOTIONS,
+            "shift_amplitude": is_number(self.shift_amplitude) and self.shift_amplitude >= 0,
+            "shift_period": is_number(self.shift_period) and self.shift_period > 0,
+            "lift_foot": self.lift_foot is None or (isinstance(self.lift_foot, str) and self.lift_foot != ""),
+            "lift_height": is_number(self.lift_height) and self.lift_height > 0,
+            "lift_start": is_number(self.lift_start) and self.lift_start >= 0,
+            "lift_duration": is_number(self.lift_duration) and self.lift_duration > 0,
+            "lift_transition": is_number(self.lift_transition) and self.lift_transition > 0,
+            "support_margin": is_number(self.support_margin) and self.support_margin >= 0,
         }
         for name, ok in checks.items():
             if not ok:
-                raise ConfigError(f"ContactSimConfig.{name} has an invalid value {getattr(self, name)!r}")
+                valid = f" (valid: {', '.join(MOTIONS)})" if name == "motion" else ""
+                raise ConfigError(f"ContactSimConfig.{name} has an invalid value {getattr(self, name)!r}{valid}")
         if self.pd_frequency * 2 * np.pi * self.timestep > 0.5:
             raise ConfigError(
                 f"ContactSimConfig.pd_frequency {self.pd_frequency} Hz is too high for timestep {self.timestep} s "
                 "(2π·f·dt must stay below 0.5 for the explicit PD loop)"
+            )
+        if self.motion == "foot_lift" and self.lift_end > self.duration + 1e-12:
+            raise ConfigError(
+                f"ContactSimConfig.duration {self.duration} s ends before the foot_lift sequence does "
+                f"(lift_start + 3·lift_transition + lift_duration = {self.lift_end:g} s)"
             )
 
     @property
     def n_record(self) -> int:
         """Number of recorded samples."""
         return int(round(self.duration / (self.timestep * self.decimation)))
+
+    @property
+    def lift_end(self) -> float:
+        """Recorded time (s) at which the ``"foot_lift"`` sequence is over (the base back in the stance)."""
+        return self.lift_start + 3 * self.lift_transition + self.lift_duration
 
 
 # ---------------------------------------------------------------------- stance
@@ -219,16 +300,20 @@ def _limits(robot: RobotModel) -> tuple[np.ndarray, np.ndarray]:
     return lo, hi
 
 
-def _joint_amplitudes(robot: RobotModel, leg: float, arm: float) -> np.ndarray:
-    """(n_actuated,) excitation bound per joint: ``leg`` on chains that carry a contact frame, else ``arm``."""
+def _leg_mask(robot: RobotModel) -> np.ndarray:
+    """(n_actuated,) bool: the joint belongs to a chain that carries a contact frame (a leg)."""
     model = robot.model
     leg_joints = {int(model.frames[robot.frame_id(f)].parentJoint) for f in robot.contact_frames}
-    amp = np.empty(robot.n_actuated)
+    mask = np.zeros(robot.n_actuated, dtype=bool)
     offset = robot.nv - robot.n_actuated
     for chain in robot.chains:
-        is_leg = bool(leg_joints & set(chain.joint_ids))
-        amp[chain.v_slice.start - offset:chain.v_slice.stop - offset] = leg if is_leg else arm
-    return amp
+        mask[chain.v_slice.start - offset:chain.v_slice.stop - offset] = bool(leg_joints & set(chain.joint_ids))
+    return mask
+
+
+def _joint_amplitudes(robot: RobotModel, leg: float, arm: float) -> np.ndarray:
+    """(n_actuated,) excitation bound per joint: ``leg`` on chains that carry a contact frame, else ``arm``."""
+    return np.where(_leg_mask(robot), leg, arm)
 
 
 def stance_configuration(
@@ -347,6 +432,313 @@ def _push_schedule(config: ContactSimConfig, t: np.ndarray, t0: float, magnitude
     return force
 
 
+# ---------------------------------------------------------------------- scripted motions
+def _smooth(s: np.ndarray) -> np.ndarray:
+    """Quintic smoothstep of ``s`` clipped to [0, 1]: 0 → 1 with zero velocity and acceleration at both ends."""
+    s = np.clip(s, 0.0, 1.0)
+    return s ** 3 * (10.0 + s * (6.0 * s - 15.0))
+
+
+class _LegKinematics:
+    """Kinematics of the legs of the CAD model for scripted motions: damped least-squares inverse kinematics of
+    the feet's rolling points, and the feed-forward torques of a reference motion.
+
+    A foot's *rolling point* is ``p = c − r·(φ × ẑ)``: ``c`` the foot sphere's centre, ``r`` its radius, ``φ``
+    the rotation vector of the foot from its stance orientation (world frame). A sphere rolling on the floor
+    without slipping moves its centre by ``r·(Δφ × ẑ)``, so ``p`` stays where it is: holding ``p`` fixed asks
+    the foot to roll, as it does under friction, instead of spinning in place (the feet would roll anyway
+    and carry the base further than commanded).
+    """
+
+    def __init__(self, cad: RobotModel, q_stance: np.ndarray, foot_radius: float | None):
+        self.robot = cad
+        self.model, self.data = cad.model, cad.new_data()
+        self.feet = foot_geometries(cad, foot_radius=foot_radius)
+        self.centers = [np.asarray(f.center) for f in self.feet]
+        self.frame_ids = [cad.frame_id(f) for f in cad.contact_frames]
+        legs = np.flatnonzero(_leg_mask(cad))
+        self.q_cols = cad.nq - cad.n_actuated + legs
+        self.v_cols = cad.nv - cad.n_actuated + legs
+        pin.forwardKinematics(self.model, self.data, q_stance)
+        self.rest = [self.data.oMi[f.joint_id].rotation.copy() for f in self.feet]
+
+    def rolling_points(self, q: np.ndarray) -> np.ndarray:
+        """(n_feet, 3) world positions of the feet's rolling points at ``q`` (nq,), m."""
+        pin.forwardKinematics(self.model, self.data, q)
+        return self._points()
+
+    def _points(self) -> np.ndarray:
+        out = np.empty((len(self.feet), 3))
+        for k, (foot, rest) in enumerate(zip(self.feet, self.rest)):
+            placement = self.data.oMi[foot.joint_id]
+            phi = pin.log3(placement.rotation @ rest.T)
+            out[k] = placement.act(self.centers[k])
+            out[k, 0] -= foot.radius * phi[1]  # − r·(φ × ẑ) = −r·(φ_y, −φ_x, 0)
+            out[k, 1] += foot.radius * phi[0]
+        return out
+
+    def com(self, q: np.ndarray) -> np.ndarray:
+        """(3,) world position of the whole-body centre of mass at ``q``, m."""
+        return np.array(pin.centerOfMass(self.model, self.data, q))
+
+    def solve(self, q_seed: np.ndarray, base: np.ndarray, targets: np.ndarray, t: float) -> np.ndarray:
+        """(nq,) configuration with the base at ``base`` (3,), m (orientation of ``q_seed``), and the rolling
+        points on ``targets`` (n_feet, 3), m, from the leg joints of ``q_seed`` (arm joints kept).
+
+        Damped least squares ``Δq = Jᵀ(J Jᵀ + λ²)⁻¹ e`` with ``J = J_c + r·[ẑ]ₓ J_ω`` (small-rotation Jacobian
+        of the rolling point; the residual is exact).
+
+        Raises
+        ------
+        SimulationError
+            A target the legs cannot reach (named with the time ``t``, s).
+        """
+        model, data = self.model, self.data
+        q = np.array(q_seed, dtype=float)
+        q[:3] = base
+        lwa = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+        z_cross = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+        for _ in range(_IK_ITERATIONS):
+            pin.computeJointJacobians(model, data, q)
+            err = (targets - self._points()).ravel()
+            if np.abs(err).max() < _IK_TOLERANCE:
+                return q
+            rows = []
+            for foot, center in zip(self.feet, self.centers):
+                jac = pin.getJointJacobian(model, data, foot.joint_id, lwa)[:, self.v_cols]
+                arm = data.oMi[foot.joint_id].rotation @ center
+                lin = jac[:3] - pin.skew(arm) @ jac[3:]  # the sphere centre's velocity
+                rows.append(lin + foot.radius * z_cross @ jac[3:])
+            jac = np.concatenate(rows)
+            q[self.q_cols] += jac.T @ np.linalg.solve(jac @ jac.T + _IK_DAMPING * np.eye(err.size), err)
+        worst = int(np.argmax(np.abs(err).reshape(-1, 3).max(axis=1)))
+        raise SimulationError(
+            f"{self.robot.name}: the scripted motion asks for a position of {self.feet[worst].frame} that the "
+            f"leg cannot reach at t = {t:.3f} s (error {np.abs(err).max():.2e} m); reduce shift_amplitude, "
+            "lift_height or support_margin"
+        )
+
+    def track(self, q_start: np.ndarray, base: np.ndarray, targets: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """(n, nq) configurations for base positions (n, 3) and rolling-point targets (n, n_feet, 3), m, each
+        solve warm-started from the previous one."""
+        out = np.empty((t.shape[0], q_start.shape[0]))
+        q = q_start
+        for k in range(t.shape[0]):
+            if k > 0 and np.array_equal(base[k], base[k - 1]) and np.array_equal(targets[k], targets[k - 1]):
+                out[k] = out[k - 1]
+                continue
+            q = out[k] = self.solve(q, base[k], targets[k], float(t[k]))
+        return out
+
+    def feedforward(self, q: np.ndarray, v: np.ndarray, a: np.ndarray,
+                    supports: list[np.ndarray]) -> list[np.ndarray]:
+        """Joint torques (n, n_actuated), N·m, that make the CAD model follow the reference ``q`` (n, nq),
+        ``v, a`` (n, nv) (Pinocchio's conventions): ``τ = (rnea(q, ν, ν̇) − J_cᵀ f)`` on the actuated rows, ``f``
+        the minimum-norm feet forces (world frame, at the contact frames) that balance the base rows. One
+        result per support set, a (n_feet,) bool mask of the feet that carry the robot.
+        """
+        model, data = self.model, self.data
+        lwa = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+        act = self.robot.actuated_v_slice
+        out = [np.empty((q.shape[0], self.robot.n_actuated)) for _ in supports]
+        for k in range(q.shape[0]):
+            tau_id = pin.rnea(model, data, q[k], v[k], a[k])
+            pin.computeJointJacobians(model, data, q[k])
+            pin.updateFramePlacements(model, data)
+            jac = np.stack([pin.getFrameJacobian(model, data, f, lwa)[:3] for f in self.frame_ids])
+            for mask, tau in zip(supports, out):
+                jc = jac[mask].reshape(-1, model.nv)
+                forces = np.linalg.lstsq(jc[:, :6].T, tau_id[:6], rcond=None)[0]
+                tau[k] = (tau_id - jc.T @ forces)[act]
+        return out
+
+
+def _knot_indices(n_steps: int, timestep: float) -> np.ndarray:
+    """Physics steps at which a scripted motion's inverse kinematics is solved (every ``_KNOT_SPACING``, and
+    the last step)."""
+    every = max(1, int(round(_KNOT_SPACING / timestep)))
+    return np.unique(np.append(np.arange(0, n_steps, every), n_steps - 1))
+
+
+def _reference_motion(legs: _LegKinematics, t: np.ndarray, knots: np.ndarray, q_stance: np.ndarray,
+                      base: np.ndarray, targets: np.ndarray, supports: list[np.ndarray]):
+    """Reference configurations and feed-forward torques at every step from the inverse kinematics at knots.
+
+    Parameters
+    ----------
+    t : (n_steps,) s
+        Step times.
+    knots : (n_knots,) int
+        Steps (:func:`_knot_indices`) at which ``base`` (n_knots, 3), m, and the rolling-point ``targets``
+        (n_knots, n_feet, 3), m, are given.
+    q_stance : (nq,)
+        Start of the inverse kinematics; its base orientation is kept.
+    supports : list of (n_feet,) bool
+        Feet sets that carry the robot, one feed-forward each.
+
+    Returns
+    -------
+    q_joints, dq_joints : (n_steps, n_actuated), rad and rad/s
+        The actuated part of the cubic spline through the knots' configurations and its derivative.
+    taus : list of (n_steps, n_actuated), N·m
+        :meth:`_LegKinematics.feedforward` at the knots (velocities and accelerations from the spline),
+        interpolated by a cubic spline.
+    """
+    t_knots = t[knots]
+    q_knots = legs.track(q_stance, base, targets, t_knots)
+    first = legs.robot.nq - legs.robot.n_actuated
+    if knots.shape[0] < 2:  # a single step: nothing moves
+        rest = np.zeros((1, legs.robot.nv))
+        return q_knots[:, first:], np.zeros((1, legs.robot.n_actuated)), legs.feedforward(q_knots, rest, rest,
+                                                                                           supports)
+    spline = CubicSpline(t_knots, q_knots, axis=0)
+    rot = pin.Quaternion(q_stance[6], q_stance[3], q_stance[4], q_stance[5]).toRotationMatrix()
+
+    def derivative(order):  # the base orientation is fixed: ν_lin = Rᵀṗ, ν̇_lin = Rᵀp̈, ω = 0
+        dq = spline(t_knots, order)
+        out = np.zeros((t_knots.shape[0], legs.robot.nv))
+        out[:, :3] = dq[:, :3] @ rot
+        out[:, 6:] = dq[:, 7:]
+        return out
+
+    taus = legs.feedforward(q_knots, derivative(1), derivative(2), supports)
+    return (spline(t)[:, first:], spline(t, 1)[:, first:],
+            [CubicSpline(t_knots, tau, axis=0)(t) for tau in taus])
+
+
+def _convex_hull(points: np.ndarray) -> np.ndarray:
+    """(n_hull, 2) vertices of the convex hull of (n, 2) points, counter-clockwise (monotone chain)."""
+    pts = sorted(map(tuple, np.asarray(points, dtype=float)))
+
+    def half(seq):
+        out: list[tuple] = []
+        for p in seq:
+            while len(out) >= 2 and ((out[-1][0] - out[-2][0]) * (p[1] - out[-2][1])
+                                     - (out[-1][1] - out[-2][1]) * (p[0] - out[-2][0])) <= 0:
+                out.pop()
+            out.append(p)
+        return out[:-1]
+
+    return np.array(half(pts) + half(pts[::-1]))
+
+
+def _inside_distances(hull: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """(n_edges,) signed distances of the point ``p`` (2,) inside each edge of a counter-clockwise hull, m."""
+    edges = np.roll(hull, -1, axis=0) - hull
+    normals = np.stack([-edges[:, 1], edges[:, 0]], axis=1) / np.linalg.norm(edges, axis=1, keepdims=True)
+    return np.einsum("ij,ij->i", p - hull, normals)
+
+
+@dataclass(frozen=True)
+class _MotionReferences:
+    """Joint references (n_steps, n_actuated), rad, their rates, rad/s, and feed-forward torques
+    (n_steps, n_actuated), N·m, of a scripted motion, and what the metadata record about it."""
+
+    q_joints: np.ndarray
+    dq_joints: np.ndarray
+    tau_ff: np.ndarray
+    info: dict
+
+
+def _weight_shift(cad: RobotModel, config: ContactSimConfig, q_stance: np.ndarray,
+                  t: np.ndarray) -> _MotionReferences:
+    """The base on a horizontal circle of radius ``shift_amplitude`` (ramped in), every foot fixed."""
+    legs = _LegKinematics(cad, q_stance, config.foot_radius)
+    knots = _knot_indices(t.shape[0], config.timestep)
+    tk = t[knots]
+    radius = config.shift_amplitude * (_smooth(tk / config.ramp) if config.ramp > 0 else (tk >= 0).astype(float))
+    angle = 2 * np.pi * tk / config.shift_period
+    base = q_stance[:3] + radius[:, None] * np.stack([np.cos(angle), np.sin(angle), np.zeros_like(tk)], axis=1)
+    targets = np.broadcast_to(legs.rolling_points(q_stance), (tk.shape[0], len(legs.feet), 3))
+    q, dq, (tau_ff,) = _reference_motion(legs, t, knots, q_stance, base, targets,
+                                         [np.ones(len(legs.feet), dtype=bool)])
+    return _MotionReferences(q_joints=q, dq_joints=dq, tau_ff=tau_ff,
+                             info={"name": "weight_shift", "radius": float(config.shift_amplitude),
+                                   "period": float(config.shift_period)})
+
+
+def _support_target(legs: _LegKinematics, q_up: np.ndarray, feet: np.ndarray, lifted: int,
+                    config: ContactSimConfig) -> np.ndarray:
+    """(2,) horizontal centre-of-mass target, m: from the centre of mass at ``q_up`` towards the vertex centroid
+    of the support polygon of the other feet (``feet`` (n_feet, 3), m), just far enough to be
+    ``support_margin`` inside every edge.
+
+    Raises
+    ------
+    ConfigError
+        ``support_margin`` larger than the polygon allows (the message gives the largest possible).
+    """
+    others = [k for k in range(feet.shape[0]) if k != lifted]
+    if len(others) < 3:
+        raise SimulationError(f"{legs.robot.name}: lifting a foot leaves {len(others)} feet, no support polygon")
+    hull = _convex_hull(feet[others, :2])
+    centroid = hull.mean(axis=0)
+    room = float(_inside_distances(hull, centroid).min())
+    if config.support_margin >= room:
+        raise ConfigError(
+            f"ContactSimConfig.support_margin {config.support_margin} m does not fit in the support polygon of "
+            f"{', '.join(legs.feet[k].frame for k in others)} (its vertex centroid is {room:.3f} m inside)"
+        )
+    com = legs.com(q_up)[:2]
+    d_com, d_centroid = _inside_distances(hull, com), _inside_distances(hull, centroid)
+    short = d_com < config.support_margin
+    alpha = float(np.max((config.support_margin - d_com[short]) / (d_centroid[short] - d_com[short]),
+                         initial=0.0))
+    return com + alpha * (centroid - com)
+
+
+def _foot_lift(cad: RobotModel, config: ContactSimConfig, q_stance: np.ndarray,
+               t: np.ndarray) -> _MotionReferences:
+    """Shift the base over the other feet, unload the foot, lift it, put it back, load it, shift back."""
+    frames = cad.contact_frames
+    foot = frames[0] if config.lift_foot is None else config.lift_foot
+    if foot not in frames:
+        raise ConfigError(f"ContactSimConfig.lift_foot {foot!r} is not a contact frame of {cad.name}; valid: "
+                          f"{', '.join(frames)}")
+    lifted = frames.index(foot)
+    legs = _LegKinematics(cad, q_stance, config.foot_radius)
+    span, swing = config.lift_transition, config.lift_duration
+    t_shifted = config.lift_start + span
+    t_off = t_shifted + 0.5 * span
+    t_on = t_off + swing
+    t_back = t_on + 0.5 * span
+
+    feet = legs.rolling_points(q_stance)
+    up = feet.copy()
+    up[lifted, 2] += config.lift_height
+    q_up = legs.solve(q_stance, q_stance[:3], up, config.lift_start)
+    target = _support_target(legs, q_up, feet, lifted, config)
+    offset = np.zeros(3)
+    for _ in range(_IK_ITERATIONS):  # the base offset that puts the centre of mass (foot up) on the target
+        q_up = legs.solve(q_up, q_stance[:3] + offset, up, config.lift_start)
+        miss = target - legs.com(q_up)[:2]
+        if np.abs(miss).max() < _IK_TOLERANCE:
+            break
+        offset[:2] += miss
+
+    knots = _knot_indices(t.shape[0], config.timestep)
+    tk = t[knots]
+    shift = _smooth((tk - config.lift_start) / span) - _smooth((tk - t_back) / span)
+    third = swing / 3
+    height = config.lift_height * (_smooth((tk - t_off) / third) - _smooth((tk - t_on + third) / third))
+    base = q_stance[:3] + shift[:, None] * offset
+    targets = np.repeat(feet[None], tk.shape[0], axis=0)
+    targets[:, lifted, 2] += height
+    supports = [np.ones(len(frames), dtype=bool), np.arange(len(frames)) != lifted]
+    q, dq, (tau_all, tau_others) = _reference_motion(legs, t, knots, q_stance, base, targets, supports)
+    # the load leaves the foot before it rises and comes back after it is down: blend the two splits
+    unload = _smooth((t - t_shifted) / (0.5 * span)) - _smooth((t - t_on) / (0.5 * span))
+    tau_ff = (1 - unload[:, None]) * tau_all + unload[:, None] * tau_others
+    return _MotionReferences(q_joints=q, dq_joints=dq, tau_ff=tau_ff, info={
+        "name": "foot_lift", "lift_foot": foot, "com_target": target.tolist(), "base_offset": offset.tolist(),
+        "shift_start": float(config.lift_start), "unload_start": float(t_shifted), "lift_off": float(t_off),
+        "touch_down": float(t_on), "loaded": float(t_back), "shift_end": float(config.lift_end),
+    })
+
+
+_MOTION_PLANS = {"weight_shift": _weight_shift, "foot_lift": _foot_lift}
+
+
 # ---------------------------------------------------------------------- the simulator
 def _frame_origins(robot: RobotModel, q: np.ndarray, frames: list[str]) -> np.ndarray:
     """(N, n_frames, 3) world positions of frames, one forward-kinematics pass per sample."""
@@ -391,9 +783,10 @@ class _ControlPlan:
     """Everything the stepping loop needs, fixed before the first step (one row per MuJoCo step)."""
 
     q_stance: np.ndarray
+    motion: dict
     kp: np.ndarray
     kd: np.ndarray
-    tau_ff: np.ndarray
+    tau_ff: np.ndarray  # (n_steps, n_actuated)
     effort: np.ndarray
     n_settle: int
     n_steps: int
@@ -439,7 +832,8 @@ def _check_can_stand(robot: RobotModel) -> None:
 
 def _control_plan(robot: RobotModel, cad: RobotModel, config: ContactSimConfig,
                   rng: np.random.Generator) -> _ControlPlan:
-    """Stance, PD gains, feed-forward, torque limits, joint references and base pushes of every step."""
+    """Stance, PD gains, feed-forward, torque limits, joint references (stance or scripted motion, plus the
+    excitation) and base pushes of every step."""
     n_act = robot.n_actuated
     act = robot.actuated_v_slice
     amp = _joint_amplitudes(robot, config.leg_amplitude, config.arm_amplitude)
@@ -458,11 +852,22 @@ def _control_plan(robot: RobotModel, cad: RobotModel, config: ContactSimConfig,
     t_all = (np.arange(n_steps) - n_settle) * config.timestep
     amplitudes, omegas, phases = _excitation(config, amp, rng)
     dq_ref, dv_ref = _references(t_all, 0.0, config.ramp, amplitudes, omegas, phases)
-    q_ref = np.clip(q_stance[robot.nq - n_act:] + dq_ref, lo + _LIMIT_MARGIN, hi - _LIMIT_MARGIN)
+    if config.motion == "excite":
+        q_joints = q_stance[robot.nq - n_act:]
+        tau_ff = np.broadcast_to(tau_ff, (n_steps, n_act))
+        motion = {"name": "excite"}
+    else:
+        if not robot.floating_base:
+            raise ConfigError(f"ContactSimConfig.motion {config.motion!r} needs a floating-base robot with "
+                              f"feet; {robot.name} has a fixed base")
+        scripted = _MOTION_PLANS[config.motion](cad, config, q_stance, t_all)
+        q_joints, tau_ff, motion = scripted.q_joints, scripted.tau_ff, scripted.info
+        dv_ref = dv_ref + scripted.dq_joints
+    q_ref = np.clip(q_joints + dq_ref, lo + _LIMIT_MARGIN, hi - _LIMIT_MARGIN)
     weight = robot.total_mass * float(np.linalg.norm(GRAVITY))
     push = (_push_schedule(config, t_all, 0.0, config.push_force_ratio * weight, rng)
             if robot.floating_base else np.zeros((n_steps, 3)))
-    return _ControlPlan(q_stance=q_stance, kp=kp, kd=kd, tau_ff=tau_ff, effort=effort, n_settle=n_settle,
+    return _ControlPlan(q_stance=q_stance, motion=motion, kp=kp, kd=kd, tau_ff=tau_ff, effort=effort, n_settle=n_settle,
                         n_steps=n_steps, t_all=t_all, q_ref=q_ref, dv_ref=dv_ref, push=push)
 
 
@@ -488,7 +893,7 @@ def _step_and_record(true, mjr: MujocoRobot, d: mujoco.MjData, plan: _ControlPla
     r = rec_arrays
     for k in range(plan.n_steps):
         qj, vj = d.qpos[jq], d.qvel[jv]
-        tau = plan.tau_ff + plan.kp * (plan.q_ref[k] - qj) + plan.kd * (plan.dv_ref[k] - vj)
+        tau = plan.tau_ff[k] + plan.kp * (plan.q_ref[k] - qj) + plan.kd * (plan.dv_ref[k] - vj)
         np.clip(tau, -plan.effort, plan.effort, out=tau)
         fric = friction_torque(vj, true.coulomb, true.viscous)  # = true.friction(v) on the joints
         d.ctrl[ctrl_ids] = tau
@@ -570,7 +975,8 @@ def _contact_records(robot: RobotModel, mjr: MujocoRobot, q: np.ndarray, rec: _R
 
 def simulate_contact(true_robot, config: ContactSimConfig | None = None, *,
                      progress: bool = False) -> TrajectoryDataset:
-    """Simulate the true robot standing, excited and pushed, in MuJoCo; record a data set.
+    """Simulate the true robot standing (or in a scripted motion), excited and pushed, in MuJoCo; record a
+    data set.
 
     Parameters
     ----------
@@ -590,7 +996,10 @@ def simulate_contact(true_robot, config: ContactSimConfig | None = None, *,
     ------
     SimulationError
         The simulation diverged (non-finite state, or the base fell below the floor), with the time; or a
-        floating-base robot has no contact frames.
+        floating-base robot has no contact frames; a scripted motion asks for an unreachable foot position.
+    ConfigError
+        A scripted motion on a fixed-base robot, an unknown ``lift_foot`` (the message lists the contact
+        frames) or a ``support_margin`` that does not fit in the support polygon.
     """
     config = config or ContactSimConfig()
     true = as_true_robot(true_robot)
@@ -622,6 +1031,7 @@ def simulate_contact(true_robot, config: ContactSimConfig | None = None, *,
         "robot": robot.name,
         **truth_metadata(true),
         "stance": plan.q_stance.tolist(),
+        "motion": plan.motion,
         "kp": plan.kp.tolist(),
         "kd": plan.kd.tolist(),
         "feet": [dataclasses.asdict(f) for f in mjr.feet],
