@@ -75,8 +75,7 @@ def _quat_matrix(w: float, x: float, y: float, z: float) -> np.ndarray:
 class ContactEKFSettings(Config):
     """Noise densities and thresholds of :class:`ContactEKF` (SI units).
 
-    ``velocity_process`` (m/s/√s, rad/s/√s) of the joints, ``base_velocity_process`` of the base twist and
-    ``force_process`` (N/√s) are process-noise densities
+    ``velocity_process`` (m/s/√s, rad/s/√s) and ``force_process`` (N/√s) are process-noise densities
     (``Q = σ²·dt``); the ``*_noise`` fields are measurement standard deviations; a foot enters contact when its
     estimated normal force exceeds ``contact_on`` times its share of the weight and leaves below ``contact_off``;
     a foot higher than ``air_height`` above the lowest foot is taken as in the air. An update group whose
@@ -84,6 +83,15 @@ class ContactEKFSettings(Config):
     ``gate_reset`` ticks in a row is taken again (the state, not the sensor, has gone wrong: a gate that kept
     refusing it would lock the filter out; each reset is counted in ``gate_resets``). The joint encoders are
     never gated: they measure the state directly, and a rejected encoder group only lets the state run away.
+
+    The defaults were tuned on CAN logs of ``simulate-can`` scenarios (seeds 31-35, not the benchmark's):
+    ``acc_noise`` is the accelerometer's weight in the filter, not the sensor's datasheet noise: the specific
+    force it measures also carries every unmodelled force on the trunk (a push of 10 % of the weight is
+    1 m/s²), the bias (±0.1 m/s²) and vibration, and a tight value turns each of those into foot forces (the
+    worst foot's RMSE with the true model on a pushed b1: 3.2 % of the weight at 0.05 m/s², 0.12 % at 10). With
+    the joint torques and the stance feet the forces are observable without it. ``force_process`` 300 N/√s
+    (9.5 N per 1-ms tick) smooths the per-tick noise of the torques and still follows a foot's lift-off within
+    the contact hysteresis; ``stance_velocity_noise`` 0.03 m/s covers the slip and roll of a rubber foot.
     ``stale_velocity_noise`` (rad/s) is the standard deviation of the zero-velocity prior that replaces the
     velocity measurement of a stale (locked) joint; loose, so that the joint's first fresh reading passes the
     gate.
@@ -91,12 +99,11 @@ class ContactEKFSettings(Config):
 
     dt: float = 0.001
     velocity_process: float = 0.5
-    base_velocity_process: float = 0.5
-    force_process: float = 5000.0
+    force_process: float = 300.0
     joint_velocity_noise: float = 0.02
     gyro_noise: float = 0.005
-    acc_noise: float = 0.05
-    stance_velocity_noise: float = 0.01
+    acc_noise: float = 10.0
+    stance_velocity_noise: float = 0.03
     swing_force_noise: float = 0.5
     stale_velocity_noise: float = 3.0
     contact_on: float = 0.15
@@ -108,7 +115,7 @@ class ContactEKFSettings(Config):
     initial_force_std: float = 50.0
 
     def __post_init__(self):
-        for name in ("dt", "velocity_process", "base_velocity_process", "force_process", "joint_velocity_noise", "gyro_noise",
+        for name in ("dt", "velocity_process", "force_process", "joint_velocity_noise", "gyro_noise",
                      "acc_noise", "stance_velocity_noise", "swing_force_noise", "stale_velocity_noise", "air_height",
                      "initial_velocity_std", "initial_force_std"):
             value = getattr(self, name)
@@ -300,8 +307,7 @@ class ContactEKF:
         self.joint_names = robot.joint_names
         self._foot_joints = self.contacts.support[:, nv - nj:]  # (n_feet, nj): the joints of each foot's chain
         self._measurement_buffers()
-        q_diag = np.r_[np.full(6, s.base_velocity_process ** 2 * s.dt), np.full(nv - 6, s.velocity_process ** 2 * s.dt),
-                       np.full(3 * nf, s.force_process ** 2 * s.dt)]
+        q_diag = np.r_[np.full(nv, s.velocity_process ** 2 * s.dt), np.full(3 * nf, s.force_process ** 2 * s.dt)]
         self.filter = ContactKalmanFilter(self.dim, nv, s.dt, q_diag, len(self._z))
         self._gate = None if s.gate_probability is None else chi2.ppf(s.gate_probability, np.arange(nj + 4))
         self.q = robot.neutral()

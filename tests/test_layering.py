@@ -25,7 +25,8 @@ MAPPED = ("hybrid_felan.calibration", "hybrid_felan.estimators", "hybrid_felan.t
 #: modules that a robot runs online: importing any of them must not import torch
 ONLINE = ("hybrid_felan.dynamics", "hybrid_felan.robots", "hybrid_felan.data", "hybrid_felan.models.export",
           "hybrid_felan.estimators", "hybrid_felan.estimators.canbus", "hybrid_felan.estimators.ekf",
-          "hybrid_felan.estimators.online", "hybrid_felan.estimators.canbus.live")
+          "hybrid_felan.estimators.online", "hybrid_felan.estimators.canbus.live", "hybrid_felan.estimators.baselines",
+          "hybrid_felan.estimators.canbus.encoder")
 
 
 def _module_files() -> dict[str, Path]:
