@@ -73,7 +73,7 @@ class StreamStats:
         return {**{k: getattr(self, k) for k in FRAME_COUNTERS}, "stale_joints": list(self.stale_joints)}
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class StreamSample:
     """The robot's state at time ``t`` from the latest frames (joint side, robot order; IMU frame).
 
@@ -85,6 +85,8 @@ class StreamSample:
     joint_age : (n_actuated,) s since each joint's frame (inf before the first)
     imu_age : (3,) s since the gyro, accelerometer and quaternion frames
     stale : (n_actuated,) bool, joints older than the limit; ``imu_stale`` bool
+
+    A plain (slotted) dataclass: one is made per control tick, and a frozen one costs a third more.
     """
 
     t: float
@@ -125,23 +127,30 @@ class StreamAssembler(can.Listener):
         n = len(codec.joint_channel)
         self.n_joints = n
         self._lock = threading.Lock()
-        self._joint = np.full((n, 3), np.nan)
-        self._joint_t = np.full(n, -np.inf)
+        self._joint = [(math.nan,) * 3] * n  # latest (q, q̇, τ) per joint: tuples, arrays only at sample time
+        self._joint_t = [-math.inf] * n
         self._joint_last = [None] * n
-        self._imu = {GYRO: np.full(3, np.nan), ACCEL: np.full(3, np.nan), QUATERNION: np.full(4, np.nan)}
+        self._imu = {GYRO: (math.nan,) * 3, ACCEL: (math.nan,) * 3, QUATERNION: (math.nan,) * 4}
         self._imu_t = {k: -np.inf for k in _IMU_KINDS}
         self._imu_last = {k: None for k in _IMU_KINDS}
         self._counts = dict.fromkeys(FRAME_COUNTERS, 0)
         self._stale: tuple[int, ...] = ()
+        self._decode = codec.decode_values
+        self._joint_gap = self.limits.drop_factor * self.limits.joint_period
+        self._imu_gap = self.limits.drop_factor * self.limits.imu_period
 
     # ------------------------------------------------------------------------------------------ frames
     def on_message_received(self, msg: can.Message) -> None:
         """python-can's Listener hook: one frame from a bus, a Notifier or a log."""
-        bus = self.channel_names.get(msg.channel, msg.channel)
-        self.push(bus, msg.arbitration_id, msg.data, msg.timestamp, is_error=msg.is_error_frame)
+        channel = msg.channel
+        self._push(self.channel_names.get(channel, channel), msg.arbitration_id, msg.data, msg.timestamp,
+                   msg.is_error_frame)
 
     def push(self, bus, arbitration_id: int, data, timestamp: float, *, is_error: bool = False) -> bool:
         """Take one frame; True when it updated the state. Never raises on a bad frame: it is counted."""
+        return self._push(bus, arbitration_id, data, timestamp, is_error)
+
+    def _push(self, bus, arbitration_id: int, data, timestamp: float, is_error: bool) -> bool:
         with self._lock:
             counts = self._counts
             counts["frames"] += 1
@@ -149,28 +158,27 @@ class StreamAssembler(can.Listener):
                 counts["error_frames"] += 1
                 return False
             try:
-                frame = self.codec.decode(str(bus), arbitration_id, data)
+                kind, index, values = self._decode(bus if bus.__class__ is str else str(bus), arbitration_id, data)
             except FrameError as err:
                 counts[err.reason] += 1
                 return False
-            if frame.kind == JOINT:
-                return self._take(frame.index, frame.values, timestamp, bytes(data), self._joint_t,
-                                  self._joint_last, self._joint, self.limits.joint_period)
-            return self._take(frame.kind, frame.values, timestamp, bytes(data), self._imu_t, self._imu_last,
-                              self._imu, self.limits.imu_period)
+            if kind == JOINT:
+                return self._take(index, values, timestamp, data, self._joint_t, self._joint_last, self._joint,
+                                  self._joint_gap)
+            return self._take(kind, values, timestamp, data, self._imu_t, self._imu_last, self._imu, self._imu_gap)
 
-    def _take(self, key, values, timestamp, payload, times, last, store, period) -> bool:
+    def _take(self, key, values, timestamp, payload, times, last, store, gap_limit) -> bool:
         counts = self._counts
         previous = times[key]
         if timestamp < previous:
             counts["out_of_order"] += 1
             return False
+        payload = bytes(payload)
         if timestamp == previous and last[key] == payload:
             counts["duplicated"] += 1
             return False
-        gap = timestamp - previous
-        if previous != -math.inf and gap > self.limits.drop_factor * period:
-            counts["dropped"] += int(round(gap / period)) - 1
+        if timestamp - previous > gap_limit and previous != -math.inf:
+            counts["dropped"] += int(round((timestamp - previous) / (gap_limit / self.limits.drop_factor))) - 1
         times[key] = timestamp
         last[key] = payload
         store[key] = values
@@ -181,16 +189,20 @@ class StreamAssembler(can.Listener):
     def sample(self, t: float) -> StreamSample:
         """The state at time ``t`` (s, the frames' clock): latest values, ages, stale channels."""
         with self._lock:
-            joint_age = t - self._joint_t
-            imu_age = np.array([t - self._imu_t[k] for k in _IMU_KINDS])
-            stale = joint_age > self.limits.joint_stale
-            self._stale = tuple(int(i) for i in np.flatnonzero(stale))
-            return StreamSample(t=float(t), q=self._joint[:, 0].copy(), v=self._joint[:, 1].copy(),
-                                tau=self._joint[:, 2].copy(), gyro=self._imu[GYRO].copy(),
-                                acc=self._imu[ACCEL].copy(), quat=self._imu[QUATERNION].copy(),
-                                joint_age=joint_age, imu_age=imu_age, stale=stale,
-                                imu_stale=bool(self.codec.imu_bus is not None
-                                               and (imu_age > self.limits.imu_stale).any()))
+            limits = self.limits
+            ages = [t - x for x in self._joint_t]
+            stale_idx = tuple(i for i, a in enumerate(ages) if a > limits.joint_stale)
+            self._stale = stale_idx
+            stale = np.zeros(self.n_joints, dtype=bool)
+            if stale_idx:
+                stale[list(stale_idx)] = True
+            imu_ages = [t - self._imu_t[k] for k in _IMU_KINDS]
+            joint = np.array(self._joint, dtype=float).T
+            imu = self._imu
+            return StreamSample(t=float(t), q=joint[0], v=joint[1], tau=joint[2], gyro=np.array(imu[GYRO]),
+                                acc=np.array(imu[ACCEL]), quat=np.array(imu[QUATERNION]),
+                                joint_age=np.array(ages), imu_age=np.array(imu_ages), stale=stale,
+                                imu_stale=self.codec.imu_bus is not None and max(imu_ages) > limits.imu_stale)
 
     @property
     def stats(self) -> StreamStats:

@@ -54,30 +54,27 @@ FRAME_DECODERS = ("fast", "cantools")
 
 @dataclass(frozen=True)
 class _JointMap:
-    """Raw motor fields to joint-side ``[q, q̇, τ]`` of one channel, as Python-float arithmetic (one formula for
-    both decoders): ``x_m = u·scale + lo``, then sign, gear ratio and offset."""
+    """Raw motor fields to joint-side ``(q, q̇, τ)`` of one channel, as Python-float arithmetic (one formula for
+    both decoders): ``x_m = u·scale + lo``, then sign, gear ratio and offset, folded into ``x = a·u + b``."""
 
-    sp: float
-    lp: float
-    sv: float
-    lv: float
-    st: float
-    lt: float
-    sign: int
-    gear: float
-    offset: float
+    ap: float
+    bp: float
+    av: float
+    bv: float
+    at: float
+    bt: float
 
     @classmethod
     def of(cls, ch) -> "_JointMap":
         m = ch.model
         scale = {f: (getattr(m, f).hi - getattr(m, f).lo) / (2 ** REPLY_BITS[f] - 1) for f in REPLY_BITS}
-        return cls(scale["position"], m.position.lo, scale["velocity"], m.velocity.lo, scale["torque"], m.torque.lo,
-                   ch.sign, ch.gear_ratio, ch.offset)
+        sign, gear = ch.sign, ch.gear_ratio
+        return cls(sign * scale["position"] / gear, sign * m.position.lo / gear + ch.offset,
+                   sign * scale["velocity"] / gear, sign * m.velocity.lo / gear,
+                   sign * scale["torque"] * gear, sign * m.torque.lo * gear)
 
-    def values(self, p: int, v: int, t: int) -> np.ndarray:
-        return np.array([self.sign * (p * self.sp + self.lp) / self.gear + self.offset,
-                         self.sign * (v * self.sv + self.lv) / self.gear,
-                         self.sign * (t * self.st + self.lt) * self.gear])
+    def values(self, p: int, v: int, t: int) -> tuple[float, float, float]:
+        return (self.ap * p + self.bp, self.av * v + self.bv, self.at * t + self.bt)
 
 
 def _check_fast_layout(reply, imu: dict) -> None:
@@ -120,9 +117,11 @@ class CanCodec:
         self.joint_channel = {order[ch.joint]: ch for ch in mapping.joints}
         self.imu_bus = None if mapping.imu is None else mapping.imu.bus
         self.buses = frozenset(mapping.buses)
+        self._reply_id, self._reply_length = mapping.reply_id, self.reply.length
         if decoder == "fast":
             _check_fast_layout(self.reply, self.imu)
-            self._imu_fast = {m.frame_id: (f"<{len(fields)}h", tuple(m.get_signal_by_name(f).scale for f in fields))
+            self._imu_fast = {m.frame_id: (struct.Struct(f"<{len(fields)}h"),
+                                           tuple(m.get_signal_by_name(f).scale for f in fields), m.length)
                               for m, _, fields in self.imu_by_id.values()}
 
     # ------------------------------------------------------------------------------------------ decode
@@ -132,40 +131,45 @@ class CanCodec:
         The ``"fast"`` decoder unpacks the DBC's fixed layout with byte operations (checked against the DBC at
         construction, and bit-exact against the ``"cantools"`` decoder on every frame in the tests).
         """
+        kind, index, values = self.decode_values(bus, arbitration_id, data)
+        return DecodedFrame(kind, index, np.array(values, dtype=float))
+
+    def decode_values(self, bus: str, arbitration_id: int, data: bytes) -> tuple[str, int, tuple[float, ...]]:
+        """:meth:`decode` as ``(kind, index, values)`` with a tuple of Python floats: the stream assembler's hot
+        path (no array or object per frame)."""
         if bus not in self.buses:
             raise FrameError("unknown_bus", f"frame on bus {bus!r}, which the mapping does not have")
-        if arbitration_id == self.mapping.reply_id:
-            return self._decode_reply(bus, data)
+        if arbitration_id == self._reply_id:
+            if len(data) < self._reply_length:
+                raise FrameError("truncated", f"motor reply on bus {bus!r} has {len(data)} bytes, expected "
+                                              f"{self._reply_length}")
+            if self.decoder == "fast":
+                b = data
+                motor_id, p, v, t = b[0], (b[1] << 8) | b[2], (b[3] << 4) | (b[4] >> 4), ((b[4] & 0xF) << 8) | b[5]
+            else:
+                raw = self.reply.decode(bytes(data[:self._reply_length]), decode_choices=False, scaling=False)
+                motor_id, p, v, t = raw["motor_id"], raw["position"], raw["velocity"], raw["torque"]
+            found = self.channels.get((bus, motor_id))
+            if found is None:
+                raise FrameError("unknown_motor", f"reply of motor id {motor_id} on bus {bus!r}, which the "
+                                                  "mapping does not have")
+            return JOINT, found[0], found[1].values(p, v, t)
         found = self.imu_by_id.get(arbitration_id)
         if found is None or bus != self.imu_bus:
             raise FrameError("unknown_id", f"unknown CAN id 0x{arbitration_id:03X} on bus {bus!r}")
         message, kind, fields = found
+        if self.decoder == "fast":
+            unpack, scales, length = self._imu_fast[arbitration_id]
+            if len(data) < length:
+                raise FrameError("truncated", f"{message.name} frame on bus {bus!r} has {len(data)} bytes, "
+                                              f"expected {length}")
+            return kind, -1, tuple(r * s for r, s in zip(unpack.unpack_from(data), scales))
         if len(data) < message.length:
             raise FrameError("truncated", f"{message.name} frame on bus {bus!r} has {len(data)} bytes, expected "
                                           f"{message.length}")
-        if self.decoder == "fast":
-            fmt, scales = self._imu_fast[arbitration_id]
-            raw = struct.unpack_from(fmt, bytes(data[:message.length]))
-            return DecodedFrame(kind, -1, np.array([r * s for r, s in zip(raw, scales)], dtype=float))
         decoded = message.decode(bytes(data[:message.length]), decode_choices=False)
-        return DecodedFrame(kind, -1, np.array([decoded[f] for f in fields], dtype=float))
+        return kind, -1, tuple(float(decoded[f]) for f in fields)
 
-    def _decode_reply(self, bus: str, data: bytes) -> DecodedFrame:
-        if len(data) < self.reply.length:
-            raise FrameError("truncated", f"motor reply on bus {bus!r} has {len(data)} bytes, expected "
-                                          f"{self.reply.length}")
-        if self.decoder == "fast":
-            b = data
-            motor_id, p, v, t = b[0], (b[1] << 8) | b[2], (b[3] << 4) | (b[4] >> 4), ((b[4] & 0xF) << 8) | b[5]
-        else:
-            raw = self.reply.decode(bytes(data[:self.reply.length]), decode_choices=False, scaling=False)
-            motor_id, p, v, t = raw["motor_id"], raw["position"], raw["velocity"], raw["torque"]
-        found = self.channels.get((bus, motor_id))
-        if found is None:
-            raise FrameError("unknown_motor", f"reply of motor id {motor_id} on bus {bus!r}, which the "
-                                              "mapping does not have")
-        index, joint_map = found
-        return DecodedFrame(JOINT, index, joint_map.values(p, v, t))
     # ------------------------------------------------------------------------------------------ encode
     def encode_reply(self, index: int, q: float, v: float, tau: float) -> tuple[str, int, bytes]:
         """``(bus, id, payload)`` of the reply of the motor of joint ``index`` (robot order), joint-side values

@@ -80,11 +80,17 @@ class LiveSource:
                 return
             offset = time.time() - first.timestamp  # wall clock minus frame clock
             heapq.heappush(pending, (first.timestamp, next(order), first))
-            origin = first.timestamp + self.tick
+            deadline = time.time() + self.latency  # frames of other buses stamped earlier may still arrive
+            while (msg := reader.get_message(timeout=max(deadline - time.time(), 0.0))) is not None:
+                heapq.heappush(pending, (msg.timestamp, next(order), msg))
+                if time.time() >= deadline:
+                    break
+            earliest = pending[0][0]
+            origin = earliest + self.tick  # the replay's default start: the first frame's time plus a tick
             last_arrival = time.time()
             for k in itertools.count():
                 t_k = origin + k * self.tick
-                if self.duration is not None and t_k > first.timestamp + self.duration:
+                if self.duration is not None and t_k > earliest + self.duration:
                     return
                 while True:  # collect frames until the tick's deadline
                     wait = t_k + offset + self.latency - time.time()

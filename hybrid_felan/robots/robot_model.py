@@ -331,6 +331,9 @@ class RobotModel:
 
     def nonlinear_effects(self, q: np.ndarray, v: np.ndarray) -> np.ndarray:
         """``C(q, ν)ν + g(q)``, (nv,) or (N, nv)."""
+        if q.__class__ is np.ndarray and v.__class__ is np.ndarray and q.shape == (self.nq,) \
+                and v.shape == (self.nv,) and q.dtype == v.dtype == np.float64:  # one sample: the online path
+            return pin.nonLinearEffects(self._model, self._data(), np.ascontiguousarray(q), np.ascontiguousarray(v))
         (q, v), single = self._batch(q=q, v=v)
         model, data = self._model, self._data()
         out = np.empty((q.shape[0], self.nv))
