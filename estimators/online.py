@@ -121,40 +121,57 @@ def run_estimator(samples: Iterable[StreamSample], estimator, *, name: str, fram
         ``t -> (n_feet,) bool``, the true contact set at a tick (the quasi-static inversion needs it).
     progress : callable, optional, called with the number of processed ticks
     """
-    rows: dict[str, list] = {k: [] for k in ("t", "forces", "contact", "cov", "prob", "nis", "dof", "degraded", "dt")}
+    columns = _Columns()
     skipped = 0
     clock = time.perf_counter
     for sample in samples:
         if not (np.isfinite(sample.joint_age).all() and np.isfinite(sample.imu_age).all()):
             skipped += 1  # a channel has not sent its first frame yet
             continue
-        joint_valid = ~sample.stale
-        kwargs = {"joint_valid": joint_valid, "imu_valid": not sample.imu_stale}
+        kwargs = {"joint_valid": ~sample.stale, "imu_valid": not sample.imu_stale}
         if contact_at is not None:
             kwargs["contact"] = contact_at(sample.t)
         start = clock()
         out = estimator.step(sample.t, sample.q, sample.v, sample.tau, sample.gyro, sample.acc, sample.quat, **kwargs)
-        rows["dt"].append(clock() - start)
-        rows["t"].append(sample.t)
-        rows["forces"].append(out.forces)
-        rows["contact"].append(out.contact)
-        rows["degraded"].append(not sample.complete)
-        for key, attr in (("cov", "force_cov"), ("prob", "contact_probability"), ("nis", "nis"), ("dof", "dof")):
-            if hasattr(out, attr):
-                rows[key].append(getattr(out, attr))
+        elapsed = clock() - start
+        columns.append(t=sample.t, forces=out.forces, contact=out.contact, degraded=not sample.complete,
+                       step_time=elapsed, force_cov=getattr(out, "force_cov", None),
+                       contact_probability=getattr(out, "contact_probability", None), nis=getattr(out, "nis", None),
+                       dof=getattr(out, "dof", None))
         if progress is not None:
-            progress(len(rows["t"]))
-    if not rows["t"]:
+            progress(columns.n)
+    if columns.n == 0:
         raise DatasetError("the stream gave no complete sample: no estimate (is every joint and the IMU on the bus?)")
-
-    def stacked(key, dtype=float):
-        return np.asarray(rows[key], dtype=dtype) if len(rows[key]) == len(rows["t"]) else None
-
+    c = columns.arrays()
     return EstimateRecord(
-        estimator=name, frames=tuple(frames), t=stacked("t"), forces=stacked("forces"),
-        contact=stacked("contact", bool), force_cov=stacked("cov"), contact_probability=stacked("prob"),
-        nis=stacked("nis"), dof=stacked("dof", int), degraded=stacked("degraded", bool), skipped=skipped,
-        step_time=stacked("dt"))
+        estimator=name, frames=tuple(frames), t=c["t"], forces=c["forces"], contact=c["contact"].astype(bool),
+        force_cov=c.get("force_cov"), contact_probability=c.get("contact_probability"), nis=c.get("nis"),
+        dof=None if "dof" not in c else c["dof"].astype(int), degraded=c["degraded"].astype(bool), skipped=skipped,
+        step_time=c["step_time"])
+
+
+class _Columns:
+    """Per-tick outputs in preallocated arrays that double when full: no Python object per tick is kept (a
+    long run would otherwise fill the heap, and the garbage collector's passes over it land in the ticks)."""
+
+    def __init__(self, capacity: int = 4096):
+        self.n, self._capacity, self._arrays = 0, capacity, {}
+
+    def append(self, **values) -> None:
+        if self.n == 0:
+            self._arrays = {k: np.zeros((self._capacity, *np.shape(v))) for k, v in values.items() if v is not None}
+        elif self.n == self._capacity:
+            self._capacity *= 2
+            for k, a in self._arrays.items():
+                grown = np.zeros((self._capacity, *a.shape[1:]))
+                grown[:self.n] = a
+                self._arrays[k] = grown
+        for k, a in self._arrays.items():
+            a[self.n] = values[k]
+        self.n += 1
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {k: a[:self.n].copy() for k, a in self._arrays.items()}
 
 
 # ---------------------------------------------------------------------------------------------- scoring
