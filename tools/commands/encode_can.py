@@ -80,6 +80,7 @@ def run(args: argparse.Namespace) -> int:
     codec = CanCodec(mapping, robot)
     messages = encode_dataset(data, codec, settings, robot=robot)
     out.parent.mkdir(parents=True, exist_ok=True)
+    out.parent.mkdir(parents=True, exist_ok=True)
     write_log(out, messages, mapping.buses)
     write_truth(out, data, settings, mapping)
     span = messages[-1].timestamp - messages[0].timestamp if messages else 0.0

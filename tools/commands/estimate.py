@@ -281,7 +281,8 @@ def run(args: argparse.Namespace) -> int:
             return _state[max(i, 0)]
 
     from tqdm import tqdm
-    with tempfile.TemporaryDirectory(dir=out.parent if out.parent.exists() else None) as tmp:
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=out.parent, prefix=f".{out.name}.") as tmp:
         folder = Path(tmp) / "out"
         folder.mkdir()
         records, stream = [], None

@@ -147,6 +147,7 @@ def run(args: argparse.Namespace) -> int:
     mapping = default_mapping(robot)
     codec = CanCodec(mapping, robot)
     messages = encode_dataset(data, codec, encoding, robot=robot)
+    out.parent.mkdir(parents=True, exist_ok=True)
     write_log(out, messages, mapping.buses)
     write_truth(out, data, encoding, mapping)
     print(f"wrote {len(data)} samples of {args.robot!r} ({args.scenario}, payload {100 * args.payload_ratio:.0f} % "
