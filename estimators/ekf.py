@@ -496,10 +496,16 @@ class ContactEKF:
         self.airborne, self.contact = airborne, contact
 
     def _probability(self, forces) -> np.ndarray:
+        """Contact probability per foot: a logistic in the normal force (½ midway between the hysteresis
+        thresholds) times the foot-ground distance prior, a logistic in the foot's height above the lowest foot
+        (½ at half ``air_height``, ~0 beyond it)."""
         share = self.weight / self.n_feet
         s = self.settings
         mid, width = 0.5 * (s.contact_on + s.contact_off) * share, 0.25 * (s.contact_on - s.contact_off) * share
-        return 1.0 / (1.0 + np.exp(-(forces[:, 2] - mid) / width))
+        heights = self.contacts.points[:, 2]
+        height = heights - heights.min()
+        prior = 1.0 / (1.0 + np.exp((height - 0.5 * s.air_height) / (0.05 * s.air_height)))
+        return prior / (1.0 + np.exp(-(forces[:, 2] - mid) / width))
 
     # ------------------------------------------------------------------------------------------ measurements
     def _measurement_buffers(self):

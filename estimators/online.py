@@ -23,7 +23,8 @@ import numpy as np
 from ..errors import DatasetError
 from .canbus.assembler import StreamSample
 
-__all__ = ["EstimateRecord", "run_estimator", "steady_mask", "truth_indices", "ForceScore", "score"]
+__all__ = ["EstimateRecord", "run_estimator", "steady_mask", "truth_indices", "true_contact_set", "ForceScore",
+           "score"]
 
 
 @dataclass
@@ -206,6 +207,17 @@ def truth_indices(t: np.ndarray, truth_t: np.ndarray, origin: float) -> np.ndarr
     idx = np.where(ok, idx, 0)
     ok &= np.abs(truth_t[idx] + origin - t) <= 0.5 * dt
     return np.where(ok, idx, -1)
+
+
+def true_contact_set(truth, *, origin: float = 0.0, latency: float = 0.0) -> Callable[[float], np.ndarray]:
+    """``t -> (n_feet,) bool``: the truth's contact state at the tick time ``t`` (frame clock; tick ``k`` at
+    ``origin + t_k + latency``), the quasi-static inversion's contact set."""
+    state = np.asarray(truth.extras["contact_state"], dtype=bool)
+
+    def contact_at(t: float) -> np.ndarray:
+        return state[max(int(truth_indices(np.array([t - latency]), truth.t, origin)[0]), 0)]
+
+    return contact_at
 
 
 @dataclass(frozen=True)

@@ -17,6 +17,7 @@ BENCHMARKS = Path(__file__).resolve().parents[1] / "tools" / "benchmarks"
 
 SCRIPTS = [
     "batched_dynamics",
+    "contact_estimation",
 ]
 
 
@@ -26,7 +27,7 @@ def test_benchmark_quick(name, tmp_path):
     assert script.is_file(), f"{script} is listed in SCRIPTS but does not exist"
     out = tmp_path / f"{name}.json"
     proc = subprocess.run([sys.executable, str(script), "--quick", "--output", str(out)], capture_output=True,
-                          text=True, timeout=120, cwd=BENCHMARKS.parent)
+                          text=True, timeout=300, cwd=BENCHMARKS.parent)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     result = json.loads(out.read_text())
     assert result["quick"] is True and "machine" in result and "config" in result

@@ -83,6 +83,9 @@ def test_the_estimate_files_hold_forces_covariances_and_states(estimated):
     # the front-left foot is unloaded while lifted: the estimate says so
     lifted = (record["t"] > 1.05) & (record["t"] < 1.25)
     assert not record["contact"][lifted, 0].any() and np.abs(record["forces"][lifted, 0, 2]).max() < 15.0
+    # its contact probability (normal force times the foot-height prior) drops, the others stay near one
+    prob = record["contact_probability"]
+    assert prob[lifted, 0].max() < 0.01 and prob[lifted, 1:].min() > 0.97 and prob[:400].min() > 0.97
 
 
 def test_the_true_model_and_a_saved_evaluator_are_accepted(lift, tmp_path):
@@ -159,3 +162,47 @@ def test_simulate_can_refuses_bad_requests(tmp_path, capsys):
         assert main(["simulate-can", "--duration", "0.5", "--no-progress", *flags]) == 2, flags
         assert message in capsys.readouterr().err
     assert not list(tmp_path.iterdir())
+
+
+def test_estimate_on_live_virtual_buses(lift, tmp_path):
+    """``estimate --interface virtual``: one python-can bus per mapping bus (channels renamed with --channel), a
+    producer replaying the log's first 0.4 s at real-time rate; the live run writes the same kind of outputs."""
+    import threading
+    import time
+
+    import can
+
+    from hybrid_felan.estimators.canbus.logs import read_log
+
+    mapping = json.loads(lift.with_name("lift.mapping.json").read_text())
+    buses = [ch["bus"] for ch in mapping["joints"]] + [mapping["imu"]["bus"]]
+    buses = list(dict.fromkeys(buses))
+    frames = [m for m in read_log(lift, buses) if m.timestamp < 0.4]
+    tx = {b: can.Bus(interface="virtual", channel=f"hf-cli-{b}", preserve_timestamps=True) for b in buses}
+
+    def produce():
+        time.sleep(0.5)  # the command opens its buses first
+        start = time.perf_counter()
+        for m in frames:
+            delay = m.timestamp - (time.perf_counter() - start)
+            if delay > 0:
+                time.sleep(delay)
+            tx[m.channel].send(m)
+
+    producer = threading.Thread(target=produce)
+    producer.start()
+    out = tmp_path / "live"
+    try:
+        code = main(["estimate", "--interface", "virtual", *sum((["--channel", f"{b}=hf-cli-{b}"] for b in buses), []),
+                     "--mapping", str(lift.with_name("lift.mapping.json")), "--duration", "0.35", "--out", str(out),
+                     "--no-progress"])
+    finally:
+        producer.join(timeout=30)
+        for bus in tx.values():
+            bus.shutdown()
+    assert code == 0
+    record = np.load(out / "ekf.npz")
+    assert 300 <= len(record["t"]) <= 351 and np.isfinite(record["forces"]).all()
+    stream = json.loads((out / "stream.json").read_text())
+    assert stream["used"] > 0.85 * len(frames) and stream["frames"] == stream["used"]
+

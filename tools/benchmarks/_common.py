@@ -6,9 +6,10 @@ import importlib.metadata
 import json
 import os
 import platform
+import subprocess
 from pathlib import Path
 
-__all__ = ["machine_notes", "write_results", "save_results", "RESULTS_DIR"]
+__all__ = ["machine_notes", "commit", "write_results", "save_results", "RESULTS_DIR"]
 
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
 
@@ -38,6 +39,16 @@ def machine_notes(packages: tuple[str, ...] = _PACKAGES) -> dict:
     if "torch" in sys.modules:
         notes["torch_threads"] = sys.modules["torch"].get_num_threads()
     return notes
+
+
+def commit() -> str | None:
+    """The git commit of the code that runs (None outside a checkout): results name the code that made them."""
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10,
+                             cwd=Path(__file__).resolve().parent)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return (out.stdout.strip() or None) if out.returncode == 0 else None
 
 
 def write_results(path: Path, payload: dict) -> Path:

@@ -38,7 +38,6 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
-import subprocess  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
@@ -52,9 +51,9 @@ from hybrid_felan.estimators.canbus.codec import CanCodec  # noqa: E402
 from hybrid_felan.estimators.canbus.encoder import CanEncodingSettings, encode_dataset, write_truth  # noqa: E402
 from hybrid_felan.estimators.canbus.logs import read_log, replay, write_log  # noqa: E402
 from hybrid_felan.estimators.ekf import ContactEKFSettings  # noqa: E402
-from hybrid_felan.estimators.online import run_estimator, score, truth_indices  # noqa: E402
+from hybrid_felan.estimators.online import run_estimator, score, true_contact_set  # noqa: E402
 from hybrid_felan.robots import RobotModel  # noqa: E402
-from hybrid_felan.tools.benchmarks._common import machine_notes, save_results  # noqa: E402
+from hybrid_felan.tools.benchmarks._common import commit, machine_notes, save_results  # noqa: E402
 from hybrid_felan.tools.commands.estimate import build_estimator, true_weight, truth_origin  # noqa: E402
 from hybrid_felan.tools.commands.simulate_can import simulate_can  # noqa: E402
 
@@ -66,15 +65,6 @@ SCENARIOS = (("b1", "stand", 1), ("b1", "weight_shift", 2), ("b1", "foot_lift", 
              ("b1_z1", "arm", 5))
 HYBRID_TRAINING = {"scenario": "excite", "seed": 11, "duration": 6.0, "epochs": 30}
 EKF_SETTINGS = {"stance_velocity_noise": 0.03}
-
-
-def _commit() -> str | None:
-    try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10,
-                             cwd=Path(__file__).resolve().parent)
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return out.stdout.strip() or None if out.returncode == 0 else None
 
 
 def _simulate(robot: str, scenario: str, seed: int, duration: float):
@@ -102,13 +92,7 @@ def _estimate(name, dynamics, robot, log, mapping, codec, truth, settings):
     origin, latency = truth_origin(truth, mapping)
     start = origin + float(truth.t[0]) + latency
     estimator = build_estimator(name, dynamics, robot, mapping.imu.frame, settings)
-    contact_at = None
-    if name == "quasi_static":
-        state = np.asarray(truth.extras["contact_state"], dtype=bool)
-
-        def contact_at(t):
-            return state[max(int(truth_indices(np.array([t - latency]), truth.t, origin)[0]), 0)]
-
+    contact_at = true_contact_set(truth, origin=origin, latency=latency) if name == "quasi_static" else None
     record = run_estimator(_samples(log, mapping, codec, start), estimator, name=name,
                            frames=tuple(robot.contact_frames), contact_at=contact_at)
     record.t = record.t - latency
@@ -292,7 +276,7 @@ def main(argv=None) -> int:
     for key, ok in result["met"].items():
         print(f"  {key}: {'met' if ok else 'NOT MET'} (target {TARGETS[key]})")
     print("figures:", {k: (round(x, 3) if isinstance(x, float) else x) for k, x in result["figures"].items()})
-    payload = {"quick": args.quick, "commit": _commit(), "machine": machine_notes(),
+    payload = {"quick": args.quick, "commit": commit(), "machine": machine_notes(),
                "config": {"scenarios": SCENARIOS[:1] if args.quick else SCENARIOS, "robot_seed": ROBOT_SEED,
                           "payload_ratio": 0.1, "perturb": 0.1, "ekf_settings": EKF_SETTINGS,
                           "encoding": CanEncodingSettings().to_dict(), "hybrid_training": HYBRID_TRAINING,

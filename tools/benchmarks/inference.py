@@ -25,28 +25,18 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from hybrid_felan.tools.benchmarks._common import machine_notes, save_results
+from hybrid_felan.tools.benchmarks._common import commit, machine_notes, save_results
 
 RESULTS = Path(__file__).resolve().parent / "results" / "inference.json"
 REFERENCE_DELAN_US = 960.0  # the reference DeLaN, 2-DOF robot, one sample (issue 8)
 TARGET_DELAN_US = 50.0
 TARGET_RATIO = 10.0
-
-
-def _commit() -> str | None:
-    try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10,
-                             cwd=Path(__file__).resolve().parent)
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return out.stdout.strip() or None if out.returncode == 0 else None
 
 
 def _time_block(fn, samples, calls: int) -> tuple[float, float]:
@@ -229,7 +219,7 @@ def run(quick: bool, seed: int) -> dict:
         "targets": targets,
         "max_relative_difference_vs_torch": differences,
         "reference_delan_us": REFERENCE_DELAN_US,
-        "commit": _commit(),
+        "commit": commit(),
         "machine": machine_notes(),
     }
 

@@ -10,7 +10,6 @@ defaults, or from ``--noiseless``; ``--set KEY=VALUE`` and ``--seed`` override t
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -23,6 +22,7 @@ from hybrid_felan.estimators.canbus.encoder import (
 )
 from hybrid_felan.estimators.canbus.logs import LOG_SUFFIXES, write_log
 from hybrid_felan.robots import RobotModel
+from hybrid_felan.tools.arguments import parse_assignments
 
 HELP = "Encode a data set as the CAN log (.log, .asc, .blf) a real robot would send, with its truth beside it."
 
@@ -43,14 +43,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _settings(args: argparse.Namespace) -> CanEncodingSettings:
     values = (CanEncodingSettings.noiseless() if args.noiseless else CanEncodingSettings()).to_dict()
-    for item in args.set:
-        if "=" not in item:
-            raise ConfigError(f"--set expects KEY=VALUE, got {item!r}")
-        key, raw = item.split("=", 1)
-        try:
-            values[key.strip()] = json.loads(raw)
-        except json.JSONDecodeError:
-            values[key.strip()] = raw
+    values.update(parse_assignments(args.set))
     if args.seed is not None:
         values["seed"] = args.seed
     return CanEncodingSettings.from_dict(values, where="encoding settings (--set)")

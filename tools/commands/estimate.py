@@ -29,8 +29,9 @@ from hybrid_felan.estimators.canbus.assembler import StreamAssembler, StreamLimi
 from hybrid_felan.estimators.canbus.codec import CanCodec
 from hybrid_felan.estimators.canbus.logs import read_log, replay
 from hybrid_felan.estimators.ekf import ContactEKF, ContactEKFSettings
-from hybrid_felan.estimators.online import EstimateRecord, ForceScore, run_estimator, score, truth_indices
+from hybrid_felan.estimators.online import EstimateRecord, ForceScore, run_estimator, score, true_contact_set
 from hybrid_felan.robots import RobotModel
+from hybrid_felan.tools.arguments import parse_assignments
 
 HELP = "Estimate contact forces from CAN traffic (log or live bus) with the EKF and its baselines; score against a truth."
 
@@ -78,14 +79,7 @@ def _settings(args, tick: float) -> ContactEKFSettings:
     values = {} if args.config is None else read_json(args.config, "EKF settings")
     if not isinstance(values, dict):
         raise ConfigError(f"{args.config}: EKF settings must be a JSON object")
-    for item in args.set:
-        if "=" not in item:
-            raise ConfigError(f"--set expects KEY=VALUE, got {item!r}")
-        key, raw = item.split("=", 1)
-        try:
-            values[key.strip()] = json.loads(raw)
-        except json.JSONDecodeError:
-            values[key.strip()] = raw
+    values.update(parse_assignments(args.set))
     values.setdefault("dt", tick)
     return ContactEKFSettings.from_dict(values, where="EKF settings")
 
@@ -272,14 +266,7 @@ def run(args: argparse.Namespace) -> int:
         origin, latency = truth_origin(truth, mapping)
         truth.check_robot(robot)
         start = origin + float(truth.t[0]) + latency  # tick k holds truth sample k's frames
-    contact_at = None
-    if truth is not None:
-        state = np.asarray(truth.extras["contact_state"], dtype=bool)
-
-        def contact_at(t, _state=state, _t=truth.t):
-            i = int(truth_indices(np.array([t - latency]), _t, origin)[0])
-            return _state[max(i, 0)]
-
+    contact_at = None if truth is None else true_contact_set(truth, origin=origin, latency=latency)
     from tqdm import tqdm
     out.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=out.parent, prefix=f".{out.name}.") as tmp:

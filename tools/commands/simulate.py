@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 from pathlib import Path
 
@@ -34,6 +33,7 @@ from hybrid_felan.errors import ConfigError
 from hybrid_felan.robots import RobotModel
 from hybrid_felan.sim.scenarios import get_scenario, scenario_names
 from hybrid_felan.sim.true_robot import TrueRobot, TrueRobotSpec
+from hybrid_felan.tools.arguments import parse_assignments
 
 HELP = "Simulate a true robot (perturbed CAD, payload, friction) in a scenario and write a data set (.npz)."
 
@@ -83,19 +83,6 @@ def _read_config(path: Path | None) -> dict:
     if not isinstance(config.get("simulation", {}), dict):
         raise ConfigError("config 'simulation' must be a JSON object of the scenario's settings")
     return config
-
-
-def _parse_set(items: list[str]) -> dict:
-    out = {}
-    for item in items:
-        if "=" not in item:
-            raise ConfigError(f"--set expects KEY=VALUE, got {item!r}")
-        key, raw = item.split("=", 1)
-        try:
-            out[key.strip()] = json.loads(raw)
-        except json.JSONDecodeError:
-            out[key.strip()] = raw
-    return out
 
 
 def true_robot_spec(cad: RobotModel, section: dict) -> TrueRobotSpec:
@@ -196,7 +183,7 @@ def run(args: argparse.Namespace) -> int:
                 f"its settings: {', '.join(fields)}"
             )
         sim_values[field] = value
-    sim_values.update(_parse_set(args.set))
+    sim_values.update(parse_assignments(args.set))
     sim_values = _samples_or_duration(scenario.config_class, sim_values, args.samples, args.duration)
     sim_config = scenario.config_class.from_dict(sim_values)
 

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 from pathlib import Path
 
@@ -27,6 +26,7 @@ from hybrid_felan.config import to_jsonable
 from hybrid_felan.conventions import GRAVITY
 from hybrid_felan.errors import ConfigError
 from hybrid_felan.robots import RobotModel
+from hybrid_felan.tools.arguments import parse_assignments
 
 HELP = "Simulate a true robot (perturbed CAD + trunk payload) in a contact scenario and write its CAN log and truth."
 
@@ -79,17 +79,13 @@ def trunk_payload(robot: RobotModel, ratio: float, com) -> dict | None:
 
 
 def _overrides(items: list[str]) -> tuple[dict, dict]:
-    sim, can_ = {}, {}
-    for item in items:
-        if "=" not in item or not item.startswith(("sim.", "can.")):
-            raise ConfigError(f"--set expects sim.KEY=VALUE or can.KEY=VALUE, got {item!r}")
-        key, raw = item.split("=", 1)
-        try:
-            value = json.loads(raw)
-        except json.JSONDecodeError:
-            value = raw
-        (sim if key.startswith("sim.") else can_)[key[4:].strip()] = value
-    return sim, can_
+    """``--set`` items split into the simulator's (``sim.``) and the encoder's (``can.``) settings."""
+    bad = [item for item in items if not item.startswith(("sim.", "can."))]
+    if bad:
+        raise ConfigError(f"--set expects sim.KEY=VALUE or can.KEY=VALUE, got {bad[0]!r}")
+    values = parse_assignments(items)
+    return ({k[4:]: v for k, v in values.items() if k.startswith("sim.")},
+            {k[4:]: v for k, v in values.items() if k.startswith("can.")})
 
 
 def simulate_can(robot_name: str, scenario: str, *, duration: float, seed: int, robot_seed: int | None,
