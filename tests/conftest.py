@@ -18,6 +18,16 @@ def robots() -> dict[str, RobotModel]:
     return {name: RobotModel.from_name(name) for name in ROBOT_NAMES}
 
 
+@pytest.fixture(scope="session")
+def b1(robots) -> RobotModel:
+    return robots["b1"]
+
+
+@pytest.fixture(scope="session")
+def panda(robots) -> RobotModel:
+    return robots["panda"]
+
+
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(12345)

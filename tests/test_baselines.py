@@ -20,11 +20,6 @@ from test_ekf import force_rmse, steady
 
 
 @pytest.fixture(scope="module")
-def b1():
-    return RobotModel.from_name("b1")
-
-
-@pytest.fixture(scope="module")
 def moving(b1):
     """1 s of the CAD b1 (its own true robot) standing, legs excited, no pushes (the EKF test's data)."""
     return simulate_contact(b1, ContactSimConfig(duration=1.0, push_rate=0.0, seed=3))

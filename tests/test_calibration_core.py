@@ -26,11 +26,6 @@ EXACT = SolverSettings(regularization=1e-12)
 
 
 @pytest.fixture(scope="module")
-def panda():
-    return RobotModel.from_name("panda")
-
-
-@pytest.fixture(scope="module")
 def b1_z1():
     return RobotModel.from_name("b1_z1")
 

@@ -15,7 +15,6 @@ from hybrid_felan.errors import ConfigError
 from hybrid_felan.estimators.canbus import (
     REPLY_BITS, CanMapping, FieldRange, JointChannel, MotorModel, default_mapping, dequantize, load_dbc, quantize,
 )
-from hybrid_felan.robots import RobotModel
 from hybrid_felan.estimators.canbus.codec import ACCEL, GYRO, JOINT, QUATERNION, CanCodec, FrameError
 
 
@@ -27,16 +26,6 @@ def mit_pack_reply(motor_id: int, p: int, v: int, t: int) -> bytes:
 def mit_pack_command(p: int, v: int, kp: int, kd: int, t: int) -> bytes:
     return bytes([p >> 8, p & 0xFF, v >> 4, ((v & 0xF) << 4) | (kp >> 8), kp & 0xFF, kd >> 4,
                   ((kd & 0xF) << 4) | (t >> 8), t & 0xFF])
-
-
-@pytest.fixture(scope="module")
-def b1():
-    return RobotModel.from_name("b1")
-
-
-@pytest.fixture(scope="module")
-def panda():
-    return RobotModel.from_name("panda")
 
 
 @pytest.fixture(scope="module")

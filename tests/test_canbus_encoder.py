@@ -30,16 +30,6 @@ GYRO_LSB, ACC_LSB, QUAT_LSB = 0.001, 0.01, 1 / 32767  # the DBC's IMU scales
 
 
 @pytest.fixture(scope="module")
-def b1():
-    return RobotModel.from_name("b1")
-
-
-@pytest.fixture(scope="module")
-def panda():
-    return RobotModel.from_name("panda")
-
-
-@pytest.fixture(scope="module")
 def sim(b1):
     """0.5 s of b1 standing and excited in MuJoCo, 1 kHz (500 samples)."""
     return simulate_contact(b1, ContactSimConfig(duration=0.5, push_rate=0))

@@ -25,11 +25,6 @@ TICK = 0.001
 
 
 @pytest.fixture(scope="module")
-def b1():
-    return RobotModel.from_name("b1")
-
-
-@pytest.fixture(scope="module")
 def codec(b1):
     return CanCodec(default_mapping(b1, geared=False), b1)
 

@@ -18,11 +18,6 @@ from hybrid_felan.sim.mujoco_model import foot_geometries
 
 
 @pytest.fixture(scope="module")
-def b1():
-    return RobotModel.from_name("b1")
-
-
-@pytest.fixture(scope="module")
 def standing(b1):
     """1 s of the CAD b1 (its own true robot) standing and excited in MuJoCo, no pushes."""
     return simulate_contact(b1, ContactSimConfig(duration=1.0, push_rate=0.0, seed=3))

@@ -21,15 +21,9 @@ from hybrid_felan.estimators.canbus.live import LiveSource
 from hybrid_felan.estimators.canbus.logs import read_log, replay, write_log
 from hybrid_felan.estimators.ekf import ContactEKF, ContactEKFSettings
 from hybrid_felan.estimators.online import run_estimator, score, steady_mask, truth_indices
-from hybrid_felan.robots import RobotModel
 from hybrid_felan.sim.contact import ContactSimConfig, simulate_contact
 
 TICK = 0.001
-
-
-@pytest.fixture(scope="module")
-def b1():
-    return RobotModel.from_name("b1")
 
 
 @pytest.fixture(scope="module")
