@@ -502,10 +502,16 @@ class ContactEKF:
         share = self.weight / self.n_feet
         s = self.settings
         mid, width = 0.5 * (s.contact_on + s.contact_off) * share, 0.25 * (s.contact_on - s.contact_off) * share
-        heights = self.contacts.points[:, 2]
-        height = heights - heights.min()
-        prior = 1.0 / (1.0 + np.exp((height - 0.5 * s.air_height) / (0.05 * s.air_height)))
-        return prior / (1.0 + np.exp(-(forces[:, 2] - mid) / width))
+        h_mid, h_width = 0.5 * s.air_height, 0.05 * s.air_height
+        heights = self.contacts.points[:, 2].tolist()
+        lowest = min(heights)
+        exp = math.exp
+        out = np.empty(self.n_feet)
+        for k, (fz, h) in enumerate(zip(forces[:, 2].tolist(), heights)):  # 4 feet: scalars beat array calls
+            a = min(max((h - lowest - h_mid) / h_width, -50.0), 50.0)
+            b = min(max(-(fz - mid) / width, -50.0), 50.0)
+            out[k] = 1.0 / ((1.0 + exp(a)) * (1.0 + exp(b)))
+        return out
 
     # ------------------------------------------------------------------------------------------ measurements
     def _measurement_buffers(self):
