@@ -210,3 +210,10 @@ def test_simulate_time_errors_name_the_input(robots):
     with pytest.raises(SimulationError, match=r"cannot reach at t = .*shift_amplitude"):
         simulate_contact(b1, ContactSimConfig(motion="weight_shift", shift_amplitude=0.8, duration=0.6,
                                               ramp=0.5, push_rate=0.0))
+
+
+@pytest.mark.parametrize("field, value", [("duration", float("inf")), ("duration", float("nan")), ("seed", -3),
+                                          ("push_rate", float("inf")), ("settle", -1.0)])
+def test_non_finite_or_negative_settings_are_refused(field, value):
+    with pytest.raises(ConfigError, match=f"ContactSimConfig.{field}"):
+        ContactSimConfig(**{field: value})

@@ -265,6 +265,49 @@ class RobotModel:
             raise unknown_name_error("joint", joint, self.body_names)
         return self._model.getJointId(joint)
 
+    def fingerprint(self) -> str:
+        """Short stable hash of the kinematic tree: which robot this is, whatever its name or inertias.
+
+        The first 16 hex digits of the SHA-256 of a canonical JSON list: per joint in Pinocchio order (the
+        free flyer included, the universe not) its name, type (``shortname()``, e.g. ``JointModelRZ``; the
+        axis too for unaligned joints), parent joint name and placement in the parent (translation, m, and
+        rotation matrix, rounded to 1e-9); then per contact frame its name, parent joint and placement
+        (rounded likewise). Inertias, armature, friction, the robot's name and added frames (a payload) do
+        not enter: a perturbed, loaded or calibrated robot keeps the fingerprint of its CAD model; a URDF
+        under another name, another tree or a joint origin moved by 1 mm does not.
+
+        Returns
+        -------
+        str
+            16 lowercase hex characters.
+        """
+        import hashlib
+        import json
+
+        def rounded(values) -> list[str]:
+            # + 0.0 turns -0.0 into 0.0, so that a sign of zero never changes the hash
+            return [f"{x:.9f}" for x in (np.round(np.asarray(values, dtype=float).ravel(), 9) + 0.0)]
+
+        def placement(se3: pin.SE3) -> list[str]:
+            return rounded(se3.translation) + rounded(se3.rotation)
+
+        model = self._model
+        joints = []
+        for j in range(1, model.njoints):
+            joint = model.joints[j]
+            entry = [model.names[j], joint.shortname(), model.names[model.parents[j]],
+                     placement(model.jointPlacements[j])]
+            axis = getattr(joint.extract(), "axis", None) if "Unaligned" in joint.shortname() else None
+            if axis is not None:
+                entry.append(rounded(axis))
+            joints.append(entry)
+        contacts = []
+        for name in self.contact_frames:
+            frame = model.frames[self.frame_id(name)]
+            contacts.append([name, model.names[frame.parentJoint], placement(frame.placement)])
+        text = json.dumps({"joints": joints, "contact_frames": contacts}, separators=(",", ":"))
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
+
     def __repr__(self) -> str:
         chains = ", ".join(f"{c.name}:{c.nv}" for c in self.chains)
         return f"RobotModel({self.name!r}, nq={self.nq}, nv={self.nv}, chains=[{chains}])"

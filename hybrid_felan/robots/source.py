@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, Mapping
 
 import numpy as np
 
@@ -17,7 +18,10 @@ from ..errors import ConfigError, RobotModelError, unknown_name_error
 from .catalog import ROBOTS, example_robot_data_root
 from .robot_model import RobotModel
 
-__all__ = ["RobotSource", "robot_source", "build_robot"]
+__all__ = ["RobotSource", "robot_source", "build_robot", "check_fingerprint", "FINGERPRINT_KEY"]
+
+FINGERPRINT_KEY = "robot_fingerprint"
+"""Metadata key under which data sets record :meth:`RobotModel.fingerprint` of the robot they were recorded on."""
 
 
 @dataclass(frozen=True)
@@ -133,3 +137,46 @@ def robot_source(robot) -> RobotSource:
 def build_robot(spec, *, base: Path | None = None) -> RobotModel:
     """A RobotModel from a catalogue name, a :class:`RobotSource` or its dict (relative URDFs from ``base``)."""
     return RobotSource.parse(spec, base=base).build()
+
+
+def check_fingerprint(robot: RobotModel, metadata: Mapping[str, Any] | None, what: str) -> None:
+    """Check that ``robot`` has the kinematic tree the metadata were recorded on.
+
+    ``metadata[FINGERPRINT_KEY]`` (written by the simulators and ``hybrid-felan simulate``) is compared with
+    :meth:`RobotModel.fingerprint`; metadata without one (older or imported data sets) pass. The parts of a
+    concatenated data set (``metadata["concatenated"]``, a list of metadata) are checked one by one.
+
+    Parameters
+    ----------
+    robot : RobotModel
+        The robot the caller is about to use with the data (a prior, a model's robot).
+    metadata : mapping or None
+        A data set's (or a saved calibration's) metadata.
+    what : str
+        What the metadata belong to, for the message (``"data set runs/b1.npz"``).
+
+    Raises
+    ------
+    ConfigError
+        The recorded fingerprint differs from the robot's, or is not a string.
+    """
+    if metadata is None:
+        return
+    if not isinstance(metadata, Mapping):
+        raise ConfigError(f"{what}: metadata must be a mapping, got {type(metadata).__name__}")
+    recorded = metadata.get(FINGERPRINT_KEY)
+    if recorded is not None:
+        if not isinstance(recorded, str):
+            raise ConfigError(f"{what}: metadata {FINGERPRINT_KEY!r} must be a string, got {recorded!r}")
+        actual = robot.fingerprint()
+        if recorded != actual:
+            raise ConfigError(
+                f"{what} was recorded on a robot with kinematic fingerprint {recorded}; robot {robot.name!r} "
+                f"(URDF {robot.urdf_path}) has {actual}: not the same joint tree (names, types, parents or "
+                "placements differ)"
+            )
+    parts = metadata.get("concatenated")
+    if isinstance(parts, (list, tuple)):
+        for k, part in enumerate(parts):
+            if isinstance(part, Mapping):
+                check_fingerprint(robot, part, f"{what} (part {k})")

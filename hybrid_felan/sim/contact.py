@@ -213,7 +213,7 @@ class ContactSimConfig(Config):
             "push_duration": self.push_duration > 0, "floor_friction": self.floor_friction > 0,
             "foot_radius": self.foot_radius is None or self.foot_radius > 0,
             "base_clearance": self.base_clearance >= 0, "solver_tolerance": self.solver_tolerance > 0,
-            "seed": isinstance(self.seed, (int, np.integer)),
+            "seed": isinstance(self.seed, (int, np.integer)) and not isinstance(self.seed, bool) and self.seed >= 0,
             "motion": isinstance(self.motion, str) and self.motion in MOTIONS,
             "shift_amplitude": is_number(self.shift_amplitude) and self.shift_amplitude >= 0,
             "shift_period": is_number(self.shift_period) and self.shift_period > 0,
@@ -224,6 +224,12 @@ class ContactSimConfig(Config):
             "lift_transition": is_number(self.lift_transition) and self.lift_transition > 0,
             "support_margin": is_number(self.support_margin) and self.support_margin >= 0,
         }
+        for name in ("duration", "settle", "ramp", "timestep", "pd_frequency", "pd_damping", "leg_amplitude",
+                     "arm_amplitude", "push_rate", "push_force_ratio", "push_duration", "floor_friction",
+                     "base_clearance", "solver_tolerance"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float, np.floating)) and np.isfinite(value)):
+                raise ConfigError(f"ContactSimConfig.{name} must be a finite number, got {value!r}")
         for name, ok in checks.items():
             if not ok:
                 valid = f" (valid: {', '.join(MOTIONS)})" if name == "motion" else ""

@@ -45,8 +45,7 @@ from ..config import Config
 from ..data.dataset import TrajectoryDataset
 from ..errors import ConfigError, SimulationError, unknown_name_error
 from ..robots.robot_model import RobotModel
-from ..config import is_integer
-from ._validation import check_fields
+from ..config import is_integer, is_number
 from .true_robot import TrueRobot, as_true_robot, truth_metadata
 
 __all__ = [
@@ -76,15 +75,25 @@ DEFAULT_ACCELERATION_LIMIT = 10.0
 _UNBOUNDED_HALF_RANGE = np.pi  # rad, position half-range of joints without finite limits
 
 
+def _positive_finite(x) -> bool:
+    """A real number, finite and > 0 (not a bool)."""
+    return is_number(x) and bool(np.isfinite(x)) and x > 0
+
+
+def _nonnegative_finite(x) -> bool:
+    """A real number, finite and >= 0 (not a bool)."""
+    return is_number(x) and bool(np.isfinite(x)) and x >= 0
+
+
 @dataclass(frozen=True)
 class ExcitationConfig(Config):
     """Settings of :func:`simulate_excitation` (SI units).
 
     Attributes
     ----------
-    n_samples : int
+    n_samples : int >= 2
         Samples per trajectory (500 in the seed).
-    dt : float, s
+    dt : float > 0, s
         Sampling period. The seed does not give it; 0.1 s makes 500 samples span 50 s, close to the seed's
         real-robot sets (2,900 samples at 48 Hz downsampled to 500, about 0.12 s apart).
     n_sinusoids : int
@@ -106,9 +115,14 @@ class ExcitationConfig(Config):
         How ``c`` is chosen (see the module docstring).
     noise_std : float, N·m
         Standard deviation of the Gaussian noise added to the actuated torques (0.01 in the seed).
-    seed : int
+    seed : int >= 0
     n_trajectories : int
         Independent trajectories (fresh coefficients each), numbered 0.. in ``trajectory``.
+
+    Raises
+    ------
+    ConfigError
+        Naming the first field out of range (non-finite, non-positive counts and periods, a negative seed).
     """
 
     n_samples: int = 500
@@ -129,21 +143,33 @@ class ExcitationConfig(Config):
         for name in ("rest_position", "velocity_limits", "acceleration_limits"):
             value = getattr(self, name)
             if value is not None:
-                object.__setattr__(self, name, tuple(float(x) for x in np.atleast_1d(value)))
-        check_fields("ExcitationConfig", {
-            "n_samples": is_integer(self.n_samples) and self.n_samples >= 2,
-            "dt": self.dt > 0,
-            "n_sinusoids": is_integer(self.n_sinusoids) and self.n_sinusoids >= 1,
-            "omega_f": self.omega_f > 0,
-            "active_joints": self.active_joints is None or (is_integer(self.active_joints) and self.active_joints >= 1),
-            "limit_scale": 0 < self.limit_scale <= 1,
-            "velocity_limits": self.velocity_limits is None or min(self.velocity_limits) > 0,
-            "acceleration_limits": self.acceleration_limits is None or min(self.acceleration_limits) > 0,
-            "coefficient_bound": self.coefficient_bound in ("worst_case", "per_draw"),
-            "noise_std": self.noise_std >= 0,
-            "seed": is_integer(self.seed),
-            "n_trajectories": is_integer(self.n_trajectories) and self.n_trajectories >= 1,
-        }, self)
+                try:
+                    object.__setattr__(self, name, tuple(float(x) for x in np.atleast_1d(value)))
+                except (TypeError, ValueError) as err:
+                    raise ConfigError(f"ExcitationConfig.{name} must be None or a list of numbers, "
+                                      f"got {value!r}") from err
+        for name, ok, what in (
+            ("n_samples", is_integer(self.n_samples) and self.n_samples >= 2, "an integer >= 2 (samples)"),
+            ("dt", _positive_finite(self.dt), "finite and > 0 (s)"),
+            ("n_sinusoids", is_integer(self.n_sinusoids) and self.n_sinusoids >= 1, "an integer >= 1"),
+            ("omega_f", _positive_finite(self.omega_f), "finite and > 0 (rad/s)"),
+            ("active_joints", self.active_joints is None
+             or (is_integer(self.active_joints) and self.active_joints >= 1), "None or an integer >= 1"),
+            ("rest_position", self.rest_position is None or bool(np.all(np.isfinite(self.rest_position))),
+             "None or a finite value per actuated joint (rad)"),
+            ("limit_scale", _positive_finite(self.limit_scale) and self.limit_scale <= 1, "in (0, 1]"),
+            ("velocity_limits", self.velocity_limits is None or all(map(_positive_finite, self.velocity_limits)),
+             "None or finite and > 0 per actuated joint (rad/s)"),
+            ("acceleration_limits", self.acceleration_limits is None
+             or all(map(_positive_finite, self.acceleration_limits)),
+             "None or finite and > 0 per actuated joint (rad/s²)"),
+            ("coefficient_bound", self.coefficient_bound in ("worst_case", "per_draw"),
+             "'worst_case' or 'per_draw'"),
+            ("noise_std", _nonnegative_finite(self.noise_std), "finite and >= 0 (N·m)"),
+            ("seed", is_integer(self.seed) and self.seed >= 0, "an integer >= 0"),
+            ("n_trajectories", is_integer(self.n_trajectories) and self.n_trajectories >= 1, "an integer >= 1"),
+        ):
+            self.require(ok, name, what)
 
 
 

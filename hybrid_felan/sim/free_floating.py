@@ -33,11 +33,10 @@ import pinocchio as pin
 from ..config import Config
 from ..data.dataset import TrajectoryDataset
 from ..errors import ConfigError, SimulationError
-from ..config import is_integer
-from ._validation import check_fields
+from ..config import is_integer, is_number
 from .true_robot import as_true_robot, truth_metadata
 from .excitation import (
-    MultisineTrajectory, decomposition_truth, draw_multisine,
+    MultisineTrajectory, _nonnegative_finite, _positive_finite, decomposition_truth, draw_multisine,
     joint_limits,
 )
 
@@ -50,9 +49,9 @@ class FreeFloatingConfig(Config):
 
     Attributes
     ----------
-    duration : float, s
-        Simulated time per trajectory.
-    dt : float, s
+    duration : float > 0, s
+        Simulated time per trajectory (at least ``record_every`` steps).
+    dt : float in (0, 0.01], s
         Integration step (1 ms).
     record_every : int
         Record one sample every this many steps.
@@ -74,9 +73,15 @@ class FreeFloatingConfig(Config):
         Initial base height (the robot starts at rest, joints at the reference's start).
     noise_std : float, N·m
         Gaussian noise added to the recorded actuated torques (0: none; the dynamics use the clean torque).
-    seed : int
+    seed : int >= 0
     n_trajectories : int
         Independent trajectories (fresh sinusoids each).
+
+    Raises
+    ------
+    ConfigError
+        Naming the first field out of range (non-finite, non-positive durations and steps, a negative seed),
+        or a duration shorter than one recorded sample.
     """
 
     duration: float = 2.0
@@ -96,26 +101,28 @@ class FreeFloatingConfig(Config):
     n_trajectories: int = 1
 
     def __post_init__(self):
-        check_fields("FreeFloatingConfig", {
-            "duration": self.duration > 0,
-            "dt": 0 < self.dt <= 0.01,
-            "record_every": is_integer(self.record_every) and self.record_every >= 1,
-            "integrator": self.integrator in ("rk4", "semi_implicit_euler"),
-            "controller": self.controller in ("pd", "torque"),
-            "kp": self.kp >= 0, "kd": self.kd >= 0,
-            "torque_amplitude": self.torque_amplitude >= 0,
-            "n_sinusoids": is_integer(self.n_sinusoids) and self.n_sinusoids >= 1,
-            "omega_f": self.omega_f > 0,
-            "limit_scale": 0 < self.limit_scale <= 1,
-            "base_height": np.isfinite(self.base_height),
-            "noise_std": self.noise_std >= 0,
-            "seed": is_integer(self.seed),
-            "n_trajectories": is_integer(self.n_trajectories) and self.n_trajectories >= 1,
-        }, self)
+        for name, ok, what in (
+            ("duration", _positive_finite(self.duration), "finite and > 0 (s)"),
+            ("dt", _positive_finite(self.dt) and self.dt <= 0.01, "in (0, 0.01] (s)"),
+            ("record_every", is_integer(self.record_every) and self.record_every >= 1, "an integer >= 1"),
+            ("integrator", self.integrator in ("rk4", "semi_implicit_euler"), "'rk4' or 'semi_implicit_euler'"),
+            ("controller", self.controller in ("pd", "torque"), "'pd' or 'torque'"),
+            ("kp", _nonnegative_finite(self.kp), "finite and >= 0 (N·m/rad)"),
+            ("kd", _nonnegative_finite(self.kd), "finite and >= 0 (N·m·s/rad)"),
+            ("torque_amplitude", _nonnegative_finite(self.torque_amplitude), "finite and >= 0 (N·m)"),
+            ("n_sinusoids", is_integer(self.n_sinusoids) and self.n_sinusoids >= 1, "an integer >= 1"),
+            ("omega_f", _positive_finite(self.omega_f), "finite and > 0 (rad/s)"),
+            ("limit_scale", _positive_finite(self.limit_scale) and self.limit_scale <= 1, "in (0, 1]"),
+            ("base_height", is_number(self.base_height) and bool(np.isfinite(self.base_height)), "finite (m)"),
+            ("noise_std", _nonnegative_finite(self.noise_std), "finite and >= 0 (N·m)"),
+            ("seed", is_integer(self.seed) and self.seed >= 0, "an integer >= 0"),
+            ("n_trajectories", is_integer(self.n_trajectories) and self.n_trajectories >= 1, "an integer >= 1"),
+        ):
+            self.require(ok, name, what)
         if self.n_steps < self.record_every:
             raise ConfigError(
-                f"FreeFloatingConfig: duration {self.duration} s holds fewer than record_every = {self.record_every} "
-                f"steps of {self.dt} s"
+                f"FreeFloatingConfig.duration {self.duration} s holds fewer than record_every = {self.record_every} "
+                f"steps of {self.dt} s: not one recorded sample"
             )
 
 

@@ -16,15 +16,24 @@ from typing import Mapping
 import numpy as np
 import pinocchio as pin
 
-from ..config import Config
+from ..config import Config, is_integer, is_number
 from ..conventions import friction_torque, mass_com_inertia_from_parameters, parameters_from_mass_com_inertia
 from ..data.dataset import TrajectoryDataset
 from ..errors import ConfigError, DatasetError, RobotModelError
 from ..robots.robot_model import RobotModel
-from ..robots.source import RobotSource
+from ..robots.source import FINGERPRINT_KEY, RobotSource
 
 __all__ = ["Payload", "PerturbationBounds", "TrueRobot", "TrueRobotSpec", "make_true_robot", "add_payload",
-           "as_true_robot", "true_robot_from_dataset", "truth_metadata"]
+           "as_true_robot", "true_robot_from_dataset", "truth_metadata", "check_physically_consistent",
+           "MAX_MASS_BOUND", "MAX_INERTIA_BOUND"]
+
+MAX_MASS_BOUND = 1.0
+"""``PerturbationBounds.mass`` must stay below this: a mass scaled by ``1 + U(-b, b)`` stays positive iff ``b < 1``."""
+
+MAX_INERTIA_BOUND = 1.0 / 3.0
+"""``PerturbationBounds.inertia`` must stay below this: every ``T = 1 + U(-b, b)^{3×3}`` is then strictly
+diagonally dominant, hence invertible, and ``TΣTᵀ`` positive definite; at ``b = 1/3`` ``T = 1 − b·𝟙𝟙ᵀ`` is
+singular (a body flattened to a plane or a line)."""
 
 @dataclass(frozen=True)
 class Payload(Config):
@@ -49,10 +58,12 @@ class Payload(Config):
         object.__setattr__(self, "com", tuple(float(x) for x in np.ravel(self.com)))
         object.__setattr__(self, "inertia", tuple(tuple(float(x) for x in row) for row in np.asarray(self.inertia)))
         inertia = np.asarray(self.inertia, dtype=float)
-        if len(self.com) != 3:
-            raise RobotModelError(f"payload com must have 3 coordinates, got {self.com}")
-        if not self.mass > 0:
-            raise RobotModelError(f"payload mass must be positive, got {self.mass}")
+        if len(self.com) != 3 or not np.all(np.isfinite(self.com)):
+            raise RobotModelError(f"payload com must have 3 finite coordinates (m), got {self.com}")
+        if not (np.isfinite(self.mass) and self.mass > 0):
+            raise RobotModelError(f"payload mass must be positive and finite (kg), got {self.mass}")
+        if not np.all(np.isfinite(inertia)):
+            raise RobotModelError(f"payload inertia must be finite (kg·m²), got {self.inertia}")
         if inertia.shape != (3, 3) or not np.allclose(inertia, inertia.T):
             raise RobotModelError("payload inertia must be a symmetric (3, 3) matrix")
         eig = np.linalg.eigvalsh(inertia)
@@ -70,13 +81,19 @@ class PerturbationBounds(Config):
 
     Attributes
     ----------
-    mass : float
-        Each body mass scaled by ``1 + U(-mass, mass)``.
+    mass : float in [0, 1)
+        Each body mass scaled by ``1 + U(-mass, mass)`` (below :data:`MAX_MASS_BOUND`, so it stays positive).
     com : float, m
         Each centre of mass shifted by ``U(-com, com)`` per axis.
-    inertia : float
+    inertia : float in [0, 1/3)
         Second moments about the CoM transformed by ``T = 1 + U(-inertia, inertia)^{3×3}`` (``TΣTᵀ``, which
-        keeps every body physically consistent).
+        keeps every body physically consistent while ``T`` is invertible, which a bound below
+        :data:`MAX_INERTIA_BOUND` guarantees).
+
+    Raises
+    ------
+    ConfigError
+        A bound that is not a finite number >= 0, or at or above its largest value.
     """
 
     mass: float = 0.1
@@ -86,9 +103,19 @@ class PerturbationBounds(Config):
     def __post_init__(self):
         for name in ("mass", "com", "inertia"):
             value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and np.isfinite(value) and value >= 0):
+            if not (is_number(value) and np.isfinite(value) and value >= 0):
                 raise ConfigError(f"PerturbationBounds.{name} must be a finite number >= 0, got {value!r}")
             object.__setattr__(self, name, float(value))
+        if self.mass >= MAX_MASS_BOUND:
+            raise ConfigError(
+                f"PerturbationBounds.mass must be below {MAX_MASS_BOUND:g} (a mass scaled by 1 + U(-{self.mass:g}, "
+                f"{self.mass:g}) can turn negative), got {self.mass!r}; the largest allowed is just below 1, e.g. 0.99"
+            )
+        if self.inertia >= MAX_INERTIA_BOUND:
+            raise ConfigError(
+                f"PerturbationBounds.inertia must be below 1/3 (larger bounds can flatten a body's inertia to a "
+                f"non-physical one), got {self.inertia!r}; the largest allowed is just below 0.3333, e.g. 0.33"
+            )
 
 
 @dataclass(frozen=True)
@@ -192,7 +219,7 @@ def make_true_robot(
     Parameters
     ----------
     cad : RobotModel
-    seed : int
+    seed : int >= 0
     bounds : PerturbationBounds, optional
         Zero bounds keep the CAD bodies.
     payload : Payload, optional
@@ -204,7 +231,18 @@ def make_true_robot(
         Seed of the design error shared by robots with the same body names (see above).
     unit_bounds : PerturbationBounds, optional
         Bounds of the unit error, used with ``design_seed`` (default 2 % mass, 2 mm CoM, 2 % inertia).
+
+    Raises
+    ------
+    ConfigError
+        A negative or non-integer seed.
+    RobotModelError
+        Unknown bodies, negative or non-finite armature / friction, or a true robot that fails
+        :func:`check_physically_consistent`.
     """
+    for what, value in (("seed", seed), ("design_seed", design_seed)):
+        if value is not None and not (is_integer(value) and value >= 0):
+            raise ConfigError(f"make_true_robot: {what} must be an integer >= 0, got {value!r}")
     bounds = bounds or PerturbationBounds()
     if unit_bounds is not None and design_seed is None:
         raise RobotModelError("unit_bounds needs design_seed (the unit error is drawn around a design error)")
@@ -238,10 +276,54 @@ def make_true_robot(
         return arr
 
     robot = robot.with_armature(per_joint(armature, "armature"))
+    check_physically_consistent(robot, cad=cad, what=f"true robot of {cad.name!r} (seed {seed})")
     return TrueRobot(
         robot=robot, cad=cad, coulomb=per_joint(coulomb, "coulomb"), viscous=per_joint(viscous, "viscous"),
         payload=payload, seed=seed, bounds=bounds, design_seed=design_seed,
     )
+
+
+def check_physically_consistent(robot: RobotModel, *, cad: RobotModel | None = None, what: str | None = None) -> None:
+    """Raise unless every body of ``robot`` is a physical rigid body.
+
+    Each body needs a finite mass ``m > 0`` and a rotational inertia about its CoM whose eigenvalues
+    ``λ₁ ≤ λ₂ ≤ λ₃`` are ``≥ 0`` and obey the triangle inequality ``λ₃ ≤ λ₁ + λ₂`` (both up to
+    ``1e-9·tr``, kg·m²). A body that is exactly massless (all ten parameters zero) in ``cad`` too is a
+    dummy link of the URDF and passes.
+
+    Parameters
+    ----------
+    robot : RobotModel
+    cad : RobotModel, optional
+        The model it derives from (whose massless dummy links are allowed).
+    what : str, optional
+        Names the robot in the message (default: its name).
+
+    Raises
+    ------
+    RobotModelError
+        Naming the first bad body (its joint), its mass or inertia eigenvalues.
+    """
+    what = what or f"robot {robot.name!r}"
+    params = robot.inertial_parameters()
+    dummy = np.zeros(len(params), dtype=bool)
+    if cad is not None and cad.n_bodies == robot.n_bodies:
+        dummy = ~cad.inertial_parameters().any(axis=1)
+    for k, name in enumerate(robot.body_names):
+        pi = params[k]
+        if dummy[k] and not pi.any():
+            continue
+        if not (np.all(np.isfinite(pi)) and pi[0] > 0):
+            raise RobotModelError(f"{what}: body {name!r} has mass {float(pi[0]):.6g} kg; every body needs a "
+                                  "finite mass > 0")
+        _, _, inertia_c = mass_com_inertia_from_parameters(pi)
+        eig = np.linalg.eigvalsh(0.5 * (inertia_c + inertia_c.T))
+        tol = 1e-9 * max(float(np.sum(np.abs(eig))), 1e-300)
+        if eig[0] < -tol or eig[2] > eig[0] + eig[1] + tol:
+            raise RobotModelError(
+                f"{what}: body {name!r} has principal inertias {[float(f'{x:.6g}') for x in eig]} kg·m² about its "
+                "centre of mass, which are not physical (each must be >= 0 and at most the sum of the other two)"
+            )
 
 
 def as_true_robot(robot: "TrueRobot | RobotModel") -> TrueRobot:
@@ -298,8 +380,8 @@ class TrueRobotSpec(Config):
         object.__setattr__(self, "robot", RobotSource.parse(self.robot))
         for name in ("seed", "design_seed"):
             value = getattr(self, name)
-            if value is not None and (isinstance(value, bool) or not isinstance(value, (int, np.integer))):
-                raise ConfigError(f"true_robot.{name} must be an integer, got {value!r}")
+            if value is not None and not (is_integer(value) and value >= 0):
+                raise ConfigError(f"true_robot.{name} must be an integer >= 0, got {value!r}")
         if isinstance(self.payload, Mapping):
             object.__setattr__(self, "payload", Payload.from_dict(self.payload, where="true_robot.payload"))
         for name in ("bounds", "unit_bounds"):
@@ -311,6 +393,9 @@ class TrueRobotSpec(Config):
                 object.__setattr__(self, name, _per_joint(getattr(self, name)))
             except (TypeError, ValueError) as err:
                 raise ConfigError(f"true_robot.{name} must be a number or a list of numbers: {err}") from err
+            values = np.atleast_1d(getattr(self, name))
+            if not (np.all(np.isfinite(values)) and np.all(values >= 0)):
+                raise ConfigError(f"true_robot.{name} must be finite and >= 0, got {getattr(self, name)!r}")
         if self.perturb_bodies is not None:
             object.__setattr__(self, "perturb_bodies", tuple(str(b) for b in self.perturb_bodies))
 
@@ -348,9 +433,12 @@ class TrueRobotSpec(Config):
 
 
 def truth_metadata(true: TrueRobot) -> dict:
-    """Metadata a simulator records about its truth: the seed and, when known, the spec's dict."""
+    """Metadata a simulator records about its truth: the seed, when known the spec's dict, and the robot's
+    kinematic fingerprint (:meth:`RobotModel.fingerprint`, key ``"robot_fingerprint"``, which
+    :func:`hybrid_felan.robots.source.check_fingerprint` compares with a robot's)."""
     return {"true_robot_seed": int(true.seed),
-            "true_robot_spec": None if true.spec is None else true.spec.to_dict()}
+            "true_robot_spec": None if true.spec is None else true.spec.to_dict(),
+            FINGERPRINT_KEY: true.robot.fingerprint()}
 
 
 def true_robot_from_dataset(dataset) -> TrueRobot:

@@ -17,12 +17,19 @@ Config file layout (every key optional; ``true_robot`` holds the ``TrueRobotSpec
     }
 
 A payload without a ``frame`` goes on the robot's end effector.
+
+Physically invalid requests are refused before anything is simulated or written (exit 2, one line): durations,
+periods and sample counts that are not finite and positive, negative seeds, perturbation bounds that could give
+a body a negative mass or a non-physical inertia (``--perturb`` below 1/3, ``bounds.mass`` below 1), payloads,
+armature and friction that are negative or not finite. The data set records the robot's kinematic fingerprint
+(``metadata["robot_fingerprint"]``, :meth:`RobotModel.fingerprint`).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import sys
 from pathlib import Path
 
@@ -31,8 +38,9 @@ import numpy as np
 from hybrid_felan.config import check_keys, read_json, to_jsonable
 from hybrid_felan.errors import ConfigError
 from hybrid_felan.robots import RobotModel
+from hybrid_felan.robots.source import FINGERPRINT_KEY
 from hybrid_felan.sim.scenarios import get_scenario, scenario_names
-from hybrid_felan.sim.true_robot import TrueRobot, TrueRobotSpec
+from hybrid_felan.sim.true_robot import MAX_INERTIA_BOUND, TrueRobot, TrueRobotSpec
 from hybrid_felan.tools.arguments import parse_assignments
 
 HELP = "Simulate a true robot (perturbed CAD, payload, friction) in a scenario and write a data set (.npz)."
@@ -117,6 +125,46 @@ def describe_true_robot(true: TrueRobot) -> dict:
     }
 
 
+def _check_flags(args: argparse.Namespace) -> None:
+    """Refuse flag values no scenario can simulate, naming the flag (before any robot is loaded)."""
+    def finite(x) -> bool:
+        return x is not None and math.isfinite(x)
+
+    checks = (
+        ("samples", lambda x: x >= 1, "an integer >= 1"),
+        ("duration", lambda x: finite(x) and x > 0, "finite and > 0 (s)"),
+        ("dt", lambda x: finite(x) and x > 0, "finite and > 0 (s)"),
+        ("trajectories", lambda x: x >= 1, "an integer >= 1"),
+        ("seed", lambda x: x >= 0, "an integer >= 0"),
+        ("robot_seed", lambda x: x >= 0, "an integer >= 0"),
+        ("perturb", lambda x: finite(x) and 0 <= x < MAX_INERTIA_BOUND, "in [0, 1/3) (largest allowed: just below "
+         "1/3, e.g. 0.33; it bounds the relative mass and inertia perturbation, and inertia bounds of 1/3 or more can "
+         "give non-physical bodies; a config file's true_robot.bounds sets a mass bound up to < 1 apart)"),
+        ("perturb_com", lambda x: finite(x) and x >= 0, "finite and >= 0 (m)"),
+        ("payload_mass", lambda x: finite(x) and x > 0, "finite and > 0 (kg)"),
+        ("payload_com", lambda x: all(finite(c) for c in x), "three finite coordinates (m)"),
+        ("armature", lambda x: finite(x) and x >= 0, "finite and >= 0 (kg·m²)"),
+        ("coulomb", lambda x: finite(x) and x >= 0, "finite and >= 0 (N·m)"),
+        ("viscous", lambda x: finite(x) and x >= 0, "finite and >= 0 (N·m·s/rad)"),
+    )
+    for name, ok, what in checks:
+        value = getattr(args, name)
+        if value is not None and not ok(value):
+            shown = " ".join(map(str, value)) if isinstance(value, (list, tuple)) else value
+            raise ConfigError(f"--{name.replace('_', '-')} {shown}: must be {what}")
+
+
+def _check_simulation_values(values: dict, where: str) -> None:
+    """Refuse non-finite numbers and negative seeds among the scenario settings (file and ``--set``)."""
+    for key, value in values.items():
+        items = value if isinstance(value, (list, tuple)) else [value]
+        for item in items:
+            if isinstance(item, float) and not math.isfinite(item):
+                raise ConfigError(f"{where} setting {key!r} must be finite, got {value!r}")
+        if key == "seed" and isinstance(value, int) and value < 0:
+            raise ConfigError(f"{where} setting 'seed' must be an integer >= 0, got {value!r}")
+
+
 def _convertible(fields: list[str]) -> bool:
     """Whether --samples and --duration can be turned into each other for a config with these fields."""
     return ("n_samples" in fields and "dt" in fields) or (
@@ -140,7 +188,14 @@ def _samples_or_duration(config_class, values: dict, samples: int | None, durati
         if samples is not None:
             values["n_samples"] = samples
         else:
-            values["n_samples"] = max(2, int(round(duration / values.get("dt", defaults.dt))))
+            dt = values.get("dt", defaults.dt)
+            if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
+                raise ConfigError(f"{config_class.__name__}.dt must be finite and > 0 (s), got {dt!r}")
+            n = int(round(duration / dt))
+            if n < 2:
+                raise ConfigError(f"--duration {duration:g} s at dt {dt:g} s gives {n} sample(s); this scenario "
+                                  "needs at least 2 (a longer --duration or a smaller --dt)")
+            values["n_samples"] = n
         return values
     if duration is not None:
         values["duration"] = duration
@@ -154,6 +209,7 @@ def _samples_or_duration(config_class, values: dict, samples: int | None, durati
 
 
 def run(args: argparse.Namespace) -> int:
+    _check_flags(args)
     config = _read_config(args.config)
     robot_name = args.robot or config.get("robot")
     scenario_name = args.scenario or config.get("scenario")
@@ -184,6 +240,7 @@ def run(args: argparse.Namespace) -> int:
             )
         sim_values[field] = value
     sim_values.update(parse_assignments(args.set))
+    _check_simulation_values(sim_values, f"scenario {scenario_name!r}")
     sim_values = _samples_or_duration(scenario.config_class, sim_values, args.samples, args.duration)
     sim_config = scenario.config_class.from_dict(sim_values)
 
@@ -214,6 +271,7 @@ def run(args: argparse.Namespace) -> int:
     dataset = scenario.simulate(true, sim_config, progress=not args.no_progress)
     to_dict = getattr(sim_config, "to_dict", None)
     metadata = dict(dataset.metadata)
+    metadata[FINGERPRINT_KEY] = true.robot.fingerprint()
     metadata["simulate"] = {
         "robot": robot_name,
         "scenario": scenario_name,
