@@ -24,7 +24,7 @@ from hybrid_felan.robots.source import FINGERPRINT_KEY, check_fingerprint
 from hybrid_felan.sim.excitation import ExcitationConfig, simulate_excitation
 from hybrid_felan.sim.free_floating import FreeFloatingConfig
 from hybrid_felan.sim.true_robot import (
-    MAX_INERTIA_BOUND, Payload, PerturbationBounds, TrueRobotSpec, _perturb_body, check_physically_consistent,
+    MAX_INERTIA_BOUND, Payload, PerturbationBounds, TrueRobotSpec, perturb_body, check_physically_consistent,
     make_true_robot,
 )
 from hybrid_felan.tools.cli import main
@@ -64,7 +64,7 @@ def test_consistency_check_rejects_what_unchecked_bounds_produced(panda):
     params = panda.inertial_parameters()
     rng = np.random.default_rng(0)
     loose = SimpleNamespace(mass=5.0, com=0.0, inertia=0.0)  # bypasses PerturbationBounds' validation
-    draws = [_perturb_body(params[2], rng, loose) for _ in range(20)]
+    draws = [perturb_body(params[2], rng, loose) for _ in range(20)]
     negative = next(d for d in draws if d[0] < 0)  # a negative mass, as before the fix
     bad = params.copy()
     bad[2] = negative

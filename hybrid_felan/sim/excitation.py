@@ -41,11 +41,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..config import Config
+from ..config import Config, is_integer
 from ..data.dataset import TrajectoryDataset
 from ..errors import ConfigError, SimulationError, unknown_name_error
 from ..robots.robot_model import RobotModel
-from ..config import is_integer, is_number
+from ._validation import nonnegative_finite, positive_finite
 from .true_robot import TrueRobot, as_true_robot, truth_metadata
 
 __all__ = [
@@ -73,16 +73,6 @@ DEFAULT_ACCELERATION_LIMIT = 10.0
 """rad/s², used for robots absent from :data:`ACCELERATION_LIMITS`."""
 
 _UNBOUNDED_HALF_RANGE = np.pi  # rad, position half-range of joints without finite limits
-
-
-def _positive_finite(x) -> bool:
-    """A real number, finite and > 0 (not a bool)."""
-    return is_number(x) and bool(np.isfinite(x)) and x > 0
-
-
-def _nonnegative_finite(x) -> bool:
-    """A real number, finite and >= 0 (not a bool)."""
-    return is_number(x) and bool(np.isfinite(x)) and x >= 0
 
 
 @dataclass(frozen=True)
@@ -150,22 +140,22 @@ class ExcitationConfig(Config):
                                       f"got {value!r}") from err
         for name, ok, what in (
             ("n_samples", is_integer(self.n_samples) and self.n_samples >= 2, "an integer >= 2 (samples)"),
-            ("dt", _positive_finite(self.dt), "finite and > 0 (s)"),
+            ("dt", positive_finite(self.dt), "finite and > 0 (s)"),
             ("n_sinusoids", is_integer(self.n_sinusoids) and self.n_sinusoids >= 1, "an integer >= 1"),
-            ("omega_f", _positive_finite(self.omega_f), "finite and > 0 (rad/s)"),
+            ("omega_f", positive_finite(self.omega_f), "finite and > 0 (rad/s)"),
             ("active_joints", self.active_joints is None
              or (is_integer(self.active_joints) and self.active_joints >= 1), "None or an integer >= 1"),
             ("rest_position", self.rest_position is None or bool(np.all(np.isfinite(self.rest_position))),
              "None or a finite value per actuated joint (rad)"),
-            ("limit_scale", _positive_finite(self.limit_scale) and self.limit_scale <= 1, "in (0, 1]"),
-            ("velocity_limits", self.velocity_limits is None or all(map(_positive_finite, self.velocity_limits)),
+            ("limit_scale", positive_finite(self.limit_scale) and self.limit_scale <= 1, "in (0, 1]"),
+            ("velocity_limits", self.velocity_limits is None or all(map(positive_finite, self.velocity_limits)),
              "None or finite and > 0 per actuated joint (rad/s)"),
             ("acceleration_limits", self.acceleration_limits is None
-             or all(map(_positive_finite, self.acceleration_limits)),
+             or all(map(positive_finite, self.acceleration_limits)),
              "None or finite and > 0 per actuated joint (rad/s²)"),
             ("coefficient_bound", self.coefficient_bound in ("worst_case", "per_draw"),
              "'worst_case' or 'per_draw'"),
-            ("noise_std", _nonnegative_finite(self.noise_std), "finite and >= 0 (N·m)"),
+            ("noise_std", nonnegative_finite(self.noise_std), "finite and >= 0 (N·m)"),
             ("seed", is_integer(self.seed) and self.seed >= 0, "an integer >= 0"),
             ("n_trajectories", is_integer(self.n_trajectories) and self.n_trajectories >= 1, "an integer >= 1"),
         ):

@@ -30,13 +30,13 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
-from ..config import Config
+from ..config import Config, is_integer, is_number
 from ..data.dataset import TrajectoryDataset
 from ..errors import ConfigError, SimulationError
-from ..config import is_integer, is_number
+from ._validation import nonnegative_finite, positive_finite
 from .true_robot import as_true_robot, truth_metadata
 from .excitation import (
-    MultisineTrajectory, _nonnegative_finite, _positive_finite, decomposition_truth, draw_multisine,
+    MultisineTrajectory, decomposition_truth, draw_multisine,
     joint_limits,
 )
 
@@ -102,19 +102,19 @@ class FreeFloatingConfig(Config):
 
     def __post_init__(self):
         for name, ok, what in (
-            ("duration", _positive_finite(self.duration), "finite and > 0 (s)"),
-            ("dt", _positive_finite(self.dt) and self.dt <= 0.01, "in (0, 0.01] (s)"),
+            ("duration", positive_finite(self.duration), "finite and > 0 (s)"),
+            ("dt", positive_finite(self.dt) and self.dt <= 0.01, "in (0, 0.01] (s)"),
             ("record_every", is_integer(self.record_every) and self.record_every >= 1, "an integer >= 1"),
             ("integrator", self.integrator in ("rk4", "semi_implicit_euler"), "'rk4' or 'semi_implicit_euler'"),
             ("controller", self.controller in ("pd", "torque"), "'pd' or 'torque'"),
-            ("kp", _nonnegative_finite(self.kp), "finite and >= 0 (N·m/rad)"),
-            ("kd", _nonnegative_finite(self.kd), "finite and >= 0 (N·m·s/rad)"),
-            ("torque_amplitude", _nonnegative_finite(self.torque_amplitude), "finite and >= 0 (N·m)"),
+            ("kp", nonnegative_finite(self.kp), "finite and >= 0 (N·m/rad)"),
+            ("kd", nonnegative_finite(self.kd), "finite and >= 0 (N·m·s/rad)"),
+            ("torque_amplitude", nonnegative_finite(self.torque_amplitude), "finite and >= 0 (N·m)"),
             ("n_sinusoids", is_integer(self.n_sinusoids) and self.n_sinusoids >= 1, "an integer >= 1"),
-            ("omega_f", _positive_finite(self.omega_f), "finite and > 0 (rad/s)"),
-            ("limit_scale", _positive_finite(self.limit_scale) and self.limit_scale <= 1, "in (0, 1]"),
+            ("omega_f", positive_finite(self.omega_f), "finite and > 0 (rad/s)"),
+            ("limit_scale", positive_finite(self.limit_scale) and self.limit_scale <= 1, "in (0, 1]"),
             ("base_height", is_number(self.base_height) and bool(np.isfinite(self.base_height)), "finite (m)"),
-            ("noise_std", _nonnegative_finite(self.noise_std), "finite and >= 0 (N·m)"),
+            ("noise_std", nonnegative_finite(self.noise_std), "finite and >= 0 (N·m)"),
             ("seed", is_integer(self.seed) and self.seed >= 0, "an integer >= 0"),
             ("n_trajectories", is_integer(self.n_trajectories) and self.n_trajectories >= 1, "an integer >= 1"),
         ):

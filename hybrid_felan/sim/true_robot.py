@@ -25,7 +25,7 @@ from ..robots.source import FINGERPRINT_KEY, RobotSource
 
 __all__ = ["Payload", "PerturbationBounds", "TrueRobot", "TrueRobotSpec", "make_true_robot", "add_payload",
            "as_true_robot", "true_robot_from_dataset", "truth_metadata", "check_physically_consistent",
-           "MAX_MASS_BOUND", "MAX_INERTIA_BOUND"]
+           "MAX_MASS_BOUND", "MAX_INERTIA_BOUND", "perturb_body"]
 
 MAX_MASS_BOUND = 1.0
 """``PerturbationBounds.mass`` must stay below this: a mass scaled by ``1 + U(-b, b)`` stays positive iff ``b < 1``."""
@@ -164,7 +164,7 @@ class TrueRobot:
         return self.robot.inertial_parameters()
 
 
-def _perturb_body(pi: np.ndarray, rng: np.random.Generator, bounds: PerturbationBounds) -> np.ndarray:
+def perturb_body(pi: np.ndarray, rng: np.random.Generator, bounds: PerturbationBounds) -> np.ndarray:
     mass, com, inertia_c = mass_com_inertia_from_parameters(pi)
     sigma = 0.5 * np.trace(inertia_c) * np.eye(3) - inertia_c
     w, u = np.linalg.eigh(sigma)
@@ -258,10 +258,10 @@ def make_true_robot(
         if params[k, 0] <= 0:
             draw = params[k]
         elif design_seed is None:
-            draw = _perturb_body(params[k], rng, bounds)
+            draw = perturb_body(params[k], rng, bounds)
         else:
             design_rng = np.random.default_rng([design_seed, zlib.crc32(name.encode())])
-            draw = _perturb_body(_perturb_body(params[k], design_rng, bounds), rng, unit_bounds)
+            draw = perturb_body(perturb_body(params[k], design_rng, bounds), rng, unit_bounds)
         if perturb_bodies is None or name in perturb_bodies:
             params[k] = draw
     robot = cad.with_inertial_parameters(params, name=cad.name)
