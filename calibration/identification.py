@@ -234,8 +234,9 @@ class CalibrationResult:
     def save(self, path) -> Path:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(self.to_dict(), indent=1))
-        return path
+        from hybrid_felan.io import atomic_write_text
+
+        return atomic_write_text(path, json.dumps(self.to_dict(), indent=1))
 
     @classmethod
     def from_dict(cls, d: dict, *, robot: RobotModel | None = None) -> "CalibrationResult":

@@ -134,8 +134,10 @@ class Comparison:
         """Write ``comparison.md``, ``comparison.json``, ``bodies.png`` and ``chains.png`` into ``out``."""
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
-        (out / "comparison.json").write_text(json.dumps(self.to_dict(), indent=1))
-        (out / "comparison.md").write_text(_markdown(self))
+        from hybrid_felan.io import atomic_write_text
+
+        atomic_write_text(out / "comparison.json", json.dumps(self.to_dict(), indent=1))
+        atomic_write_text(out / "comparison.md", _markdown(self))
         _plots(self, out)
         return out
 
@@ -372,6 +374,8 @@ def _plots(c: Comparison, out: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from hybrid_felan.io import atomic_file
+
     bodies = {"cad": [b.cad_mass for b in c.bodies], "identified": [b.identified_mass for b in c.bodies]}
     if "truth" in c.columns:
         bodies["truth"] = [b.true_mass for b in c.bodies]
@@ -381,5 +385,8 @@ def _plots(c: Comparison, out: Path) -> None:
         fig, ax = plt.subplots(figsize=(max(6, 0.6 * len(labels)), 4))
         _bars(ax, labels, series, f"{c.robot}: {name} masses")
         fig.tight_layout()
-        fig.savefig(out / f"{name}.png", dpi=100)
-        plt.close(fig)
+        try:
+            with atomic_file(out / f"{name}.png", "wb") as fh:
+                fig.savefig(fh, format="png", dpi=100)
+        finally:
+            plt.close(fig)

@@ -167,5 +167,8 @@ def write_calibrated_urdf(result, cad: RobotModel, path, *, payload_as: str = "l
             report["payload_link"] = name
     _absolute_meshes(root, src.parent)
     dst.parent.mkdir(parents=True, exist_ok=True)
-    tree.write(dst, encoding="utf-8", xml_declaration=True)
+    from hybrid_felan.io import atomic_file
+
+    with atomic_file(dst, "wb") as fh:
+        tree.write(fh, encoding="utf-8", xml_declaration=True)
     return report

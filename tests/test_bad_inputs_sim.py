@@ -291,3 +291,20 @@ def test_check_fingerprint_edge_cases(robots):
     check_fingerprint(robots["panda"], None, "no metadata")
     with pytest.raises(ConfigError, match="'robot_fingerprint' must be a string, got 12"):
         check_fingerprint(robots["panda"], {FINGERPRINT_KEY: 12}, "data set x")
+
+
+def test_calibrate_refuses_data_of_another_kinematic_tree(tmp_path, capsys):
+    """A go2 URDF saved as ``b1.urdf``: same joint names and sizes as b1, so b1's data set passes the name and
+    shape checks; the fingerprint recorded by ``simulate`` does not, and nothing is written."""
+    from hybrid_felan.tools.cli import main
+
+    data = tmp_path / "b1.npz"
+    assert main(["simulate", "--robot", "b1", "--scenario", "free_floating", "--samples", "100", "--out", str(data),
+                 "--no-progress"]) == 0
+    fake = _catalogue_copy(tmp_path, "go2", "b1.urdf")
+    before = data.read_bytes()
+    code = main(["calibrate", "--robot", str(fake.urdf_path), "--floating-base", "--data", str(data), "--free", "all",
+                 "--out", str(tmp_path / "cal")])
+    assert code == 2
+    assert "kinematic fingerprint" in capsys.readouterr().err
+    assert data.read_bytes() == before and not (tmp_path / "cal").exists()

@@ -20,6 +20,7 @@ from pathlib import Path
 
 from ..config import to_jsonable
 from ..errors import NotFittedError
+from ..io import atomic_write_text, staged_folder
 from ..robots.source import RobotSource, build_robot, robot_source
 
 __all__ = ["FORMAT", "FORMAT_VERSION", "MODEL_FILE", "MODEL_KEYS", "RobotSource", "robot_source", "build_robot", "save"]
@@ -33,15 +34,19 @@ MODEL_KEYS = ("format", "version", "family", "robots", "settings", "training", "
 def save(model, folder) -> Path:
     """Write a fitted model into ``folder`` (created): ``model.json`` and the family's files; return the folder.
 
+    The files are staged in a temporary folder beside ``folder`` and moved in (``model.json`` last), so a
+    failure part-way leaves the previous content of ``folder`` intact and no temporary files.
+
     Raises
     ------
     NotFittedError
         The model was not fitted.
+    ConfigError
+        ``folder`` cannot be written (naming it).
     """
     if not model.is_fitted:
         raise NotFittedError(f"{type(model).__name__} is not fitted: there is nothing to save")
     folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
     weights = getattr(model, "weights_file", None)
     meta = {
         "format": FORMAT, "version": FORMAT_VERSION, "family": model.family,
@@ -51,8 +56,9 @@ def save(model, folder) -> Path:
         "state": to_jsonable(model._json_state()),
         "weights": weights,
     }
-    model._write_state(folder)
-    tmp = folder / (MODEL_FILE + ".tmp")
-    tmp.write_text(json.dumps(meta, indent=2, sort_keys=True))
-    tmp.replace(folder / MODEL_FILE)
+    # the state files are written into a folder beside, then moved in one rename each, model.json last: a
+    # failure leaves the previous model (or no folder) behind, never a model.json without its weights
+    with staged_folder(folder, last=(MODEL_FILE,)) as staged:
+        model._write_state(staged)
+        atomic_write_text(staged / MODEL_FILE, json.dumps(meta, indent=2, sort_keys=True))
     return folder

@@ -11,6 +11,8 @@ import numpy as np
 
 from hybrid_felan.data import TrajectoryDataset
 from hybrid_felan.errors import ConfigError
+from hybrid_felan.io import atomic_write_text, check_output, staged_folder
+from hybrid_felan.robots.source import check_fingerprint
 
 HELP = "Identify a payload, a chain or bodies from a data set; write the result JSON and a calibrated URDF."
 
@@ -30,7 +32,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--total-mass", type=float, default=None, help="known total mass, kg")
     parser.add_argument("--weights", default="ones", choices=["ones", "auto"], help="row weights")
     parser.add_argument("--no-boxes", action="store_true", help="no collision-geometry boxes")
-    parser.add_argument("--out", required=True, help="output folder")
+    parser.add_argument("--out", required=True, help="output folder (a new or empty one, or any with --force)")
+    parser.add_argument("--force", action="store_true",
+                        help="write into an existing output folder, replacing the files this command writes")
     parser.add_argument("--allow-unconverged", action="store_true",
                         help="write the result even when the solver did not converge or the result is not consistent "
                              "(it is marked uncertified); by default such a run writes nothing and exits 2")
@@ -41,9 +45,12 @@ def run(args: argparse.Namespace) -> int:
     from hybrid_felan.calibration.solver import IdentificationError
     from hybrid_felan.tools.commands.info import load_robot
 
+    out = check_output(args.out, force=args.force, folder=True, what="output folder",
+                       inputs=(args.data, args.prior, args.robot if Path(args.robot).is_file() else None))
     robot = load_robot(args.robot, args.floating_base)
     data = TrajectoryDataset.load(args.data)
     data.check_robot(robot)
+    check_fingerprint(robot, data.metadata, f"data set {args.data}")
     free = parse_free(robot, args.free, payload_frame=args.payload_frame, friction=not args.no_friction,
                       offsets=not args.no_friction)
     prior = CalibrationResult.load(args.prior, robot=robot) if args.prior else None
@@ -67,13 +74,14 @@ def run(args: argparse.Namespace) -> int:
     if not cert.certified:
         warnings.warn(f"writing an UNCERTIFIED calibration ({cert.status}, consistent={cert.consistent})",
                       stacklevel=1)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    result_path = result.save(out / "calibration.json")
-    urdf = write_calibrated_urdf(result, robot, out / f"{robot.name}_calibrated.urdf")
-    (out / "urdf_report.json").write_text(json.dumps(dict(urdf), indent=1))
+    result_path = out / "calibration.json"
+    urdf_path = out / f"{robot.name}_calibrated.urdf"
+    with staged_folder(out, last=("calibration.json",)) as staged:  # all three files or none
+        result.save(staged / result_path.name)
+        urdf = dict(write_calibrated_urdf(result, robot, staged / urdf_path.name), path=str(urdf_path))
+        atomic_write_text(staged / "urdf_report.json", json.dumps(urdf, indent=1))
     _print_summary(robot, result)
-    print(f"  wrote {result_path} and {urdf['path']}")
+    print(f"  wrote {result_path} and {urdf_path}")
     return 0
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 HELP = "Compare CAD, identified, true and learned inertial parameters (Markdown + JSON + PNG report)."
 
@@ -16,21 +17,36 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              '{"parameters": (n_bodies, 10)}')
     parser.add_argument("--model", default=None,
                         help="learned model FAMILY:DIR or DIR (a saved model, or the output folder of train)")
-    parser.add_argument("--out", required=True, help="output folder")
+    parser.add_argument("--out", required=True, help="output folder (a new or empty one, or any with --force)")
+    parser.add_argument("--force", action="store_true",
+                        help="write into an existing output folder, replacing the files this command writes")
 
 
 def run(args: argparse.Namespace) -> int:
     from hybrid_felan.calibration import CalibrationResult, compare, load_learned_model, load_truth
+    from hybrid_felan.io import check_output, staged_folder
+    from hybrid_felan.tools.commands.evaluate import model_files
     from hybrid_felan.tools.commands.info import load_robot
 
+    out = check_output(args.out, force=args.force, folder=True, what="output folder",
+                       inputs=(args.calibration, args.truth, args.robot if Path(args.robot).is_file() else None,
+                               *([] if args.model is None else model_files(_model_dir(args.model)))))
     robot = load_robot(args.robot, args.floating_base)
     result = CalibrationResult.load(args.calibration, robot=robot)
     truth = load_truth(args.truth, robot) if args.truth else None
     learned = load_learned_model(args.model, robot) if args.model else None
-    report = compare(robot, result, truth=truth, learned=learned, out=args.out)
+    report = compare(robot, result, truth=truth, learned=learned)
+    with staged_folder(out) as staged:  # the four files or none
+        report.write(staged)
     for row in report.chains:
         parts = [f"{row.chain:<6}"] + [f"{k} {row.value(k).mass:.4f} kg" for k in report.columns
                                         if row.value(k) is not None]
         print("  ".join(parts) + f"  [{row.mass_source}]")
     print(f"wrote {args.out}/comparison.md, comparison.json, bodies.png, chains.png")
     return 0
+
+
+def _model_dir(spec: str) -> Path:
+    """The folder of ``--model FAMILY:DIR`` or ``--model DIR`` (the rule of ``load_learned_model``)."""
+    family, sep, rest = spec.partition(":")
+    return Path(rest) if sep and family and "/" not in family and not Path(spec).exists() else Path(spec)

@@ -27,6 +27,8 @@ from pathlib import Path
 
 from hybrid_felan.config import check_keys, read_json, to_jsonable
 from hybrid_felan.errors import ConfigError, DatasetError
+from hybrid_felan.io import atomic_write_text, check_output, staged_folder
+from hybrid_felan.robots.source import check_fingerprint
 
 HELP = "Train a model family from a JSON config (progress bar, early stopping, checkpoints, resume)."
 
@@ -37,7 +39,8 @@ DATA_KEYS = ("train", "val")
 #: settings fields that hold paths (resolved against the config file's folder)
 PATH_SETTINGS = ("chains_from",)
 
-__all__ = ["HELP", "add_arguments", "run", "load_config", "load_data", "build_model", "template", "CONFIG_KEYS"]
+__all__ = ["HELP", "add_arguments", "run", "load_config", "load_data", "build_model", "check_outputs", "template",
+           "CONFIG_KEYS"]
 
 
 # ---------------------------------------------------------------------------------------------- config
@@ -135,6 +138,7 @@ def load_data(files: list[str], robots: list):
         if p.robot not in by_name:
             raise DatasetError(f"data file {f} is of robot {p.robot!r}, not of the configured {sorted(by_name)}")
         p.check_robot(by_name[p.robot])
+        check_fingerprint(by_name[p.robot], p.metadata, f"data file {f}")
     if len(robots) == 1:
         return parts[0] if len(parts) == 1 else concatenate(parts)
     return DatasetCollection(tuple(parts))
@@ -159,11 +163,38 @@ def build_model(cfg: dict):
     return cls(first, settings, training=training), robots
 
 
+def check_outputs(cfg: dict, config_path: Path, *, force: bool) -> Path:
+    """Check the output folder and the checkpoint of a config returned by :func:`load_config` against the
+    one ``--force`` rule (:func:`hybrid_felan.io.check_output`); return the output folder.
+
+    Raises
+    ------
+    ConfigError
+        The output folder exists (without ``force``), is or holds an input (the config, a data file, a robot
+        URDF), or cannot be written; the checkpoint is an input file or holds one, or exists for a run that
+        does not resume (without ``force``), or cannot be written.
+    """
+    specs = cfg["robot"] if isinstance(cfg["robot"], list) else [cfg["robot"]]
+    inputs = [config_path, *cfg["data"]["train"], *(cfg["data"]["val"] or ()),
+              *(s["urdf"] for s in specs if isinstance(s, dict) and s.get("urdf")),
+              *(v for v in (cfg["model"]["settings"].get(k) for k in PATH_SETTINGS) if isinstance(v, str))]
+    out = check_output(cfg["output"], force=force, inputs=inputs, folder=True, what="output folder",
+                       flag="'output' in the config")
+    training = cfg["training"] or {}
+    if training.get("checkpoint_path") is not None:
+        check_output(training["checkpoint_path"], force=force or bool(training.get("resume")), inputs=inputs,
+                     what="checkpoint", flag="'training.checkpoint_path' in the config")
+    return out
+
+
 # ---------------------------------------------------------------------------------------------- command
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     group = parser.add_mutually_exclusive_group(required=True)
     group.add_argument("--config", type=Path, help="JSON training config (see the module docstring)")
     group.add_argument("--template", metavar="FAMILY", help="print a complete config for a model family and exit")
+    parser.add_argument("--force", action="store_true",
+                        help="write into an existing output folder (replacing the files this command writes) and "
+                             "over an existing checkpoint of a run that does not resume")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -171,25 +202,25 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(template(args.template), indent=2))
         return 0
     cfg = load_config(args.config)
+    out = check_outputs(cfg, args.config, force=args.force)
     model, robots = build_model(cfg)
     train_data = load_data(cfg["data"]["train"], robots)
     val_data = None if cfg["data"]["val"] is None else load_data(cfg["data"]["val"], robots)
-    out = Path(cfg["output"])
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(json.dumps(cfg, indent=2))
     t0 = time.perf_counter()
     model.fit(train_data, val_data=val_data)
     wall = time.perf_counter() - t0
-    saved = model.save(out / "model")
     history = getattr(model, "history_", None)
-    if history is not None:
-        (out / "history.json").write_text(json.dumps(to_jsonable(history.to_dict()), indent=2))
     from hybrid_felan.models.metrics import model_parameter_count
 
     summary = {"family": cfg["model"]["family"], "n_train": len(train_data), "wall_time_s": wall,
-               "model_path": str(saved), "parameter_count": model_parameter_count(model),
+               "model_path": str(out / "model"), "parameter_count": model_parameter_count(model),
                "stopped_reason": getattr(history, "stopped_reason", None),
                "best_epoch": getattr(history, "best_epoch", None)}
-    (out / "train.json").write_text(json.dumps(summary, indent=2))
+    with staged_folder(out, last=("train.json",)) as staged:  # every file or none (a checkpoint is apart)
+        atomic_write_text(staged / "config.json", json.dumps(cfg, indent=2))
+        model.save(staged / "model")
+        if history is not None:
+            atomic_write_text(staged / "history.json", json.dumps(to_jsonable(history.to_dict()), indent=2))
+        atomic_write_text(staged / "train.json", json.dumps(summary, indent=2))
     print(f"trained {cfg['model']['family']} on {len(train_data)} samples in {wall:.1f} s -> {out}")
     return 0
