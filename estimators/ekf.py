@@ -113,11 +113,13 @@ class ContactEKFSettings(Config):
     gate_reset: int = 20
     initial_velocity_std: float = 0.1
     initial_force_std: float = 50.0
+    wrench_process: float = 300.0
+    initial_wrench_std: float = 20.0
 
     def __post_init__(self):
         for name in ("dt", "velocity_process", "force_process", "joint_velocity_noise", "gyro_noise",
                      "acc_noise", "stance_velocity_noise", "swing_force_noise", "stale_velocity_noise", "air_height",
-                     "initial_velocity_std", "initial_force_std"):
+                     "initial_velocity_std", "initial_force_std", "wrench_process", "initial_wrench_std"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and np.isfinite(value) and value > 0):
                 raise ConfigError(f"EKF setting {name} must be a number > 0, got {value!r}")
@@ -160,6 +162,8 @@ class EKFOutput:
     rejected: tuple[str, ...]
     valid: bool
     foot_valid: np.ndarray
+    wrench: np.ndarray | None = None
+    wrench_cov: np.ndarray | None = None
 
 
 class ContactKalmanFilter(ExtendedKalmanFilter):
@@ -271,6 +275,10 @@ class ContactEKF:
     settings : ContactEKFSettings, optional
     foot_radius : float, optional
         Spheres of this radius at the contact frames instead of the URDF's collision spheres.
+    wrench_frame : str, optional
+        A frame (an arm's end effector) that gets a 6-D wrench in the state, ``[f; m]`` on the robot, world
+        axes, at the frame's origin: a random walk (``wrench_process`` N/√s, N·m/√s) seen through the joint
+        torques and the base's motion (no direct measurement).
 
     Raises
     ------
@@ -279,7 +287,7 @@ class ContactEKF:
     """
 
     def __init__(self, dynamics, robot, *, imu_frame: str, settings: ContactEKFSettings | None = None,
-                 foot_radius: float | None = None):
+                 foot_radius: float | None = None, wrench_frame: str | None = None):
         if not robot.floating_base:
             raise ConfigError(f"{robot.name} has a fixed base: the contact EKF needs a floating base")
         if (dynamics.nq, dynamics.nv) != (robot.nq, robot.nv):
@@ -291,7 +299,12 @@ class ContactEKF:
         self.n_feet = nf = self.contacts.n
         self.nv = nv = robot.nv
         self.nj = nj = robot.n_actuated
-        self.dim = nv + 3 * nf
+        self.nw = 0 if wrench_frame is None else 6
+        self.dim = nv + 3 * nf + self.nw
+        self.wrench_frame = wrench_frame
+        if wrench_frame is not None:
+            self._wrench_fid = robot.frame_id(wrench_frame)
+            self._wrench_J = np.zeros((6, nv))
         frame = robot.model.frames[robot.frame_id(imu_frame)]
         if frame.parentJoint != 1:
             raise ConfigError(f"IMU frame {imu_frame!r} is not on the base body of {robot.name}")
@@ -307,7 +320,8 @@ class ContactEKF:
         self.joint_names = robot.joint_names
         self._foot_joints = self.contacts.support[:, nv - nj:]  # (n_feet, nj): the joints of each foot's chain
         self._measurement_buffers()
-        q_diag = np.r_[np.full(nv, s.velocity_process ** 2 * s.dt), np.full(3 * nf, s.force_process ** 2 * s.dt)]
+        q_diag = np.r_[np.full(nv, s.velocity_process ** 2 * s.dt), np.full(3 * nf, s.force_process ** 2 * s.dt),
+                       np.full(self.nw, s.wrench_process ** 2 * s.dt)]
         self.filter = ContactKalmanFilter(self.dim, nv, s.dt, q_diag, len(self._z))
         self._gate = None if s.gate_probability is None else chi2.ppf(s.gate_probability, np.arange(nj + 4))
         self.q = robot.neutral()
@@ -449,6 +463,12 @@ class ContactEKF:
         c = self._factor(H if free is None else H[np.ix_(free, free)], t)
         self.contacts.update(q)
         JT = self.contacts.jacobians.reshape(3 * nf, nv).T
+        if self.nw:  # the end effector's 6-D wrench: its world-aligned frame Jacobian
+            c_ = self.contacts
+            pin.updateFramePlacement(c_.model, c_.data, self._wrench_fid)
+            self._wrench_J[:] = pin.getFrameJacobian(c_.model, c_.data, self._wrench_fid,
+                                                     pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
+            JT = np.hstack([JT, self._wrench_J.T])
         Hinv_JT = self._solve(c, JT, free)
         Hinv_b = self._drift(c, nle if self._frictionless else nle + dyn.friction(v), tau, free)
         stale = None if free is None else (self._foot_joints & ~joint_valid).any(axis=1)
@@ -460,11 +480,16 @@ class ContactEKF:
         f.drift = self._drift(c, effects if self._frictionless else effects + dyn.friction(v), tau, free)
         f.coupling = Hinv_JT
         self.ticks += 1
-        forces = x[nv:].reshape(nf, 3).copy()
-        cov = f.P[nv:, nv:].reshape(nf, 3, nf, 3).diagonal(axis1=0, axis2=2).transpose(2, 0, 1).copy()
+        nfc = nv + 3 * nf
+        forces = x[nv:nfc].reshape(nf, 3).copy()
+        cov = f.P[nv:nfc, nv:nfc].reshape(nf, 3, nf, 3).diagonal(axis1=0, axis2=2).transpose(2, 0, 1).copy()
+        wrench = wrench_cov = None
+        if self.nw:
+            wrench, wrench_cov = x[nfc:].copy(), f.P[nfc:, nfc:].copy()
         foot_valid = np.ones(nf, dtype=bool) if stale is None else ~stale
         return EKFOutput(t, forces, cov, self.contact.copy(), self._probability(forces), x[:nv].copy(), nis, dof,
-                         rejected, imu_valid and (stale is None or bool(joint_valid.all())), foot_valid)
+                         rejected, imu_valid and (stale is None or bool(joint_valid.all())), foot_valid, wrench,
+                         wrench_cov)
 
     def _start(self, v_joints, imu_valid):
         s, nv, nf = self.settings, self.nv, self.n_feet
@@ -473,16 +498,17 @@ class ContactEKF:
         if imu_valid:
             x[3:6] = self.R_bi @ self._imu_in[:3]
         x[nv - self.nj:nv] = v_joints
-        x[nv + 2::3] = self.weight / nf
+        x[nv + 2:nv + 3 * nf:3] = self.weight / nf
         P = self.filter.P
         P[:] = 0.0
         P.reshape(-1)[::self.dim + 1] = np.r_[np.full(nv, s.initial_velocity_std ** 2),
-                                              np.full(3 * nf, s.initial_force_std ** 2)]
+                                              np.full(3 * nf, s.initial_force_std ** 2),
+                                              np.full(self.nw, s.initial_wrench_std ** 2)]
         self._started = True
 
     def _update_contacts(self, stale):
         s, nv = self.settings, self.nv
-        fz = self.filter.x[nv + 2::3]
+        fz = self.filter.x[nv + 2:nv + 3 * self.n_feet:3]
         share = self.weight / self.n_feet
         on = fz > s.contact_on * share
         off = fz < s.contact_off * share
@@ -608,7 +634,7 @@ class ContactEKF:
         J = self.contacts.jacobians
         self._feet_H[:, :3, :nv] = J
         self._feet_hx[:, :3] = J @ x[:nv]
-        self._feet_hx[:, 3:] = x[nv:].reshape(-1, 3)
+        self._feet_hx[:, 3:] = x[nv:nv + 3 * self.n_feet].reshape(-1, 3)
         np.subtract(z, hx, out=self._y)
 
     def _acc_terms(self, v, w):

@@ -44,6 +44,8 @@ class EstimateRecord:
     degraded : (N,) bool, ticks with a stale joint or IMU channel
     skipped : int, ticks before every channel had sent its first frame
     step_time : (N,) s, wall time of each estimator step
+    wrench : (N, 6) or None, the end effector's wrench ``[f N; m N·m]`` on the robot, world axes (an EKF with a
+        wrench frame)
     """
 
     estimator: str
@@ -58,6 +60,7 @@ class EstimateRecord:
     degraded: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
     skipped: int = 0
     step_time: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    wrench: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.t)
@@ -67,7 +70,7 @@ class EstimateRecord:
         out = {"t": self.t, "forces": self.forces, "contact": self.contact, "degraded": self.degraded,
                "step_time": self.step_time, "frames": np.array(self.frames), "estimator": np.array(self.estimator),
                "skipped": np.array(self.skipped)}
-        for name in ("force_cov", "contact_probability", "nis", "dof"):
+        for name in ("force_cov", "contact_probability", "nis", "dof", "wrench"):
             if getattr(self, name) is not None:
                 out[name] = getattr(self, name)
         return out
@@ -88,6 +91,8 @@ class EstimateRecord:
             if self.force_cov is not None:
                 header += [f"{f}_std_fx_N", f"{f}_std_fy_N", f"{f}_std_fz_N"]
         header += ["degraded"] + (["nis", "nis_dof"] if self.nis is not None else [])
+        if self.wrench is not None:
+            header += ["wrench_fx_N", "wrench_fy_N", "wrench_fz_N", "wrench_mx_Nm", "wrench_my_Nm", "wrench_mz_Nm"]
         tmp = path.with_name(path.name + ".part")
         with tmp.open("w", newline="") as fh:
             writer = csv.writer(fh)
@@ -102,6 +107,8 @@ class EstimateRecord:
                 row.append(int(self.degraded[i]))
                 if self.nis is not None:
                     row += [f"{self.nis[i]:.4f}", int(self.dof[i])]
+                if self.wrench is not None:
+                    row += [f"{x:.4f}" for x in self.wrench[i]]
                 writer.writerow(row)
         tmp.replace(path)
         return path
@@ -138,7 +145,7 @@ def run_estimator(samples: Iterable[StreamSample], estimator, *, name: str, fram
         columns.append(t=sample.t, forces=out.forces, contact=out.contact, degraded=not sample.complete,
                        step_time=elapsed, force_cov=getattr(out, "force_cov", None),
                        contact_probability=getattr(out, "contact_probability", None), nis=getattr(out, "nis", None),
-                       dof=getattr(out, "dof", None))
+                       dof=getattr(out, "dof", None), wrench=getattr(out, "wrench", None))
         if progress is not None:
             progress(columns.n)
     if columns.n == 0:
@@ -148,7 +155,7 @@ def run_estimator(samples: Iterable[StreamSample], estimator, *, name: str, fram
         estimator=name, frames=tuple(frames), t=c["t"], forces=c["forces"], contact=c["contact"].astype(bool),
         force_cov=c.get("force_cov"), contact_probability=c.get("contact_probability"), nis=c.get("nis"),
         dof=None if "dof" not in c else c["dof"].astype(int), degraded=c["degraded"].astype(bool), skipped=skipped,
-        step_time=c["step_time"])
+        step_time=c["step_time"], wrench=c.get("wrench"))
 
 
 class _Columns:
@@ -235,6 +242,7 @@ class ForceScore:
     weight: float
     contact_accuracy: float
     ticks: int
+    wrench_force_rmse: float | None = None
 
     @property
     def percent_weight(self) -> tuple[float, ...]:
@@ -248,7 +256,8 @@ class ForceScore:
         return {"estimator": self.estimator, "frames": list(self.frames), "rmse_N": list(self.rmse),
                 "rmse_percent_weight": list(self.percent_weight), "rmse_all_N": self.rmse_all,
                 "worst_foot_percent_weight": self.worst_percent, "weight_N": self.weight,
-                "contact_accuracy": self.contact_accuracy, "ticks": self.ticks}
+                "contact_accuracy": self.contact_accuracy, "ticks": self.ticks,
+                "wrench_force_rmse_N": self.wrench_force_rmse}
 
 
 def score(record: EstimateRecord, truth, *, weight: float, origin: float = 0.0, warmup: float = 0.05) -> ForceScore:
@@ -277,5 +286,9 @@ def score(record: EstimateRecord, truth, *, weight: float, origin: float = 0.0, 
                  for k in range(len(record.frames)))
     rmse_all = float(np.sqrt(np.mean(err[steady] ** 2)))
     accuracy = float(np.mean(record.contact[use][steady] == state[idx[use]][steady]))
-    return ForceScore(record.estimator, record.frames, rmse, rmse_all, float(weight), accuracy, int(use.sum()))
+    wrench = None
+    if record.wrench is not None and "hand_force" in truth.extras:  # the end effector's force against the load
+        wrench = float(np.sqrt(np.mean((record.wrench[use, :3] - truth.extras["hand_force"][idx[use]]) ** 2)))
+    return ForceScore(record.estimator, record.frames, rmse, rmse_all, float(weight), accuracy, int(use.sum()),
+                      wrench)
 

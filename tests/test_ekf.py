@@ -291,3 +291,34 @@ def test_the_fused_dynamics_call_is_the_two_separate_ones(b1, rng):
     assert np.array_equal(H, b1.mass_matrix(q[0])) and np.array_equal(nle, b1.nonlinear_effects(q[0], v[0]))
     H, nle = b1.evaluate(q, v)
     assert H.shape == (3, b1.nv, b1.nv) and np.array_equal(nle, b1.nonlinear_effects(q, v))
+
+
+def test_an_end_effector_wrench_state_recovers_a_held_load():
+    """b1_z1 standing, its gripper loaded with (0, 0, −20) N (a 2-kg object) from 0.5 s in MuJoCo, the arm moving:
+    with a wrench state at the end effector the EKF reads the load through the arm's torques (measured: −20.00 N,
+    std 0.01 N, after 1 s) and the feet stay within 0.2 N RMS (measured 0.05 N; 0.44 N without the wrench
+    state, which has nowhere to put the arm's load)."""
+    from hybrid_felan.estimators.online import steady_mask
+
+    robot = RobotModel.from_name("b1_z1")
+    data = simulate_contact(robot, ContactSimConfig(duration=1.5, push_rate=0.0, leg_amplitude=0.0,
+                                                    arm_amplitude=0.2, hand_load=(0.0, 0.0, -20.0), seed=2))
+    np.testing.assert_allclose(data.extras["hand_force"][-1], [0.0, 0.0, -20.0])
+    truth = np.stack([data.contact_forces[f] for f in robot.contact_frames], 1)
+    mask = steady_mask(data.extras["contact_state"])
+    mask[:50] = False
+    late = data.t > 1.0
+    rmse = {}
+    for frame in (None, robot.end_effector):
+        ekf = ContactEKF(robot, robot, imu_frame="base", wrench_frame=frame)
+        out = run(ekf, data)
+        rmse[frame] = np.sqrt(np.mean((np.stack([o.forces for o in out]) - truth)[mask] ** 2))
+        if frame is not None:
+            wrench = np.stack([o.wrench for o in out])[late]
+            np.testing.assert_allclose(wrench.mean(axis=0), [0, 0, -20, 0, 0, 0], atol=0.5)
+            assert np.all(np.linalg.eigvalsh(out[-1].wrench_cov) > 0)
+        else:
+            assert out[-1].wrench is None
+    assert rmse[robot.end_effector] < 0.2 and rmse[None] > 2 * rmse[robot.end_effector], rmse
+    with pytest.raises(RobotModelError, match="no_such_frame"):
+        ContactEKF(robot, robot, imu_frame="base", wrench_frame="no_such_frame")

@@ -145,6 +145,10 @@ class ContactSimConfig(Config):
     support_margin : float, m
         ``"foot_lift"``: distance of the centre of mass (its horizontal projection, with the foot up) inside
         the support polygon of the other feet.
+    hand_load : (3,) float or None, N
+        A force on the robot at its end effector's frame origin (world axes: ``(0, 0, -20)`` is a 2-kg object
+        held), from ``hand_load_start`` (s of recorded time), ramped in over ``hand_load_ramp`` s; recorded as
+        ``extras["hand_force"]`` and in the generalised ``push``. None: no load.
     push_rate : float, 1/s
         Mean number of pushes per second (Poisson); 0 disables pushes.
     push_force_ratio : float
@@ -187,6 +191,9 @@ class ContactSimConfig(Config):
     lift_duration: float = 0.6
     lift_transition: float = 0.4
     support_margin: float = 0.04
+    hand_load: tuple[float, float, float] | None = None
+    hand_load_start: float = 0.5
+    hand_load_ramp: float = 0.2
     push_rate: float = 0.5
     push_force_ratio: float = 0.1
     push_duration: float = 0.1
@@ -201,6 +208,15 @@ class ContactSimConfig(Config):
     def __post_init__(self):
         band = tuple(float(x) for x in self.frequency_band)
         object.__setattr__(self, "frequency_band", band)
+        if self.hand_load is not None:
+            load = tuple(float(x) for x in self.hand_load) if len(self.hand_load) == 3 else None
+            if load is None or not all(np.isfinite(load)):
+                raise ConfigError(f"ContactSimConfig.hand_load must be three finite numbers (N), got {self.hand_load!r}")
+            object.__setattr__(self, "hand_load", load)
+        if not (np.isfinite(self.hand_load_start) and self.hand_load_start >= 0 and np.isfinite(self.hand_load_ramp)
+                and self.hand_load_ramp >= 0):
+            raise ConfigError(f"ContactSimConfig.hand_load_start / hand_load_ramp must be finite and >= 0, got "
+                              f"{self.hand_load_start!r}, {self.hand_load_ramp!r}")
         checks = {
             "duration": self.duration > 0, "settle": self.settle >= 0, "ramp": self.ramp >= 0,
             "timestep": 0 < self.timestep <= 0.01,
@@ -800,6 +816,7 @@ class _ControlPlan:
     q_ref: np.ndarray
     dv_ref: np.ndarray
     push: np.ndarray
+    hand: np.ndarray | None = None  # (n_steps, 3) world force at the end effector, N
 
 
 @dataclass(frozen=True)
@@ -812,6 +829,7 @@ class _Recording:
     tau_motor: np.ndarray
     friction: np.ndarray
     push: np.ndarray
+    hand: np.ndarray
     forces: np.ndarray
     points: np.ndarray
     in_contact: np.ndarray
@@ -822,7 +840,7 @@ class _Recording:
         return cls(
             qpos=np.empty((n_record, m.nq)), qvel=np.empty((n_record, m.nv)), qacc=np.empty((n_record, m.nv)),
             tau_motor=np.empty((n_record, n_act)), friction=np.empty((n_record, n_act)),
-            push=np.empty((n_record, 3)), forces=np.zeros((n_record, n_feet, 3)),
+            push=np.empty((n_record, 3)), hand=np.zeros((n_record, 3)), forces=np.zeros((n_record, n_feet, 3)),
             points=np.zeros((n_record, n_feet, 3)), in_contact=np.zeros((n_record, n_feet), dtype=bool),
             gap=np.zeros(n_record),
         )
@@ -873,8 +891,15 @@ def _control_plan(robot: RobotModel, cad: RobotModel, config: ContactSimConfig,
     weight = robot.total_mass * float(np.linalg.norm(GRAVITY))
     push = (_push_schedule(config, t_all, 0.0, config.push_force_ratio * weight, rng)
             if robot.floating_base else np.zeros((n_steps, 3)))
+    hand = None
+    if config.hand_load is not None:
+        if robot.end_effector is None or not robot.floating_base:
+            raise ConfigError(f"ContactSimConfig.hand_load needs a floating-base robot with an end effector; "
+                              f"{robot.name} has none")
+        ramp = np.clip((t_all - config.hand_load_start) / max(config.hand_load_ramp, 1e-12), 0.0, 1.0)
+        hand = (ramp * ramp * (3 - 2 * ramp))[:, None] * np.asarray(config.hand_load)[None, :]
     return _ControlPlan(q_stance=q_stance, motion=motion, kp=kp, kd=kd, tau_ff=tau_ff, effort=effort, n_settle=n_settle,
-                        n_steps=n_steps, t_all=t_all, q_ref=q_ref, dv_ref=dv_ref, push=push)
+                        n_steps=n_steps, t_all=t_all, q_ref=q_ref, dv_ref=dv_ref, push=push, hand=hand)
 
 
 def _step_and_record(true, mjr: MujocoRobot, d: mujoco.MjData, plan: _ControlPlan, config: ContactSimConfig,
@@ -889,6 +914,9 @@ def _step_and_record(true, mjr: MujocoRobot, d: mujoco.MjData, plan: _ControlPla
     jq, jv, ctrl_ids = mjr.joint_qpos, mjr.joint_qvel, mjr.actuator_ids
     base_body = mjr.base_body_id
     floating = robot.floating_base
+    if plan.hand is not None:  # the end effector's MuJoCo body and the frame's origin in it
+        ee = robot.model.frames[robot.frame_id(robot.end_effector)]
+        hand_body, hand_local = int(mjr.body_ids[ee.parentJoint - 1]), np.array(ee.placement.translation)
     gen_force = np.zeros((1, m.nv))
     bar = None
     if progress:
@@ -907,12 +935,18 @@ def _step_and_record(true, mjr: MujocoRobot, d: mujoco.MjData, plan: _ControlPla
         d.qfrc_applied[jv] = -fric
         if base_body is not None:
             d.xfrc_applied[base_body, :3] = plan.push[k]
+        if plan.hand is not None:  # a force at the frame's origin = that force and its moment at the body's CoM
+            point = d.xpos[hand_body] + d.xmat[hand_body].reshape(3, 3) @ hand_local
+            d.xfrc_applied[hand_body, :3] = plan.hand[k]
+            d.xfrc_applied[hand_body, 3:] = np.cross(point - d.xipos[hand_body], plan.hand[k])
         rec = k - plan.n_settle
         record = rec >= 0 and rec % record_every == 0
         if record:
             i = rec // record_every
             r.qpos[i], r.qvel[i] = d.qpos, d.qvel
             r.tau_motor[i], r.friction[i], r.push[i] = tau, fric, plan.push[k]
+            if plan.hand is not None:
+                r.hand[i] = plan.hand[k]
         mujoco.mj_step(m, d)
         if record:
             # The acceleration that the recorded forces produce, M⁻¹(smooth + Jᵀ·contact forces), from the
@@ -957,10 +991,17 @@ def _truth_extras(robot: RobotModel, q: np.ndarray, v: np.ndarray, a: np.ndarray
         push_gen = np.zeros((n_record, nv))
         push_gen[:, :3] = push_local
         push_gen[:, 3:6] = np.cross(base_com, push_local)
+        loaded = np.flatnonzero(np.abs(rec.hand).sum(axis=1) > 0)
+        if loaded.size:  # the end effector's load: J_linᵀ f (world-aligned frame Jacobian at the frame's origin)
+            model, data, fid = robot.model, robot.model.createData(), robot.frame_id(robot.end_effector)
+            for i in loaded:
+                J = pin.computeFrameJacobian(model, data, q[i], fid, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
+                push_gen[i] += J[:3].T @ rec.hand[i]
         gravity = np.asarray(robot.model.gravity.linear)
         extras.update({
             "push": push_gen,
             "push_force": rec.push,
+            "hand_force": rec.hand.copy(),
             "imu_gyro": omega.copy(),
             "imu_acc": a[:, :3] + np.cross(omega, lin) - np.einsum("nji,j->ni", rot, gravity),
         })

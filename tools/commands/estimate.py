@@ -61,6 +61,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", type=Path, help="JSON of ContactEKFSettings keys (the EKF's noises, thresholds)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="one ContactEKFSettings key (repeatable; overrides --config)")
+    parser.add_argument("--wrench-frame", help="give the EKF a 6-D wrench state at this frame (ee: the robot's "
+                                               "end effector), e.g. a load held by an arm")
     parser.add_argument("--tick", type=float, default=0.001, help="control period, s (default 0.001)")
     parser.add_argument("--out", type=Path, required=True, help="output folder")
     parser.add_argument("--force", action="store_true", help="replace an existing output folder")
@@ -109,10 +111,11 @@ def load_dynamics(spec: str, robot: RobotModel, truth):
     return model
 
 
-def build_estimator(name: str, dynamics, robot: RobotModel, imu_frame: str, settings: ContactEKFSettings):
-    """One estimator by name, on the same dynamics and contact model."""
+def build_estimator(name: str, dynamics, robot: RobotModel, imu_frame: str, settings: ContactEKFSettings, *,
+                    wrench_frame: str | None = None):
+    """One estimator by name, on the same dynamics and contact model (the EKF with an optional wrench frame)."""
     if name == "ekf":
-        return ContactEKF(dynamics, robot, imu_frame=imu_frame, settings=settings)
+        return ContactEKF(dynamics, robot, imu_frame=imu_frame, settings=settings, wrench_frame=wrench_frame)
     from hybrid_felan.estimators.baselines import MomentumObserver, MomentumObserverSettings, QuasiStaticInversion
     if name == "momentum":
         return MomentumObserver(dynamics, robot, imu_frame=imu_frame,
@@ -221,6 +224,9 @@ def score_table(scores: list[ForceScore]) -> str:
     for s in scores:
         cells = [f"{r:.2f} ({p:.2f} %)" for r, p in zip(s.rmse, s.percent_weight)]
         lines.append(f"| {s.estimator} | " + " | ".join(cells) + f" | {s.rmse_all:.2f} | {100 * s.contact_accuracy:.2f} |")
+    for s in scores:
+        if s.wrench_force_rmse is not None:
+            lines.append(f"\n{s.estimator}: end-effector force RMSE against the held load {s.wrench_force_rmse:.2f} N")
     lines.append("")
     lines.append(f"RMSE over the three axes of each foot's world force, on ticks whose true contact state is steady "
                  f"(±2 ticks), after a 50 ms warm-up; the robot's weight is {scores[0].weight:.1f} N.")
@@ -259,6 +265,13 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("a live bus runs one estimator at a time (the stream cannot be repeated): give one")
     settings = _settings(args, args.tick)
     dynamics = load_dynamics(args.model, robot, truth)
+    wrench_frame = args.wrench_frame
+    if wrench_frame == "ee":
+        if robot.end_effector is None:
+            raise ConfigError(f"--wrench-frame ee: {robot.name} has no end effector; name a frame")
+        wrench_frame = robot.end_effector
+    if wrench_frame is not None:
+        robot.frame_id(wrench_frame)  # a RobotModelError naming the frame
 
     origin = latency = 0.0
     start = None
@@ -274,7 +287,7 @@ def run(args: argparse.Namespace) -> int:
         folder.mkdir()
         records, stream = [], None
         for name in names:
-            estimator = build_estimator(name, dynamics, robot, mapping.imu.frame, settings)
+            estimator = build_estimator(name, dynamics, robot, mapping.imu.frame, settings, wrench_frame=wrench_frame)
             assembler, buses, samples = _samples(args, mapping, codec, args.tick, start)
             bar = tqdm(desc=f"estimate {name}", unit=" ticks", disable=args.no_progress, file=sys.stderr)
             try:
@@ -297,7 +310,7 @@ def run(args: argparse.Namespace) -> int:
         config = {"source": str(args.log) if args.log else {"interface": args.interface, "channels": args.channel},
                   "mapping": mapping.to_dict(), "robot": robot.name, "model": args.model,
                   "truth": None if truth_path is None else str(truth_path), "estimators": names,
-                  "ekf_settings": settings.to_dict(), "tick": args.tick, "tick_start": start,
+                  "ekf_settings": settings.to_dict(), "wrench_frame": wrench_frame, "tick": args.tick, "tick_start": start,
                   "truth_latency": latency}
         (folder / "config.json").write_text(json.dumps(to_jsonable(config), indent=2))
         lines = [f"{len(records[0])} ticks of {robot.name} ({stream['frames']} frames, {stream['frames'] - stream['used']} "

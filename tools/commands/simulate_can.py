@@ -8,6 +8,8 @@ on the trunk of ``--payload-ratio`` of the robot's weight (10 % by default; 0 fo
 - ``foot_lift``: the weight moves over three feet, one foot lifts off the ground and is put back;
 - ``push``: standing, pushed on the base (horizontal pushes of ``push_force_ratio`` of the weight);
 - ``arm``: standing while the arm moves (a robot with an arm, e.g. ``b1_z1``);
+- ``hold``: the arm moves holding a 2-kg load (``(0, 0, −20)`` N at the end effector from 0.5 s: estimate it with
+  ``estimate --wrench-frame ee``);
 - ``excite``: every joint excited by sums of sinusoids (the ``simulate --scenario contact`` default).
 
 The log (``--out``: ``.log``, ``.asc`` or ``.blf``) is what ``encode-can`` makes of the MuJoCo data set; the
@@ -37,6 +39,7 @@ SCENARIOS: dict[str, dict] = {
     "foot_lift": {"motion": "foot_lift", "leg_amplitude": 0.0, "arm_amplitude": 0.0, "push_rate": 0.0},
     "push": {"leg_amplitude": 0.0, "arm_amplitude": 0.0, "push_rate": 1.0, "push_force_ratio": 0.15},
     "arm": {"leg_amplitude": 0.0, "arm_amplitude": 0.4, "push_rate": 0.0},
+    "hold": {"leg_amplitude": 0.0, "arm_amplitude": 0.2, "push_rate": 0.0, "hand_load": (0.0, 0.0, -20.0)},
     "excite": {"push_rate": 0.0},
 }
 
@@ -100,7 +103,7 @@ def simulate_can(robot_name: str, scenario: str, *, duration: float, seed: int, 
     cad = RobotModel.from_name(robot_name)
     if not cad.floating_base:
         raise ConfigError(f"simulate-can needs a floating-base robot; {robot_name!r} has a fixed base")
-    if scenario == "arm" and cad.end_effector is None:
+    if scenario in ("arm", "hold") and cad.end_effector is None:
         raise ConfigError(f"scenario 'arm' needs a robot with an arm; {robot_name!r} has none (try b1_z1)")
     if not (perturb >= 0 and perturb_com >= 0):
         raise ConfigError(f"--perturb and --perturb-com must be >= 0, got {perturb}, {perturb_com}")
