@@ -7,7 +7,8 @@ mapping's gears, IMU noise and bias, per-bus timing and jitter: the default :cla
 written, read back with python-can, assembled tick by tick and estimated.
 
 Accuracy. Scenarios of ``b1``: standing, shifting its weight, lifting one foot and putting it back, pushed on
-the base; of ``b1_z1``: standing while its arm moves. Models: ``true`` (the true robot's rigid bodies: the
+the base; of ``b1_z1``: standing while its arm moves, and holding a 2-kg load at the gripper (``(0, 0, −20)`` N from
+0.5 s; the EKF then has a wrench state at the end effector, scored against the load). Models: ``true`` (the true robot's rigid bodies: the
 model is right), ``cad`` (the unmodelled payload) and, on ``b1``, ``hybrid`` (a hybrid model trained on a
 separate excitation run of the same true robot, exported to its NumPy evaluator). Estimators: the EKF, the
 generalised-momentum observer (the baseline) and the quasi-static inversion (gravity only, the true contact
@@ -62,7 +63,8 @@ TARGETS = {"true_percent": 1.5, "cad_percent": 2.0, "hybrid_percent": 1.0, "vs_q
            "pipeline_realtime": 2.0}
 ROBOT_SEED = 0  # one true robot per catalogue robot: every scenario and the hybrid's training data
 SCENARIOS = (("b1", "stand", 1), ("b1", "weight_shift", 2), ("b1", "foot_lift", 3), ("b1", "push", 4),
-             ("b1_z1", "arm", 5))
+             ("b1_z1", "arm", 5), ("b1_z1", "hold", 6))
+WRENCH_SCENARIOS = ("hold",)  # the EKF gets a wrench state at the end effector
 HYBRID_TRAINING = {"scenario": "excite", "seed": 11, "duration": 6.0, "epochs": 30}
 EKF_SETTINGS = {"stance_velocity_noise": 0.03}
 
@@ -88,10 +90,10 @@ def _samples(log: Path, mapping, codec, start: float):
     return replay(read_log(log, mapping.buses), assembler, tick=0.001, start=start)
 
 
-def _estimate(name, dynamics, robot, log, mapping, codec, truth, settings):
+def _estimate(name, dynamics, robot, log, mapping, codec, truth, settings, wrench_frame=None):
     origin, latency = truth_origin(truth, mapping)
     start = origin + float(truth.t[0]) + latency
-    estimator = build_estimator(name, dynamics, robot, mapping.imu.frame, settings)
+    estimator = build_estimator(name, dynamics, robot, mapping.imu.frame, settings, wrench_frame=wrench_frame)
     contact_at = true_contact_set(truth, origin=origin, latency=latency) if name == "quasi_static" else None
     record = run_estimator(_samples(log, mapping, codec, start), estimator, name=name,
                            frames=tuple(robot.contact_frames), contact_at=contact_at)
@@ -137,12 +139,14 @@ def accuracy(folder: Path, quick: bool) -> tuple[list[dict], dict]:
         estimators = ("ekf",) if quick else ("ekf", "momentum", "quasi_static")
         for model_name, dynamics in models.items():
             for est in estimators:
-                record, s = _estimate(est, dynamics, robot, log, mapping, codec, truth, settings)
+                wrench = robot.end_effector if scenario in WRENCH_SCENARIOS else None
+                record, s = _estimate(est, dynamics, robot, log, mapping, codec, truth, settings, wrench)
                 rows.append({"robot": robot_name, "scenario": scenario, "seed": seed, "model": model_name,
                              "estimator": est, "worst_foot_percent": s.worst_percent,
                              "per_foot_percent": list(s.percent_weight), "rmse_all_N": s.rmse_all,
                              "contact_accuracy": s.contact_accuracy, "ticks": s.ticks,
-                             "median_step_us": 1e6 * float(np.median(record.step_time))})
+                             "median_step_us": 1e6 * float(np.median(record.step_time)),
+                             "wrench_force_rmse_N": s.wrench_force_rmse})
                 print(f"{robot_name:6s} {scenario:12s} {model_name:6s} {est:12s} worst foot "
                       f"{s.worst_percent:5.2f} % of weight, all {s.rmse_all:6.2f} N, contact "
                       f"{100 * s.contact_accuracy:6.2f} %, step {rows[-1]['median_step_us']:5.0f} µs", flush=True)
@@ -236,7 +240,9 @@ def verdicts(rows: list[dict], timing: dict) -> dict:
     v = {"true_worst_percent": worst("true"), "cad_worst_percent": worst("cad"),
          "hybrid_worst_percent": worst("hybrid"), "worst_ratio_vs_quasi_static": ratio("quasi_static"),
          "worst_ratio_vs_momentum": ratio("momentum"),
-         "min_contact_accuracy": min(r["contact_accuracy"] for r in ekf)}
+         "min_contact_accuracy": min(r["contact_accuracy"] for r in ekf),
+         "held_load_force_rmse_N": {r["model"]: r["wrench_force_rmse_N"] for r in ekf
+                                    if r["wrench_force_rmse_N"] is not None}}
     checks = {
         "true_percent": v["true_worst_percent"] is not None and v["true_worst_percent"] <= TARGETS["true_percent"],
         "cad_percent": v["cad_worst_percent"] is not None and v["cad_worst_percent"] <= TARGETS["cad_percent"],
