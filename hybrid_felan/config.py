@@ -53,17 +53,65 @@ def check_keys(d: Any, valid, where: str, *, required=()) -> dict:
     return dict(d)
 
 
-def read_json(path, what: str) -> Any:
-    """The JSON content of ``path``; a ConfigError naming the file (and ``what`` it should be) otherwise."""
+_JSON_TYPES = {dict: "a JSON object", list: "a JSON array", str: "a JSON string", float: "a JSON number",
+               int: "a JSON integer", bool: "a JSON boolean"}
+
+
+def _json_kind(value: Any) -> str:
+    if value is None:
+        return "null"
+    for tp in (bool, dict, list, str, int, float):  # bool before int: True is an int
+        if isinstance(value, tp):
+            return _JSON_TYPES[tp]
+    return type(value).__name__
+
+
+def read_json(path, what: str, *, expect: type | tuple[type, ...] | None = None) -> Any:
+    """The JSON content of ``path``; a one-line ConfigError naming the file (and ``what`` it should be) otherwise.
+
+    Parameters
+    ----------
+    path : str or Path
+        The file (UTF-8, a leading byte-order mark accepted).
+    what : str
+        What the file should hold, for the messages ("truth file", "config file", ...).
+    expect : type or tuple of types, optional
+        The type the top-level value must have (``dict`` for an object, ``list`` for an array); any when None.
+
+    Raises
+    ------
+    ConfigError
+        Missing, a directory, unreadable, not UTF-8, empty, not valid JSON, nested too deeply, or its top
+        level not of type ``expect``.
+    """
     path = Path(path)
+    if path.is_dir():
+        raise ConfigError(f"cannot read {what} {path}: it is a directory, not a file")
     try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as err:
+        data = path.read_bytes()
+    except OSError as err:
         raise ConfigError(f"cannot read {what} {path}: {err}") from err
     try:
-        return json.loads(text)
+        text = data.decode("utf-8-sig")
+    except UnicodeDecodeError as err:
+        raise ConfigError(f"cannot read {what} {path}: not UTF-8 text (byte {err.start}: {err.reason})") from err
+    if not text.strip():
+        raise ConfigError(f"{what} {path} is empty: expected JSON")
+    try:
+        value = json.loads(text)
     except json.JSONDecodeError as err:
         raise ConfigError(f"{what} {path} is not valid JSON: {err}") from err
+    except RecursionError as err:
+        raise ConfigError(f"{what} {path} is not valid JSON: nested too deeply") from err
+    if expect is not None:
+        kinds = expect if isinstance(expect, tuple) else (expect,)
+        # a JSON integer where a number is expected is fine; a bool is never a number
+        ok = isinstance(value, kinds) and not (isinstance(value, bool) and bool not in kinds)
+        ok |= float in kinds and isinstance(value, int) and not isinstance(value, bool)
+        if not ok:
+            wanted = " or ".join(_JSON_TYPES.get(k, k.__name__) for k in kinds)
+            raise ConfigError(f"{what} {path} must hold {wanted} at its top level, got {_json_kind(value)}")
+    return value
 
 
 def to_jsonable(value: Any) -> Any:

@@ -9,23 +9,135 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import struct
+import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
+from ..config import is_integer
 from ..errors import DatasetError
 
-__all__ = ["TrajectoryDataset", "DatasetCollection", "concatenate", "FORMAT_VERSION"]
+__all__ = ["TrajectoryDataset", "DatasetCollection", "concatenate", "FORMAT_VERSION", "READ_ERRORS", "read_npz", "one_line"]
 
 FORMAT_VERSION = 1
 _ARRAYS = ("t", "q", "v", "a", "tau")
 
 
+_EXTRA_KINDS = "biufUS"  # bool, integers, floats, text; never object (needs pickle) or complex
+
+# What parsing a damaged file can raise from numpy's .npy reader, zipfile (bad CRC, a flipped "encrypted" or
+# compression-method flag), zlib or struct; each means "not a readable file" at this boundary.
+READ_ERRORS = (
+    OSError, EOFError, ValueError, TypeError, KeyError, IndexError, RuntimeError, NotImplementedError,
+    OverflowError, MemoryError, zipfile.BadZipFile, zlib.error, struct.error,
+)
+
+
 def _first_bad_row(mask: np.ndarray) -> int:
     rows = np.flatnonzero(mask.reshape(mask.shape[0], -1).any(axis=1))
     return int(rows[0])
+
+
+def _as_array(name: str, value: Any) -> np.ndarray:
+    """``np.asarray(value)``; a DatasetError naming the field for ragged or unconvertible input."""
+    try:
+        return np.asarray(value)
+    except (ValueError, TypeError, OverflowError) as err:
+        raise DatasetError(f"field {name} is not a rectangular array: {err}") from err
+
+
+def _real_array(name: str, value: Any) -> np.ndarray:
+    """A C-contiguous float64 copy of a real numeric (int / float) array; DatasetError otherwise."""
+    arr = _as_array(name, value)
+    if arr.dtype.kind not in "fiu":
+        raise DatasetError(f"field {name} must be a real numeric array, got dtype {arr.dtype}")
+    return np.ascontiguousarray(arr, dtype=np.float64)
+
+
+def _mapping(name: str, value: Any) -> dict:
+    if not isinstance(value, Mapping):
+        raise DatasetError(f"field {name!r} must be a mapping (dict), got {type(value).__name__}")
+    return dict(value)
+
+
+def read_npz(path: Path, what: str) -> dict[str, np.ndarray]:
+    """Every array of the ``.npz`` file ``path`` (never unpickling); a DatasetError naming the file otherwise.
+
+    Parameters
+    ----------
+    path : Path
+        The file.
+    what : str
+        What the file should be, for the messages ("data set", "DeLaN character data", ...).
+
+    Raises
+    ------
+    DatasetError
+        Missing, a directory, empty, truncated or corrupted, not a zip of ``.npy`` arrays, a single ``.npy``
+        array, or an array that needs pickle (object dtype).
+    """
+    if path.is_dir():
+        raise DatasetError(f"{what} file {path} is a directory, not an .npz file")
+    if not path.is_file():
+        raise DatasetError(f"{what} file not found: {path}")
+    try:
+        # our own handle: np.load leaks its handle when the zip directory is unreadable
+        with open(path, "rb") as fh:
+            if path.stat().st_size == 0:
+                raise DatasetError(f"{what} file {path} is empty (0 bytes)")
+            try:
+                loaded = np.load(fh, allow_pickle=False)
+            except ValueError as err:
+                if "pickle" not in str(err):
+                    raise
+                raise DatasetError(f"{what} file {path} is not an .npz file (neither a zip nor .npy; loading it "
+                                   "would need unpickling, which is refused)") from err
+            if not isinstance(loaded, np.lib.npyio.NpzFile):
+                raise DatasetError(f"{what} file {path} is a single .npy array, not an .npz file")
+            try:
+                return {k: loaded[k] for k in loaded.files}
+            except ValueError as err:
+                if "allow_pickle" not in str(err):
+                    raise
+                raise DatasetError(f"{what} file {path} holds an object array, which would need unpickling "
+                                   "(refused)") from err
+    except DatasetError:
+        raise
+    except READ_ERRORS as err:
+        raise DatasetError(f"{what} file {path} is truncated or corrupted: {one_line(err)}") from err
+
+
+def one_line(err: BaseException) -> str:
+    """The first line of an exception's message (numpy's pickle refusal spans several)."""
+    text = str(err).strip().splitlines()
+    return f"{type(err).__name__}: {text[0]}" if text else type(err).__name__
+
+
+def _read_header(path: Path, raw: np.ndarray) -> dict:
+    """The JSON header of a saved data set, checked: a dict with an int ``format_version``, a str ``robot``."""
+    try:
+        header = json.loads(raw.tobytes().decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as err:
+        raise DatasetError(f"{path}: its 'header' is not UTF-8 JSON ({one_line(err)}): file corrupted") from err
+    if not isinstance(header, dict):
+        raise DatasetError(f"{path}: its 'header' must be a JSON object, got {type(header).__name__}")
+    version = header.get("format_version", 0)
+    if not is_integer(version) or version < 0:
+        raise DatasetError(f"{path}: header 'format_version' must be a non-negative integer, got {version!r}")
+    if version > FORMAT_VERSION:
+        raise DatasetError(f"{path} has format version {version} > {FORMAT_VERSION}: written by a newer version")
+    if "robot" not in header:
+        raise DatasetError(f"{path}: header has no 'robot'")
+    if not isinstance(header["robot"], str) or not header["robot"]:
+        raise DatasetError(f"{path}: header 'robot' must be a non-empty string, got {header['robot']!r}")
+    if not isinstance(header.get("metadata", {}), dict):
+        raise DatasetError(f"{path}: header 'metadata' must be a JSON object, got "
+                           f"{type(header['metadata']).__name__}")
+    return header
 
 
 @dataclass(frozen=True, eq=False)
@@ -71,41 +183,47 @@ class TrajectoryDataset:
 
     def __post_init__(self):
         set_ = object.__setattr__
+        if not isinstance(self.robot, str) or not self.robot:
+            raise DatasetError(f"field 'robot' must be a non-empty string, got {self.robot!r}")
         for name in _ARRAYS:
-            arr = np.asarray(getattr(self, name))
-            if arr.dtype.kind not in "fiu":
-                raise DatasetError(f"field {name!r} must be numeric, got dtype {arr.dtype}")
-            set_(self, name, np.ascontiguousarray(arr, dtype=np.float64))
+            set_(self, name, _real_array(repr(name), getattr(self, name)))
         n = self.t.shape[0] if self.t.ndim == 1 else -1
         if self.t.ndim != 1 or n == 0:
             raise DatasetError(f"field 't' must have shape (N,) with N > 0, got {self.t.shape}")
         for name in ("q", "v", "a", "tau"):
             arr = getattr(self, name)
-            if arr.ndim != 2 or arr.shape[0] != n:
-                raise DatasetError(f"field {name!r} must have shape ({n}, n), got {arr.shape}")
+            if arr.ndim != 2 or arr.shape[0] != n or arr.shape[1] == 0:
+                raise DatasetError(f"field {name!r} must have shape ({n}, n) with n > 0, got {arr.shape}")
         if self.v.shape[1] != self.a.shape[1] or self.v.shape[1] != self.tau.shape[1]:
             raise DatasetError(
                 f"fields 'v', 'a', 'tau' must share their width, got {self.v.shape}, {self.a.shape}, {self.tau.shape}"
             )
-        traj = np.zeros(n, dtype=np.int64) if self.trajectory is None else np.asarray(self.trajectory)
+        traj = np.zeros(n, dtype=np.int64) if self.trajectory is None else _as_array("'trajectory'", self.trajectory)
         if traj.shape != (n,) or traj.dtype.kind not in "iu":
-            raise DatasetError(f"field 'trajectory' must be an integer array of shape ({n},), got {traj.shape}")
+            raise DatasetError(
+                f"field 'trajectory' must be an integer array of shape ({n},), got dtype {traj.dtype}, shape {traj.shape}"
+            )
+        if traj.dtype.kind == "u" and traj.size and traj.max() > np.iinfo(np.int64).max:
+            raise DatasetError("field 'trajectory' has indices beyond int64")
         set_(self, "trajectory", np.ascontiguousarray(traj, dtype=np.int64))
         forces = {}
-        for frame, f in dict(self.contact_forces).items():
-            f = np.ascontiguousarray(f, dtype=np.float64)
+        for frame, f in _mapping("contact_forces", self.contact_forces).items():
+            f = _real_array(f"contact_forces[{frame!r}]", f)
             if f.ndim != 2 or f.shape[0] != n or f.shape[1] not in (3, 6):
                 raise DatasetError(f"contact_forces[{frame!r}] must have shape ({n}, 3) or ({n}, 6), got {f.shape}")
             forces[str(frame)] = f
         set_(self, "contact_forces", forces)
         extras = {}
-        for key, x in dict(self.extras).items():
-            x = np.ascontiguousarray(x)
+        for key, x in _mapping("extras", self.extras).items():
+            x = np.ascontiguousarray(_as_array(f"extras[{key!r}]", x))
+            if x.dtype.kind not in _EXTRA_KINDS:
+                raise DatasetError(f"extras[{key!r}] must be a bool, numeric (not complex) or text array, "
+                                   f"got dtype {x.dtype}")
             if x.ndim == 0 or x.shape[0] != n:
                 raise DatasetError(f"extras[{key!r}] must have {n} rows, got shape {x.shape}")
             extras[str(key)] = x
         set_(self, "extras", extras)
-        set_(self, "metadata", dict(self.metadata))
+        set_(self, "metadata", _mapping("metadata", self.metadata))
         self._check_finite()
         self._check_time()
 
@@ -235,7 +353,7 @@ class TrajectoryDataset:
         header = {"format_version": FORMAT_VERSION, "robot": self.robot, "metadata": self.metadata}
         try:
             arrays["header"] = np.frombuffer(json.dumps(header).encode(), dtype=np.uint8)
-        except TypeError as err:
+        except (TypeError, ValueError, RecursionError) as err:  # ValueError: a circular reference
             raise DatasetError(f"metadata is not JSON-serialisable: {err}") from err
         tmp = path.with_name(path.name + ".tmp")
         with open(tmp, "wb") as fh:
@@ -250,30 +368,31 @@ class TrajectoryDataset:
         Raises
         ------
         DatasetError
-            Missing file, not a data set, a newer format version, or invalid contents.
+            Missing, empty, truncated or corrupted file; not a data set (no or a bad ``header``, missing or
+            unknown arrays); a newer format version; invalid contents (dtype, shape, non-finite values, time
+            axis). The message starts with the file's path.
         """
         path = Path(path)
-        if not path.is_file():
-            raise DatasetError(f"data set file not found: {path}")
-        try:
-            with np.load(path, allow_pickle=False) as npz:
-                files = {k: npz[k] for k in npz.files}
-        except (OSError, ValueError) as err:
-            raise DatasetError(f"{path} is not a readable .npz data set: {err}") from err
+        files = read_npz(path, "data set")
         if "header" not in files:
             raise DatasetError(f"{path} has no 'header': not a hybrid_felan data set")
-        header = json.loads(files.pop("header").tobytes().decode())
-        if header.get("format_version", 0) > FORMAT_VERSION:
-            raise DatasetError(f"{path} has format version {header['format_version']} > {FORMAT_VERSION}")
+        header = _read_header(path, files.pop("header"))
         missing = [k for k in _ARRAYS if k not in files]
         if missing:
             raise DatasetError(f"{path} lacks fields {missing}")
+        known = {*_ARRAYS, "trajectory"}
+        unknown = sorted(k for k in files if k not in known and not k.startswith(("contact_forces/", "extras/")))
+        if unknown:
+            raise DatasetError(f"{path} has unknown arrays {unknown}: not written by TrajectoryDataset.save")
         forces = {k.split("/", 1)[1]: v for k, v in files.items() if k.startswith("contact_forces/")}
         extras = {k.split("/", 1)[1]: v for k, v in files.items() if k.startswith("extras/")}
-        return cls(
-            **{k: files[k] for k in _ARRAYS}, robot=header["robot"], contact_forces=forces,
-            trajectory=files.get("trajectory"), extras=extras, metadata=header.get("metadata", {}),
-        )
+        try:
+            return cls(
+                **{k: files[k] for k in _ARRAYS}, robot=header["robot"], contact_forces=forces,
+                trajectory=files.get("trajectory"), extras=extras, metadata=header.get("metadata", {}),
+            )
+        except DatasetError as err:
+            raise DatasetError(f"{path}: {err}") from err
 
     def equals(self, other: "TrajectoryDataset") -> bool:
         """Bit-exact equality of every array, the robot and the metadata."""
@@ -364,7 +483,22 @@ class DatasetCollection:
 
     @classmethod
     def load(cls, folder: str | Path) -> "DatasetCollection":
-        files = sorted(Path(folder).glob("*.npz"))
+        """Read every ``*.npz`` of ``folder`` (as written by :meth:`save`).
+
+        Raises
+        ------
+        DatasetError
+            ``folder`` is not a folder or holds no ``.npz``; a file that does not load (the message names it);
+            data sets of one robot that cannot be concatenated.
+        """
+        folder = Path(folder)
+        if not folder.is_dir():
+            raise DatasetError(f"data set folder not found: {folder}")
+        files = sorted(folder.glob("*.npz"))
         if not files:
             raise DatasetError(f"no .npz data sets in {folder}")
-        return cls(tuple(TrajectoryDataset.load(f) for f in files))
+        parts = tuple(TrajectoryDataset.load(f) for f in files)
+        try:
+            return cls(parts)
+        except DatasetError as err:
+            raise DatasetError(f"{folder}: {err}") from err

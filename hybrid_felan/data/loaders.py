@@ -7,12 +7,17 @@ loaders add (a time axis, filtered accelerations, the analytic reference traject
 
 from __future__ import annotations
 
+import io
+import struct
+import warnings
+import zlib
 from pathlib import Path
 
 import numpy as np
 
+from ..config import is_integer, is_number
 from ..errors import DatasetError
-from .dataset import TrajectoryDataset
+from .dataset import READ_ERRORS, TrajectoryDataset, one_line, read_npz
 
 __all__ = [
     "load_delan_character",
@@ -45,10 +50,35 @@ PANDA_GAZ2019_DELAY = 0.0174
 fit gives 17.4 ms; see :func:`fit_panda_gaz2019_delay`)."""
 
 
+_MAX_UPSAMPLING = 100
+"""The Panda loader refuses a ``dt`` that would resample the log onto more than this many times its samples."""
+
+
+_MAX_FILTER_ORDER = 20
+"""Above it a Butterworth filter in transfer-function form is unstable at any useful cutoff."""
+
+
 def _require_file(path: Path, what: str) -> Path:
+    if path.is_dir():
+        raise DatasetError(f"{what} file {path} is a directory, not a file")
     if not path.is_file():
         raise DatasetError(f"{what} file not found: {path}")
     return path
+
+
+def _positive(value, name: str) -> float:
+    """``float(value)`` for a finite positive real number; DatasetError naming the parameter otherwise."""
+    if not is_number(value) or not np.isfinite(value) or value <= 0:
+        raise DatasetError(f"{name} must be a finite positive number, got {value!r}")
+    return float(value)
+
+
+def _built(source: Path, **fields) -> TrajectoryDataset:
+    """``TrajectoryDataset(**fields)``, its DatasetError prefixed with the file or folder it was read from."""
+    try:
+        return TrajectoryDataset(**fields)
+    except DatasetError as err:
+        raise DatasetError(f"{source}: {err}") from err
 
 
 # ---------------------------------------------------------------------- DeLaN characters
@@ -70,28 +100,48 @@ def load_delan_character(path: str | Path) -> TrajectoryDataset:
     Raises
     ------
     DatasetError
-        Missing file or missing arrays.
+        Missing, empty or corrupted file; missing arrays, wrong dtypes or shapes, non-finite values, a
+        ``trajectory_index`` outside ``labels``. The message names the file.
     """
     path = Path(path)
     if path.is_dir():
         path = path / "character_data.npz"
-    _require_file(path, "DeLaN character data")
     needed = ("t", "qp", "qv", "qa", "tau", "m", "c", "g", "mass_matrix", "trajectory_index", "labels")
-    with np.load(path, allow_pickle=False) as npz:
-        missing = [k for k in needed if k not in npz.files]
-        if missing:
-            raise DatasetError(f"{path} lacks arrays {missing}")
-        d = {k: npz[k] for k in needed}
-    labels = [str(x) for x in d["labels"]]
-    return TrajectoryDataset(
+    npz = read_npz(path, "DeLaN character data")
+    missing = [k for k in needed if k not in npz]
+    if missing:
+        raise DatasetError(f"{path} lacks arrays {missing}")
+    d = {k: npz[k] for k in needed}
+    labels, index = d["labels"], d["trajectory_index"]
+    if labels.ndim != 1 or labels.dtype.kind not in "US" or labels.size == 0:
+        raise DatasetError(f"{path}: 'labels' must be a non-empty 1-D text array, got dtype {labels.dtype}, "
+                           f"shape {labels.shape}")
+    if index.dtype.kind not in "iu" or index.ndim != 1:
+        raise DatasetError(f"{path}: 'trajectory_index' must be a 1-D integer array, got dtype {index.dtype}, "
+                           f"shape {index.shape}")
+    if index.size and (index.min() < 0 or index.max() >= labels.size):
+        raise DatasetError(f"{path}: 'trajectory_index' must index 'labels' (0 to {labels.size - 1}), got values "
+                           f"{index.min()} to {index.max()}")
+    tau_shape = np.shape(d["tau"])
+    for key in ("m", "c", "g", "mass_matrix"):
+        if d[key].dtype.kind not in "fiu":
+            raise DatasetError(f"{path}: '{key}' must be a real numeric array, got dtype {d[key].dtype}")
+    for key in ("m", "c", "g"):
+        if d[key].shape != tau_shape:
+            raise DatasetError(f"{path}: '{key}' must have the shape of 'tau' {tau_shape}, got {d[key].shape}")
+    if len(tau_shape) != 2 or d["mass_matrix"].shape != (tau_shape[0], tau_shape[1], tau_shape[1]):
+        raise DatasetError(f"{path}: 'mass_matrix' must have shape (N, n, n) for 'tau' of shape (N, n) = "
+                           f"{tau_shape}, got {d['mass_matrix'].shape}")
+    return _built(
+        path,
         t=d["t"], q=d["qp"], v=d["qv"], a=d["qa"], tau=d["tau"], robot="delan_2dof",
-        trajectory=d["trajectory_index"].astype(np.int64),
-        extras={"inertial": d["m"], "coriolis": d["c"], "gravity": d["g"], "friction": np.zeros_like(d["tau"]),
+        trajectory=index.astype(np.int64),
+        extras={"inertial": d["m"], "coriolis": d["c"], "gravity": d["g"], "friction": np.zeros(tau_shape),
                 "mass_matrix": d["mass_matrix"]},
         metadata={
             "origin": "Deep Lagrangian Networks reference implementation (M. Lutter, MIT license), character data",
             "source_file": str(path),
-            "labels": labels,
+            "labels": [str(x) for x in labels],
             "test_characters": list(DELAN_TEST_CHARACTERS),
             "dt": 0.04,
             "units": "rad, rad/s, rad/s², N·m",
@@ -135,29 +185,48 @@ def load_sarcos(path: str | Path, *, dt: float = SARCOS_DT) -> TrajectoryDataset
     -------
     TrajectoryDataset
         Robot ``"sarcos"`` (no URDF exists: black-box and structure-only models only).
+
+    Raises
+    ------
+    DatasetError
+        ``dt`` not a finite positive number; a missing, empty, corrupted or non-MATLAB file; no numeric
+        (N, 28) matrix with N > 0; non-finite values. The message names the file.
     """
     from scipy.io import loadmat
+    from scipy.io.matlab import MatReadError
 
+    dt = _positive(dt, "dt")
     path = Path(path)
     if path.is_dir():
         path = path / "sarcos_inv_test.mat"
     _require_file(path, "SARCOS")
     try:
-        mat = loadmat(str(path))
-    except (OSError, ValueError) as err:
-        raise DatasetError(f"{path} is not a readable MATLAB file: {err}") from err
+        raw = path.read_bytes()
+        if not raw:
+            raise DatasetError(f"SARCOS file {path} is empty (0 bytes)")
+        _check_mat5(path, raw)
+        mat = loadmat(io.BytesIO(raw))
+    except DatasetError:
+        raise
+    except (MatReadError, NameError, *READ_ERRORS) as err:  # NameError: scipy's UnboundLocalError
+        raise DatasetError(f"{path} is not a readable MATLAB v5 file: {one_line(err)}") from err
     arrays = [v for k, v in mat.items() if not k.startswith("__")]
     if "sarcos_inv_test" in mat:
-        x = np.asarray(mat["sarcos_inv_test"], dtype=float)
+        x = mat["sarcos_inv_test"]
     elif len(arrays) == 1:
-        x = np.asarray(arrays[0], dtype=float)
+        x = arrays[0]
     else:
         raise DatasetError(f"{path} has no variable 'sarcos_inv_test'")
+    if not isinstance(x, np.ndarray) or x.dtype.kind not in "fiu":
+        raise DatasetError(f"{path}: the SARCOS variable must be a real numeric matrix, got "
+                           f"{getattr(x, 'dtype', type(x).__name__)}")
+    x = np.asarray(x, dtype=float)
     if x.ndim != 2 or x.shape[1] != 28:
         raise DatasetError(f"{path}: expected an (N, 28) array, got {x.shape}")
-    if not dt > 0:
-        raise DatasetError(f"dt must be positive, got {dt}")
-    return TrajectoryDataset(
+    if x.shape[0] == 0:
+        raise DatasetError(f"{path}: the SARCOS matrix has no samples (0 rows)")
+    return _built(
+        path,
         t=np.arange(x.shape[0]) * dt, q=x[:, 0:7], v=x[:, 7:14], a=x[:, 14:21], tau=x[:, 21:28], robot="sarcos",
         metadata={
             "origin": "SARCOS anthropomorphic arm, GPML book data (Vijayakumar et al.), test split",
@@ -169,18 +238,134 @@ def load_sarcos(path: str | Path, *, dt: float = SARCOS_DT) -> TrajectoryDataset
     )
 
 
+_MI_TYPES = {1, 2, 3, 4, 5, 6, 7, 9, 12, 13, 14, 15, 16, 17, 18}  # MAT v5 data types (miINT8 ... miUTF32)
+_MI_NUMERIC_SIZE = {1: 1, 2: 1, 3: 2, 4: 2, 5: 4, 6: 4, 7: 4, 9: 8, 12: 8, 13: 8}  # bytes per element
+
+
+def _check_mat5(path: Path, raw: bytes) -> None:
+    """Walk the data-element tags of a MATLAB v5 file before scipy reads it.
+
+    scipy's compiled reader dereferences an unknown data type code (a single flipped bit) and kills the
+    process (SIGSEGV / SIGBUS), which no ``except`` catches; this walk rejects such files first: every
+    variable must be a numeric matrix (flags, dimensions, name, real [and imaginary] part) whose tags are MAT
+    v5 types, whose elements fit inside their parent and whose data fit its dimensions (compressed variables
+    inflated). Cells, structs and text are refused here (a SARCOS file holds one numeric matrix).
+
+    Raises
+    ------
+    DatasetError
+        Not a MATLAB v5 file (v4, v7.3 / HDF5, too short) or a malformed element, naming the byte offset.
+    """
+    if len(raw) < 128 or raw[126:128] not in (b"IM", b"MI"):
+        raise DatasetError(f"{path} is not a MATLAB v5 file (no 128-byte v5 header; v4 files are not read)")
+    order = "<" if raw[126:128] == b"IM" else ">"
+    version = struct.unpack(order + "H", raw[124:126])[0]
+    if version != 0x0100:
+        raise DatasetError(f"{path} is a MATLAB file of version {version:#06x}, not v5 (0x0100): save it with "
+                           "-v7 or -v6 (v7.3 / HDF5 is not read)")
+
+    def elements(buf: bytes, start: int, end: int, base: str):
+        """(type, body offset, size, tag offset) of each data element in buf[start:end]."""
+        o = start
+        while o < end:
+            if end - o < 8:
+                raise DatasetError(f"{path}: truncated data element at byte {o}{base}")
+            first, second = struct.unpack(order + "II", buf[o:o + 8])
+            small = first >> 16
+            typ, size = (first & 0xFFFF, small) if small else (first, second)
+            if typ not in _MI_TYPES or (small and (size > 4 or typ in (14, 15))):
+                raise DatasetError(f"{path}: unknown MAT data type {typ} at byte {o}{base}: file corrupted")
+            body = o + (4 if small else 8)
+            if body + size > end:
+                raise DatasetError(f"{path}: data element at byte {o}{base} claims {size} bytes beyond its end: "
+                                   "file truncated or corrupted")
+            yield typ, body, size, o
+            o = o + 8 if small else body + size + (0 if typ == 15 else (-size) % 8)
+
+    def matrix(buf: bytes, body: int, size: int, at: str) -> None:
+        """A numeric matrix: flags, dimensions, name, real part (and imaginary part), sizes consistent."""
+        parts = list(elements(buf, body, body + size, f" (in the variable at {at})"))
+        if len(parts) not in (4, 5) or parts[0][0] != 6 or parts[0][2] != 8 or parts[1][0] != 5:
+            raise DatasetError(f"{path}: variable at {at} is not a numeric matrix (cell, struct, text or corrupted)")
+        flags = struct.unpack(order + "I", buf[parts[0][1]:parts[0][1] + 4])[0]
+        if not 6 <= flags & 0xFF <= 15 or (flags & 0x800) != (len(parts) == 5) * 0x800:
+            raise DatasetError(f"{path}: variable at {at} is not a numeric matrix (MATLAB class {flags & 0xFF})")
+        if parts[1][2] % 4 or parts[1][2] < 8:
+            raise DatasetError(f"{path}: variable at {at} has malformed dimensions")
+        dims = struct.unpack(order + f"{parts[1][2] // 4}i", buf[parts[1][1]:parts[1][1] + parts[1][2]])
+        count = int(np.prod(dims, dtype=np.int64)) if min(dims) >= 0 else -1
+        for typ, _, nbytes, o in parts[3:]:
+            if typ not in _MI_NUMERIC_SIZE or count < 0 or nbytes != count * _MI_NUMERIC_SIZE[typ]:
+                raise DatasetError(f"{path}: the data at byte {o} (in the variable at {at}) do not fit dimensions {dims}: file corrupted")
+
+    for typ, body, size, o in elements(raw, 128, len(raw), ""):
+        if typ == 15:
+            try:
+                inner = zlib.decompress(raw[body:body + size])
+            except zlib.error as err:
+                raise DatasetError(f"{path}: compressed element at byte {o} does not inflate: {err}") from err
+            for typ2, body2, size2, o2 in elements(inner, 0, len(inner), f" (in the compressed element at byte {o})"):
+                if typ2 != 14:
+                    raise DatasetError(f"{path}: compressed element {o} holds no matrix")
+                matrix(inner, body2, size2, f"byte {o2} of the compressed element at byte {o}")
+        elif typ == 14:
+            matrix(raw, body, size, f"byte {o}")
+        else:
+            raise DatasetError(f"{path}: top-level element of type {typ} at byte {o} is not a matrix")
+
+
 # ---------------------------------------------------------------------- Panda (Gaz et al. 2019)
 def _read_column_file(path: Path, width: int) -> np.ndarray:
+    """The numbers of a whitespace-separated text file; reshaped to (N, width) when ``width > 1``.
+
+    Raises
+    ------
+    DatasetError
+        Missing, unreadable, not numeric text, empty, a non-finite value, or a count not a multiple of ``width``.
+    """
     _require_file(path, "Panda Gaz 2019")
     try:
-        x = np.loadtxt(path)
-    except ValueError as err:
-        raise DatasetError(f"{path} is not a numeric text file: {err}") from err
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # "input contained no data": reported below
+            x = np.loadtxt(path)
+    except (ValueError, OSError, IndexError) as err:
+        raise DatasetError(f"{path} is not a numeric text file: {one_line(err)}") from err
+    if x.size == 0:
+        raise DatasetError(f"{path} is empty: no numeric values")
+    bad = ~np.isfinite(x)
+    if bad.any():
+        row = int(np.flatnonzero(bad.reshape(x.shape[0] if x.ndim else 1, -1).any(axis=1))[0])
+        raise DatasetError(f"{path} has a non-finite value at data row {row} "
+                           f"(value {x.flat[np.flatnonzero(bad)[0]]})")
     if width > 1:
         if x.size % width:
             raise DatasetError(f"{path} has {x.size} values, not a multiple of {width}")
         x = x.reshape(-1, width)
     return x
+
+
+def _read_panda_log(folder: Path, names: tuple[str, ...]) -> tuple[np.ndarray, ...]:
+    """``exciting_traj_time.txt`` (N,) and the ``exciting_traj_<name>.txt`` (N, 7) of a Gaz 2019 folder.
+
+    Raises
+    ------
+    DatasetError
+        A file that does not read (see :func:`_read_column_file`), lengths that differ from the time file's,
+        fewer than two samples, or a time axis that is not strictly increasing.
+    """
+    t = _read_column_file(folder / "exciting_traj_time.txt", 1).ravel()
+    if t.shape[0] < 2:
+        raise DatasetError(f"{folder}: exciting_traj_time.txt has {t.shape[0]} sample: at least 2 are needed")
+    out = [t]
+    for name in names:
+        x = _read_column_file(folder / f"exciting_traj_{name}.txt", 7)
+        if x.shape[0] != t.shape[0]:
+            raise DatasetError(f"{folder}: exciting_traj_{name}.txt has {x.shape[0]} samples, time has {t.shape[0]}")
+        out.append(x)
+    if np.any(np.diff(t) <= 0):
+        row = int(np.flatnonzero(np.diff(t) <= 0)[0]) + 1
+        raise DatasetError(f"{folder}: exciting_traj_time.txt is not strictly increasing (sample {row})")
+    return tuple(out)
 
 
 def panda_gaz2019_reference(folder: str | Path, t: np.ndarray | None = None, *, delay: float = 0.0):
@@ -211,7 +396,22 @@ def panda_gaz2019_reference(folder: str | Path, t: np.ndarray | None = None, *, 
     Returns
     -------
     q, qd, qdd : (N, 7) rad, rad/s, rad/s²
+
+    Raises
+    ------
+    DatasetError
+        A generator file that is missing, empty, not numeric or of the wrong size; ``t`` not a 1-D array of
+        finite times; ``delay`` not a finite number.
     """
+    if not is_number(delay) or not np.isfinite(delay):
+        raise DatasetError(f"delay must be a finite number (s), got {delay!r}")
+    if t is not None:
+        try:
+            t = np.asarray(t, dtype=float)
+        except (ValueError, TypeError) as err:
+            raise DatasetError(f"t must be a 1-D array of times (s): {one_line(err)}") from err
+        if t.ndim != 1 or not np.isfinite(t).all():
+            raise DatasetError(f"t must be a 1-D array of finite times (s), got shape {t.shape}")
     folder = Path(folder)
     params = _read_column_file(folder / "gen_params.txt", 1)
     q0 = _read_column_file(folder / "gen_q0.txt", 1).ravel()
@@ -256,14 +456,24 @@ def fit_panda_gaz2019_delay(folder: str | Path, *, bounds: tuple[float, float] =
     """The delay (s) that best aligns :func:`panda_gaz2019_reference` with the measured positions.
 
     Minimises the mean squared position error over the raw (unevenly spaced) log.
+
+    Raises
+    ------
+    DatasetError
+        ``bounds`` not two finite numbers ``low < high`` (s); a log or generator file that does not read.
     """
     from scipy.optimize import minimize_scalar
 
+    try:
+        low, high = bounds
+    except (TypeError, ValueError) as err:
+        raise DatasetError(f"bounds must be two delays (low, high) in s, got {bounds!r}") from err
+    if not all(is_number(b) and np.isfinite(b) for b in (low, high)) or not low < high:
+        raise DatasetError(f"bounds must be two finite delays low < high (s), got {bounds!r}")
     folder = Path(folder)
-    t = _read_column_file(folder / "exciting_traj_time.txt", 1).ravel()
-    q = _read_column_file(folder / "exciting_traj_positions.txt", 7)
+    t, q = _read_panda_log(folder, ("positions",))
     res = minimize_scalar(lambda d: np.mean((panda_gaz2019_reference(folder, t, delay=d)[0] - q) ** 2),
-                          bounds=bounds, method="bounded", options={"xatol": 1e-6})
+                          bounds=(float(low), float(high)), method="bounded", options={"xatol": 1e-6})
     return float(res.x)
 
 
@@ -295,23 +505,41 @@ def load_panda_gaz2019(folder: str | Path, *, dt: float = 1e-3, cutoff_hz: float
     TrajectoryDataset
         Robot ``"panda"`` (7 joints, fingers locked, ``RobotModel.from_name('panda')``); measured torques in
         ``tau``; extras ``velocity_measured`` (N, 7), the unfiltered interpolated velocity.
+
+    Raises
+    ------
+    DatasetError
+        ``dt``, ``cutoff_hz`` or ``filter_order`` out of range (or a filter that is numerically unstable); a
+        missing, empty, non-numeric or non-finite file; files of different lengths; a time axis that is not
+        strictly increasing; a log too short for the filter or a ``dt`` that would upsample it more than
+        100-fold. The message names the file or folder.
     """
     from scipy.signal import butter, filtfilt
 
-    folder = Path(folder)
-    t_raw = _read_column_file(folder / "exciting_traj_time.txt", 1).ravel()
-    q_raw = _read_column_file(folder / "exciting_traj_positions.txt", 7)
-    v_raw = _read_column_file(folder / "exciting_traj_velocity.txt", 7)
-    tau_raw = _read_column_file(folder / "exciting_traj_torques.txt", 7)
-    n = t_raw.shape[0]
-    for name, x in (("positions", q_raw), ("velocity", v_raw), ("torques", tau_raw)):
-        if x.shape[0] != n:
-            raise DatasetError(f"{folder}: exciting_traj_{name}.txt has {x.shape[0]} samples, time has {n}")
-    if np.any(np.diff(t_raw) <= 0):
-        raise DatasetError(f"{folder}: exciting_traj_time.txt is not strictly increasing")
+    dt = _positive(dt, "dt")
     nyquist = 0.5 / dt
-    if not (dt > 0 and 0 < cutoff_hz < nyquist):
-        raise DatasetError(f"cutoff_hz must be in (0, {nyquist}) for dt = {dt}, got {cutoff_hz}")
+    if not (is_number(cutoff_hz) and 0 < cutoff_hz < nyquist):
+        raise DatasetError(f"cutoff_hz must be in (0, {nyquist}) for dt = {dt}, got {cutoff_hz!r}")
+    if not is_integer(filter_order) or not 1 <= filter_order <= _MAX_FILTER_ORDER:
+        raise DatasetError(f"filter_order must be an integer from 1 to {_MAX_FILTER_ORDER}, got {filter_order!r}")
+    wn = cutoff_hz / nyquist
+    if not 0 < wn < 1:  # a dt so small that cutoff / Nyquist underflows
+        raise DatasetError(f"cutoff_hz / Nyquist = {wn} for dt = {dt} s, cutoff_hz = {cutoff_hz}: must be in (0, 1)")
+    b, a_coef = butter(int(filter_order), wn)
+    if not (np.isfinite(a_coef).all() and np.isfinite(b).all() and np.all(np.abs(np.roots(a_coef)) < 1.0)):
+        raise DatasetError(f"a Butterworth filter of order {filter_order} at {cutoff_hz} Hz for dt = {dt} s is "
+                           "numerically unstable: lower filter_order or raise cutoff_hz")
+    folder = Path(folder)
+    t_raw, q_raw, v_raw, tau_raw = _read_panda_log(folder, ("positions", "velocity", "torques"))
+    n = t_raw.shape[0]
+    n_grid = (t_raw[-1] - t_raw[0]) // dt + 1  # float: may be huge (or inf) for a tiny dt
+    if n_grid > _MAX_UPSAMPLING * n:
+        raise DatasetError(f"{folder}: dt = {dt} s would resample the {n}-sample log onto {n_grid:.3g} samples "
+                           f"(more than {_MAX_UPSAMPLING}x): choose a larger dt")
+    pad = 3 * max(len(a_coef), len(b))  # filtfilt's default edge padding
+    if n_grid <= pad:
+        raise DatasetError(f"{folder}: the log spans {t_raw[-1] - t_raw[0]:g} s, {int(n_grid)} samples at dt = {dt} s; "
+                           f"the order-{filter_order} zero-phase filter needs more than {pad}")
     t = np.arange(t_raw[0], t_raw[-1] + 0.5 * dt, dt)
     t = t[t <= t_raw[-1]]
 
@@ -319,10 +547,13 @@ def load_panda_gaz2019(folder: str | Path, *, dt: float = 1e-3, cutoff_hz: float
         return np.stack([np.interp(t, t_raw, x[:, j]) for j in range(x.shape[1])], axis=1)
 
     q, v_meas, tau = interp(q_raw), interp(v_raw), interp(tau_raw)
-    b, a_coef = butter(filter_order, cutoff_hz / nyquist)
-    v = filtfilt(b, a_coef, v_meas, axis=0)
+    try:
+        v = filtfilt(b, a_coef, v_meas, axis=0)
+    except ValueError as err:
+        raise DatasetError(f"{folder}: filtering the velocity failed: {one_line(err)}") from err
     acc = np.gradient(v, dt, axis=0)
-    return TrajectoryDataset(
+    return _built(
+        folder,
         t=t, q=q, v=v, a=acc, tau=tau, robot="panda", extras={"velocity_measured": v_meas},
         metadata={
             "origin": "C. Gaz et al., Dynamic Identification of the Franka Emika Panda Robot, IEEE RA-L 2019 (GPL-3.0)",
