@@ -90,7 +90,7 @@ class CanMapping(Config):
     @classmethod
     def read(cls, path) -> "CanMapping":
         """Read a mapping JSON file (unknown keys and bad entries raise a ConfigError naming them)."""
-        return cls.from_dict(read_json(path, "CAN mapping"), where=f"CAN mapping {path}")
+        return cls.from_dict(read_json(path, "CAN mapping", expect=dict), where=f"CAN mapping {path}")
 
     def validate(self, robot) -> "CanMapping":
         """Check the mapping against a RobotModel: every actuated joint mapped once, no unknown joint, the IMU

@@ -35,7 +35,7 @@ def load(path):
     path = folder / MODEL_FILE
     if not path.is_file():
         raise ConfigError(f"no saved model in {folder}: {MODEL_FILE} is missing")
-    meta = check_keys(read_json(path, "model file"), MODEL_KEYS, str(path), required=MODEL_KEYS)
+    meta = check_keys(read_json(path, "model file", expect=dict), MODEL_KEYS, str(path), required=MODEL_KEYS)
     if meta["format"] != FORMAT or meta["version"] != FORMAT_VERSION:
         raise ConfigError(f"{path} is format {meta['format']!r} version {meta['version']!r}; this toolkit reads "
                           f"{FORMAT!r} version {FORMAT_VERSION}")

@@ -78,9 +78,7 @@ def side_file(log: Path | None, suffix: str) -> Path | None:
 
 
 def _settings(args, tick: float) -> ContactEKFSettings:
-    values = {} if args.config is None else read_json(args.config, "EKF settings")
-    if not isinstance(values, dict):
-        raise ConfigError(f"{args.config}: EKF settings must be a JSON object")
+    values = {} if args.config is None else read_json(args.config, "EKF settings", expect=dict)
     values.update(parse_assignments(args.set))
     values.setdefault("dt", tick)
     return ContactEKFSettings.from_dict(values, where="EKF settings")

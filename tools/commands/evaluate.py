@@ -67,7 +67,8 @@ def load_true_robot(path: Path):
         raise ConfigError(f"true-robot file {path} does not exist")
     if path.suffix == ".npz":
         return true_robot_from_dataset(path)
-    return TrueRobotSpec.from_dict(read_json(path, "true-robot spec"), where=f"true-robot spec {path}").build()
+    spec = read_json(path, "true-robot spec", expect=dict)
+    return TrueRobotSpec.from_dict(spec, where=f"true-robot spec {path}").build()
 
 
 def run(args: argparse.Namespace) -> int:

@@ -86,7 +86,7 @@ def _read_config(path: Path | None) -> dict:
         return {}
     if not path.is_file():
         raise ConfigError(f"config file not found: {path}")
-    config = check_keys(read_json(path, "config file"), _TOP_KEYS, "config")
+    config = check_keys(read_json(path, "config file", expect=dict), _TOP_KEYS, "config")
     config["true_robot"] = check_keys(config.get("true_robot", {}), _TRUE_ROBOT_KEYS, "true_robot")
     if not isinstance(config.get("simulation", {}), dict):
         raise ConfigError("config 'simulation' must be a JSON object of the scenario's settings")

@@ -74,7 +74,8 @@ def load_config(path: str | Path) -> dict:
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"config file {path} does not exist")
-    cfg = check_keys(read_json(path, "config file"), CONFIG_KEYS, f"config {path}", required=REQUIRED_KEYS)
+    cfg = check_keys(read_json(path, "config file", expect=dict), CONFIG_KEYS, f"config {path}",
+                     required=REQUIRED_KEYS)
     base = path.resolve().parent
     model = check_keys(cfg["model"], MODEL_KEYS, "'model'", required=("family",))
     cls = model_family(model["family"])
