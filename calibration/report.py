@@ -4,8 +4,10 @@
 rotational inertia at a reference configuration, base frame): the CAD value, the identified value, the truth
 where known (simulation) and a learned model's value (any :class:`hybrid_felan.dynamics.Dynamics`; a
 multi-robot model through ``for_robot``), the relative errors against the truth (or, without truth, against
-the identified value) and the identifiability source of each. The result is a frozen :class:`Comparison`;
-:meth:`Comparison.write` writes Markdown, JSON and PNG bar charts (matplotlib, Agg backend).
+CAD), the identified standard deviations and the identifiability source of each. The result is a frozen
+:class:`Comparison`; :meth:`Comparison.write` writes Markdown (units in every header, a summary of the largest
+errors) and JSON, and :func:`figures` the PNG charts: errors in % with the identified std as error bars, values
+that came from the prior hatched, missing values marked "n/a" (matplotlib, Agg backend).
 
 :func:`load_learned_model` reads ``FAMILY:DIR`` or ``DIR`` through ``hybrid_felan.models.load``;
 :func:`load_truth` reads the truth from a simulated data set (``.npz``, its true-robot spec) or a JSON file
@@ -25,8 +27,8 @@ from hybrid_felan.dynamics import is_dynamics
 from hybrid_felan.errors import ConfigError, DatasetError
 from hybrid_felan.robots import RobotModel
 
-__all__ = ["compare", "Comparison", "BodyRow", "ChainRow", "ChainValues", "ChainErrors", "COLUMNS",
-           "load_learned_model", "load_truth"]
+__all__ = ["compare", "Comparison", "BodyRow", "ChainRow", "ChainValues", "ChainErrors", "COLUMNS", "Series",
+           "figures", "panels", "from_prior", "source_label", "load_learned_model", "load_truth"]
 
 COLUMNS = ("cad", "identified", "truth", "learned")
 """The value columns of a comparison, in order (``truth`` and ``learned`` only when given)."""
@@ -64,7 +66,10 @@ class BodyRow:
     """One body: CAD, identified and true mass (kg) and CoM (m, body frame), with where each came from.
 
     ``mass_source`` / ``com_source``: ``"data"``, ``"prior"`` (the data could not determine it) or
-    ``"frozen (prior)"`` (not a free body); errors are identified − true and CAD − true (kg), None without truth.
+    ``"frozen (prior)"`` (not a free body), with ``" + payload (SOURCE)"`` on the payload's carrier; errors are
+    identified − true and CAD − true (kg), None without truth. ``identified_mass_std`` (kg) is the identified
+    mass's standard deviation from the residual noise, None where the calibration gives none (a value from the
+    prior, or a carrier whose own mass and payload were both free).
     """
 
     body: str
@@ -79,17 +84,23 @@ class BodyRow:
     com_source: str
     identified_mass_error: float | None
     cad_mass_error: float | None
+    identified_mass_std: float | None = None
 
 
 @dataclass(frozen=True)
 class ChainRow:
-    """One chain (``"base"`` is the trunk): its values per column, errors against ``error_reference``."""
+    """One chain (``"base"`` is the trunk): its values per column, errors against ``error_reference``.
+
+    ``error_reference`` is ``"truth"`` when the truth is known, else ``"cad"``; ``mass_std`` (kg) is the
+    identified chain mass's standard deviation, None where the calibration gives none.
+    """
 
     chain: str
     values: dict
     errors: dict
     mass_source: str
     error_reference: str
+    mass_std: float | None = None
 
     def value(self, column: str) -> ChainValues | None:
         """The column's values, None when the column (or this chain in the learned model) is absent."""
@@ -131,7 +142,8 @@ class Comparison:
         return to_jsonable(self)
 
     def write(self, out) -> Path:
-        """Write ``comparison.md``, ``comparison.json``, ``bodies.png`` and ``chains.png`` into ``out``."""
+        """Write ``comparison.md``, ``comparison.json``, ``bodies.png`` and ``chains.png`` into ``out``
+        (each atomically); the charts are :func:`figures`."""
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
         from hybrid_felan.io import atomic_write_text
@@ -241,32 +253,44 @@ def _body_rows(cad: RobotModel, result, truth: np.ndarray | None) -> tuple[BodyR
         for what in ("mass", "com"):
             f = flags.get(f"{name}.{what}")
             sources.append("frozen (prior)" if not free else (f.source if f else "data"))
+        std = _std(flags.get(f"{name}.mass")) if free else None
         if k == payload_body:
             sources[0] += f" + payload ({payload_source})"
+            # the carrier's mass is its own plus the payload's: one std only when one of them is free
+            std = None if free else _std(flags.get("payload.mass"))
         true_mass = None if truth is None else float(truth[k, 0])
         rows.append(BodyRow(
             body=name, free=free, cad_mass=float(cad_p[k, 0]), identified_mass=float(id_p[k, 0]),
             true_mass=true_mass, cad_com=com(cad_p[k]), identified_com=com(id_p[k]),
             true_com=None if truth is None else com(truth[k]), mass_source=sources[0], com_source=sources[1],
             identified_mass_error=None if truth is None else float(id_p[k, 0]) - true_mass,
-            cad_mass_error=None if truth is None else float(cad_p[k, 0]) - true_mass))
+            cad_mass_error=None if truth is None else float(cad_p[k, 0]) - true_mass, identified_mass_std=std))
     return tuple(rows)
+
+
+def _std(flag) -> float | None:
+    """The flag's std when the data determined the quantity (None for a prior value or no flag)."""
+    if flag is None or not flag.identified or flag.std is None or not np.isfinite(flag.std):
+        return None
+    return float(flag.std)
 
 
 def _chain_rows(cad: RobotModel, result, columns: dict) -> tuple[ChainRow, ...]:
     flags = _flags(result)
     payload_body = result.payload_body if result.payload is not None else None
     payload_source = flags["payload.mass"].source if "payload.mass" in flags else "data"
-    ref = "truth" if "truth" in columns else "identified"
+    ref = "truth" if "truth" in columns else "cad"
     rows = []
     for chain in cad.all_chains:
         values = {k: ChainValues.of(ci[chain.name]) for k, ci in columns.items() if chain.name in ci}
         errors = {k: _rel(v, values[ref]) for k, v in values.items() if k != ref}
         f = flags.get(f"chain:{chain.name}.mass")
         source = f.source if f else "frozen (prior)"
+        std = _std(f)
         if payload_body is not None and payload_body in chain.body_indices:
             source += f" + payload ({payload_source})"
-        rows.append(ChainRow(chain.name, values, errors, source, ref))
+            std = None if f else _std(flags.get("payload.mass"))
+        rows.append(ChainRow(chain.name, values, errors, source, ref, std))
     return tuple(rows)
 
 
@@ -328,65 +352,347 @@ def _dynamics_of(model, cad: RobotModel):
 
 
 # ---------------------------------------------------------------------------------------------- output
+COLUMN_LABELS = {"cad": "CAD", "identified": "identified", "truth": "truth", "learned": "learned"}
+_COLOURS = {"cad": "C0", "identified": "C1", "truth": "C2", "learned": "C3"}
+
+
 def _fmt(x, spec=".4g"):
-    return "—" if x is None else format(x, spec)
+    return "—" if x is None or not np.isfinite(x) else format(x, spec)
+
+
+def _split_source(source: str) -> tuple[str, str | None]:
+    """``"frozen (prior) + payload (data)"`` -> ``("frozen (prior)", "data")``."""
+    base, sep, rest = source.partition(" + payload (")
+    return base, (rest.rstrip(")") if sep else None)
+
+
+def from_prior(source: str) -> bool:
+    """Whether a reported value with this source came (at least partly) from the prior rather than the data.
+
+    ``"prior"`` (free, not identified), ``"frozen (prior)"`` (not free) and any part ``payload (prior)`` are;
+    ``"data"`` and ``"frozen (prior) + payload (data)"`` (the prior's body plus an identified payload) are not.
+    """
+    base, payload = _split_source(source)
+    return base == "prior" or payload == "prior" or (base == "frozen (prior)" and payload is None)
+
+
+def source_label(source: str) -> str:
+    """A source spelled out for a reader: ``"data"``, ``"not identified"`` (free, but the data fix only
+    combinations with other parameters: the value depends on the prior), ``"from prior (not free)"``, each with
+    ``" + payload from data"`` / ``" + payload not identified"`` on the payload's carrier."""
+    base, payload = _split_source(source)
+    text = {"data": "data", "prior": "not identified", "frozen (prior)": "from prior (not free)"}.get(base, base)
+    if payload is not None:
+        text += " + payload " + ("from data" if payload == "data" else "not identified")
+    return text
+
+
+def _short_label(source: str) -> str:
+    """``"data"``, ``"not identified"`` or ``"from prior"``: the three disjoint kinds the footnote counts."""
+    if not from_prior(source):
+        return "data"
+    base, payload = _split_source(source)
+    return "not identified" if base == "prior" or payload == "prior" else "from prior"
+
+
+def _pct(x, ref) -> float | None:
+    """Signed relative error 100 (x − ref) / |ref| in %, None when either is missing or ref is 0."""
+    if x is None or ref is None or not np.isfinite(x) or not np.isfinite(ref) or ref == 0:
+        return None
+    return float(100.0 * (x - ref) / abs(ref))
+
+
+def _com_error_mm(com, ref) -> float | None:
+    """‖com − ref‖ in mm, None when either is missing."""
+    if com is None or ref is None:
+        return None
+    d = np.linalg.norm(np.subtract(com, ref))
+    return float(1e3 * d) if np.isfinite(d) else None
+
+
+def _body_reference(c: Comparison) -> str:
+    return "truth" if "truth" in c.columns else "cad"
+
+
+def _body_value(b: BodyRow, column: str) -> float | None:
+    return {"cad": b.cad_mass, "identified": b.identified_mass, "truth": b.true_mass}[column]
+
+
+def _body_com(b: BodyRow, column: str):
+    return {"cad": b.cad_com, "identified": b.identified_com, "truth": b.true_com}[column]
+
+
+def _identified_cell(value, std, source: str) -> str:
+    cell = _fmt(value) + ("" if std is None else f" ± {std:.2g}")
+    return cell + ("" if not from_prior(source) else f" ({_short_label(source)})")
 
 
 def _markdown(c: Comparison) -> str:
     keys = c.columns
-    lines = [f"# Inertial parameters of `{c.robot}`: " + " vs ".join(keys), ""]
+    ref = _body_reference(c)
+    ref_name = COLUMN_LABELS[ref]
+    chain_ref = c.chains[0].error_reference if c.chains else ref
+    lines = [f"# Inertial parameters of `{c.robot}`: " + " vs ".join(COLUMN_LABELS[k] for k in keys), ""]
+    lines += [_summary(c), ""]
     if c.learned_model:
         lines += [f"Learned model: {c.learned_model}", ""]
+    verdict = "consistent" if c.certificate_consistent else "NOT consistent"
+    lines += [f"Consistency certificate of the identification: {verdict}.", ""]
     if c.cad_consistency:
         lines += [f"CAD bodies not physically consistent with their geometry: {', '.join(c.cad_consistency)}", ""]
-    lines += ["## Bodies", "", "| body | CAD mass | identified | truth | error | source |", "|---|---|---|---|---|---|"]
+    # bodies
+    err_cols = [k for k in ("cad", "identified") if k != ref]
+    head = ["body", "CAD mass [kg]", "identified mass [kg] (± 1 std)"]
+    if "truth" in keys:
+        head.append("true mass [kg]")
+    head += [f"{COLUMN_LABELS[k]} mass error vs {ref_name} [%]" for k in err_cols]
+    head += [f"{COLUMN_LABELS[k]} CoM error vs {ref_name} [mm]" for k in err_cols]
+    head += ["mass source", "CoM source"]
+    lines += ["## Bodies", "", "| " + " | ".join(head) + " |", "|---" * len(head) + "|"]
     for b in c.bodies:
-        lines.append(f"| {b.body} | {_fmt(b.cad_mass)} | {_fmt(b.identified_mass)} | {_fmt(b.true_mass)} | "
-                     f"{_fmt(b.identified_mass_error)} | {b.mass_source} |")
-    ref = c.chains[0].error_reference if c.chains else "identified"
-    lines += ["", "## Chains (composite, base frame, at q_ref)", "",
-              "| chain | " + " | ".join(f"{k} mass" for k in keys) + f" | mass source | errors vs {ref} |",
-              "|---" * (len(keys) + 3) + "|"]
+        cells = [b.body, _fmt(b.cad_mass), _identified_cell(b.identified_mass, b.identified_mass_std, b.mass_source)]
+        if "truth" in keys:
+            cells.append(_fmt(b.true_mass))
+        cells += [_fmt(_pct(_body_value(b, k), _body_value(b, ref)), ".3g") for k in err_cols]
+        cells += [_fmt(_com_error_mm(_body_com(b, k), _body_com(b, ref)), ".3g") for k in err_cols]
+        cells += [source_label(b.mass_source), source_label(b.com_source)]
+        lines.append("| " + " | ".join(cells) + " |")
+    # chains: masses, then errors of each column
+    lines += ["", "## Chains (composite, base frame, at q_ref)", "", "### Chain masses [kg]", "",
+              "| chain | " + " | ".join(f"{k} mass" for k in keys) + " | mass source |",
+              "|---" * (len(keys) + 2) + "|"]
     for row in c.chains:
-        errs = ", ".join(f"{k}: m {_fmt(e.mass, '.2%')}, I {_fmt(e.rotational_inertia, '.2%')}"
-                         for k, e in row.errors.items())
-        masses = " | ".join(_fmt(None if row.value(k) is None else row.value(k).mass) for k in keys)
-        lines.append(f"| {row.chain} | {masses} | {row.mass_source} | {errs} |")
-    lines += ["", "A quantity whose source is `prior` is not determined by the data: its value is the prior's.", ""]
+        masses = []
+        for k in keys:
+            v = row.value(k)
+            if v is None:
+                masses.append("n/a")
+            elif k == "identified":
+                masses.append(_identified_cell(v.mass, row.mass_std, row.mass_source))
+            else:
+                masses.append(_fmt(v.mass))
+        lines.append(f"| {row.chain} | " + " | ".join(masses) + f" | {source_label(row.mass_source)} |")
+    err_keys = [k for k in keys if k != chain_ref]
+    lines += ["", f"### Chain errors vs {COLUMN_LABELS[chain_ref]} [%]", "",
+              "| chain | column | mass error [%] | first-moment error [%] | rotational-inertia error [%] |",
+              "|---|---|---|---|---|"]
+    for row in c.chains:
+        for k in err_keys:
+            e = row.errors.get(k)
+            cells = ["n/a"] * 3 if e is None else [
+                _fmt(_pct(row.value(k).mass, row.value(chain_ref).mass), ".3g"),
+                _fmt(100 * e.first_moment, ".3g"), _fmt(100 * e.rotational_inertia, ".3g")]
+            lines.append(f"| {row.chain} | {COLUMN_LABELS[k]} | " + " | ".join(cells) + " |")
+    lines += ["", _footnote(c), ""]
     return "\n".join(lines)
 
 
-def _bars(ax, labels, series: dict, title: str) -> None:
+def _footnote(c: Comparison) -> str:
+    """What the sources mean, with the counts of this table (so the note cannot contradict the table)."""
+    kinds: dict[str, list[BodyRow]] = {"data": [], "not identified": [], "from prior": []}
+    for b in c.bodies:
+        kinds[_short_label(b.mass_source)].append(b)
+    parts = [f"{len(kinds['data'])} of {len(c.bodies)} body masses were determined by the data"]
+    if kinds["not identified"]:
+        parts.append(f"{len(kinds['not identified'])} were free but not identified: "
+                     f"{', '.join(b.body for b in kinds['not identified'])} (the data fix only their combinations "
+                     "with other parameters, so each value shown depends on the prior and has no std)")
+    frozen = kinds["from prior"]
+    if frozen:
+        as_cad = sum(b.identified_mass == b.cad_mass for b in frozen)
+        parts.append(f"{len(frozen)} were not free, so their identified mass is the calibration's prior "
+                     + ("(CAD's value)" if as_cad == len(frozen) else
+                        f"({as_cad} of them CAD's value, the others an earlier calibration's)"))
+    carriers = [b.body for b in c.bodies if _split_source(b.mass_source)[1] is not None]
+    if carriers:
+        parts.append(f"the payload is merged into {', '.join(carriers)}")
+    ref = _body_reference(c)
+    return ("Notes: " + "; ".join(parts) + ". The ± values are one standard deviation from the residual noise, "
+            "given only for masses the data determined. Errors are (value − reference) / |reference| for masses "
+            f"(reference: {COLUMN_LABELS[ref]}), ‖value − reference‖ / ‖reference‖ for first moments and "
+            "rotational inertias, and ‖Δ CoM‖ in mm for centres of mass; n/a marks a value that is missing or "
+            "a reference of 0.")
+
+
+def _summary(c: Comparison) -> str:
+    """One paragraph: the largest errors of each column, bodies and chains."""
+    ref = _body_reference(c)
+    ref_name = COLUMN_LABELS[ref]
+    out = [] if ref == "truth" else ["No truth was given: the errors below are deviations from CAD."]
+
+    def worst(items):
+        items = [(abs(v), v, name) for v, name in items if v is not None]
+        return max(items) if items else None
+
+    for k in ("cad", "identified"):
+        if k == ref:
+            continue
+        w = worst((_pct(_body_value(b, k), _body_value(b, ref)), b.body) for b in c.bodies)
+        if w is not None:
+            out.append(f"Largest {COLUMN_LABELS[k]} body-mass error vs {ref_name}: {w[1]:+.3g} % ({w[2]}).")
+    chain_ref = c.chains[0].error_reference if c.chains else ref
+    for k in c.columns:
+        if k == chain_ref:
+            continue
+        w = worst((_pct(r.value(k).mass, r.value(chain_ref).mass) if r.value(k) is not None else None, r.chain)
+                  for r in c.chains)
+        i = worst((100 * r.errors[k].rotational_inertia if k in r.errors else None, r.chain) for r in c.chains)
+        if w is not None:
+            text = f"Largest {COLUMN_LABELS[k]} chain-mass error: {w[1]:+.3g} % ({w[2]})"
+            text += "." if i is None else f", rotational-inertia error {i[1]:.3g} % ({i[2]})."
+            out.append(text)
+    n_prior = sum(from_prior(b.mass_source) for b in c.bodies)
+    out.append(f"{len(c.bodies) - n_prior} of {len(c.bodies)} body masses were determined by the data; the other "
+               f"{n_prior} depend on the prior (not free or not identified).")
+    return "**Summary.** " + " ".join(out)
+
+
+@dataclass(frozen=True)
+class Series:
+    """One column of one panel: per label the error (None = missing), its std (None = none) and whether the
+    value came from the prior. ``values`` / ``stds`` in the panel's unit."""
+
+    column: str
+    values: tuple
+    stds: tuple
+    prior: tuple
+
+
+def panels(c: Comparison) -> dict:
+    """The data the charts draw: ``{"bodies": [...], "chains": [...]}``, each a list of
+    ``(title, y label, labels, [Series, ...])`` panels (errors in % or mm, against the truth or CAD)."""
+    ref = _body_reference(c)
+    ref_name = COLUMN_LABELS[ref]
+    body_cols = [k for k in ("cad", "identified") if k != ref]
+    names = [b.body for b in c.bodies]
+
+    def body_series(k, value, std, source):
+        return Series(k, tuple(value(b) for b in c.bodies),
+                      tuple(std(b) if k == "identified" else None for b in c.bodies),
+                      tuple(k == "identified" and from_prior(source(b)) for b in c.bodies))
+
+    bodies = [
+        ("body mass", f"mass error vs {ref_name} [%]", names,
+         [body_series(k, lambda b, k=k: _pct(_body_value(b, k), _body_value(b, ref)),
+                      lambda b: None if b.identified_mass_std is None or not _body_value(b, ref)
+                      else 100 * b.identified_mass_std / abs(_body_value(b, ref)),
+                      lambda b: b.mass_source) for k in body_cols]),
+        ("body centre of mass", f"‖CoM − CoM {ref_name}‖ [mm]", names,
+         [body_series(k, lambda b, k=k: _com_error_mm(_body_com(b, k), _body_com(b, ref)), lambda b: None,
+                      lambda b: b.com_source) for k in body_cols])]
+    chain_ref = c.chains[0].error_reference if c.chains else ref
+    chain_cols = [k for k in c.columns if k != chain_ref]
+    labels = [r.chain for r in c.chains]
+
+    def chain_series(k, value, std, prior):
+        return Series(k, tuple(value(r) for r in c.chains),
+                      tuple(std(r) if k == "identified" else None for r in c.chains),
+                      tuple(k == "identified" and prior(r) for r in c.chains))
+
+    def rel(field):
+        return lambda r, k: None if k not in r.errors else 100 * getattr(r.errors[k], field)
+
+    mass_std = (lambda r: None if r.mass_std is None or not r.value(chain_ref).mass
+                else 100 * r.mass_std / abs(r.value(chain_ref).mass))
+    frozen = lambda r: _split_source(r.mass_source) == ("frozen (prior)", None)  # noqa: E731  every value prior
+    chain_ref_name = COLUMN_LABELS[chain_ref]
+    chains = [
+        ("chain mass", f"mass error vs {chain_ref_name} [%]", labels,
+         [chain_series(k, lambda r, k=k: None if r.value(k) is None else _pct(r.value(k).mass, r.value(chain_ref).mass),
+                       mass_std, lambda r: from_prior(r.mass_source)) for k in chain_cols]),
+        ("chain first moment (base frame, q_ref)", f"first-moment error vs {chain_ref_name} [%]", labels,
+         [chain_series(k, lambda r, k=k: rel("first_moment")(r, k), lambda r: None, frozen) for k in chain_cols]),
+        ("chain rotational inertia (base frame, q_ref)", f"rot. inertia error vs {chain_ref_name} [%]", labels,
+         [chain_series(k, lambda r, k=k: rel("rotational_inertia")(r, k), lambda r: None, frozen)
+          for k in chain_cols])]
+    return {"bodies": bodies, "chains": chains}
+
+
+def _draw_panel(ax, title: str, ylabel: str, labels, series) -> None:
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    n = len(labels)
     width = 0.8 / max(len(series), 1)
-    x = np.arange(len(labels))
-    for i, (k, vals) in enumerate(series.items()):
-        ax.bar(x + i * width, [0.0 if v is None else v for v in vals], width, label=k)
-    ax.set_xticks(x + 0.4 - width / 2)
-    ax.set_xticklabels(labels, rotation=60, ha="right", fontsize=7)
-    ax.set_ylabel("mass [kg]")
-    ax.set_title(title)
-    ax.legend(fontsize=7)
+    x = np.arange(n, dtype=float)
+    handles, extra = [], {}
+    for i, s in enumerate(series):
+        pos = x - 0.4 + width * (i + 0.5)
+        colour = _COLOURS[s.column]
+        ok = [j for j, v in enumerate(s.values) if v is not None and np.isfinite(v)]
+        bars = ax.bar(pos[ok], [s.values[j] for j in ok], width, color=colour, edgecolor=colour, linewidth=0.8)
+        handles.append(Patch(facecolor=colour, label=COLUMN_LABELS[s.column]))
+        for j, bar in zip(ok, bars):
+            if s.prior[j]:
+                bar.set_facecolor("lightgrey")
+                bar.set_hatch("///")
+                extra["prior"] = Patch(facecolor="lightgrey", edgecolor="grey", hatch="///",
+                                       label="value from the prior (not identified / not free)")
+        err = [j for j in ok if s.stds[j] is not None and np.isfinite(s.stds[j])]
+        if err:
+            ax.errorbar(pos[err], [s.values[j] for j in err], yerr=[s.stds[j] for j in err], fmt="none",
+                        ecolor="black", elinewidth=1.0, capsize=3)
+            extra["std"] = Line2D([], [], color="black", marker="|", markersize=8, linestyle="none",
+                                  label="± 1 std (identified)")
+        missing = [j for j in range(n) if j not in ok]
+        if missing:
+            ax.plot(pos[missing], np.zeros(len(missing)), linestyle="none", marker="x", color=colour, markersize=6)
+            for j in missing:
+                ax.annotate("n/a", (pos[j], 0.0), textcoords="offset points", xytext=(0, 5), ha="center",
+                            va="bottom", rotation=90, fontsize=7, color=colour)
+            extra["n/a"] = Line2D([], [], color="grey", marker="x", linestyle="none", label="n/a: no value")
+    ax.axhline(0.0, color="black", linewidth=0.6)
+    nonzero = [abs(v) for s in series for v in s.values if v is not None and np.isfinite(v) and v != 0]
+    if nonzero and "[%]" in ylabel and max(nonzero) > 20.0 and max(nonzero) > 50 * min(nonzero):
+        # keep small identified errors visible beside large CAD errors: linear only below the smallest one
+        linthresh = float(np.clip(10.0 ** np.floor(np.log10(min(nonzero))), 1e-3, 1.0))
+        ax.set_yscale("symlog", linthresh=linthresh)
+        ylabel += " (symlog)"
+    ax.set_xticks(x)
+    ax.set_xticklabels(labels, rotation=45, ha="right", fontsize=8)
+    ax.set_xlim(-0.6, n - 0.4)
+    ax.set_ylabel(ylabel, fontsize=8)
+    ax.set_title(title, fontsize=9)
+    ax.grid(axis="y", linewidth=0.3)
+    ax.legend(handles=handles + list(extra.values()), fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0),
+              borderaxespad=0.0)
 
 
-def _plots(c: Comparison, out: Path) -> None:
+def figures(c: Comparison) -> dict:
+    """The report's charts as matplotlib figures (Agg): ``{"bodies": Figure, "chains": Figure}``.
+
+    One panel per quantity (body mass, body CoM; chain mass, first moment, rotational inertia): the error of
+    each column against the truth (or CAD without truth) in % (CoM: distance in mm), the identified std as
+    error bars where the calibration gives one, values from the prior hatched grey, missing values an "n/a"
+    marker (never a bar). The caller closes the figures.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    out = {}
+    for name, group in panels(c).items():
+        n = max(len(group[0][2]), 1) if group else 1
+        fig, axes = plt.subplots(len(group), 1, figsize=(max(6.0, 0.5 * n + 2.0) + 2.6, 2.8 * len(group) + 0.6),
+                                 squeeze=False)
+        for ax, (title, ylabel, labels, series) in zip(axes[:, 0], group):
+            _draw_panel(ax, f"{c.robot}: {title}", ylabel, labels, series)
+        fig.tight_layout()
+        out[name] = fig
+    return out
+
+
+def _plots(c: Comparison, out: Path) -> None:
+    import matplotlib.pyplot as plt
+
     from hybrid_felan.io import atomic_file
 
-    bodies = {"cad": [b.cad_mass for b in c.bodies], "identified": [b.identified_mass for b in c.bodies]}
-    if "truth" in c.columns:
-        bodies["truth"] = [b.true_mass for b in c.bodies]
-    chains = {k: [None if r.value(k) is None else r.value(k).mass for r in c.chains] for k in c.columns}
-    for name, labels, series in (("bodies", [b.body for b in c.bodies], bodies),
-                                 ("chains", [r.chain for r in c.chains], chains)):
-        fig, ax = plt.subplots(figsize=(max(6, 0.6 * len(labels)), 4))
-        _bars(ax, labels, series, f"{c.robot}: {name} masses")
-        fig.tight_layout()
-        try:
+    figs = figures(c)
+    try:
+        for name, fig in figs.items():
             with atomic_file(out / f"{name}.png", "wb") as fh:
                 fig.savefig(fh, format="png", dpi=100)
-        finally:
+    finally:
+        for fig in figs.values():
             plt.close(fig)

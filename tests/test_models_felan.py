@@ -303,3 +303,16 @@ def test_chain_schur_complement_forms(robots, rng, form):
 
 def _spatial(m, h, inertia):
     return spatial_inertia(torch.as_tensor(m), torch.as_tensor(h), torch.as_tensor(inertia)).numpy()
+
+
+def test_the_initial_total_mass_defaults_to_the_cad_models(b1, rng):
+    """``total_mass_guess=None`` (the default) starts the networks at the CAD total mass (55.7 kg for b1), not at
+    a fixed 10 kg; a given guess is still taken. One epoch at a vanishing learning rate leaves the start."""
+    data = random_state_dataset(b1, 64, rng)
+    still = TrainingConfig(epochs=1, lr=1e-12, val_fraction=0.0, seed=0)
+    for cls, settings, expected in ((FeLaN, FeLaNSettings(seed=0), b1.total_mass),
+                                    (FeLaN, FeLaNSettings(seed=0, total_mass_guess=30.0), 30.0),
+                                    (ModularFeLaN, ModularFeLaNSettings(seed=0), b1.total_mass)):
+        model = cls(b1, settings, training=still).fit(data)
+        mass = sum(float(c.mass) for c in model.chain_inertia(b1.neutral()).values())
+        assert mass == pytest.approx(expected, rel=1e-3), (settings, mass)

@@ -6,10 +6,15 @@ residual networks' forces held at their initial values. Its Jacobian comes from 
 through :class:`RigidCorrection`: reverse mode through the consistency QP for the few corrected quantities
 (``∂c/∂x``), then one batched forward-mode pass of the residuals along those columns. Starting from CAD
 (``θ = 0``) with the ridge, directions the data do not excite stay at CAD.
+
+It reports what it does on the ``logging`` logger of this module at INFO level (one line when it starts,
+one per Jacobian evaluation with the loss, one when it ends); the command line shows these on stderr.
 """
 
 from __future__ import annotations
 
+import logging
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -18,6 +23,8 @@ from scipy.optimize import least_squares
 from torch.autograd.functional import jacobian
 
 __all__ = ["WarmStartResult", "warm_start_rigid"]
+
+_log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -66,8 +73,9 @@ def _variables(module) -> dict[str, torch.nn.Parameter]:
 class _RigidProblem:
     """The least-squares problem ``min_x |r(x)|²`` of the rigid-body variables ``x`` (flattened)."""
 
-    def __init__(self, module, batch: dict, variables: dict):
+    def __init__(self, module, batch: dict, variables: dict, iterations: int = 0):
         self.module, self.batch, self.variables = module, batch, variables
+        self.iterations, self.start = iterations, time.perf_counter()
         self.shapes = [(n, p.shape, p.numel()) for n, p in variables.items()]
         with torch.no_grad():
             self.fixed = module.network_forces(batch, create_graph=False)
@@ -130,6 +138,8 @@ class _RigidProblem:
         r = self._last[1] if self._last is not None and np.array_equal(self._last[0], x) else self.fun(x)
         self.losses.append(float(r @ r))
         self.jac_x = x.copy()
+        _log.info("warm start: Jacobian %d/%d, loss %.4g, %.1f s", len(self.losses), self.iterations,
+                  self.losses[-1], time.perf_counter() - self.start)
         return J.numpy()
 
 
@@ -150,7 +160,10 @@ def warm_start_rigid(module, data: dict, *, iterations: int = 25, max_samples: i
     variables = _variables(module)
     if not variables:
         return WarmStartResult((), n, 0, 0, 0, 0, "no trainable rigid-body variable")
-    problem = _RigidProblem(module, batch, variables)
+    n_x = sum(p.numel() for p in variables.values())
+    _log.info("warm start: Levenberg-Marquardt fit of %d rigid-body variables on %d samples "
+              "(at most %d Jacobian evaluations)", n_x, n, iterations)
+    problem = _RigidProblem(module, batch, variables, iterations)
     x0 = problem.x0()
     sol = least_squares(problem.fun, x0, jac=problem.jac, method="trf", tr_solver="exact", x_scale="jac",
                         ftol=1e-8, xtol=1e-10, gtol=1e-10, max_nfev=iterations)
@@ -159,5 +172,7 @@ def warm_start_rigid(module, data: dict, *, iterations: int = 25, max_samples: i
     if problem.jac_x is None or not np.array_equal(problem.jac_x, sol.x):
         r = problem.fun(sol.x)
         losses.append(float(r @ r))
+    _log.info("warm start: done in %.1f s, loss %.4g -> %.4g (%s)", time.perf_counter() - problem.start,
+              losses[0] if losses else float("nan"), losses[-1] if losses else float("nan"), sol.message)
     return WarmStartResult(tuple(losses), n, int(sol.x.size), int(sol.nfev), int(sol.njev), int(sol.status),
                            str(sol.message))

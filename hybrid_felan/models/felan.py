@@ -154,7 +154,7 @@ class _ChainNetworkSettings(Config):
     friction: bool = True
     diag_eps: float = 1e-4
     energy_loss: float = 0.0
-    total_mass_guess: float = 10.0
+    total_mass_guess: float | None = None
     seed: int = 0
     schur_form: str = "cholesky"
     init_scale: float = 0.1
@@ -167,7 +167,8 @@ class _ChainNetworkSettings(Config):
         need(isinstance(self.friction, bool), "friction", "a bool")
         need(is_number(self.diag_eps) and self.diag_eps > 0, "diag_eps", "a number > 0")
         need(is_number(self.energy_loss) and self.energy_loss >= 0, "energy_loss", "a number >= 0")
-        need(is_number(self.total_mass_guess) and self.total_mass_guess > 0, "total_mass_guess", "a number > 0 (kg)")
+        need(self.total_mass_guess is None or (is_number(self.total_mass_guess) and self.total_mass_guess > 0),
+             "total_mass_guess", "a number > 0 (kg) or None (the CAD total mass)")
         need(is_integer(self.seed), "seed", "an integer")
         need(self.schur_form in SCHUR_FORMS, "schur_form", f"one of {', '.join(SCHUR_FORMS)}")
         need(is_number(self.init_scale) and self.init_scale > 0, "init_scale", "a number > 0")
@@ -187,8 +188,9 @@ class FeLaNSettings(_ChainNetworkSettings):
         Added to the softplus diagonal of each ``L_k`` and to ``Σ``'s eigenvalues.
     energy_loss : float
         Weight of the energy residual (the DeLaN eq. 10 term; 0 by default).
-    total_mass_guess : float
-        kg; the initial total mass (modular: half to the base, half to the chains unless ``mass_init="cad"``).
+    total_mass_guess : float or None
+        kg; the initial total mass (modular: half to the base, half to the chains unless ``mass_init="cad"``);
+        None: the CAD model's total mass (the mean over the robots of a multi-robot fit).
     seed : int
         Initialisation seed (same seed, same weights).
     schur_form : {"cholesky", "inertia"}
@@ -644,7 +646,10 @@ class _FeLaNBase(TorchInverseDynamicsModel, InverseDynamicsModel):
                 raise unknown_name_error("chain", name, chains, ConfigError)
 
     def _build_module(self) -> FeLaNNetwork:
-        return FeLaNNetwork(self.layouts, self.settings, mass_init=self._mass_init_values())
+        settings = self.settings
+        if settings.total_mass_guess is None:  # the CAD mass: a 61-kg robot does not start at 10 kg
+            settings = settings.replace(total_mass_guess=float(np.mean([r.total_mass for r in self.robots])))
+        return FeLaNNetwork(self.layouts, settings, mass_init=self._mass_init_values())
 
     def _mass_init_values(self) -> dict | None:
         """``mass_init="cad"``: the given robots' own chain and base masses (chains shared by name take the

@@ -7,7 +7,13 @@ and a resume that continues bit-exactly as if the run had not been interrupted (
 
 ``loss_fn(module, batch) -> (loss, logs)`` receives a dict of tensors (the rows of one mini-batch) and returns
 the scalar loss tensor and a dict of floats to log; the logs are averaged over each epoch (weighted by the
-batch size) and shown on the progress bar.
+batch size) and shown on the progress bar (tqdm, on stderr).
+
+A Ctrl-C (SIGINT, in the main thread) during :func:`train` stops the run after the current batch: the
+checkpoint (when ``checkpoint_path`` is set) records the position inside the epoch, so a resume finishes that
+epoch with the same batches; the module gets the best weights so far and the history says
+``stopped_reason="interrupted"``. A second Ctrl-C raises ``KeyboardInterrupt`` at once. A ``KeyboardInterrupt``
+raised by the code itself (``loss_fn``, a backward hook) abandons the current batch and is handled the same way.
 """
 
 from __future__ import annotations
@@ -16,6 +22,9 @@ import contextlib
 import dataclasses
 import math
 import os
+import signal
+import sys
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,6 +41,7 @@ __all__ = [
     "TrainingHistory",
     "LossFn",
     "train",
+    "check_checkpoint",
     "dataset_tensors",
     "split_tensors_by_trajectory",
     "parameter_count",
@@ -76,7 +86,13 @@ class TrainingConfig(Config):
     optimizer : {"adam", "adamw"}
     lr_schedule : {"constant", "step", "exponential", "cosine"}
         ``step``: multiply by ``lr_gamma`` every ``lr_step`` epochs; ``exponential``: by ``lr_gamma`` each
-        epoch; ``cosine``: cosine annealing from ``lr`` to ``lr_min`` over ``epochs``.
+        epoch; ``cosine``: cosine annealing from ``lr`` to ``lr_min`` over the run, which ends at ``epochs``
+        or at the ``max_seconds`` budget, whichever comes first: the schedule's progress at an epoch is the
+        largest of the epoch fraction ``epoch / (epochs - 1)``, the time fraction ``(seconds elapsed in this
+        run + the previous epoch's duration) / max_seconds`` (the projected end of the epoch) and the
+        previous epoch's progress, so a time-capped run still ends near ``lr_min`` and the rate never rises
+        again (not after a resume with more epochs either). With ``max_seconds`` a cosine run depends on the
+        machine's speed; without it, it is exactly reproducible.
     lr_gamma, lr_step, lr_min : float, int, float
         Parameters of the schedule.
     patience : int or None
@@ -96,9 +112,10 @@ class TrainingConfig(Config):
     resume : bool
         Continue from ``checkpoint_path`` when it exists (bit-exact continuation on CPU).
     progress : bool
-        Show a tqdm bar with the losses.
+        Show a tqdm bar with the losses (on stderr), one step per epoch.
     max_seconds : float or None
-        Wall-time budget; checked after each epoch.
+        Wall-time budget in seconds of one call of :func:`train` (a resumed run gets a new budget); checked
+        after each epoch.
     grad_clip : float or None
         Clip the global gradient norm to this value.
     dtype : {"float64", "float32"}
@@ -182,7 +199,9 @@ class TrainingHistory:
     epochs_run : int
     wall_time : float
         Seconds spent in training epochs, summed over resumed runs.
-    stopped_reason : {"epochs", "patience", "max_seconds", "nothing_to_do"}
+    stopped_reason : {"epochs", "patience", "max_seconds", "interrupted", "nothing_to_do"}
+        ``"interrupted"``: a Ctrl-C (or ``KeyboardInterrupt``) stopped the run; its checkpoint, when
+        ``checkpoint_path`` is set, resumes it.
     resumed_from_epoch : int or None
         Number of epochs already done in the checkpoint this run resumed from.
     """
@@ -274,8 +293,15 @@ def _cast(data: Mapping[str, torch.Tensor], dt: torch.dtype) -> dict:
 
 
 # ---------------------------------------------------------------------------------------------- the loop
-def _lr_at(config: TrainingConfig, epoch: int) -> float:
-    """Learning rate of 0-based ``epoch`` (closed form, so a resumed run needs no scheduler state)."""
+def _lr_at(config: TrainingConfig, epoch: int, state: dict | None = None, elapsed: float = 0.0,
+           last_epoch: float = 0.0) -> float:
+    """Learning rate of 0-based ``epoch``.
+
+    The step and exponential schedules are closed forms of the epoch. The cosine schedule's progress
+    ``p = max(p_previous, epoch / (epochs - 1), (elapsed + last_epoch) / max_seconds)`` (clipped to 1) is kept
+    in ``state["lr_progress"]`` (saved with the checkpoint); ``elapsed`` is the seconds since this run started
+    and ``last_epoch`` the previous epoch's duration (s).
+    """
     c = config
     if c.lr_schedule == "constant":
         return c.lr
@@ -284,7 +310,14 @@ def _lr_at(config: TrainingConfig, epoch: int) -> float:
     if c.lr_schedule == "exponential":
         return c.lr * c.lr_gamma ** epoch
     span = max(c.epochs - 1, 1)  # cosine
-    return c.lr_min + 0.5 * (c.lr - c.lr_min) * (1.0 + math.cos(math.pi * min(epoch, span) / span))
+    p = min(epoch, span) / span
+    if state is not None:
+        p = max(p, state.get("lr_progress", 0.0))
+        if c.max_seconds is not None:
+            p = max(p, (elapsed + last_epoch) / c.max_seconds)
+        p = min(p, 1.0)
+        state["lr_progress"] = p
+    return c.lr_min + 0.5 * (c.lr - c.lr_min) * (1.0 + math.cos(math.pi * p))
 
 
 def _make_optimizer(module: torch.nn.Module, config: TrainingConfig) -> torch.optim.Optimizer:
@@ -340,10 +373,46 @@ def _atomic_save(obj, path: Path) -> None:
 def _check_resumable(saved: dict, config: TrainingConfig, path: Path) -> None:
     now = config.to_dict()
     diff = sorted(k for k in now if k not in _RESUMABLE_CHANGES and saved.get(k) != now[k])
-    if config.lr_schedule == "cosine" and saved.get("epochs") != config.epochs:
-        diff.append("epochs (the cosine schedule spans the epochs)")
     if diff:
-        raise ConfigError(f"checkpoint {path} was written with different training settings: {', '.join(diff)}")
+        changes = ", ".join(f"{k} {saved.get(k)!r} -> {now[k]!r}" for k in diff)
+        raise ConfigError(f"checkpoint {path} was written with different training settings ({changes}); a "
+                          "resume may change only epochs and max_seconds")
+
+
+def _read_checkpoint(path: Path) -> dict:
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # noqa: BLE001 - any unreadable file is the user's problem to see
+        raise ConfigError(f"cannot read checkpoint {path}: {err}") from err
+    if not isinstance(ckpt, dict) or ckpt.get("version") != _CHECKPOINT_VERSION:
+        version = ckpt.get("version") if isinstance(ckpt, dict) else None
+        raise ConfigError(f"checkpoint {path} has version {version!r}, expected {_CHECKPOINT_VERSION}")
+    return ckpt
+
+
+def check_checkpoint(path, config: TrainingConfig) -> int:
+    """Check, before any work, that ``config`` can resume the checkpoint at ``path``; its completed epochs.
+
+    Parameters
+    ----------
+    path : path
+        The checkpoint file :func:`train` writes.
+    config : TrainingConfig
+        The settings of the run that would resume (only ``epochs``, ``max_seconds`` and the bookkeeping
+        fields ``progress``, ``checkpoint_every``, ``checkpoint_path``, ``resume`` may differ).
+
+    Raises
+    ------
+    ConfigError
+        No such file, an unreadable checkpoint or one written with other training settings.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"nothing to resume: no checkpoint {path} (a run writes it when it ends, is "
+                          "interrupted, or every checkpoint_every epochs)")
+    ckpt = _read_checkpoint(path)
+    _check_resumable(ckpt["config"], config, path)
+    return int(ckpt["state"]["epoch"])
 
 
 def train(
@@ -368,6 +437,8 @@ def train(
     Returns
     -------
     TrainingHistory
+        ``stopped_reason="interrupted"`` after a Ctrl-C (see the module docstring): the checkpoint, when
+        ``checkpoint_path`` is set, holds the position inside the epoch and the module the best weights so far.
 
     Raises
     ------
@@ -402,21 +473,38 @@ def train(
         stopped = "patience"
     bar = _progress_bar(config, state)
     run_start = time.perf_counter()
+    last_epoch = 0.0
     module.train()
     try:
-        with _deterministic():
+        with _deterministic(), _InterruptRequest() as interrupt:
             while state["epoch"] < config.epochs and stopped in ("epochs", "nothing_to_do"):
                 t0 = time.perf_counter()
                 epoch = state["epoch"]
-                lr = _lr_at(config, epoch)
-                mean_loss, logs = _train_epoch(module, loss_fn, optimizer, train_data, gen, config, epoch, lr)
+                partial = state.pop("partial", None)  # an epoch an interruption left unfinished
+                lr = partial["lr"] if partial is not None else _lr_at(config, epoch, state, t0 - run_start,
+                                                                       last_epoch)
+                mean_loss, logs, position = _train_epoch(module, loss_fn, optimizer, train_data, gen, config,
+                                                         epoch, lr, interrupt, partial)
+                if position["next"] < position["n"]:  # interrupted inside the epoch
+                    state["partial"] = position
+                    state["wall_time"] += time.perf_counter() - t0
+                    stopped = "interrupted"
+                    break
+                try:
+                    _validate(module, loss_fn, val_data, config, state, epoch, logs)
+                except KeyboardInterrupt:  # trained through, not scored: a resume scores it
+                    state["partial"] = position
+                    state["wall_time"] += time.perf_counter() - t0
+                    stopped = "interrupted"
+                    break
                 state["train_loss"].append(mean_loss)
                 state["lr"].append(lr)
-                _validate(module, loss_fn, val_data, config, state, epoch, logs)
                 state["logs"].append(logs)
                 state["epoch"] = epoch + 1
-                state["wall_time"] += time.perf_counter() - t0
-                stopped = _stop_reason(config, state, val_data is not None, run_start)
+                last_epoch = time.perf_counter() - t0
+                state["wall_time"] += last_epoch
+                stopped = "interrupted" if interrupt.requested else _stop_reason(config, state,
+                                                                                  val_data is not None, run_start)
                 if config.checkpoint_every and state["epoch"] % config.checkpoint_every == 0:
                     checkpoint()
                 _advance_bar(bar, state, val_data is not None)
@@ -429,6 +517,30 @@ def train(
     if val_data is not None and state["best_state"] is not None:
         module.load_state_dict(state["best_state"])
     return _history(state, val_data is not None, stopped, resumed_from)
+
+
+class _InterruptRequest:
+    """While active in the main thread, the first SIGINT (Ctrl-C) only sets ``requested`` (the loop stops after
+    the current batch); a second one raises ``KeyboardInterrupt`` as usual. Elsewhere, or when the program has
+    its own SIGINT handler, nothing changes."""
+
+    def __enter__(self):
+        self.requested = False
+        self._previous = None
+        if (threading.current_thread() is threading.main_thread()
+                and signal.getsignal(signal.SIGINT) is signal.default_int_handler):
+            self._previous = signal.signal(signal.SIGINT, self._handle)
+        return self
+
+    def _handle(self, signum, frame):
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+
+    def __exit__(self, *exc) -> bool:
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
+        return False
 
 
 def _prepare_data(train_data, val_data, config: TrainingConfig, dt: torch.dtype) -> tuple[dict, dict | None]:
@@ -449,12 +561,7 @@ def _resume(ckpt_path: Path | None, config: TrainingConfig, module, optimizer, g
              "best_epoch": -1, "best_state": None, "bad_epochs": 0, "wall_time": 0.0}
     if not (config.resume and ckpt_path is not None and ckpt_path.exists()):
         return state, None
-    try:
-        ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=True)
-    except Exception as err:  # noqa: BLE001 - any unreadable file is the user's problem to see
-        raise ConfigError(f"cannot read checkpoint {ckpt_path}: {err}") from err
-    if ckpt.get("version") != _CHECKPOINT_VERSION:
-        raise ConfigError(f"checkpoint {ckpt_path} has version {ckpt.get('version')!r}, expected {_CHECKPOINT_VERSION}")
+    ckpt = _read_checkpoint(ckpt_path)
     _check_resumable(ckpt["config"], config, ckpt_path)
     module.load_state_dict(ckpt["module"])
     optimizer.load_state_dict(ckpt["optimizer"])
@@ -464,29 +571,44 @@ def _resume(ckpt_path: Path | None, config: TrainingConfig, module, optimizer, g
 
 
 def _train_epoch(module, loss_fn, optimizer, train_data: dict, gen, config: TrainingConfig, epoch: int,
-                 lr: float) -> tuple[float, dict]:
-    """One pass over the (shuffled) training rows; the sample-weighted mean loss and logs of the epoch."""
+                 lr: float, interrupt: _InterruptRequest, partial: dict | None) -> tuple[float, dict, dict]:
+    """One pass over the (shuffled) training rows, or the rest of the interrupted one in ``partial``.
+
+    Returns the sample-weighted mean loss and logs of the epoch and its position (``order``, ``next`` row,
+    ``n`` rows, running ``total`` and ``logs``, ``lr``): ``next < n`` when an interruption stopped it.
+    """
     n_train = _n_rows(train_data, "training")
     for group in optimizer.param_groups:
         group["lr"] = lr
-    order = torch.randperm(n_train, generator=gen) if config.shuffle else torch.arange(n_train)
-    total, logs = 0.0, {}
-    for start in range(0, n_train, config.batch_size):
+    if partial is not None:
+        order, start = partial["order"], int(partial["next"])
+        total, logs = float(partial["total"]), dict(partial["logs"])
+    else:
+        order = torch.randperm(n_train, generator=gen) if config.shuffle else torch.arange(n_train)
+        start, total, logs = 0, 0.0, {}
+    while start < n_train and not interrupt.requested:
         idx = order[start:start + config.batch_size]
-        batch = {k: x[idx] for k, x in train_data.items()}
-        optimizer.zero_grad(set_to_none=True)
-        loss, batch_logs = loss_fn(module, batch)
-        if not torch.isfinite(loss):
-            raise FloatingPointError(f"training loss became {float(loss)} in epoch {epoch}")
-        loss.backward()
-        if config.grad_clip is not None:
-            torch.nn.utils.clip_grad_norm_(module.parameters(), config.grad_clip, foreach=False)
-        optimizer.step()
+        try:
+            batch = {k: x[idx] for k, x in train_data.items()}
+            optimizer.zero_grad(set_to_none=True)
+            loss, batch_logs = loss_fn(module, batch)
+            if not torch.isfinite(loss):
+                raise FloatingPointError(f"training loss became {float(loss)} in epoch {epoch}")
+            loss.backward()
+            if config.grad_clip is not None:
+                torch.nn.utils.clip_grad_norm_(module.parameters(), config.grad_clip, foreach=False)
+            optimizer.step()
+        except KeyboardInterrupt:  # this batch is abandoned; a resume starts with it
+            optimizer.zero_grad(set_to_none=True)
+            interrupt.requested = True
+            break
         w = int(idx.numel())
         total += float(loss.detach()) * w
         for k, v in batch_logs.items():
             logs[k] = logs.get(k, 0.0) + float(v) * w
-    return total / n_train, {k: v / n_train for k, v in logs.items()}
+        start += w
+    position = {"order": order, "next": start, "n": n_train, "total": total, "logs": logs, "lr": lr}
+    return total / n_train, {k: v / n_train for k, v in logs.items()}, position
 
 
 def _validate(module, loss_fn, val_data: dict | None, config: TrainingConfig, state: dict, epoch: int,
@@ -518,7 +640,8 @@ def _progress_bar(config: TrainingConfig, state: dict):
         return None
     from tqdm.auto import tqdm
 
-    return tqdm(total=config.epochs, initial=state["epoch"], desc="train", unit="epoch", leave=False)
+    return tqdm(total=config.epochs, initial=state["epoch"], desc="train", unit="epoch", file=sys.stderr,
+                dynamic_ncols=True)
 
 
 def _advance_bar(bar, state: dict, has_val: bool) -> None:
@@ -542,6 +665,6 @@ def _history(state: dict, has_val: bool, stopped: str, resumed_from: int | None)
         best_val_loss=None if not has_val or state["best_epoch"] < 0 else float(state["best_val"]),
         epochs_run=int(state["epoch"]),
         wall_time=float(state["wall_time"]),
-        stopped_reason="nothing_to_do" if state["epoch"] == 0 else stopped,
+        stopped_reason="nothing_to_do" if state["epoch"] == 0 and stopped != "interrupted" else stopped,
         resumed_from_epoch=resumed_from,
     )

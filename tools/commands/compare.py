@@ -13,8 +13,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--floating-base", action="store_true", help="with a URDF path: add a free flyer")
     parser.add_argument("--calibration", required=True, help="result JSON of hybrid-felan calibrate")
     parser.add_argument("--true", dest="truth", default=None,
-                        help='the truth: a simulated data set (.npz, its true robot is rebuilt) or a JSON '
-                             '{"parameters": (n_bodies, 10)}')
+                        help='the truth: a simulated data set (.npz, its true robot is rebuilt), a JSON '
+                             '{"parameters": (n_bodies, 10)} or a JSON true-robot spec; without it errors are '
+                             'against CAD')
     parser.add_argument("--model", default=None,
                         help="learned model FAMILY:DIR or DIR (a saved model, or the output folder of train)")
     parser.add_argument("--out", required=True, help="output folder (a new or empty one, or any with --force)")
@@ -24,6 +25,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from hybrid_felan.calibration import CalibrationResult, compare, load_learned_model, load_truth
+    from hybrid_felan.calibration.report import source_label
     from hybrid_felan.io import check_output, staged_folder
     from hybrid_felan.tools.commands.evaluate import model_files
     from hybrid_felan.tools.commands.info import load_robot
@@ -38,10 +40,22 @@ def run(args: argparse.Namespace) -> int:
     report = compare(robot, result, truth=truth, learned=learned)
     with staged_folder(out) as staged:  # the four files or none
         report.write(staged)
+    ref = report.chains[0].error_reference if report.chains else "cad"
+    print(f"chain masses [kg], errors vs {ref} [%]:")
     for row in report.chains:
-        parts = [f"{row.chain:<6}"] + [f"{k} {row.value(k).mass:.4f} kg" for k in report.columns
-                                        if row.value(k) is not None]
-        print("  ".join(parts) + f"  [{row.mass_source}]")
+        parts = [f"{row.chain:<6}"]
+        for k in report.columns:
+            v = row.value(k)
+            if v is None:
+                parts.append(f"{k} n/a")
+                continue
+            text = f"{k} {v.mass:.4f}"
+            if k == "identified" and row.mass_std is not None:
+                text += f" ± {row.mass_std:.2g}"
+            if k != ref and row.value(ref).mass:
+                text += f" ({100 * (v.mass - row.value(ref).mass) / abs(row.value(ref).mass):+.3g} %)"
+            parts.append(text)
+        print("  ".join(parts) + f"  [{source_label(row.mass_source)}]")
     print(f"wrote {args.out}/comparison.md, comparison.json, bodies.png, chains.png")
     return 0
 

@@ -13,15 +13,32 @@ relative paths are relative to the config file)::
 
 A robot is a catalogue name or a ``RobotSource`` (``hybrid_felan.robots.source``). Several robots (a list)
 make a multi-robot fit (the modular FeLaN's combined data): the training files are then grouped into a
-``DatasetCollection``. The output folder receives ``config.json`` (the resolved config), the model
-(``model/``, readable by ``hybrid_felan.models.load``), ``history.json`` (the training history) and
-``train.json`` (a summary).
+``DatasetCollection``. Every ``training`` key is optional (missing ones take the ``TrainingConfig``
+defaults; unknown ones are errors). The output folder receives ``config.json`` (the resolved config), the
+model (``model/``, readable by ``hybrid_felan.models.load``), ``history.json`` (the training history),
+``train.json`` (a summary) and, for a family that trains, the checkpoint (``checkpoint.pt`` unless
+``training.checkpoint_path`` names another file).
+
+The command talks to its user on stderr: a progress bar per epoch with the training and validation losses
+(``--no-progress``, or ``"progress": false`` in the config, turns it off) and the hybrid's warm-start lines.
+
+* ``--resume`` continues the run from its checkpoint (the config may change only ``epochs`` and
+  ``max_seconds``; an error when there is no checkpoint or other settings changed). It writes into the
+  run's own output folder without ``--force``.
+* Ctrl-C stops after the current batch, writes the checkpoint and the best model so far into the output
+  folder, prints one line saying how to resume and exits with 130.
+* After training, the mean over joints of the nMSE on the validation files (the training files without
+  them) is checked: at 1 or more the model predicts worse than the mean torque; a warning on stderr and
+  ``"worse_than_mean": true`` in ``train.json``; with ``--strict`` the exit code is 2.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import logging
+import shlex
+import sys
 import time
 from pathlib import Path
 
@@ -38,9 +55,15 @@ MODEL_KEYS = ("family", "settings")
 DATA_KEYS = ("train", "val")
 #: settings fields that hold paths (resolved against the config file's folder)
 PATH_SETTINGS = ("chains_from",)
+#: the checkpoint in the output folder when the config names none
+CHECKPOINT_FILE = "checkpoint.pt"
+#: exit code of a run stopped by Ctrl-C (128 + SIGINT, the shell's convention)
+EXIT_INTERRUPTED = 130
+#: the logger whose INFO lines (the hybrid's warm start) the command shows while it shows progress
+WARM_START_LOGGER = "hybrid_felan.models._hybrid_warm_start"
 
 __all__ = ["HELP", "add_arguments", "run", "load_config", "load_data", "build_model", "check_outputs", "template",
-           "CONFIG_KEYS"]
+           "run_training", "fit_score", "CONFIG_KEYS", "CHECKPOINT_FILE", "EXIT_INTERRUPTED"]
 
 
 # ---------------------------------------------------------------------------------------------- config
@@ -145,6 +168,20 @@ def load_data(files: list[str], robots: list):
     return DatasetCollection(tuple(parts))
 
 
+def run_training(cfg: dict, *, progress: bool | None = None, resume: bool = False) -> dict | None:
+    """The ``training`` dict this invocation runs with: the config's, with the checkpoint in the output folder
+    when it names none, ``progress`` set unless None, and ``resume``; None for a family that does not train."""
+    if cfg["training"] is None:
+        return None
+    training = dict(cfg["training"])
+    if training.get("checkpoint_path") is None:
+        training["checkpoint_path"] = str(Path(cfg["output"]) / CHECKPOINT_FILE)
+    if progress is not None:
+        training["progress"] = progress
+    training["resume"] = bool(resume)
+    return training
+
+
 def build_model(cfg: dict):
     """The configured model (not fitted) and its robots, from a config returned by :func:`load_config`."""
     from hybrid_felan.models import build_robot, model_family
@@ -196,6 +233,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--force", action="store_true",
                         help="write into an existing output folder (replacing the files this command writes) and "
                              "over an existing checkpoint of a run that does not resume")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue the run from its checkpoint (the output folder's checkpoint.pt or "
+                             "'training.checkpoint_path'); the config may change only epochs and max_seconds")
+    parser.add_argument("--no-progress", dest="progress", action="store_false",
+                        help="no progress bar and no warm-start lines on stderr")
+    parser.add_argument("--strict", action="store_true",
+                        help="exit with 2 when the trained model predicts worse than the mean (mean nMSE >= 1)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -203,25 +247,117 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(template(args.template), indent=2))
         return 0
     cfg = load_config(args.config)
-    out = check_outputs(cfg, args.config, force=args.force)
-    model, robots = build_model(cfg)
+    raw_training = read_json(args.config, "config file", expect=dict).get("training") or {}
+    # the command line shows progress unless told not to (--no-progress, or "progress": false in the file)
+    progress = bool(args.progress and raw_training.get("progress", True))
+    training = run_training(cfg, progress=progress, resume=args.resume)
+    if args.resume:
+        if training is None:
+            raise ConfigError(f"--resume: model family {cfg['model']['family']!r} does not train, there is "
+                              "nothing to resume")
+        from hybrid_felan.models.training import TrainingConfig, check_checkpoint
+
+        done = check_checkpoint(training["checkpoint_path"], TrainingConfig.from_dict(training))
+        _check_same_run(cfg)
+        if progress:
+            print(f"resuming from {training['checkpoint_path']} after {done} epochs", file=sys.stderr)
+    out = check_outputs(cfg, args.config, force=args.force or args.resume)
+    model, robots = build_model(dict(cfg, training=training))
     train_data = load_data(cfg["data"]["train"], robots)
     val_data = None if cfg["data"]["val"] is None else load_data(cfg["data"]["val"], robots)
     t0 = time.perf_counter()
-    model.fit(train_data, val_data=val_data)
+    try:
+        with _warm_start_lines(progress):
+            model.fit(train_data, val_data=val_data)
+    except KeyboardInterrupt:  # before the training loop (which stops cleanly by itself): nothing to keep
+        print(f"hybrid-felan train: interrupted before training began; nothing written to {out}", file=sys.stderr)
+        return EXIT_INTERRUPTED
     wall = time.perf_counter() - t0
     history = getattr(model, "history_", None)
+    interrupted = getattr(history, "stopped_reason", None) == "interrupted"
     from hybrid_felan.models.metrics import model_parameter_count
 
+    score_on = "val" if val_data is not None else "train"
+    nmse = fit_score(model, val_data if val_data is not None else train_data)
+    worse = bool(nmse is not None and nmse >= 1.0)
     summary = {"family": cfg["model"]["family"], "n_train": len(train_data), "wall_time_s": wall,
                "model_path": str(out / "model"), "parameter_count": model_parameter_count(model),
                "stopped_reason": getattr(history, "stopped_reason", None),
-               "best_epoch": getattr(history, "best_epoch", None)}
+               "best_epoch": getattr(history, "best_epoch", None),
+               "epochs_run": getattr(history, "epochs_run", None),
+               "checkpoint": None if training is None else training["checkpoint_path"],
+               f"nmse_mean_{score_on}": nmse, "worse_than_mean": worse}
+    if training is not None:  # the model file keeps the config's training, not this invocation's
+        from hybrid_felan.models.training import TrainingConfig
+
+        model.training = TrainingConfig.from_dict(cfg["training"])
     with staged_folder(out, last=("train.json",)) as staged:  # every file or none (a checkpoint is apart)
         atomic_write_text(staged / "config.json", json.dumps(cfg, indent=2))
         model.save(staged / "model")
         if history is not None:
             atomic_write_text(staged / "history.json", json.dumps(to_jsonable(history.to_dict()), indent=2))
         atomic_write_text(staged / "train.json", json.dumps(summary, indent=2))
+    if interrupted:
+        resume = f"hybrid-felan train --config {shlex.quote(str(args.config))} --resume"
+        print(f"hybrid-felan train: interrupted after {history.epochs_run} epochs; checkpoint "
+              f"{training['checkpoint_path']} and the best model so far saved in {out}; resume with: {resume}",
+              file=sys.stderr)
+        return EXIT_INTERRUPTED
     print(f"trained {cfg['model']['family']} on {len(train_data)} samples in {wall:.1f} s -> {out}")
+    if worse:
+        print(f"hybrid-felan train: WARNING: the model predicts worse than the mean torque: mean nMSE {nmse:.3g} "
+              f">= 1 on the {'validation' if score_on == 'val' else 'training'} data (train longer, lower lr, or "
+              f"check the data); train.json says worse_than_mean", file=sys.stderr)
+        if args.strict:
+            return 2
     return 0
+
+
+def _check_same_run(cfg: dict) -> None:
+    """A resume continues the run of its output folder: the same model, robots and data files."""
+    previous = Path(cfg["output"]) / "config.json"
+    if not previous.is_file():
+        return
+    before = read_json(previous, "config of the run to resume", expect=dict)
+    changed = [k for k in ("model", "robot", "data") if json.loads(json.dumps(cfg[k])) != before.get(k)]
+    if changed:
+        raise ConfigError(f"--resume: the run in {cfg['output']} was trained with another {' / '.join(changed)} "
+                          f"(see {previous}); resume with its config or start a new run")
+
+
+def fit_score(model, data) -> float | None:
+    """Mean over joints (actuated rows) of the nMSE of ``model`` on ``data`` (a TrajectoryDataset or a
+    DatasetCollection: the mean over its data sets); None when it is not finite (e.g. constant targets)."""
+    import math
+
+    from hybrid_felan.models.metrics import evaluate_model
+
+    parts = getattr(data, "parts", None) or (data,)
+    scores = [evaluate_model(model, part).nmse_mean for part in parts]
+    score = float(sum(scores) / len(scores))
+    return score if math.isfinite(score) else None
+
+
+class _warm_start_lines:
+    """Show the warm start's INFO lines on stderr while the command shows progress."""
+
+    def __init__(self, on: bool):
+        self.on = on
+        self.handler = None
+
+    def __enter__(self):
+        if self.on:
+            log = logging.getLogger(WARM_START_LOGGER)
+            self.handler = logging.StreamHandler(sys.stderr)
+            self.handler.setFormatter(logging.Formatter("%(message)s"))
+            self.level = log.level
+            log.addHandler(self.handler)
+            log.setLevel(logging.INFO)
+        return self
+
+    def __exit__(self, *exc) -> bool:
+        if self.handler is not None:
+            log = logging.getLogger(WARM_START_LOGGER)
+            log.removeHandler(self.handler)
+            log.setLevel(self.level)
+        return False
