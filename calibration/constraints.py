@@ -50,19 +50,24 @@ def pseudo_inertia_basis() -> np.ndarray:
     return pseudo_inertia(np.eye(N_INERTIAL))
 
 
-def body_constraints(label: str, box: Box | None, *, mass_min: float = 0.0) -> list[LinearConstraint]:
-    """Linear constraints ``c·π ≤ d`` of one body (mass, CoM in box, mass inside box).
+def body_constraints(label: str, box: Box | None, *, mass_min: float = 0.0,
+                     mass_max: float | None = None) -> list[LinearConstraint]:
+    """Linear constraints ``c·π ≤ d`` of one body (mass bounds, CoM in box, mass inside box).
 
     Parameters
     ----------
     label : str
         Prefix of the constraint names (the body name).
     box : Box or None
-        Without a box only the mass bound is returned.
+        Without a box only the mass bounds are returned.
     mass_min : float, kg
+    mass_max : float, optional, kg
+        Upper mass bound (row ``label:mass<=…``); none by default.
     """
     e = np.eye(N_INERTIAL)
     out = [LinearConstraint(f"{label}:mass>={mass_min:g}", -e[0], -mass_min)]
+    if mass_max is not None:
+        out.append(LinearConstraint(f"{label}:mass<={mass_max:g}", e[0].copy(), float(mass_max)))
     if box is None:
         return out
     lo, hi = np.asarray(box.lower), np.asarray(box.upper)

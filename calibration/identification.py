@@ -23,14 +23,17 @@ from hybrid_felan.conventions import (
 from hybrid_felan.errors import ConfigError
 from hybrid_felan.robots import RobotModel
 
-from .constraints import BodyCheck, Box, ConsistencyReport, body_constraints, check_parameters, collision_boxes
+from .constraints import (
+    BodyCheck, Box, ConsistencyReport, LinearConstraint, body_constraints, check_parameters, collision_boxes,
+)
 from .identifiability import Identifiability, IdentifiabilityReport, QuantityFlag, analyse, flag_quantity
 from .regressor import (
     FreeSpec, ParameterLayout, StackedRegressor, build_regressor, payload_attachment, payload_map, predict_torque,
 )
-from .solver import Block, Certificate, ConsistentLeastSquares, SolverSettings
+from .solver import Block, Certificate, ConsistentLeastSquares, IdentificationError, SolverSettings
 
-__all__ = ["CalibrationResult", "identify", "DEFAULT_PAYLOAD_BOX", "RESULT_FORMAT", "InconsistentPriorWarning"]
+__all__ = ["CalibrationResult", "identify", "DEFAULT_PAYLOAD_BOX", "DEFAULT_MASS_BOUNDS", "RESULT_FORMAT",
+           "InconsistentPriorWarning", "AT_BOUND_NOTE"]
 
 
 class InconsistentPriorWarning(UserWarning):
@@ -41,6 +44,12 @@ class InconsistentPriorWarning(UserWarning):
 RESULT_FORMAT = "hybrid_felan.calibration/1"
 DEFAULT_PAYLOAD_BOX = Box((-0.25, -0.25, -0.25), (0.25, 0.25, 0.25))
 """m, in the payload frame: where an unknown payload's mass may lie unless a box is given."""
+DEFAULT_MASS_BOUNDS = (0.5, 2.0)
+"""Each freed body's mass between these fractions of its CAD mass unless told otherwise: a CAD mass off by
+more than a factor of two is not a plausible manufacturing error, and on the real Panda the data alone moved
+link masses by factors up to 15 (``tools/benchmarks/calibration_panda_real.py``)."""
+AT_BOUND_NOTE = "at bound: the data do not pin it"
+_AT_BOUND_RTOL = 1e-3  # within 0.1 % of a bound: the bound, not the data, set it
 
 
 @dataclass(frozen=True, eq=False)
@@ -75,6 +84,14 @@ class CalibrationResult:
     payload_placement : (4, 4) or None, payload frame in its parent joint frame
     payload_body : int or None, row of the payload's parent body
     n_samples : int
+    cad_masses : (n_bodies,) tuple, kg
+        The CAD model's body masses (the reference of ``mass_bounds``).
+    mass_limits : dict label -> (lower, upper), kg
+        Mass bounds applied to each freed body (``upper`` None when unbounded above).
+    mass_bounds : (lo, hi) or None
+        The fractions of the CAD mass that gave ``mass_limits`` (None: only ``mass_min``).
+    total_mass_limits : (lower, upper) or None, kg
+        The known total mass (bodies plus payload) and its tolerance, when given.
     cad : RobotModel or None
         The CAD model the parameters apply to (needed by the Dynamics methods; not saved).
     """
@@ -101,6 +118,10 @@ class CalibrationResult:
     payload_placement: np.ndarray | None = None
     payload_body: int | None = None
     n_samples: int = 0
+    cad_masses: tuple = ()
+    mass_limits: dict = field(default_factory=dict)
+    mass_bounds: tuple | None = None
+    total_mass_limits: tuple | None = None
     cad: RobotModel | None = field(default=None, repr=False)
 
     def __post_init__(self):
@@ -198,6 +219,46 @@ class CalibrationResult:
         """Composite inertia per chain of the calibrated robot (``RobotModel.chain_inertia``)."""
         return self._robot().chain_inertia(q)
 
+    def mass_table(self) -> dict:
+        """Identified masses beside CAD's, and which ones sit at a bound.
+
+        Returns
+        -------
+        dict
+            ``bodies``: one entry per body (``body``, ``free``, ``mass`` and ``cad_mass`` in kg, ``ratio`` to CAD,
+            ``lower`` / ``upper`` bounds in kg or None, ``at_bound`` "lower" / "upper" / None, ``note``);
+            ``payload``: mass (kg) or None; ``total``: identified and CAD total (kg, payload included in the
+            identified one), their ratio, the total-mass limits and whether it sits at one;
+            ``bounds``: the fractions of CAD (or None).
+        """
+        masses = self.parameters[:, 0]
+        cad = np.asarray(self.cad_masses, dtype=float) if len(self.cad_masses) else np.full(masses.shape, np.nan)
+        bodies = []
+        for k, name in enumerate(self.layout.body_names):
+            lo, hi = self.mass_limits.get(name, (None, None))
+            at = _at_bound(float(masses[k]), lo, hi) if name in self.free.bodies else None
+            bodies.append({
+                "body": name, "free": name in self.free.bodies, "mass": float(masses[k]), "cad_mass": float(cad[k]),
+                "ratio": float(masses[k] / cad[k]) if cad[k] > 0 else None, "lower": lo, "upper": hi,
+                "at_bound": at, "note": AT_BOUND_NOTE if at else None,
+            })
+        payload = None if self.payload is None else float(self.payload[0])
+        total = float(masses.sum()) + (payload or 0.0)
+        cad_total = float(cad.sum())
+        t_lo, t_hi = self.total_mass_limits or (None, None)
+        at_total = _at_bound(total, t_lo, t_hi) if self.total_mass_limits and t_lo != t_hi else None
+        return {
+            "bounds": None if self.mass_bounds is None else list(self.mass_bounds),
+            "bodies": bodies, "payload": payload,
+            "total": {"mass": total, "cad_mass": cad_total, "ratio": total / cad_total if cad_total > 0 else None,
+                      "lower": t_lo, "upper": t_hi, "at_bound": at_total, "note": AT_BOUND_NOTE if at_total else None},
+        }
+
+    @property
+    def bodies_at_bound(self) -> tuple[str, ...]:
+        """Freed bodies whose mass sits at one of its bounds (the data do not pin it)."""
+        return tuple(b["body"] for b in self.mass_table()["bodies"] if b["at_bound"])
+
     # ------------------------------------------------------------------ persistence
     def to_dict(self) -> dict:
         lay = self.layout
@@ -229,6 +290,10 @@ class CalibrationResult:
             "boxes": {k: {"lower": list(b.lower), "upper": list(b.upper)} for k, b in self.boxes.items()},
             "fit_rmse": self.fit_rmse.tolist(), "timings": dict(self.timings),
             "settings": self.settings.to_dict(), "n_samples": self.n_samples,
+            "cad_masses": list(self.cad_masses),
+            "mass_limits": {k: list(v) for k, v in self.mass_limits.items()},
+            "total_mass_limits": None if self.total_mass_limits is None else list(self.total_mass_limits),
+            "masses": self.mass_table(),
         }
 
     def save(self, path) -> Path:
@@ -275,6 +340,10 @@ class CalibrationResult:
             target_source=str(target.get("source", "")),
             payload_placement=None if payload is None else np.array(payload["placement"]),
             payload_body=None if payload is None else int(payload["parent_body"]), n_samples=d["n_samples"],
+            cad_masses=tuple(float(m) for m in d.get("cad_masses", ())),
+            mass_limits={k: tuple(v) for k, v in d.get("mass_limits", {}).items()},
+            mass_bounds=None if d.get("masses", {}).get("bounds") is None else tuple(d["masses"]["bounds"]),
+            total_mass_limits=None if d.get("total_mass_limits") is None else tuple(d["total_mass_limits"]),
             cad=robot,
         )
 
@@ -318,6 +387,14 @@ def _consistency_from_dict(d: dict) -> ConsistencyReport:
     ))
 
 
+def _at_bound(value: float, lo, hi) -> str | None:
+    """"lower" / "upper" when ``value`` sits at that bound (relative tolerance ``_AT_BOUND_RTOL``)."""
+    for side, b in (("lower", lo), ("upper", hi)):
+        if b is not None and abs(value - b) <= _AT_BOUND_RTOL * max(abs(b), 1e-6):
+            return side
+    return None
+
+
 def _mass_com_inertia(pi: np.ndarray) -> dict:
     if pi[0] <= 0:
         return {"mass": float(pi[0]), "com": None, "inertia_com": None}
@@ -334,9 +411,9 @@ def _solid_box(mass: float, box: Box, shrink: float = 0.5) -> np.ndarray:
     return parameters_from_mass_com_inertia(mass, c, inertia)
 
 
-def _centre(prior_pi: np.ndarray, constraints, box: Box | None) -> np.ndarray:
+def _centre(prior_pi: np.ndarray, constraints, box: Box | None, mass_range=(0.0, None)) -> np.ndarray:
     """A strictly consistent starting point for a block: the prior if it is strictly feasible, else a solid box
-    (or ball) of the prior's mass."""
+    (or ball) of the prior's mass moved strictly inside ``mass_range`` (kg; upper None: unbounded)."""
     j = pseudo_inertia(prior_pi)
     w = np.linalg.eigvalsh(j)
     scale = max(np.abs(w).max(), 1e-12)
@@ -344,6 +421,10 @@ def _centre(prior_pi: np.ndarray, constraints, box: Box | None) -> np.ndarray:
     if strictly:
         return prior_pi.copy()
     mass = float(prior_pi[0]) if prior_pi[0] > 1e-6 else 0.1
+    lo, hi = mass_range
+    if hi is not None:
+        inset = 0.01 * (hi - lo)
+        mass = min(max(mass, lo + inset), hi - inset)
     if box is not None:
         return _solid_box(mass, box)
     com = prior_pi[1:4] / prior_pi[0] if prior_pi[0] > 1e-6 else np.zeros(3)
@@ -376,6 +457,8 @@ def identify(
     payload_box: Box | None = None,
     box_margin: float = 0.0,
     total_mass: float | None = None,
+    total_mass_tolerance: float = 0.0,
+    mass_bounds: tuple[float, float] | None = DEFAULT_MASS_BOUNDS,
     mass_min: float = 1e-6,
     settings: SolverSettings | None = None,
     rtol: float = 1e-7,
@@ -405,7 +488,14 @@ def identify(
     box_margin : float, m
         Collision boxes grown by this.
     total_mass : float, optional, kg
-        Known total mass (bodies plus payload), an equality constraint.
+        Known total mass (bodies plus payload, e.g. from a datasheet or a weighing).
+    total_mass_tolerance : float
+        Relative tolerance of ``total_mass``: 0 makes it an equality, ``t`` the bounds ``M·(1 ± t)``.
+    mass_bounds : (lo, hi) or None
+        Each freed body's mass within ``[lo, hi]`` times its CAD mass (``robot``'s, also with a ``prior``);
+        bodies with no CAD mass only get ``mass_min``; the payload is not bounded. Default
+        ``DEFAULT_MASS_BOUNDS``; None: only ``mass_min``. A body that ends at a bound is flagged in
+        :meth:`CalibrationResult.mass_table` (the data do not pin it).
     mass_min : float, kg
     settings : SolverSettings
     rtol, ntol : identifiability tolerances (see ``identifiability.analyse``).
@@ -415,11 +505,17 @@ def identify(
     DatasetError
         Data of another robot, too few samples, non-finite values, or free bodies that no known row touches.
     ConfigError
-        Bad free spec, prior or weights.
+        Bad free spec, prior, weights, mass bounds or total-mass tolerance.
     IdentificationError
-        Infeasible constraints or a proxsuite failure.
+        Infeasible constraints (mass bounds that cannot meet the total mass are reported before any QP) or a
+        proxsuite failure.
     """
     settings = settings or SolverSettings()
+    mass_bounds = _check_mass_bounds(mass_bounds)
+    if not (np.isfinite(total_mass_tolerance) and 0.0 <= total_mass_tolerance < 1.0):
+        raise ConfigError(f"total_mass_tolerance must be in [0, 1), got {total_mass_tolerance!r}")
+    if total_mass is not None and not (np.isfinite(total_mass) and total_mass > 0):
+        raise ConfigError(f"total_mass must be a positive mass in kg, got {total_mass!r}")
     clock = _Clock()
     data.check_robot(robot)
     layout = ParameterLayout(robot.name, robot.body_names, robot.joint_names, free.payload)
@@ -432,11 +528,19 @@ def identify(
     R = np.linalg.qr(reg.A, mode="r")  # one QR gives AᵀA, the rank and the null space
     clock.lap("qr")
     position = {int(c): k for k, c in enumerate(reg.free)}
-    blocks, payload_body, placement = _blocks(robot, layout, free, theta_prior, position, boxes, payload_box, mass_min)
+    cad_masses = np.asarray(robot.inertial_parameters(), dtype=float)[:, 0]
+    limits = _mass_limits(layout, free, cad_masses, mass_bounds, mass_min)
+    blocks, payload_body, placement = _blocks(robot, layout, free, theta_prior, position, boxes, payload_box, mass_min,
+                                              limits)
+    total_limits = None
+    if total_mass is not None:
+        total_limits = (float(total_mass) * (1.0 - total_mass_tolerance), float(total_mass) * (1.0 + total_mass_tolerance))
+        _check_total_feasible(layout, free, theta_prior, limits, total_limits, mass_min)
+    equalities, inequalities = _total_mass_rows(layout, free, theta_prior, position, total_limits)
     problem = ConsistentLeastSquares(
         R.T @ R, reg.A.T @ reg.b, float(reg.b @ reg.b), theta_prior[reg.free], blocks,
         nonnegative=[position[c] for c in range(layout.coulomb.start, layout.viscous.stop) if c in position],
-        equalities=_total_mass_equality(layout, free, theta_prior, position, total_mass), settings=settings,
+        equalities=equalities, inequalities=inequalities, settings=settings,
     )
     x, certificate = problem.solve()
     clock.lap("solve")
@@ -453,7 +557,9 @@ def identify(
         cad_consistency=_check_prior(robot, layout, theta_prior, boxes), boxes=boxes,
         fit_rmse=reg.residual_rms(x), timings=clock.laps(), settings=settings, nq=robot.nq, nv=robot.nv,
         rows_used=tuple(int(r) for r in reg.rows), target_source=reg.source,
-        payload_placement=placement, payload_body=payload_body, n_samples=len(data), cad=robot,
+        payload_placement=placement, payload_body=payload_body, n_samples=len(data),
+        cad_masses=tuple(float(m) for m in cad_masses), mass_limits=limits, mass_bounds=mass_bounds,
+        total_mass_limits=total_limits, cad=robot,
     )
 
 
@@ -508,16 +614,58 @@ def _auto_weights(reg: StackedRegressor, settings) -> np.ndarray:
     return out
 
 
-def _blocks(robot, layout, free, theta_prior, position, boxes, payload_box, mass_min):
+def _check_mass_bounds(mass_bounds):
+    """``(lo, hi)`` as floats, or None; ConfigError naming the bad pair."""
+    if mass_bounds is None:
+        return None
+    try:
+        lo, hi = (float(v) for v in mass_bounds)
+    except (TypeError, ValueError) as err:
+        raise ConfigError(f"mass_bounds must be two fractions of the CAD mass (lo, hi), got {mass_bounds!r}") from err
+    if not (np.isfinite(lo) and np.isfinite(hi) and 0.0 <= lo < hi):
+        raise ConfigError(f"mass_bounds must satisfy 0 <= lo < hi (fractions of the CAD mass), got ({lo:g}, {hi:g})")
+    return (lo, hi)
+
+
+def _mass_limits(layout, free, cad_masses, mass_bounds, mass_min) -> dict:
+    """Freed body -> (lower, upper) mass in kg: ``mass_bounds`` times the CAD mass, never below ``mass_min``;
+    (mass_min, None) for a body without CAD mass or without bounds."""
+    out = {}
+    for body in free.bodies:
+        m = float(cad_masses[layout.body_names.index(body)])
+        if mass_bounds is None or m <= 0:
+            out[body] = (float(mass_min), None)
+        else:
+            out[body] = (max(float(mass_min), mass_bounds[0] * m), mass_bounds[1] * m)
+    return out
+
+
+def _check_total_feasible(layout, free, theta_prior, limits, total_limits, mass_min) -> None:
+    """IdentificationError when the freed bodies' mass bounds cannot reach the known total mass."""
+    frozen = sum(theta_prior[N_INERTIAL * k] for k, b in enumerate(layout.body_names) if b not in free.bodies)
+    lowest = frozen + sum(lo for lo, _ in limits.values()) + (mass_min if free.payload else 0.0)
+    unbounded = free.payload or any(hi is None for _, hi in limits.values())
+    highest = np.inf if unbounded else frozen + sum(hi for _, hi in limits.values())
+    t_lo, t_hi = total_limits
+    if lowest > t_hi or highest < t_lo:
+        raise IdentificationError(
+            f"infeasible mass bounds: the bodies' masses can only total {lowest:.4g}..{highest:.4g} kg "
+            f"(frozen {frozen:.4g} kg plus the freed bodies' bounds), the known total mass asks for "
+            f"{t_lo:.4g}..{t_hi:.4g} kg: widen the mass bounds or the total-mass tolerance"
+        )
+
+
+def _blocks(robot, layout, free, theta_prior, position, boxes, payload_box, mass_min, limits):
     """The PSD blocks (freed bodies, payload) with their linear constraints and strictly consistent centres;
     also the payload's parent body row and (4, 4) placement (None without a payload)."""
     blocks = []
     for body in free.bodies:
         s = layout.body_slice(body)
         box = boxes.get(body)
-        cons = tuple(body_constraints(body, box, mass_min=mass_min))
+        lo, hi = limits[body]
+        cons = tuple(body_constraints(body, box, mass_min=lo, mass_max=hi))
         ind = np.array([position[c] for c in range(s.start, s.stop)])
-        blocks.append(Block(body, ind, cons, _centre(theta_prior[s], cons, box)))
+        blocks.append(Block(body, ind, cons, _centre(theta_prior[s], cons, box, (lo, hi))))
     if not free.payload:
         return blocks, None, None
     payload_body, se3 = payload_attachment(robot, free.payload)
@@ -529,10 +677,11 @@ def _blocks(robot, layout, free, theta_prior, position, boxes, payload_box, mass
     return blocks, payload_body, se3.homogeneous
 
 
-def _total_mass_equality(layout, free, theta_prior, position, total_mass) -> list:
-    """``[(coefficients (n_free,), value)]`` of a known total mass (bodies plus payload), or []."""
-    if total_mass is None:
-        return []
+def _total_mass_rows(layout, free, theta_prior, position, total_limits) -> tuple[list, list]:
+    """Equalities ``[(coefficients (n_free,), value)]`` and inequalities (LinearConstraint) of a known total
+    mass (bodies plus payload) within ``total_limits`` (kg): one equality when both limits agree."""
+    if total_limits is None:
+        return [], []
     coeff = np.zeros(len(position))
     const = 0.0
     for c in _mass_columns(layout, free):
@@ -542,7 +691,11 @@ def _total_mass_equality(layout, free, theta_prior, position, total_mass) -> lis
             const += theta_prior[c]
     if not coeff.any():
         raise ConfigError("total_mass given but no mass is free")
-    return [(coeff, float(total_mass) - const)]
+    lo, hi = total_limits
+    if lo == hi:
+        return [(coeff, lo - const)], []
+    return [], [LinearConstraint(f"total_mass<={hi:g}", coeff, hi - const),
+                LinearConstraint(f"total_mass>={lo:g}", -coeff, const - lo)]
 
 
 def _mass_columns(layout: ParameterLayout, free: FreeSpec) -> list[int]:

@@ -5,6 +5,7 @@ Problem (x the free columns of θ, see ``regressor``)::
     min_x  ½‖A x − b‖² + ½ Σ_i ρ_i (x_i − x_prior,i)²,   ρ_i = λ·max((AᵀA)_ii, 1e-6·mean)  (ridge towards CAD)
     s.t.   c_k · π_block ≤ d_k         (mass, CoM in box, mass in box: ``constraints``)
            Σ masses = M                (optional known total mass)
+           a_k · x ≤ e_k               (rows across blocks: a total mass within a tolerance)
            f_c, f_v ≥ 0                (friction)
            J(π_block) ⪰ 0              (every freed body / payload)
 
@@ -237,10 +238,12 @@ class ConsistentLeastSquares:
     blocks : sequence of Block
     nonnegative : (k,) int indices of x bounded below by 0 (friction)
     equalities : sequence of (coefficients (n,), value) on x (known total mass)
+    inequalities : sequence of LinearConstraint with (n,) coefficients on x
+        Rows that span several blocks (a total mass within a tolerance); reported by name in the certificate.
     settings : SolverSettings
     """
 
-    def __init__(self, ata, atb, bb, prior, blocks, *, nonnegative=(), equalities=(),
+    def __init__(self, ata, atb, bb, prior, blocks, *, nonnegative=(), equalities=(), inequalities=(),
                  settings: SolverSettings = SolverSettings()):
         self.settings = settings
         ata = np.asarray(ata, float)
@@ -275,6 +278,13 @@ class ConsistentLeastSquares:
             rows.append(r)
             bounds.append(0.0)
             names.append(f"x{i}>=0")
+        for c in inequalities:
+            coeff = np.asarray(c.coefficients, dtype=float)
+            if coeff.shape != (self.n,):
+                raise ConfigError(f"inequality {c.name!r} has {coeff.shape} coefficients, expected ({self.n},)")
+            rows.append(coeff)
+            bounds.append(float(c.bound))
+            names.append(c.name)
         self.C = np.array(rows).reshape(-1, self.n)
         self.d = np.array(bounds, dtype=float)
         self.constraint_names = tuple(names)
@@ -344,6 +354,9 @@ class ConsistentLeastSquares:
         """
         run = self._solve_lmi if self.settings.method == "lmi" else self._solve_log_cholesky
         out = run()
+        if not np.all(np.isfinite(out.x)):  # a QP stopped at its limit can hand back NaN
+            raise IdentificationError(f"identification QP diverged ({out.status}): no finite solution; a larger "
+                                      "prior weight (regularization) or row weights 'auto' condition it better")
         out.x = self._polish(out.x)
         cert = Certificate(
             min_eigenvalues=self.min_eigenvalues(out.x), constraint_residuals=self.residuals(out.x),

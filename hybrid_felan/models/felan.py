@@ -293,6 +293,10 @@ class _RobotPart(nn.Module):
         return None if self.armature_raw is None else nn.functional.softplus(self.armature_raw)
 
 
+#: kg, the initial total mass of a network built without a guess (the models give it the CAD total mass)
+NETWORK_MASS_GUESS = 10.0
+
+
 class FeLaNNetwork(nn.Module):
     """Torch module of FeLaN (``FeLaNSettings``, one robot) or modular FeLaN (``ModularFeLaNSettings``, ≥ 1
     robots).
@@ -319,6 +323,8 @@ class FeLaNNetwork(nn.Module):
         width, depth, activation, friction = s.width, s.depth, s.activation, s.friction
         w_m = s.w_m if modular else 0.0
         diag_eps, energy_loss, total_mass_guess, seed = s.diag_eps, s.energy_loss, s.total_mass_guess, s.seed
+        if total_mass_guess is None:  # the network alone knows no robot mass; FeLaN / ModularFeLaN pass the CAD's
+            total_mass_guess = NETWORK_MASS_GUESS
         init_scale, armature = s.init_scale, s.armature
         self.schur_form = s.schur_form
         layouts = tuple(layouts)

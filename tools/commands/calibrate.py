@@ -15,6 +15,8 @@ from hybrid_felan.io import atomic_write_text, check_output, staged_folder
 from hybrid_felan.robots.source import check_fingerprint
 
 HELP = "Identify a payload, a chain or bodies from a data set; write the result JSON and a calibrated URDF."
+DEFAULT_PRIOR_WEIGHT = 1e-6
+DEFAULT_MASS_BOUNDS = (0.5, 2.0)  # for --help only; the default is calibration.identification's (a test pins both)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -28,10 +30,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--prior", default=None, help="an earlier calibration result JSON (frozen values, ridge target)")
     parser.add_argument("--no-friction", action="store_true", help="do not identify friction and offsets")
     parser.add_argument("--method", default="lmi", choices=["lmi", "log_cholesky"], help="PSD constraint method")
-    parser.add_argument("--regularization", type=float, default=1e-6, help="ridge towards the prior (relative)")
-    parser.add_argument("--total-mass", type=float, default=None, help="known total mass, kg")
+    parser.add_argument("--prior-weight", type=float, default=None,
+                        help="weight of the ridge towards the prior (CAD or --prior), relative to each parameter's "
+                             f"data weight (AᵀA)_ii: 1 counts the prior as much as the data (default {DEFAULT_PRIOR_WEIGHT:g})")
+    parser.add_argument("--regularization", type=float, default=None,
+                        help="older name of --prior-weight (the same λ)")
+    parser.add_argument("--mass-bounds", type=float, nargs=2, metavar=("LO", "HI"), default=None,
+                        help="each freed body's mass within LO..HI times its CAD mass (default "
+                             f"{DEFAULT_MASS_BOUNDS[0]:g} {DEFAULT_MASS_BOUNDS[1]:g}); the payload is not bounded")
+    parser.add_argument("--no-mass-bounds", action="store_true", help="no mass bounds relative to CAD")
+    parser.add_argument("--total-mass", type=float, default=None,
+                        help="known total mass (bodies plus payload), kg, e.g. from a datasheet")
+    parser.add_argument("--total-mass-tolerance", type=float, default=0.0,
+                        help="relative tolerance of --total-mass (0: exact; 0.05: within ±5%%)")
     parser.add_argument("--weights", default="ones", choices=["ones", "auto"], help="row weights")
     parser.add_argument("--no-boxes", action="store_true", help="no collision-geometry boxes")
+    parser.add_argument("--box-margin", type=float, default=0.0,
+                        help="grow every collision-geometry box by this, m (the real-Panda benchmark uses 0.02)")
     parser.add_argument("--out", required=True, help="output folder (a new or empty one, or any with --force)")
     parser.add_argument("--force", action="store_true",
                         help="write into an existing output folder, replacing the files this command writes")
@@ -45,6 +60,25 @@ def run(args: argparse.Namespace) -> int:
     from hybrid_felan.calibration.solver import IdentificationError
     from hybrid_felan.tools.commands.info import load_robot
 
+    from hybrid_felan.calibration.identification import DEFAULT_MASS_BOUNDS as mass_bounds_default
+
+    prior_weight = _prior_weight(args)
+    mass_bounds = None if args.no_mass_bounds else tuple(args.mass_bounds or mass_bounds_default)
+    if args.no_mass_bounds and args.mass_bounds is not None:
+        raise ConfigError("--mass-bounds and --no-mass-bounds exclude each other")
+    if mass_bounds is not None and not (0 <= mass_bounds[0] < mass_bounds[1] and np.isfinite(mass_bounds).all()):
+        raise ConfigError(f"--mass-bounds LO HI must satisfy 0 <= LO < HI (fractions of the CAD mass), got "
+                          f"{mass_bounds[0]:g} {mass_bounds[1]:g}")
+    if not (np.isfinite(args.box_margin) and args.box_margin >= 0):
+        raise ConfigError(f"--box-margin must be a length >= 0 in m, got {args.box_margin:g}")
+    if args.total_mass is not None and not (np.isfinite(args.total_mass) and args.total_mass > 0):
+        raise ConfigError(f"--total-mass must be a positive mass in kg, got {args.total_mass:g}")
+    if not (np.isfinite(args.total_mass_tolerance) and 0 <= args.total_mass_tolerance < 1):
+        raise ConfigError(f"--total-mass-tolerance must be in [0, 1), got {args.total_mass_tolerance:g}")
+    if args.total_mass_tolerance and args.total_mass is None:
+        raise ConfigError("--total-mass-tolerance needs --total-mass")
+    if args.no_boxes and args.box_margin:
+        raise ConfigError("--box-margin and --no-boxes exclude each other")
     out = check_output(args.out, force=args.force, folder=True, what="output folder",
                        inputs=(args.data, args.prior, args.robot if Path(args.robot).is_file() else None))
     robot = load_robot(args.robot, args.floating_base)
@@ -59,8 +93,9 @@ def run(args: argparse.Namespace) -> int:
     h = args.payload_box
     result = identify(
         robot, data, free, prior=prior, weights="auto" if args.weights == "auto" else None,
-        boxes=None if args.no_boxes else "collision", payload_box=Box((-h, -h, -h), (h, h, h)),
-        total_mass=args.total_mass, settings=SolverSettings(method=args.method, regularization=args.regularization),
+        boxes=None if args.no_boxes else "collision", box_margin=args.box_margin, payload_box=Box((-h, -h, -h), (h, h, h)),
+        total_mass=args.total_mass, total_mass_tolerance=args.total_mass_tolerance, mass_bounds=mass_bounds,
+        settings=SolverSettings(method=args.method, regularization=prior_weight),
     )
     cert = result.certificate
     if not cert.certified and not args.allow_unconverged:
@@ -83,6 +118,18 @@ def run(args: argparse.Namespace) -> int:
     _print_summary(robot, result)
     print(f"  wrote {result_path} and {urdf_path}")
     return 0
+
+
+def _prior_weight(args) -> float:
+    """λ from --prior-weight or its older name --regularization (both given: they must agree)."""
+    given = [v for v in (args.prior_weight, args.regularization) if v is not None]
+    if len(given) == 2 and given[0] != given[1]:
+        raise ConfigError(f"--prior-weight {given[0]:g} and --regularization {given[1]:g} are the same setting: "
+                          "give one")
+    value = given[0] if given else DEFAULT_PRIOR_WEIGHT
+    if not (np.isfinite(value) and value >= 0):
+        raise ConfigError(f"--prior-weight must be >= 0, got {value:g}")
+    return value
 
 
 def _rows_text(robot, rows) -> str:
@@ -114,4 +161,26 @@ def _print_summary(robot, result) -> None:
         print(f"  payload on {p['frame']}: mass {p['mass']:.4f} kg, CoM {np.round(p['com'], 4).tolist()} m")
     if ident.unidentified:
         print(f"  not identified (prior values): {', '.join(ident.unidentified)}")
+    _print_masses(result)
     print(f"  fit RMSE per dof: {np.array2string(result.fit_rmse, precision=4)}")
+
+
+def _print_masses(result) -> None:
+    """The freed bodies' masses beside CAD's, their ratio and the bounds; a body at a bound flagged."""
+    table = result.mass_table()
+    rows = [b for b in table["bodies"] if b["free"]]
+    if not rows:
+        return
+    bounds = table["bounds"]
+    print("  masses (kg)" + (f", bounds {bounds[0]:g}..{bounds[1]:g} x CAD" if bounds else ", no bounds relative to CAD")
+          + ":")
+    width = max(len(b["body"]) for b in rows)
+    for b in rows:
+        ratio = "   —  " if b["ratio"] is None else f"{b['ratio']:6.3f}"
+        note = f"  {b['note']} ({b['at_bound']})" if b["at_bound"] else ""
+        print(f"    {b['body']:<{width}}  {b['mass']:9.4f}  CAD {b['cad_mass']:9.4f}  ratio {ratio}{note}")
+    t = table["total"]
+    ratio = "—" if t["ratio"] is None else f"{t['ratio']:.3f}"
+    limits = "" if t["lower"] is None else f"  (known {t['lower']:.4g}..{t['upper']:.4g})"
+    note = f"  {t['note']} ({t['at_bound']})" if t["at_bound"] else ""
+    print(f"    {'total':<{width}}  {t['mass']:9.4f}  CAD {t['cad_mass']:9.4f}  ratio {ratio}{limits}{note}")
