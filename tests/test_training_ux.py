@@ -310,3 +310,25 @@ def test_worse_than_mean_warns_and_strict_fails(data, panda, capsys):
         + w["viscous"].numpy() * ds.v
     manual = np.mean(np.mean((ds.tau - pred) ** 2, axis=0) / np.var(ds.tau, axis=0))
     assert summary["nmse_mean_train"] == pytest.approx(manual, rel=1e-9) and manual < 1e-2
+
+
+def test_a_hybrid_resume_skips_its_warm_start_and_continues_exactly(tmp_path, panda, capsys):
+    """The checkpoint holds the warm-started state: a resumed hybrid does not run Levenberg-Marquardt again, and
+    2 + 2 epochs equal 4 straight (bit-exact on CPU)."""
+    write_data(tmp_path / "train.npz", panda, 2, seed=1)
+
+    def cfg(output, epochs):
+        path = tmp_path / f"{output}_{epochs}.json"
+        path.write_text(json.dumps({
+            "model": {"family": "hybrid", "settings": {"width": 4, "depth": 1, "lm_iterations": 3, "lm_samples": 40}},
+            "robot": ROBOT, "data": {"train": "train.npz"}, "training": {"epochs": epochs}, "output": output}))
+        return str(path)
+
+    assert main(["train", "--config", cfg("straight", 4)]) == 0
+    assert main(["train", "--config", cfg("out", 2)]) == 0
+    capsys.readouterr()
+    assert main(["train", "--config", cfg("out", 4), "--resume"]) == 0
+    err = capsys.readouterr().err
+    assert "resuming from" in err and "warm start:" not in err, err
+    a, b = weights(tmp_path / "straight"), weights(tmp_path / "out")
+    assert all(torch.equal(a[k], b[k]) for k in a)

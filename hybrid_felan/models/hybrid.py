@@ -731,8 +731,12 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
             from ._hybrid_warm_start import warm_start_rigid
 
             train_t, val_t = self._split_validation(train_t, val_t)
-            self.warm_start_ = warm_start_rigid(self.module_, train_t, iterations=self.settings.lm_iterations,
-                                                max_samples=self.settings.lm_samples, seed=self.settings.seed)
+            t = self.training
+            if t is not None and t.resume and t.checkpoint_path and Path(t.checkpoint_path).is_file():
+                pass  # the checkpoint holds the warm-started (and further trained) state: no second warm start
+            else:
+                self.warm_start_ = warm_start_rigid(self.module_, train_t, iterations=self.settings.lm_iterations,
+                                                    max_samples=self.settings.lm_samples, seed=self.settings.seed)
         self._train_module(train_t, val_t)
 
     def _reuse_chains(self) -> tuple[str, ...]:
