@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import re
 from collections import ChainMap
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -13,82 +12,15 @@ import pytest
 import torch
 
 import hybrid_felan.models.registry as registry
-from hybrid_felan.config import Config
-from hybrid_felan.conventions import COULOMB_VELOCITY_SCALE
+from _model_data import LearnedFriction
 from hybrid_felan.data import CONTACT_FREE_KEY, TrajectoryDataset
-from hybrid_felan.models import InverseDynamicsModel, NominalModel, TorqueDecomposition, load
-from hybrid_felan.models.training import TrainingConfig, dataset_tensors, train
+from hybrid_felan.models import NominalModel, load
+from hybrid_felan.models.training import TrainingConfig
 from hybrid_felan.robots import RobotModel
 from hybrid_felan.sim.true_robot import TrueRobotSpec, truth_metadata
 from hybrid_felan.tools.cli import main
 
 ROBOT = "panda"
-
-
-@dataclass(frozen=True)
-class FrictionSettings(Config):
-    """Settings of the stand-in family: the initial friction coefficients."""
-
-    init: float = 0.0
-
-
-class LearnedFriction(InverseDynamicsModel):
-    """Stand-in learned family: the robot's rigid-body terms plus per-joint Coulomb + viscous friction fitted
-    by :func:`train` (a convex problem with a known answer) — a family written against the contract's hooks."""
-
-    family = "test_friction"
-    Settings = FrictionSettings
-    weights_file = "weights.pt"
-
-    def _rigid(self, q, v, a):
-        r = self.robot
-        return r.rnea(q, v, a)
-
-    def _fit(self, data, val_data):
-        n = self.robot.n_actuated
-        self.params_ = torch.nn.ParameterDict({k: torch.nn.Parameter(torch.full((n,), self.settings.init))
-                                               for k in ("coulomb", "viscous")})
-
-        def tensors(ds):
-            t = dataset_tensors(ds, dtype=self.training.dtype)
-            t["residual"] = torch.as_tensor(ds.tau - self._rigid(ds.q, ds.v, ds.a))
-            return t
-
-        def loss_fn(module, batch):
-            v = batch["v"]
-            pred = module["coulomb"] * torch.tanh(v / COULOMB_VELOCITY_SCALE) + module["viscous"] * v
-            loss = ((pred - batch["residual"]) ** 2).mean()
-            return loss, {"mse": float(loss.detach())}
-
-        self.history_ = train(self.params_, loss_fn, tensors(data), None if val_data is None else tensors(val_data),
-                              self.training)
-
-    def _friction(self, v, robot=None):
-        with torch.no_grad():
-            c, b = (self.params_[k].double().numpy() for k in ("coulomb", "viscous"))
-        return c * np.tanh(v / COULOMB_VELOCITY_SCALE) + b * v
-
-    def _decompose(self, q, v, a, robot=None):
-        r = self.robot
-        gravity = r.gravity(q)
-        coriolis = r.nonlinear_effects(q, v) - gravity
-        return TorqueDecomposition(r.rnea(q, v, a) - coriolis - gravity, coriolis, gravity, self._friction(v))
-
-    def _mass_matrix(self, q, robot=None):
-        return self.robot.mass_matrix(q)
-
-    def _chain_inertia(self, q, robot=None):
-        return self.robot.chain_inertia(q)
-
-    def parameter_count(self) -> int:
-        return 2 * self.robot.n_actuated
-
-    def _write_state(self, folder: Path) -> None:
-        torch.save(self.params_.state_dict(), folder / self.weights_file)
-
-    def _read_state(self, folder: Path, meta: dict) -> None:
-        state = torch.load(folder / self.weights_file, weights_only=True)
-        self.params_ = torch.nn.ParameterDict({k: torch.nn.Parameter(v) for k, v in state.items()})
 
 
 @pytest.fixture(autouse=True)

@@ -8,7 +8,6 @@ import math
 import re
 import signal
 from collections import ChainMap
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -16,11 +15,10 @@ import pytest
 import torch
 
 import hybrid_felan.models.registry as registry
-from hybrid_felan.config import Config
+from _model_data import LearnedFriction
 from hybrid_felan.conventions import COULOMB_VELOCITY_SCALE
 from hybrid_felan.data import CONTACT_FREE_KEY, TrajectoryDataset
-from hybrid_felan.models import InverseDynamicsModel, TorqueDecomposition
-from hybrid_felan.models.training import TrainingConfig, dataset_tensors, train
+from hybrid_felan.models.training import TrainingConfig, train
 from hybrid_felan.robots import RobotModel
 from hybrid_felan.tools.cli import main
 
@@ -29,65 +27,10 @@ COULOMB = np.array([0.5, 0.4, 0.3, 0.3, 0.2, 0.2, 0.1])
 VISCOUS = np.array([0.2, 0.2, 0.1, 0.1, 0.05, 0.05, 0.02])
 
 
-@dataclass(frozen=True)
-class FrictionSettings(Config):
-    """Initial friction coefficients (N·m and N·m·s/rad) of every joint."""
-
-    init: float = 0.0
-
-
-class Friction(InverseDynamicsModel):
-    """Stand-in learned family: the CAD rigid body plus per-joint Coulomb + viscous friction fitted by ``train``."""
+class Friction(LearnedFriction):
+    """The shared stand-in family under its own registry name."""
 
     family = "ux_friction"
-    Settings = FrictionSettings
-    weights_file = "weights.pt"
-
-    def _fit(self, data, val_data):
-        n = self.robot.n_actuated
-        self.params_ = torch.nn.ParameterDict({k: torch.nn.Parameter(torch.full((n,), float(self.settings.init)))
-                                               for k in ("coulomb", "viscous")})
-
-        def tensors(ds):
-            t = dataset_tensors(ds)
-            t["residual"] = torch.as_tensor(ds.tau - self.robot.rnea(ds.q, ds.v, ds.a))
-            return t
-
-        def loss_fn(module, batch):
-            v = batch["v"]
-            pred = module["coulomb"] * torch.tanh(v / COULOMB_VELOCITY_SCALE) + module["viscous"] * v
-            loss = ((pred - batch["residual"]) ** 2).mean()
-            return loss, {"mse": float(loss.detach())}
-
-        self.history_ = train(self.params_, loss_fn, tensors(data), None if val_data is None else tensors(val_data),
-                              self.training)
-
-    def _friction(self, v, robot=None):
-        with torch.no_grad():
-            c, b = (self.params_[k].double().numpy() for k in ("coulomb", "viscous"))
-        return c * np.tanh(v / COULOMB_VELOCITY_SCALE) + b * v
-
-    def _decompose(self, q, v, a, robot=None):
-        r = self.robot
-        gravity = r.gravity(q)
-        coriolis = r.nonlinear_effects(q, v) - gravity
-        return TorqueDecomposition(r.rnea(q, v, a) - coriolis - gravity, coriolis, gravity, self._friction(v))
-
-    def _mass_matrix(self, q, robot=None):
-        return self.robot.mass_matrix(q)
-
-    def _chain_inertia(self, q, robot=None):
-        return {}
-
-    def parameter_count(self) -> int:
-        return 2 * self.robot.n_actuated
-
-    def _write_state(self, folder: Path) -> None:
-        torch.save(self.params_.state_dict(), folder / self.weights_file)
-
-    def _read_state(self, folder: Path, meta: dict) -> None:
-        state = torch.load(folder / self.weights_file, weights_only=True)
-        self.params_ = torch.nn.ParameterDict({k: torch.nn.Parameter(v) for k, v in state.items()})
 
 
 @pytest.fixture(autouse=True)
