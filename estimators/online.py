@@ -21,6 +21,7 @@ from typing import Callable, Iterable
 import numpy as np
 
 from ..errors import DatasetError
+from ..io import atomic_file
 from .canbus.assembler import StreamSample
 
 __all__ = ["EstimateRecord", "run_estimator", "steady_mask", "truth_indices", "true_contact_set", "ForceScore",
@@ -76,11 +77,9 @@ class EstimateRecord:
         return out
 
     def save_npz(self, path) -> Path:
-        path = Path(path)
-        tmp = path.with_name(path.name + ".part.npz")
-        np.savez_compressed(tmp, **self.arrays())
-        tmp.replace(path)
-        return path
+        with atomic_file(path) as fh:
+            np.savez_compressed(fh, **self.arrays())
+        return Path(path)
 
     def save_csv(self, path) -> Path:
         """One row per tick: time, per foot ``fx fy fz`` (N), contact (0/1), and the force std (N) when known."""
@@ -93,8 +92,7 @@ class EstimateRecord:
         header += ["degraded"] + (["nis", "nis_dof"] if self.nis is not None else [])
         if self.wrench is not None:
             header += ["wrench_fx_N", "wrench_fy_N", "wrench_fz_N", "wrench_mx_Nm", "wrench_my_Nm", "wrench_mz_Nm"]
-        tmp = path.with_name(path.name + ".part")
-        with tmp.open("w", newline="") as fh:
+        with atomic_file(path, "w") as fh:
             writer = csv.writer(fh)
             writer.writerow(header)
             std = None if self.force_cov is None else np.sqrt(np.diagonal(self.force_cov, axis1=2, axis2=3))
@@ -110,7 +108,6 @@ class EstimateRecord:
                 if self.wrench is not None:
                     row += [f"{x:.4f}" for x in self.wrench[i]]
                 writer.writerow(row)
-        tmp.replace(path)
         return path
 
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 import shutil
 
 import numpy as np
@@ -126,7 +127,7 @@ def test_a_rerun_and_bad_input_exit_2_and_touch_nothing(lift, estimated, tmp_pat
     for flags, message in cases:
         assert main(["estimate", *flags, "--no-progress"]) == 2, flags
         err = capsys.readouterr().err
-        assert err.startswith("hybrid-felan estimate: error:") and __import__("re").search(message, err), err
+        assert err.startswith("hybrid-felan estimate: error:") and re.search(message, err), err
     assert {p.name: p.read_bytes() for p in estimated.iterdir()} == before and lift.read_bytes() == log_bytes
     assert not any((tmp_path / x).exists() for x in "abcdef")
 

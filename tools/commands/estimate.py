@@ -14,9 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +28,7 @@ from hybrid_felan.estimators.canbus.codec import CanCodec
 from hybrid_felan.estimators.canbus.logs import read_log, replay
 from hybrid_felan.estimators.ekf import ContactEKF, ContactEKFSettings
 from hybrid_felan.estimators.online import EstimateRecord, ForceScore, run_estimator, score, true_contact_set
+from hybrid_felan.io import check_output, staged_folder
 from hybrid_felan.robots import RobotModel
 from hybrid_felan.tools.arguments import parse_assignments
 
@@ -238,13 +237,11 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"CAN log {args.log} does not exist")
     if not (np.isfinite(args.tick) and args.tick > 0):
         raise ConfigError(f"--tick must be > 0 s, got {args.tick}")
-    out = args.out
-    if out.exists() and not args.force:
-        raise ConfigError(f"{out} exists: choose another --out or pass --force to replace it")
-    if args.log is not None and out.resolve() == args.log.resolve():
-        raise ConfigError("--out must not be the log")
     mapping_path = args.mapping or side_file(args.log, ".mapping.json")
     truth_path = args.truth or side_file(args.log, ".truth.npz")
+    model_path = None if args.model in ("cad", "true") else args.model
+    out = check_output(args.out, force=args.force, folder=True, what="output folder",
+                       inputs=(args.log, mapping_path, truth_path, args.config, model_path))
     truth = None
     if truth_path is not None:
         from hybrid_felan.data import TrajectoryDataset
@@ -279,10 +276,7 @@ def run(args: argparse.Namespace) -> int:
         start = origin + float(truth.t[0]) + latency  # tick k holds truth sample k's frames
     contact_at = None if truth is None else true_contact_set(truth, origin=origin, latency=latency)
     from tqdm import tqdm
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=out.parent, prefix=f".{out.name}.") as tmp:
-        folder = Path(tmp) / "out"
-        folder.mkdir()
+    with staged_folder(out, last=("config.json",)) as folder:
         records, stream = [], None
         for name in names:
             estimator = build_estimator(name, dynamics, robot, mapping.imu.frame, settings, wrench_frame=wrench_frame)
@@ -322,8 +316,5 @@ def run(args: argparse.Namespace) -> int:
             lines.append(table)
         for r in records:
             lines.append(f"{r.estimator}: median step {1e6 * np.median(r.step_time):.0f} µs")
-        if out.exists():
-            shutil.rmtree(out)
-        shutil.move(str(folder), str(out))
     print("\n".join(lines + [f"wrote {out}"]))
     return 0
