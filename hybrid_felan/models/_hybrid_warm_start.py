@@ -1,4 +1,4 @@
-"""Levenberg–Marquardt warm start of the hybrid's rigid-body corrections (θ, armature, friction).
+"""Levenberg–Marquardt warm start of the hybrid's rigid-body corrections (θ, armature, friction, joint heads).
 
 Before the networks train, ``scipy.optimize.least_squares`` minimises the model's own training residuals
 (:meth:`HybridNetwork.residuals`, whose squared norm is the loss) over the rigid-body variables, with the
@@ -67,6 +67,8 @@ def _variables(module) -> dict[str, torch.nn.Parameter]:
             names.append(f"robots.{name}.armature_raw")
         if p.friction is not None:
             names += [f"robots.{name}.friction.raw_coulomb", f"robots.{name}.friction.raw_viscous"]
+        if p.heads is not None:
+            names += [f"robots.{name}.heads.{n}" for n, _ in p.heads.named_parameters()]
     return {n: params[n] for n in names if params[n].requires_grad}
 
 

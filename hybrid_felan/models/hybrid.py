@@ -4,6 +4,7 @@ Generalised forces (floating or fixed base)::
 
     τ̂ = rnea_CAD(q, ν, ν̇) + Y(q, ν, ν̇)(π̂ − π_CAD) + Δa·q̈              (corrected rigid body + armature)
         + ΔH(q) ν̇ + ΔC(q, ν) ν + f_c tanh(q̇/v_s) + f_v q̇                (residual inertia, friction)
+        + τ_heads(q_j, q̇_j)                                                (per-joint heads, off by default)
 
 * ``π̂_b(θ_b)``: pseudo-inertia ``J_b = C_b L(θ_b) L(θ_b)ᵀ C_b`` (``C_b = J_b,CAD^{1/2}``, ``L`` lower
   triangular with diagonal ``exp θ``; :func:`body_parameters`) for every body of positive CAD mass:
@@ -20,6 +21,11 @@ Generalised forces (floating or fixed base)::
 * The training loss is the squared norm of :meth:`HybridNetwork.residuals` (torque rows over their scale,
   a ridge on ``θ``, a relative chain-mass prior); the Levenberg–Marquardt warm start runs
   ``scipy.optimize.least_squares`` on the same residuals (``_hybrid_warm_start``).
+* The per-joint heads (:mod:`~hybrid_felan.models.joint_heads`, ``joint_heads``): a residual potential (a
+  spring and a Fourier torque in each joint's own position), offsets, position-dependent friction; linear in
+  their coefficients, which the warm start fits with the rigid part, with a ridge toward zero (``head_prior``).
+  The potential and offsets are part of ``gravity`` in :meth:`HybridModel.decompose`, the position-dependent
+  friction part of ``friction`` (``friction(v)`` of the ``Dynamics`` protocol, which has no ``q``, leaves it out).
 * Evaluation runs Pinocchio on :meth:`HybridModel.corrected_robot` (``π̂`` and the armature baked in),
   equal to the training expression by linearity in the inertial parameters.
 
@@ -45,6 +51,7 @@ from ..conventions import inv_softplus, pseudo_inertia
 from ..errors import ConfigError, DatasetError, NotFittedError, RobotModelError, unknown_name_error
 from ..robots.robot_model import ChainInertia
 from .base import InverseDynamicsModel, TorqueDecomposition
+from .joint_heads import HEAD_NAMES, JointHeads, joint_heads_torque
 from .lagrangian import (
     ACTIVATIONS,
     MLP,
@@ -100,6 +107,9 @@ class HybridSettings(Config):
     levenberg_marquardt : fit ``θ``, armature and friction by ``scipy.optimize.least_squares`` on the
         model's residuals before Adam (Adam alone reaches them slowly and less exactly)
     lm_iterations, lm_samples : its Jacobian evaluations at most, and the rows it uses (seeded subset)
+    joint_heads : per-joint heads that are on, a subset of ``("potential", "offset", "position_friction")``
+    head_harmonics : harmonics of the potential and position-dependent friction heads
+    head_prior : weight of the mean squared head coefficient (keeps a head at zero unless the torques need it)
     freeze_chains : chains whose networks and body corrections are not trained
     chains_from : folder of a saved hybrid whose networks and body corrections initialise the common chains
     seed : weight initialisation and the warm start's subset
@@ -127,6 +137,9 @@ class HybridSettings(Config):
     levenberg_marquardt: bool = True
     lm_iterations: int = 25
     lm_samples: int = 4096
+    joint_heads: tuple[str, ...] = ()
+    head_harmonics: int = 3
+    head_prior: float = 1e-3
     freeze_chains: tuple[str, ...] = ()
     chains_from: str | None = None
     seed: int = 0
@@ -160,6 +173,15 @@ class HybridSettings(Config):
         need(is_int(self.lm_iterations) and self.lm_iterations >= 1, "lm_iterations", "an integer >= 1")
         need(is_int(self.lm_samples) and self.lm_samples >= 1, "lm_samples", "an integer >= 1")
         need(is_int(self.seed), "seed", "an integer")
+        need(isinstance(self.joint_heads, (tuple, list)) and all(isinstance(h, str) for h in self.joint_heads),
+             "joint_heads", f"a list of head names from {list(HEAD_NAMES)}")
+        object.__setattr__(self, "joint_heads", tuple(self.joint_heads))
+        unknown = sorted(set(self.joint_heads) - set(HEAD_NAMES))
+        if unknown:
+            raise ConfigError(f"hybrid setting 'joint_heads' names unknown heads {unknown}; heads: "
+                              f"{', '.join(HEAD_NAMES)}")
+        need(is_int(self.head_harmonics) and self.head_harmonics >= 1, "head_harmonics", "an integer >= 1")
+        need(is_num(self.head_prior) and self.head_prior >= 0, "head_prior", "a number >= 0")
         need(self.total_mass is None or isinstance(self.total_mass, Mapping)
              or (is_num(self.total_mass) and self.total_mass > 0), "total_mass",
              "None, a mass > 0 kg or a mapping robot -> kg")
@@ -328,6 +350,7 @@ class RigidCorrection:
     masses : robot -> (G,) projected group masses, kg
     armature : robot -> (n_actuated,) learned armature kg·m², or None
     coulomb, viscous : robot -> (n_actuated,) friction coefficients, or None
+    heads : robot -> flat per-joint head coefficients (``JointHeads.flat``), or None
     """
 
     theta: dict
@@ -336,8 +359,9 @@ class RigidCorrection:
     armature: dict
     coulomb: dict
     viscous: dict
+    heads: dict
 
-    _FIELDS = ("parameters", "masses", "armature", "coulomb", "viscous")
+    _FIELDS = ("parameters", "masses", "armature", "coulomb", "viscous", "heads")
 
     def flatten(self, *, theta: bool = True) -> torch.Tensor:
         """Every tensor in one vector, θ last (the order :meth:`unflatten` reads); ``theta=False`` leaves θ out."""
@@ -395,6 +419,8 @@ class _HybridRobot(nn.Module):
             base[:3] = settings.residual_scale * 0.1 * (torch.rand(3, generator=gen, dtype=torch.float64) + 0.5)
             self.base_factor = nn.Parameter(base)
         self.friction = JointFriction(cad.n_actuated) if settings.friction else None
+        self.heads = (JointHeads(cad.n_actuated, settings.joint_heads, harmonics=settings.head_harmonics)
+                      if settings.joint_heads else None)
         self.register_buffer("tau_scale", torch.ones(cad.nv, dtype=torch.float64))
 
     def _init_bodies(self, cad, share: bool) -> None:
@@ -543,7 +569,7 @@ class HybridNetwork(nn.Module):
         params = dict(self.named_parameters())
         params.update(values or {})
         theta = {n: params[n] for n in self.theta_names()}
-        out = {f: {} for f in ("parameters", "masses", "armature", "coulomb", "viscous")}
+        out = {f: {} for f in RigidCorrection._FIELDS}
         soft = nn.functional.softplus
         for name, p in self.robots.items():
             pi, m, _ = self.corrected_parameters(name, torch.stack([theta[b.parameter] for b in p.bodies]))
@@ -552,14 +578,17 @@ class HybridNetwork(nn.Module):
             has = p.friction is not None
             out["coulomb"][name] = soft(params[f"robots.{name}.friction.raw_coulomb"]) if has else None
             out["viscous"][name] = soft(params[f"robots.{name}.friction.raw_viscous"]) if has else None
+            out["heads"][name] = None if p.heads is None else torch.cat(
+                [params[f"robots.{name}.heads.{n}"].reshape(-1) for n, _ in p.heads.named_parameters()])
         return RigidCorrection(theta=theta, **out)
 
     def rigid_forces(self, robot: str, correction: RigidCorrection, cad_rnea: torch.Tensor, Y: torch.Tensor,
-                     v: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
-        """``rnea_CAD + Y (π̂ − π_CAD) + Δa·q̈ + friction`` (B, nv): everything but the residual networks.
+                     v: torch.Tensor, a: torch.Tensor, q: torch.Tensor | None = None) -> torch.Tensor:
+        """``rnea_CAD + Y (π̂ − π_CAD) + Δa·q̈ + friction + heads`` (B, nv): everything but the residual networks.
 
         ``Y`` (B, nv', ≥10·n_b) is the regressor restricted to the corrected bodies (padding allowed); by
-        linearity ``rnea_CAD + Y(π̂ − π_CAD)`` is the RNEA of the corrected robot.
+        linearity ``rnea_CAD + Y(π̂ − π_CAD)`` is the RNEA of the corrected robot. ``q`` (B, nq) is needed
+        when the per-joint heads are on.
         """
         p = self.part(robot)
         nb = p.n_base
@@ -572,6 +601,13 @@ class HybridNetwork(nn.Module):
             joint = joint + correction.armature[robot] * a[..., nb:]
         if correction.coulomb[robot] is not None:
             joint = joint + friction_torch(v[..., nb:], correction.coulomb[robot], correction.viscous[robot])
+        if correction.heads[robot] is not None:
+            if q is None:
+                raise ConfigError("rigid_forces needs q when the per-joint heads are on")
+            coefs = p.heads.unflatten(correction.heads[robot].to(v.dtype))
+            terms = joint_heads_torque(q[..., (7 if p.floating else 0):p.nq], v[..., nb:], coefs,
+                                       p.heads.harmonics, lib=torch)
+            joint = joint + sum(terms.values())
         return out + torch.cat([torch.zeros_like(a[..., :nb]), joint], -1)
 
     # -------------------------------------------------------------------------------------- residual
@@ -666,21 +702,26 @@ class HybridNetwork(nn.Module):
         for name, rows in self._robot_rows(batch):
             p = self.robots[name]
             v, a = batch["v"][rows][..., :p.nv], batch["a"][rows][..., :p.nv]
-            pred = self.rigid_forces(name, correction, batch["cad_rnea"][rows][..., :p.nv], batch["Y"][rows], v, a)
+            pred = self.rigid_forces(name, correction, batch["cad_rnea"][rows][..., :p.nv], batch["Y"][rows], v, a,
+                                     batch["q"][rows][..., :p.nq])
             mask = batch["mask"][rows][..., :p.nv]
             err = mask * (pred + network_forces[name] - batch["tau"][rows][..., :p.nv]) / p.tau_scale.to(pred.dtype)
             torque.append(err.reshape(-1))
             count = count + mask.sum()
         thetas = torch.stack(list(correction.theta.values()))
         masses = [(correction.masses[n] - p.m_cad) / p.m_cad / math.sqrt(len(p.groups)) for n, p in self.robots.items()]
+        heads = [h for h in correction.heads.values() if h is not None]
+        heads = torch.cat(heads) if heads else torch.zeros(0, dtype=thetas.dtype)
         return {"torque": torch.cat(torque) / torch.sqrt(torch.clamp(torch.as_tensor(count), min=1.0)),
                 "parameter_prior": thetas.reshape(-1) / math.sqrt(thetas.numel()),
-                "chain_mass_prior": torch.cat(masses)}
+                "chain_mass_prior": torch.cat(masses),
+                "head_prior": heads / math.sqrt(max(heads.numel(), 1))}
 
     def block_weights(self) -> dict[str, float]:
         """Weight of each residual block in the loss."""
         return {"torque": 1.0, "parameter_prior": float(self.settings.parameter_prior),
-                "chain_mass_prior": float(self.settings.chain_mass_prior)}
+                "chain_mass_prior": float(self.settings.chain_mass_prior),
+                "head_prior": float(self.settings.head_prior)}
 
     def residuals(self, batch: Mapping[str, torch.Tensor], *, correction: RigidCorrection | None = None,
                   network_forces: Mapping[str, torch.Tensor] | None = None) -> torch.Tensor:
@@ -882,9 +923,19 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
         nle = r.nonlinear_effects(q, v)
         qt, vt, at = (torch.as_tensor(x) for x in (q, v, a))
         res = m.residual_terms(name, qt, vt, at, create_graph=False)
+        gravity, friction = torch.as_tensor(g), m.joint_friction(name, vt)
+        p = m.part(name)
+        if p.heads is not None:
+            nb = p.n_base
+            heads = p.heads.terms(qt[..., (7 if p.floating else 0):], vt[..., nb:])
+            pad = lambda x: torch.cat([torch.zeros_like(vt[..., :nb]), x], -1)  # noqa: E731
+            for key in ("potential", "offset"):
+                if key in heads:
+                    gravity = gravity + pad(heads[key])
+            if "position_friction" in heads:
+                friction = friction + pad(heads["position_friction"])
         return {"inertial": torch.as_tensor(r.rnea(q, v, a) - nle) + res["inertial"],
-                "coriolis": torch.as_tensor(nle - g) + res["coriolis"], "gravity": torch.as_tensor(g),
-                "friction": m.joint_friction(name, vt)}
+                "coriolis": torch.as_tensor(nle - g) + res["coriolis"], "gravity": gravity, "friction": friction}
 
     def _decompose(self, q, v, a, robot: str | None = None) -> TorqueDecomposition:
         out = self._evaluate(q, v, a, robot)
@@ -941,6 +992,7 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
             coulomb = viscous = None
             if p.friction is not None:
                 coulomb, viscous = p.friction.coulomb.numpy().copy(), p.friction.viscous.numpy().copy()
+            heads = None if p.heads is None else {k: c.numpy().copy() for k, c in p.heads.coefficients().items()}
         return HybridEvaluator(r, inertial_parameters=corrected.inertial_parameters(), networks=nets,
                                activation=self.settings.activation, base_factor=base_factor, coulomb=coulomb,
-                               viscous=viscous)
+                               viscous=viscous, heads=heads, head_harmonics=self.settings.head_harmonics)

@@ -12,7 +12,8 @@ the joints), with ``H`` harmonics and ``s(q̇) = tanh(q̇ / v_c)`` (the project'
 
 Every head is linear in its coefficients, which start at zero; :meth:`JointHeads.prior` is the vector whose
 squared norm the hybrid's loss adds with its own weight, so a head stays at zero unless the torques need it.
-The NumPy twin :func:`joint_heads_torque` evaluates the same formula for the exported evaluators.
+One formula, :func:`~hybrid_felan.models.export.heads.joint_heads_torque` (torch-free), serves the model and its
+exported evaluators.
 """
 
 from __future__ import annotations
@@ -21,43 +22,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from ..conventions import COULOMB_VELOCITY_SCALE
 from ..errors import ConfigError
+from .export.heads import HEAD_NAMES, head_features, joint_heads_torque
 
 __all__ = ["JointHeads", "HEAD_NAMES", "joint_heads_torque", "head_features"]
-
-HEAD_NAMES = ("potential", "offset", "position_friction")
-
-
-def head_features(q, harmonics: int, lib=np):
-    """``[cos(h q), sin(h q)]`` for ``h = 1 … harmonics``: (…, n, 2H) of joint positions ``q`` (…, n).
-
-    ``lib`` is ``numpy`` or ``torch`` (the same formula for the model and its exported evaluator).
-    """
-    h = lib.arange(1, harmonics + 1, dtype=q.dtype) if lib is torch else np.arange(1, harmonics + 1, dtype=float)
-    phase = q[..., None] * h
-    return lib.cat([lib.cos(phase), lib.sin(phase)], -1) if lib is torch else \
-        np.concatenate([np.cos(phase), np.sin(phase)], -1)
-
-
-def joint_heads_torque(q, v, coefficients: dict, harmonics: int, lib=np) -> dict:
-    """N·m per head (…, n) at joint positions ``q`` and velocities ``v`` (…, n).
-
-    ``coefficients`` holds what is on: ``spring`` (n,), ``potential`` (n, 2H), ``offset`` (n,),
-    ``position_friction`` (n, 2H). The result has one entry per head in :data:`HEAD_NAMES` that is on.
-    """
-    out = {}
-    feats = None
-    if "potential" in coefficients or "position_friction" in coefficients:
-        feats = head_features(q, harmonics, lib)
-    if "potential" in coefficients:
-        out["potential"] = coefficients["spring"] * q + (feats * coefficients["potential"]).sum(-1)
-    if "offset" in coefficients:
-        out["offset"] = coefficients["offset"] + 0.0 * q
-    if "position_friction" in coefficients:
-        sign = lib.tanh(v / COULOMB_VELOCITY_SCALE)
-        out["position_friction"] = sign * (feats * coefficients["position_friction"]).sum(-1)
-    return out
 
 
 class JointHeads(nn.Module):
@@ -99,6 +67,19 @@ class JointHeads(nn.Module):
             out["position_friction"] = self.position_friction_coef
         return out
 
+    def flat(self) -> torch.Tensor:
+        """Every coefficient in one vector (the order :meth:`unflatten` reads); empty when every head is off."""
+        coefs = [c.reshape(-1) for c in self.coefficients().values()]
+        return torch.cat(coefs) if coefs else torch.zeros(0, dtype=torch.float64)
+
+    def unflatten(self, flat: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Coefficients of this module's shapes (by :meth:`coefficients`' names) filled from ``flat``."""
+        out, pos = {}, 0
+        for name, c in self.coefficients().items():
+            out[name] = flat[pos:pos + c.numel()].reshape(c.shape)
+            pos += c.numel()
+        return out
+
     def terms(self, q: torch.Tensor, v: torch.Tensor) -> dict[str, torch.Tensor]:
         """N·m, each head's torque (B, n) at joint positions ``q`` and velocities ``v`` (B, n)."""
         return joint_heads_torque(q, v, self.coefficients(), self.harmonics, lib=torch)
@@ -123,8 +104,5 @@ class JointHeads(nn.Module):
 
     def prior(self) -> torch.Tensor:
         """Every coefficient over ``√count``: its squared norm is the mean squared coefficient (0 when off)."""
-        coefs = [c.reshape(-1) for c in self.coefficients().values()]
-        if not coefs:
-            return torch.zeros(0, dtype=torch.float64)
-        flat = torch.cat(coefs)
-        return flat / float(np.sqrt(flat.numel()))
+        flat = self.flat()
+        return flat / float(np.sqrt(max(flat.numel(), 1)))

@@ -13,6 +13,7 @@ import numpy as np
 import pinocchio as pin
 
 from ...conventions import friction_torque
+from .heads import joint_heads_torque
 from ...errors import ConfigError, unknown_name_error
 from ...robots.robot_model import ChainInertia, RobotModel
 from ._base import NumpyEvaluator
@@ -39,13 +40,19 @@ class HybridEvaluator(NumpyEvaluator):
         Entries of the constant 3×3 lower-triangular angular base factor ``ΔL_B`` (diagonal first).
     coulomb, viscous : (n_actuated,) or None
         Joint friction.
+    heads : dict or None
+        Coefficients of the per-joint heads (``JointHeads.coefficients``, NumPy): the potential and offsets
+        are part of the gravity term, the position-dependent friction of the friction term of
+        :meth:`decompose` (``friction(v)`` has no ``q`` and leaves it out).
+    head_harmonics : int
     """
 
     families = ("hybrid",)
     family = "hybrid"
 
     def __init__(self, cad: RobotModel, *, inertial_parameters: np.ndarray, networks: dict, activation: str,
-                 base_factor: np.ndarray | None = None, coulomb=None, viscous=None):
+                 base_factor: np.ndarray | None = None, coulomb=None, viscous=None, heads: dict | None = None,
+                 head_harmonics: int = 3):
         if activation not in NUMPY_ACTIVATIONS:
             raise unknown_name_error("activation", activation, NUMPY_ACTIVATIONS, ConfigError)
         self.cad = cad
@@ -63,6 +70,8 @@ class HybridEvaluator(NumpyEvaluator):
         self.has_friction = coulomb is not None or viscous is not None
         self.coulomb = np.zeros(n_act) if coulomb is None else np.array(coulomb, float)
         self.viscous = np.zeros(n_act) if viscous is None else np.array(viscous, float)
+        self.heads = {k: np.array(c, float) for k, c in (heads or {}).items()}
+        self.head_harmonics = int(head_harmonics)
         self._prepare()
 
     # ------------------------------------------------------------------------------------------ setup
@@ -159,6 +168,21 @@ class HybridEvaluator(NumpyEvaluator):
         model, data = self.model, self.data
         return np.stack([fn(model, data, *x) for x in zip(*args)])
 
+    # ------------------------------------------------------------------------------------------ heads
+    def head_terms(self, q, v) -> tuple[np.ndarray, np.ndarray]:
+        """The per-joint heads as generalised forces (zero base rows): ``(potential + offset, position-dependent
+        friction)``, each (nv,) or (N, nv)."""
+        conservative, dissipative = np.zeros_like(v), np.zeros_like(v)
+        if self.heads:
+            nb = self.nb
+            t = joint_heads_torque(q[..., self.q0:], v[..., nb:], self.heads, self.head_harmonics)
+            for key in ("potential", "offset"):
+                if key in t:
+                    conservative[..., nb:] += t[key]
+            if "position_friction" in t:
+                dissipative[..., nb:] += t["position_friction"]
+        return conservative, dissipative
+
     # ------------------------------------------------------------------------------------------ hooks
     def _terms(self, q, v, a):
         gravity = self._pinocchio(pin.computeGeneralizedGravity, q)
@@ -168,24 +192,37 @@ class HybridEvaluator(NumpyEvaluator):
             dHa, dC, _ = self.residual_terms(q, v, a)
             inertial += dHa
             coriolis += dC
-        return inertial, coriolis, gravity, self._friction(v)
+        friction = self._friction(v)
+        if self.heads:
+            potential, position_friction = self.head_terms(q, v)
+            gravity += potential
+            friction += position_friction
+        return inertial, coriolis, gravity, friction
 
     def _inverse_dynamics(self, q, v, a):
         out = self._pinocchio(pin.rnea, q, v, a)
         if self.has_residual:
             dHa, dC, _ = self.residual_terms(q, v, a)
             out += dHa + dC
+        if self.heads:
+            potential, position_friction = self.head_terms(q, v)
+            out += potential + position_friction
         return out + self._friction(v)
 
     def _nonlinear_effects(self, q, v):
         out = self._pinocchio(pin.nonLinearEffects, q, v)
         if self.has_residual:
             out += self.residual_terms(q, v)[1]
+        if self.heads:
+            out += self.head_terms(q, v)[0]
         return out
 
     def _gravity(self, q):
-        """``g(q)`` (the residual carries no potential energy)."""
-        return self._pinocchio(pin.computeGeneralizedGravity, q)
+        """``g(q)`` plus the potential and offset heads (the residual inertia carries no potential energy)."""
+        out = self._pinocchio(pin.computeGeneralizedGravity, q)
+        if self.heads:
+            out += self.head_terms(q, np.zeros(q.shape[:-1] + (self.nv,)))[0]
+        return out
 
     def _mass_matrix(self, q):
         H = self._pinocchio(pin.crba, q)  # the binding returns a symmetrised copy
@@ -224,6 +261,8 @@ class HybridEvaluator(NumpyEvaluator):
             _, dC, dH = self.residual_terms(q, v, mass_matrix=True)
             H += dH
             nle += dC
+        if self.heads:
+            nle += self.head_terms(q, v)[0]
         return H, nle
 
     def rnea(self, q: np.ndarray, v: np.ndarray, a: np.ndarray) -> np.ndarray:
@@ -239,7 +278,8 @@ class HybridEvaluator(NumpyEvaluator):
         return {"robot": cad.name, "urdf": str(cad.urdf_path), "floating_base": cad.floating_base,
                 "locked_joints": list(cad.locked_joints), "contact_frames": list(cad.contact_frames),
                 "end_effector": cad.end_effector, "activation": self.activation,
-                "chains": {k: len(v) for k, v in self.networks.items()}, "has_friction": self.has_friction}
+                "chains": {k: len(v) for k, v in self.networks.items()}, "has_friction": self.has_friction,
+                "heads": sorted(self.heads), "head_harmonics": self.head_harmonics}
 
     def _arrays(self) -> dict:
         arrays = {"inertial_parameters": self.robot.inertial_parameters(), "armature": np.asarray(self.cad.armature),
@@ -249,6 +289,8 @@ class HybridEvaluator(NumpyEvaluator):
         for name, layers in self.networks.items():
             for k, (W, b) in enumerate(layers):
                 arrays[f"net/{name}/{k}/W"], arrays[f"net/{name}/{k}/b"] = W, b
+        for name, c in self.heads.items():
+            arrays[f"heads/{name}"] = c
         return arrays
 
     @classmethod
@@ -263,4 +305,6 @@ class HybridEvaluator(NumpyEvaluator):
         fr = header["has_friction"]
         return cls(cad, inertial_parameters=arrays["inertial_parameters"], networks=nets,
                    activation=header["activation"], base_factor=arrays.get("base_factor"),
-                   coulomb=arrays["coulomb"] if fr else None, viscous=arrays["viscous"] if fr else None)
+                   coulomb=arrays["coulomb"] if fr else None, viscous=arrays["viscous"] if fr else None,
+                   heads={k: arrays[f"heads/{k}"] for k in header.get("heads", ())},
+                   head_harmonics=header.get("head_harmonics", 3))
