@@ -25,6 +25,9 @@ COMMANDS = {
     "encode-can": "hybrid_felan.tools.commands.encode_can",
     "simulate-can": "hybrid_felan.tools.commands.simulate_can",
     "estimate": "hybrid_felan.tools.commands.estimate",
+    "import": "hybrid_felan.tools.commands.import_data",
+    "split": "hybrid_felan.tools.commands.split",
+    "score": "hybrid_felan.tools.commands.score",
 }
 
 

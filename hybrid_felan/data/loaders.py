@@ -11,6 +11,7 @@ import io
 import struct
 import warnings
 import zlib
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +31,9 @@ __all__ = [
     "fit_panda_gaz2019_delay",
     "PANDA_GAZ2019_OMEGA_F",
     "PANDA_GAZ2019_DELAY",
+    "ResampledMotion",
+    "check_filter",
+    "resample_and_differentiate",
 ]
 
 DELAN_TEST_CHARACTERS = ("e", "q", "v")
@@ -314,6 +318,132 @@ def _check_mat5(path: Path, raw: bytes) -> None:
             raise DatasetError(f"{path}: top-level element of type {typ} at byte {o} is not a matrix")
 
 
+# ---------------------------------------------------------------------- resampling and filtered differentiation
+@dataclass(frozen=True, eq=False)
+class ResampledMotion:
+    """A log on a uniform time grid, its velocity low-pass filtered and its acceleration differentiated from it.
+
+    Attributes
+    ----------
+    t : (M,) s, the uniform grid ``t_raw[0] + k·dt`` within the logged span
+    q : (M, nq) positions, interpolated (unfiltered)
+    v : (M, nv) velocity, zero-phase filtered (the measured one, or the central difference of ``q``)
+    a : (M, nv) acceleration: the given one interpolated, or the central difference of the filtered ``v``
+    tau : (M, nv) torques, interpolated (unfiltered)
+    v_measured : (M, nv) or None, the given velocity interpolated, unfiltered
+    processing : str, what was done, for a data set's metadata
+    """
+
+    t: np.ndarray
+    q: np.ndarray
+    v: np.ndarray
+    a: np.ndarray
+    tau: np.ndarray
+    v_measured: np.ndarray | None
+    processing: str
+
+
+def check_filter(dt, cutoff_hz, filter_order) -> tuple[np.ndarray, np.ndarray]:
+    """The ``(b, a)`` coefficients of the order-``filter_order`` Butterworth low-pass at ``cutoff_hz`` for a
+    grid of period ``dt`` (``scipy.signal.butter``), checked before any data are read.
+
+    Raises
+    ------
+    DatasetError
+        ``dt`` not a finite positive number (s); ``cutoff_hz`` not in (0, Nyquist ``1/(2 dt)``); ``filter_order``
+        not an integer from 1 to 20; a filter that is numerically unstable.
+    """
+    from scipy.signal import butter
+
+    dt = _positive(dt, "dt")
+    nyquist = 0.5 / dt
+    if not (is_number(cutoff_hz) and 0 < cutoff_hz < nyquist):
+        raise DatasetError(f"cutoff_hz must be in (0, {nyquist}) for dt = {dt}, got {cutoff_hz!r}")
+    if not is_integer(filter_order) or not 1 <= filter_order <= _MAX_FILTER_ORDER:
+        raise DatasetError(f"filter_order must be an integer from 1 to {_MAX_FILTER_ORDER}, got {filter_order!r}")
+    wn = cutoff_hz / nyquist
+    if not 0 < wn < 1:  # a dt so small that cutoff / Nyquist underflows
+        raise DatasetError(f"cutoff_hz / Nyquist = {wn} for dt = {dt} s, cutoff_hz = {cutoff_hz}: must be in (0, 1)")
+    b, a_coef = butter(int(filter_order), wn)
+    if not (np.isfinite(a_coef).all() and np.isfinite(b).all() and np.all(np.abs(np.roots(a_coef)) < 1.0)):
+        raise DatasetError(f"a Butterworth filter of order {filter_order} at {cutoff_hz} Hz for dt = {dt} s is "
+                           "numerically unstable: lower filter_order or raise cutoff_hz")
+    return b, a_coef
+
+
+def resample_and_differentiate(t_raw: np.ndarray, q: np.ndarray, tau: np.ndarray, *, v: np.ndarray | None = None,
+                               a: np.ndarray | None = None, dt: float = 1e-3, cutoff_hz: float = 5.0,
+                               filter_order: int = 4, where: str = "log",
+                               filter_coefficients: tuple | None = None) -> ResampledMotion:
+    """Resample a log onto a uniform grid and differentiate it through a zero-phase low-pass filter.
+
+    (1) Every column is linearly interpolated (``np.interp``) onto ``t = t_raw[0] + k·dt`` within the logged span;
+    (2) the velocity (the given one, else ``np.gradient`` of the interpolated ``q``) is low-pass filtered by a
+    Butterworth filter (:func:`check_filter`) applied forwards and backwards (``scipy.signal.filtfilt``: the
+    effective order doubles, no phase lag); (3) the acceleration, unless given, is the central difference
+    (``np.gradient``) of that filtered velocity, so ``v`` and ``a`` are filtered consistently. Positions and
+    torques stay unfiltered. The loader of the Gaz 2019 Panda log and ``hybrid_felan.data.importers`` use it.
+
+    Parameters
+    ----------
+    t_raw : (N,) s, strictly increasing (checked by the caller)
+    q : (N, nq) rad (m on a floating base's position)
+    tau : (N, nv) N·m
+    v : (N, nv) rad/s, optional; default: differentiate ``q`` (needs ``nq == nv``)
+    a : (N, nv) rad/s², optional; default: differentiate the filtered ``v``
+    dt : float, s
+    cutoff_hz : float, Hz
+    filter_order : int
+    where : str
+        The file or folder the log came from, prefixed to the messages.
+    filter_coefficients : (b, a), optional
+        Already checked by :func:`check_filter` for these settings.
+
+    Raises
+    ------
+    DatasetError
+        Settings out of range (:func:`check_filter`); a ``dt`` that would upsample the log more than 100-fold;
+        a log too short for the filter's edge padding; no ``v`` while ``nq != nv``.
+    """
+    from scipy.signal import filtfilt
+
+    b, a_coef = filter_coefficients if filter_coefficients is not None else check_filter(dt, cutoff_hz, filter_order)
+    dt = float(dt)
+    n = t_raw.shape[0]
+    n_grid = (t_raw[-1] - t_raw[0]) // dt + 1  # float: may be huge (or inf) for a tiny dt
+    if n_grid > _MAX_UPSAMPLING * n:
+        raise DatasetError(f"{where}: dt = {dt} s would resample the {n}-sample log onto {n_grid:.3g} samples "
+                           f"(more than {_MAX_UPSAMPLING}x): choose a larger dt")
+    pad = 3 * max(len(a_coef), len(b))  # filtfilt's default edge padding
+    if n_grid <= pad:
+        raise DatasetError(f"{where}: the log spans {t_raw[-1] - t_raw[0]:g} s, {int(n_grid)} samples at dt = {dt} s; "
+                           f"the order-{filter_order} zero-phase filter needs more than {pad}")
+    if v is None and q.shape[1] != tau.shape[1]:
+        raise DatasetError(f"{where}: q has {q.shape[1]} columns and tau {tau.shape[1]}: differentiating q does not "
+                           "give the velocity (a floating base's quaternion): give the velocity")
+    t = np.arange(t_raw[0], t_raw[-1] + 0.5 * dt, dt)
+    t = t[t <= t_raw[-1]]
+
+    def interp(x):
+        return np.stack([np.interp(t, t_raw, x[:, j]) for j in range(x.shape[1])], axis=1)
+
+    q_grid, tau_grid = interp(q), interp(tau)
+    v_meas = None if v is None else interp(v)
+    v_in = np.gradient(q_grid, dt, axis=0) if v is None else v_meas
+    try:
+        v_f = filtfilt(b, a_coef, v_in, axis=0)
+    except ValueError as err:
+        raise DatasetError(f"{where}: filtering the velocity failed: {one_line(err)}") from err
+    acc = np.gradient(v_f, dt, axis=0) if a is None else interp(a)
+    steps = [f"linear interpolation onto a uniform {dt} s grid",
+             f"velocity {'measured' if v is not None else '= np.gradient of q'}, filtered by a zero-phase Butterworth "
+             f"(order {filter_order}, cutoff {cutoff_hz} Hz, scipy.signal.filtfilt)",
+             "acceleration interpolated, unfiltered" if a is not None else
+             "acceleration = np.gradient of the filtered velocity",
+             "positions and torques interpolated, unfiltered"]
+    return ResampledMotion(t=t, q=q_grid, v=v_f, a=acc, tau=tau_grid, v_measured=v_meas, processing="; ".join(steps))
+
+
 # ---------------------------------------------------------------------- Panda (Gaz et al. 2019)
 def _read_column_file(path: Path, width: int) -> np.ndarray:
     """The numbers of a whitespace-separated text file; reshaped to (N, width) when ``width > 1``.
@@ -481,7 +611,7 @@ def load_panda_gaz2019(folder: str | Path, *, dt: float = 1e-3, cutoff_hz: float
                        filter_order: int = 4) -> TrajectoryDataset:
     """The real Panda excitation log of Gaz et al. (RA-L 2019), resampled and differentiated.
 
-    Processing: (1) the log (about 1 kHz, unevenly spaced 0.7-8.8 ms) is linearly interpolated onto the
+    Processing (:func:`resample_and_differentiate`): (1) the log (about 1 kHz, unevenly spaced 0.7-8.8 ms) is linearly interpolated onto the
     uniform grid ``t = 0, dt, 2dt, …`` within the logged span; (2) the measured velocity is low-pass filtered
     with a zero-phase Butterworth filter (``scipy.signal.butter`` order ``filter_order``, cutoff
     ``cutoff_hz``, applied forwards and backwards by ``filtfilt``, so the effective order doubles and there
@@ -514,44 +644,13 @@ def load_panda_gaz2019(folder: str | Path, *, dt: float = 1e-3, cutoff_hz: float
         strictly increasing; a log too short for the filter or a ``dt`` that would upsample it more than
         100-fold. The message names the file or folder.
     """
-    from scipy.signal import butter, filtfilt
-
-    dt = _positive(dt, "dt")
-    nyquist = 0.5 / dt
-    if not (is_number(cutoff_hz) and 0 < cutoff_hz < nyquist):
-        raise DatasetError(f"cutoff_hz must be in (0, {nyquist}) for dt = {dt}, got {cutoff_hz!r}")
-    if not is_integer(filter_order) or not 1 <= filter_order <= _MAX_FILTER_ORDER:
-        raise DatasetError(f"filter_order must be an integer from 1 to {_MAX_FILTER_ORDER}, got {filter_order!r}")
-    wn = cutoff_hz / nyquist
-    if not 0 < wn < 1:  # a dt so small that cutoff / Nyquist underflows
-        raise DatasetError(f"cutoff_hz / Nyquist = {wn} for dt = {dt} s, cutoff_hz = {cutoff_hz}: must be in (0, 1)")
-    b, a_coef = butter(int(filter_order), wn)
-    if not (np.isfinite(a_coef).all() and np.isfinite(b).all() and np.all(np.abs(np.roots(a_coef)) < 1.0)):
-        raise DatasetError(f"a Butterworth filter of order {filter_order} at {cutoff_hz} Hz for dt = {dt} s is "
-                           "numerically unstable: lower filter_order or raise cutoff_hz")
+    filt = check_filter(dt, cutoff_hz, filter_order)
+    dt = float(dt)
     folder = Path(folder)
     t_raw, q_raw, v_raw, tau_raw = _read_panda_log(folder, ("positions", "velocity", "torques"))
-    n = t_raw.shape[0]
-    n_grid = (t_raw[-1] - t_raw[0]) // dt + 1  # float: may be huge (or inf) for a tiny dt
-    if n_grid > _MAX_UPSAMPLING * n:
-        raise DatasetError(f"{folder}: dt = {dt} s would resample the {n}-sample log onto {n_grid:.3g} samples "
-                           f"(more than {_MAX_UPSAMPLING}x): choose a larger dt")
-    pad = 3 * max(len(a_coef), len(b))  # filtfilt's default edge padding
-    if n_grid <= pad:
-        raise DatasetError(f"{folder}: the log spans {t_raw[-1] - t_raw[0]:g} s, {int(n_grid)} samples at dt = {dt} s; "
-                           f"the order-{filter_order} zero-phase filter needs more than {pad}")
-    t = np.arange(t_raw[0], t_raw[-1] + 0.5 * dt, dt)
-    t = t[t <= t_raw[-1]]
-
-    def interp(x):
-        return np.stack([np.interp(t, t_raw, x[:, j]) for j in range(x.shape[1])], axis=1)
-
-    q, v_meas, tau = interp(q_raw), interp(v_raw), interp(tau_raw)
-    try:
-        v = filtfilt(b, a_coef, v_meas, axis=0)
-    except ValueError as err:
-        raise DatasetError(f"{folder}: filtering the velocity failed: {one_line(err)}") from err
-    acc = np.gradient(v, dt, axis=0)
+    motion = resample_and_differentiate(t_raw, q_raw, tau_raw, v=v_raw, dt=dt, cutoff_hz=cutoff_hz,
+                                        filter_order=filter_order, where=str(folder), filter_coefficients=filt)
+    t, q, v, acc, tau, v_meas = motion.t, motion.q, motion.v, motion.a, motion.tau, motion.v_measured
     return _built(
         folder,
         t=t, q=q, v=v, a=acc, tau=tau, robot="panda", extras={"velocity_measured": v_meas},
