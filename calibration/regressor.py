@@ -29,11 +29,11 @@ from hybrid_felan.conventions import (
     COULOMB_VELOCITY_SCALE, N_INERTIAL, INERTIAL_PARAMETER_NAMES, pseudo_inertia, pseudo_inertia_to_parameters,
 )
 from hybrid_felan.data import GeneralizedForceTarget, generalized_force_target
-from hybrid_felan.errors import ConfigError, DatasetError, unknown_name_error
+from hybrid_felan.errors import ConfigError, DatasetError
 from hybrid_felan.robots import RobotModel
 
 __all__ = [
-    "FreeSpec", "ParameterLayout", "StackedRegressor", "parse_free", "payload_map", "payload_attachment",
+    "FreeSpec", "ParameterLayout", "StackedRegressor", "parse_free", "link_bodies", "payload_map", "payload_attachment",
     "build_regressor", "full_regressor", "predict_torque",
 ]
 
@@ -96,6 +96,32 @@ class FreeSpec:
             raise ConfigError(f"free bodies listed twice: {self.bodies}")
 
 
+def link_bodies(robot: RobotModel) -> dict[str, str]:
+    """The body (its joint's name, a row of :meth:`RobotModel.inertial_parameters`) of every URDF link that
+    moves; links fixed to the world are not listed.
+
+    Pinocchio merges links joined by fixed (and locked) joints into the body of their moving parent joint, so
+    several links map to one body (the Panda's ``panda_link7``, ``panda_hand`` and fingers to
+    ``panda_joint7``).
+    """
+    model = robot.model
+    return {f.name: robot.body_names[f.parentJoint - 1] for f in model.frames
+            if f.type == pin.FrameType.BODY and f.parentJoint > 0}
+
+
+def _body_of(robot: RobotModel, name: str, links: dict[str, str]) -> str:
+    """The body named by a joint name or a link name (see :func:`link_bodies`)."""
+    if name in robot.body_names:
+        return name
+    if name in links:
+        return links[name]
+    fixed = {f.name for f in robot.model.frames if f.type == pin.FrameType.BODY and f.parentJoint == 0}
+    where = (f"link {name!r} is fixed to the world, not part of a moving body" if name in fixed
+             else f"unknown body {name!r}")
+    raise ConfigError(f"{where}; name a joint ({', '.join(robot.body_names)}) or a link "
+                      f"({', '.join(sorted(links))})")
+
+
 def parse_free(robot: RobotModel, specs, *, payload_frame: str | None = None, friction: bool = True,
                offsets: bool = True) -> FreeSpec:
     """Build a :class:`FreeSpec` from command-line tokens.
@@ -104,15 +130,17 @@ def parse_free(robot: RobotModel, specs, *, payload_frame: str | None = None, fr
     ----------
     robot : RobotModel
     specs : str or sequence of str
-        Tokens ``payload``, ``chain:NAME[,NAME…]`` (``base`` is the trunk), ``bodies:JOINT[,JOINT…]``, ``all``,
-        ``friction`` (friction and offsets only).
+        Tokens ``payload``, ``chain:NAME[,NAME…]`` (``base`` is the trunk), ``bodies:NAME[,NAME…]``, ``all``,
+        ``friction`` (friction and offsets only). A body is named by its joint (``panda_joint7``) or by any URDF
+        link it holds (``panda_link7``, or ``panda_hand`` fixed to it); naming one body twice frees it once.
     payload_frame : str, optional
         The frame of ``payload`` (default: the robot's end effector).
 
     Raises
     ------
     ConfigError
-        Unknown token, chain or body.
+        Unknown token or chain; an unknown body or a link fixed to the world (the message lists the valid joint
+        and link names).
     """
     tokens = [specs] if isinstance(specs, str) else list(specs)
     bodies: list[str] = []
@@ -134,10 +162,10 @@ def parse_free(robot: RobotModel, specs, *, payload_frame: str | None = None, fr
                 except Exception as err:
                     raise ConfigError(str(err)) from err
         elif kind == "bodies":
-            for n in names:
-                if n not in robot.body_names:
-                    raise unknown_name_error("body", n, robot.body_names, ConfigError)
-                bodies.append(n)
+            if not names:
+                raise ConfigError("bodies: needs joint or link names, e.g. bodies:" + robot.body_names[-1])
+            links = link_bodies(robot)
+            bodies.extend(_body_of(robot, n, links) for n in names)
         elif kind == "all":
             bodies.extend(robot.body_names)
         elif kind == "friction":
