@@ -38,7 +38,7 @@ def _built(robots, settings: HybridSettings, rng=None, n: int = 16) -> HybridMod
     robots = robots if isinstance(robots, tuple) else (robots,)
     sets = tuple(random_state_dataset(r, n, rng) for r in robots)
     data = sets[0] if len(sets) == 1 else DatasetCollection(sets)
-    model = HybridModel(robots if len(robots) > 1 else robots[0], settings.replace(levenberg_marquardt=False),
+    model = HybridModel(robots if len(robots) > 1 else robots[0], settings.replace(levenberg_marquardt=False, select_terms=False, holdout_fraction=0.0),
                         training=NO_TRAINING)
     return model.fit(data)
 
@@ -369,7 +369,8 @@ def test_warm_start_runs_least_squares_on_the_model_residuals(robots, rng):
     robot = robots["b1"]
     _, make = _true_data(robot, 0, rng, seed=3, armature=0.01, coulomb=0.2, viscous=0.05)
     train = make(256)
-    model = HybridModel(robot, HybridSettings(residual=False, lm_iterations=8), training=NO_TRAINING).fit(train)
+    model = HybridModel(robot, HybridSettings(residual=False, lm_iterations=8, holdout_fraction=0.0),
+                        training=NO_TRAINING).fit(train)
     at_cad = HybridModel(robot, HybridSettings(residual=False, levenberg_marquardt=False), training=NO_TRAINING)
     tensors = at_cad.fit(train).tensors(train)
     out = model.warm_start_
@@ -451,7 +452,7 @@ def test_per_robot_body_corrections_fit_two_different_robots(robots, rng):
     errors = {}
     for share in (True, False):
         model = HybridModel((b1, b1_z1), HybridSettings(residual=False, friction=False, share_bodies=share,
-                                                        lm_iterations=12), training=cfg).fit(train)
+                                                        lm_iterations=12, holdout_fraction=0.0), training=cfg).fit(train)
         assert (len(model.module_.body_theta) > 0) == share
         errors[share] = max(float(np.nanmean(nmse_per_joint(d.tau, model.for_robot(k).predict(d.q, d.v, d.a))))
                             for k, d in test.items())

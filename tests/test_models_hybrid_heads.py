@@ -41,7 +41,7 @@ def _out_of_class(robot, n, seed, effects):
 def test_exported_evaluator_equals_the_torch_model_with_heads(panda):
     """Random head coefficients: every term of the NumPy evaluator equals the torch model's to 1e-12."""
     data, _ = _out_of_class(panda, 64, 0, JointEffects())
-    model = _fitted(panda, data, joint_heads=HEADS, lm_iterations=1)
+    model = _fitted(panda, data, joint_heads=HEADS, lm_iterations=1, select_terms=False)
     gen = torch.Generator().manual_seed(3)
     with torch.no_grad():
         for p in model.module_.part("panda").heads.parameters():
@@ -103,3 +103,36 @@ def test_settings_round_trip_and_module_without_heads(panda):
     assert HybridSettings.from_dict(s.to_dict()) == s and s.joint_heads == ("potential", "offset")
     net = HybridNetwork([panda], HybridSettings(residual=False, com_lo=None, com_hi=None))
     assert net.rigid_correction().heads == {"panda": None}
+
+
+def test_validation_keeps_the_head_the_truth_needs_and_drops_a_residual_that_does_not_help(panda, tmp_path):
+    """Spring truth, 4 trajectories (one held out by default): the potential head lowers the held-out loss and is
+    kept; untrained residual networks (large random output layer, no epoch) only add error and are switched off
+    exactly, and the rigid part and the head are fitted again without them — the exported evaluator then has no
+    network, and the choice survives save / load."""
+    effects = JointEffects(spring=3.0, cable=0.5, seed=1)
+    train, _ = _out_of_class(panda, 800, 20, effects)
+    model = _fitted(panda, train, residual=True, residual_scale=2.0, joint_heads=("potential",))
+    sel = model.selection_
+    assert sel["selected"] and sel["validation_samples"] == 200  # one of the four trajectories
+    assert sel["terms"]["potential"]["kept"] and not sel["terms"]["residual"]["kept"], sel
+    assert sel["terms"]["residual"]["validation_loss_without"] < sel["validation_loss"]
+    assert sel["terms"]["potential"]["validation_loss_without"] > 10 * sel["validation_loss_refit"]
+    assert "without residual" in sel["refit"]
+    assert model.kept_terms() == ("potential",)
+    ev = model.export()
+    assert not ev.has_residual and set(ev.heads) == {"spring", "potential"}
+    np.testing.assert_allclose(ev.inverse_dynamics(train.q, train.v, train.a),
+                               model.predict(train.q, train.v, train.a), rtol=0, atol=1e-9)
+    from hybrid_felan.models import load
+
+    back = load(model.save(tmp_path / "m"))
+    assert back.selection_ == sel and back.kept_terms() == ("potential",)
+
+
+def test_one_trajectory_holds_nothing_out_and_says_so(panda):
+    data, _ = _out_of_class(panda, 64, 3, JointEffects())
+    data = dataclasses.replace(data, trajectory=np.zeros(len(data), dtype=int), t=0.01 * np.arange(len(data)))
+    model = _fitted(panda, data, joint_heads=("offset",), lm_iterations=2)
+    assert not model.selection_["selected"] and "one trajectory" in model.selection_["reason"]
+    assert model.kept_terms() == ("offset",)

@@ -110,6 +110,11 @@ class HybridSettings(Config):
     joint_heads : per-joint heads that are on, a subset of ``("potential", "offset", "position_friction")``
     head_harmonics : harmonics of the potential and position-dependent friction heads
     head_prior : weight of the mean squared head coefficient (keeps a head at zero unless the torques need it)
+    holdout_fraction : when training has no validation set (``val_fraction`` 0, no ``val_data``), this fraction of
+        the training trajectories (whole ones, at least one) is held out for validation: early stopping, the best
+        epoch and the selection of terms; 0 holds nothing out (with one trajectory nothing can be)
+    select_terms : after training, keep the residual networks and each joint head only where they lower the
+        validation loss against the same model with that term switched off (:attr:`HybridModel.selection_`)
     freeze_chains : chains whose networks and body corrections are not trained
     chains_from : folder of a saved hybrid whose networks and body corrections initialise the common chains
     seed : weight initialisation and the warm start's subset
@@ -140,6 +145,8 @@ class HybridSettings(Config):
     joint_heads: tuple[str, ...] = ()
     head_harmonics: int = 3
     head_prior: float = 1e-3
+    holdout_fraction: float = 0.25
+    select_terms: bool = True
     freeze_chains: tuple[str, ...] = ()
     chains_from: str | None = None
     seed: int = 0
@@ -182,6 +189,9 @@ class HybridSettings(Config):
                               f"{', '.join(HEAD_NAMES)}")
         need(is_int(self.head_harmonics) and self.head_harmonics >= 1, "head_harmonics", "an integer >= 1")
         need(is_num(self.head_prior) and self.head_prior >= 0, "head_prior", "a number >= 0")
+        need(is_num(self.holdout_fraction) and 0 <= self.holdout_fraction < 1, "holdout_fraction",
+             "a number in [0, 1)")
+        need(isinstance(self.select_terms, bool), "select_terms", "a bool")
         need(self.total_mass is None or isinstance(self.total_mass, Mapping)
              or (is_num(self.total_mass) and self.total_mass > 0), "total_mass",
              "None, a mass > 0 kg or a mapping robot -> kg")
@@ -746,7 +756,8 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
     ``HybridModel(robot, settings=None, *, training=None, warm_start=False)``: ``robot`` one RobotModel or a
     tuple of them, ``settings`` a :class:`HybridSettings`, ``training`` a
     :class:`~hybrid_felan.models.training.TrainingConfig`. Learned state: ``module_`` (:class:`HybridNetwork`),
-    ``history_``, ``warm_start_`` (the Levenberg–Marquardt result or None), ``loaded_chains_``.
+    ``history_``, ``warm_start_`` (the Levenberg–Marquardt result or None), ``loaded_chains_``, ``selection_``
+    (which learned terms the validation kept, see :meth:`_select_terms`; saved with the model).
     """
 
     family = "hybrid"
@@ -767,11 +778,11 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
         val_t = None if val_data is None else self.tensors(val_data)
         if fresh:
             self._set_row_scales(train_t)
+            train_t, val_t = self._split_validation(train_t, val_t)
         self.warm_start_ = None
         if fresh and self.settings.levenberg_marquardt:
             from ._hybrid_warm_start import warm_start_rigid
 
-            train_t, val_t = self._split_validation(train_t, val_t)
             t = self.training
             if t is not None and t.resume and t.checkpoint_path and Path(t.checkpoint_path).is_file():
                 pass  # the checkpoint holds the warm-started (and further trained) state: no second warm start
@@ -779,6 +790,96 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
                 self.warm_start_ = warm_start_rigid(self.module_, train_t, iterations=self.settings.lm_iterations,
                                                     max_samples=self.settings.lm_samples, seed=self.settings.seed)
         self._train_module(train_t, val_t)
+        if fresh or not hasattr(self, "selection_"):
+            self.selection_ = self._select_terms(val_t)
+            dropped = [t for t, r in self.selection_["terms"].items() if not r["kept"]]
+            if dropped and self.settings.levenberg_marquardt:
+                # the rigid part was fitted beside the dropped terms: fit it again without them
+                from ._hybrid_warm_start import warm_start_rigid
+
+                for term in dropped:
+                    for p in self._term_parameters(term):
+                        p.requires_grad_(False)
+                self.warm_start_ = warm_start_rigid(self.module_, train_t, iterations=self.settings.lm_iterations,
+                                                    max_samples=self.settings.lm_samples, seed=self.settings.seed)
+                self.selection_["refit"] = "warm start again without " + ", ".join(dropped)
+                self.selection_["validation_loss_refit"] = self.validation_loss(val_t)
+
+    # -------------------------------------------------------------------------------------- selection
+    def _selectable_terms(self) -> list[str]:
+        """The learned terms the validation may switch off: ``"residual"`` (the chain networks and base factors)
+        and each joint head that is on."""
+        return (["residual"] if self.settings.residual else []) + list(self.settings.joint_heads)
+
+    def _term_parameters(self, term: str) -> list[torch.Tensor]:
+        """The parameters whose zeroing switches ``term`` off exactly (the networks' output layers, the base
+        factors; a head's coefficients)."""
+        m = self.module_
+        if term == "residual":
+            out = [t for net in m.nets.values() for t in (net.layers[-1].weight, net.layers[-1].bias)]
+            return out + [p.base_factor for p in m.robots.values() if p.base_factor is not None]
+        names = {"potential": ("spring", "potential_coef"), "offset": ("offset",),
+                 "position_friction": ("position_friction_coef",)}[term]
+        return [getattr(p.heads, n) for p in m.robots.values() if p.heads is not None for n in names]
+
+    def validation_loss(self, tensors: dict) -> float:
+        """Mean squared scaled torque error (the loss's torque term) of the module on ``tensors``."""
+        blocks = self.module_.residual_blocks(tensors)
+        return float(blocks["torque"].detach().pow(2).sum())
+
+    def _select_terms(self, val_t: dict | None) -> dict:
+        """Switch off every selectable term that does not lower the validation loss; what was kept and why.
+
+        Greedy, in the order of :meth:`_selectable_terms`: a term stays when the validation loss with it is
+        lower than with it zeroed; a dropped term is zeroed for good (its outputs are then exactly zero).
+        """
+        terms = self._selectable_terms()
+        if not terms:
+            return {"selected": False, "reason": "no selectable term (residual and joint heads off)", "terms": {}}
+        if not self.settings.select_terms:
+            return {"selected": False, "reason": "select_terms is off", "terms": {t: {"kept": True} for t in terms}}
+        if val_t is None:
+            return {"selected": False, "reason": "no validation trajectories (one trajectory, or holdout_fraction 0)",
+                    "terms": {t: {"kept": True} for t in terms}}
+        loss = self.validation_loss(val_t)
+        out = {"selected": True, "validation_samples": int(val_t["q"].shape[0]), "validation_loss": loss, "terms": {}}
+        for term in terms:
+            params = self._term_parameters(term)
+            saved = [p.detach().clone() for p in params]
+            with torch.no_grad():
+                for p in params:
+                    p.zero_()
+            without = self.validation_loss(val_t)
+            kept = loss < without
+            if kept:
+                with torch.no_grad():
+                    for p, x in zip(params, saved):
+                        p.copy_(x)
+            else:
+                loss = without
+            out["terms"][term] = {"kept": bool(kept), "validation_loss_without": without}
+        out["validation_loss_selected"] = loss
+        dropped = [t for t, r in out["terms"].items() if not r["kept"]]
+        if dropped:
+            import logging
+
+            logging.getLogger(__name__).info("hybrid: the validation trajectories dropped %s (no lower validation "
+                                             "loss with them)", ", ".join(dropped))
+        return out
+
+    def kept_terms(self) -> tuple[str, ...]:
+        """The selectable terms that the validation kept (all of them when nothing was selected)."""
+        self._check_fitted()
+        return tuple(t for t, r in self.selection_["terms"].items() if r["kept"])
+
+    def _json_state(self) -> dict:
+        return {"selection": getattr(self, "selection_", None)}
+
+    def _read_state(self, folder, meta: dict) -> None:
+        super()._read_state(folder, meta)
+        self.selection_ = (meta.get("state") or {}).get("selection") or {
+            "selected": False, "reason": "saved before term selection", "terms": {t: {"kept": True}
+                                                                                for t in self._selectable_terms()}}
 
     def _reuse_chains(self) -> tuple[str, ...]:
         """Copy the common chains' networks and body θ from ``settings.chains_from``; their names."""
@@ -819,12 +920,18 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
                 m.robots[name].tau_scale.copy_(torch.where(known, scale, torch.ones_like(scale)))
 
     def _split_validation(self, train_t: dict, val_t: dict | None):
-        """The split ``train`` would make (same function, same seed), so the warm start sees no validation row."""
+        """The validation split: ``train``'s own (same function, same seed) when ``val_fraction`` > 0, else
+        ``holdout_fraction`` of the trajectories when there are at least two; the warm start, the training and
+        the term selection then see no validation row."""
         from .training import TrainingConfig, split_tensors_by_trajectory
 
         config = self.training if self.training is not None else TrainingConfig()
-        if val_t is None and config.val_fraction > 0:
+        if val_t is not None:
+            return train_t, val_t
+        if config.val_fraction > 0:
             return split_tensors_by_trajectory(train_t, config.val_fraction, seed=config.seed)
+        if self.settings.holdout_fraction > 0 and len(torch.unique(train_t["trajectory"])) >= 2:
+            return split_tensors_by_trajectory(train_t, self.settings.holdout_fraction, seed=config.seed)
         return train_t, val_t
 
     def tensors(self, data) -> dict:
@@ -984,7 +1091,7 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
             r = r.with_armature(corrected.armature, name=r.name)
         with torch.no_grad():
             nets = {}
-            if m.nets is not None:
+            if m.nets is not None and "residual" in self.kept_terms():
                 for name in p.chain_names:
                     nets[name] = [(layer.weight.numpy().copy(), layer.bias.numpy().copy())
                                   for layer in m.nets[name].layers]
@@ -992,7 +1099,10 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
             coulomb = viscous = None
             if p.friction is not None:
                 coulomb, viscous = p.friction.coulomb.numpy().copy(), p.friction.viscous.numpy().copy()
-            heads = None if p.heads is None else {k: c.numpy().copy() for k, c in p.heads.coefficients().items()}
+            kept = self.kept_terms()
+            heads = None if p.heads is None else {
+                k: c.numpy().copy() for k, c in p.heads.coefficients().items()
+                if {"spring": "potential"}.get(k, k) in kept}
         return HybridEvaluator(r, inertial_parameters=corrected.inertial_parameters(), networks=nets,
                                activation=self.settings.activation, base_factor=base_factor, coulomb=coulomb,
                                viscous=viscous, heads=heads, head_harmonics=self.settings.head_harmonics)
