@@ -9,8 +9,10 @@ from .target import (
 )
 from .loaders import (
     DELAN_TEST_CHARACTERS, PANDA_GAZ2019_DELAY, PANDA_GAZ2019_OMEGA_F, SARCOS_DT, delan_test_trajectories,
-    fit_panda_gaz2019_delay, load_delan_character, load_panda_gaz2019, load_sarcos, panda_gaz2019_reference,
+    ResampledMotion, check_filter, fit_panda_gaz2019_delay, load_delan_character, load_panda_gaz2019, load_sarcos,
+    panda_gaz2019_reference, resample_and_differentiate,
 )
+from .importers import dataset_from_log, import_csv, parse_column_map, read_csv
 
 __all__ = [
     "DECOMPOSITION_TERMS", "TorqueDecomposition", "as_batch",
@@ -19,4 +21,6 @@ __all__ = [
     "is_contact_free",
     "DELAN_TEST_CHARACTERS", "PANDA_GAZ2019_DELAY", "PANDA_GAZ2019_OMEGA_F", "SARCOS_DT", "delan_test_trajectories",
     "fit_panda_gaz2019_delay", "load_delan_character", "load_panda_gaz2019", "load_sarcos", "panda_gaz2019_reference",
+    "ResampledMotion", "check_filter", "resample_and_differentiate",
+    "dataset_from_log", "import_csv", "parse_column_map", "read_csv",
 ]

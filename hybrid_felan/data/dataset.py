@@ -339,7 +339,15 @@ class TrajectoryDataset:
 
     # ------------------------------------------------------------------ persistence
     def save(self, path: str | Path) -> Path:
-        """Write an ``.npz`` (uncompressed, bit-exact); the metadata travel as JSON inside it."""
+        """Write an ``.npz`` (uncompressed, bit-exact) atomically; the metadata travel as JSON inside it.
+
+        Raises
+        ------
+        DatasetError
+            Metadata that are not JSON-serialisable.
+        ConfigError
+            The file or its folder cannot be written.
+        """
         path = Path(path)
         if path.suffix != ".npz":
             path = path.with_suffix(".npz")
@@ -355,10 +363,10 @@ class TrajectoryDataset:
             arrays["header"] = np.frombuffer(json.dumps(header).encode(), dtype=np.uint8)
         except (TypeError, ValueError, RecursionError) as err:  # ValueError: a circular reference
             raise DatasetError(f"metadata is not JSON-serialisable: {err}") from err
-        tmp = path.with_name(path.name + ".tmp")
-        with open(tmp, "wb") as fh:
+        from ..io import atomic_file
+
+        with atomic_file(path, "wb") as fh:  # temporary file, fsync, rename: a failed write keeps the old file
             np.savez(fh, **arrays)
-        tmp.replace(path)
         return path
 
     @classmethod

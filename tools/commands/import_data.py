@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import os
 import sys
 import warnings
 from pathlib import Path
@@ -32,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from hybrid_felan.errors import ConfigError, DatasetError
-from hybrid_felan.io import atomic_path, check_output
+from hybrid_felan.io import check_output
 
 HELP = "Import real data (CSV with a column map, the Gaz 2019 Panda folder, a candump CAN log) as a data set (.npz)."
 
@@ -65,11 +64,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def write_dataset(dataset, path: Path) -> Path:
     """Save a data set atomically (temporary file, fsync, rename): a failed write leaves the previous file."""
-    path = Path(path)
-    with atomic_path(path) as tmp:
-        staged = dataset.save(tmp.with_name(tmp.name + ".npz"))
-        os.replace(staged, tmp)
-    return path
+    return dataset.save(Path(path))
 
 
 def read_candump(log: Path, robot, mapping, *, tick: float):
