@@ -136,3 +136,19 @@ def test_one_trajectory_holds_nothing_out_and_says_so(panda):
     model = _fitted(panda, data, joint_heads=("offset",), lm_iterations=2)
     assert not model.selection_["selected"] and "one trajectory" in model.selection_["reason"]
     assert model.kept_terms() == ("offset",)
+
+
+def test_residual_prior_is_the_mean_squared_output_layer_weight(panda):
+    """``residual_prior·mean(W_out², b_out²)`` over the chain networks' output layers enters the loss (a prior toward
+    ΔH = 0); 0 leaves the loss as it was."""
+    data, _ = _out_of_class(panda, 32, 4, JointEffects())
+    plain = _fitted(panda, data, residual=True, lm_iterations=1, select_terms=False, holdout_fraction=0.0)
+    prior = HybridModel(panda, plain.settings.replace(residual_prior=5.0), training=plain.training).fit(data)
+    batch = plain.tensors(data)
+    prior.module_.load_state_dict(plain.module_.state_dict())
+    l0, _ = plain.module_.loss(batch)
+    l1, logs = prior.module_.loss(batch)
+    out = plain.module_.nets["arm"].layers[-1]
+    mean_sq = float(torch.cat([out.weight.reshape(-1), out.bias]).detach().pow(2).mean())
+    assert mean_sq > 0 and logs["residual_prior"] == pytest.approx(mean_sq, rel=1e-12)
+    assert float(l1 - l0) == pytest.approx(5.0 * mean_sq, rel=1e-9)

@@ -110,6 +110,8 @@ class HybridSettings(Config):
     joint_heads : per-joint heads that are on, a subset of ``("potential", "offset", "position_friction")``
     head_harmonics : harmonics of the potential and position-dependent friction heads
     head_prior : weight of the mean squared head coefficient (keeps a head at zero unless the torques need it)
+    residual_prior : weight of the mean squared output-layer weight of the residual networks (a prior toward
+        ``ΔH = 0``: the residual inertia stays small unless the torques need it)
     holdout_fraction : when training has no validation set (``val_fraction`` 0, no ``val_data``), this fraction of
         the training trajectories (whole ones, at least one) is held out for validation: early stopping, the best
         epoch and the selection of terms; 0 holds nothing out (with one trajectory nothing can be)
@@ -145,6 +147,7 @@ class HybridSettings(Config):
     joint_heads: tuple[str, ...] = ()
     head_harmonics: int = 3
     head_prior: float = 1e-3
+    residual_prior: float = 0.0
     holdout_fraction: float = 0.25
     select_terms: bool = True
     freeze_chains: tuple[str, ...] = ()
@@ -189,6 +192,7 @@ class HybridSettings(Config):
                               f"{', '.join(HEAD_NAMES)}")
         need(is_int(self.head_harmonics) and self.head_harmonics >= 1, "head_harmonics", "an integer >= 1")
         need(is_num(self.head_prior) and self.head_prior >= 0, "head_prior", "a number >= 0")
+        need(is_num(self.residual_prior) and self.residual_prior >= 0, "residual_prior", "a number >= 0")
         need(is_num(self.holdout_fraction) and 0 <= self.holdout_fraction < 1, "holdout_fraction",
              "a number in [0, 1)")
         need(isinstance(self.select_terms, bool), "select_terms", "a bool")
@@ -722,16 +726,21 @@ class HybridNetwork(nn.Module):
         masses = [(correction.masses[n] - p.m_cad) / p.m_cad / math.sqrt(len(p.groups)) for n, p in self.robots.items()]
         heads = [h for h in correction.heads.values() if h is not None]
         heads = torch.cat(heads) if heads else torch.zeros(0, dtype=thetas.dtype)
+        out_layers = ([] if self.nets is None or not self.settings.residual_prior else
+                      [t.reshape(-1) for net in self.nets.values() for t in (net.layers[-1].weight, net.layers[-1].bias)])
+        out_layers = torch.cat(out_layers) if out_layers else torch.zeros(0, dtype=thetas.dtype)
         return {"torque": torch.cat(torque) / torch.sqrt(torch.clamp(torch.as_tensor(count), min=1.0)),
                 "parameter_prior": thetas.reshape(-1) / math.sqrt(thetas.numel()),
                 "chain_mass_prior": torch.cat(masses),
-                "head_prior": heads / math.sqrt(max(heads.numel(), 1))}
+                "head_prior": heads / math.sqrt(max(heads.numel(), 1)),
+                "residual_prior": out_layers / math.sqrt(max(out_layers.numel(), 1))}
 
     def block_weights(self) -> dict[str, float]:
         """Weight of each residual block in the loss."""
         return {"torque": 1.0, "parameter_prior": float(self.settings.parameter_prior),
                 "chain_mass_prior": float(self.settings.chain_mass_prior),
-                "head_prior": float(self.settings.head_prior)}
+                "head_prior": float(self.settings.head_prior),
+                "residual_prior": float(self.settings.residual_prior)}
 
     def residuals(self, batch: Mapping[str, torch.Tensor], *, correction: RigidCorrection | None = None,
                   network_forces: Mapping[str, torch.Tensor] | None = None) -> torch.Tensor:
