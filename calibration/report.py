@@ -457,9 +457,9 @@ def _markdown(c: Comparison) -> str:
         cells += [_fmt(_com_error_mm(_body_com(b, k), _body_com(b, ref)), ".3g") for k in err_cols]
         cells += [source_label(b.mass_source), source_label(b.com_source)]
         lines.append("| " + " | ".join(cells) + " |")
-    # chains: masses, then errors of each column
+    # chains: masses, then the composite values of each column, then the errors of each column
     lines += ["", "## Chains (composite, base frame, at q_ref)", "", "### Chain masses [kg]", "",
-              "| chain | " + " | ".join(f"{k} mass" for k in keys) + " | mass source |",
+              "| chain | " + " | ".join(_chain_mass_header(k) for k in keys) + " | mass source |",
               "|---" * (len(keys) + 2) + "|"]
     for row in c.chains:
         masses = []
@@ -472,6 +472,21 @@ def _markdown(c: Comparison) -> str:
             else:
                 masses.append(_fmt(v.mass))
         lines.append(f"| {row.chain} | " + " | ".join(masses) + f" | {source_label(row.mass_source)} |")
+    head = ["chain", "column", "mass [kg]", "CoM x [m]", "CoM y [m]", "CoM z [m]", "Ixx [kg·m²]", "Iyy [kg·m²]",
+            "Izz [kg·m²]", "Ixy [kg·m²]", "Ixz [kg·m²]", "Iyz [kg·m²]"]
+    lines += ["", "### Chain centres of mass [m] and rotational inertias about the base-frame origin [kg·m²]", "",
+              "| " + " | ".join(head) + " |", "|---" * len(head) + "|"]
+    for row in c.chains:
+        for k in keys:
+            v = row.value(k)
+            if v is None:
+                cells = ["n/a"] * (len(head) - 2)
+            else:
+                com = np.asarray(v.first_moment) / v.mass if v.mass else np.full(3, np.nan)
+                inertia = np.asarray(v.rotational_inertia)
+                cells = [_fmt(v.mass), *(_fmt(x) for x in com),
+                         *(_fmt(inertia[i, j]) for i, j in ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2)))]
+            lines.append(f"| {row.chain} | {COLUMN_LABELS[k]} | " + " | ".join(cells) + " |")
     err_keys = [k for k in keys if k != chain_ref]
     lines += ["", f"### Chain errors vs {COLUMN_LABELS[chain_ref]} [%]", "",
               "| chain | column | mass error [%] | first-moment error [%] | rotational-inertia error [%] |",
@@ -485,6 +500,11 @@ def _markdown(c: Comparison) -> str:
             lines.append(f"| {row.chain} | {COLUMN_LABELS[k]} | " + " | ".join(cells) + " |")
     lines += ["", _footnote(c), ""]
     return "\n".join(lines)
+
+
+def _chain_mass_header(column: str) -> str:
+    """The chain-mass table's header of ``column``, with its unit."""
+    return f"{COLUMN_LABELS[column]} mass [kg]" + (" (± 1 std)" if column == "identified" else "")
 
 
 def _footnote(c: Comparison) -> str:

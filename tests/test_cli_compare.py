@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -13,6 +14,16 @@ from hybrid_felan.robots import RobotModel
 from hybrid_felan.tools.cli import main
 
 PAYLOAD_MASS = 1.5
+
+
+@pytest.fixture(scope="module", autouse=True)
+def present_commands():
+    """The entry point with the subcommands this test uses (independent of others being written)."""
+    import hybrid_felan.tools.cli as cli
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(cli, "COMMANDS", {k: cli.COMMANDS[k] for k in ("simulate", "calibrate", "train", "compare")})
+        yield
 
 
 @pytest.fixture(scope="module")
@@ -56,7 +67,33 @@ def test_compare_fills_the_learned_rows_and_the_simulated_truth(chain, capsys):
     assert arm["values"]["truth"]["mass"] == pytest.approx(panda.total_mass + PAYLOAD_MASS, rel=1e-12)
     true_masses = [b["true_mass"] for b in report["bodies"]]
     np.testing.assert_allclose(np.sum(true_masses), panda.total_mass + PAYLOAD_MASS, rtol=1e-12)
-    assert "| chain | cad mass | identified mass | truth mass | learned mass |" in (out / "comparison.md").read_text()
+    check_markdown_units((out / "comparison.md").read_text(), report)
+
+
+#: a numeric Markdown column names its unit in brackets; these are the unitless (text) columns
+TEXT_COLUMNS = {"body", "chain", "column", "mass source", "CoM source"}
+
+
+def check_markdown_units(md: str, report: dict) -> None:
+    """Every numeric column of every table of ``comparison.md`` has a unit ([kg], [m], [mm], [%], [kg·m²]),
+    the chain-mass table has one column per report column in kg, and its values are the JSON's."""
+    headers = [line for i, line in enumerate(md.splitlines()) if line.startswith("| ")
+               and md.splitlines()[i + 1].startswith("|---")]
+    assert len(headers) >= 4, md
+    units = re.compile(r"\[(kg|m|mm|%|kg·m²)\]")
+    for header in headers:
+        for cell in (c.strip() for c in header.strip("|").split("|")):
+            assert cell in TEXT_COLUMNS or units.search(cell), f"no unit in column {cell!r} of {header!r}"
+    mass_header = next(h for h in headers if "CAD mass [kg]" in h and "chain" in h)
+    wanted = ["CAD mass [kg]", "identified mass [kg] (± 1 std)", "truth mass [kg]", "learned mass [kg]"]
+    assert [c.strip() for c in mass_header.strip("|").split("|")][1:5] == wanted[:len(report["columns"])]
+    (arm,) = report["chains"]
+    row = next(line for line in md.splitlines() if line.startswith("| arm |") and "learned" not in line
+               and line.count("|") == mass_header.count("|"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    learned = float(cells[1 + report["columns"].index("learned")])
+    assert learned == pytest.approx(arm["values"]["learned"]["mass"], rel=1e-3)
+    assert md.count("[kg·m²]") >= 6 and "CoM x [m]" in md
 
 
 def test_compare_rejects_a_wrong_family_and_a_truth_of_another_robot(chain, capsys):

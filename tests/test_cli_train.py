@@ -101,8 +101,8 @@ def test_learned_family_recovers_friction_and_repeats_exactly(tmp_path, true_pan
     for out in ("run_a", "run_b"):
         cfg = dict(base, training=training_dict(checkpoint_path=f"{out}/ckpt.pt", progress=True), output=out)
         assert main(["train", "--config", str(write_config(tmp_path, cfg))]) == 0
-    wa = torch.load(tmp_path / "run_a" / "model" / "weights.pt")
-    wb = torch.load(tmp_path / "run_b" / "model" / "weights.pt")
+    wa = torch.load(tmp_path / "run_a" / "model" / "weights.pt", weights_only=True)
+    wb = torch.load(tmp_path / "run_b" / "model" / "weights.pt", weights_only=True)
     assert all(torch.equal(wa[k], wb[k]) for k in wa)  # same seed, same weights
     np.testing.assert_allclose(wa["coulomb"].numpy(), true_panda.coulomb, rtol=0.02, atol=2e-3)
     np.testing.assert_allclose(wa["viscous"].numpy(), true_panda.viscous, rtol=0.02, atol=2e-3)
@@ -199,3 +199,70 @@ def test_registered_delan_family_round_trip(tmp_path, true_panda):
     manual = np.mean((ds.tau - pred) ** 2, axis=0) / np.var(ds.tau, axis=0)
     np.testing.assert_allclose(metrics["nmse_per_joint"], manual, rtol=1e-10)
     assert metrics["parameter_count"] == sum(p.numel() for p in model.module_.parameters())
+
+
+def strict_json(path: Path):
+    """The file parsed as strict JSON: NaN, Infinity and -Infinity are errors (json.dumps(allow_nan=False))."""
+    def refuse(name):
+        raise ValueError(f"{path} holds {name}: not strict JSON")
+
+    return json.loads(Path(path).read_text(), parse_constant=refuse)
+
+
+def motionless(path: Path, robot, n: int = 50) -> Path:
+    """A robot held still at one configuration: q constant, v = a = 0, τ = g(q) exactly (var(τ) = 0)."""
+    q = np.repeat(robot.neutral()[None] + 0.3, n, axis=0)
+    zeros = np.zeros((n, robot.nv))
+    return TrajectoryDataset(t=0.01 * np.arange(n), q=q, v=zeros, a=zeros, tau=robot.gravity(q), robot=robot.name,
+                             metadata={CONTACT_FREE_KEY: True}).save(path)
+
+
+def test_evaluate_refuses_motionless_data_and_marks_metrics_not_computable(tmp_path, true_panda, capsys):
+    """var(τ) = 0 on every joint: nMSE is 0/0. Before: exit 0 and ``null`` / ``Infinity`` in the JSON. Now: exit 2
+    naming the metrics and the reason, nothing written; --allow-not-computable writes strict JSON."""
+    write_data(tmp_path / "train.npz", true_panda, 2, seed=1)
+    cfg = {"model": {"family": "nominal", "settings": {}}, "robot": ROBOT,
+           "data": {"train": ["train.npz"], "val": None}, "output": "out"}
+    assert main(["train", "--config", str(write_config(tmp_path, cfg))]) == 0
+    still = motionless(tmp_path / "still.npz", true_panda.cad)
+    before = {p: p.read_bytes() for p in (still, *(tmp_path / "out" / "model").iterdir())}
+    capsys.readouterr()
+    assert main(["evaluate", "--model", str(tmp_path / "out"), "--data", str(still)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("hybrid-felan evaluate: error: cannot score the model on")
+    assert re.search(r"nmse_per_joint\.panda_joint1, .*nmse_mean not computable: the true generalised force of "
+                     r"row panda_joint1 does not vary over the 50 samples \(variance 0 <= 1e-12\)", err), err
+    assert "--allow-not-computable" in err and not (tmp_path / "out" / "metrics_still.json").exists()
+    assert all(p.read_bytes() == b for p, b in before.items())
+    assert main(["evaluate", "--model", str(tmp_path / "out"), "--data", str(still), "--allow-not-computable"]) == 0
+    assert "WARNING: nmse_per_joint.panda_joint1" in capsys.readouterr().err
+    m = strict_json(tmp_path / "out" / "metrics_still.json")
+    assert m["nmse_mean"] == {"not_computable": m["not_computable"]["nmse_mean"]}
+    assert "motionless" in m["nmse_mean"]["not_computable"]
+    assert all(set(x) == {"not_computable"} for x in m["nmse_per_joint"])
+    assert m["torque_mse"] == pytest.approx(0.0, abs=1e-20)  # CAD's gravity is this data set's torque
+    assert m["worse_than_mean"] is False
+
+
+def test_evaluate_warns_worse_than_mean_and_strict_fails(tmp_path, true_panda, capsys, with_test_family):
+    """init=50 N·m friction, no training (lr 1e-9): mean nMSE ≫ 1 on the test data (measured ~1e3): a warning and
+    ``worse_than_mean`` in the file; --strict exits 2 (the file is written, as train does)."""
+    write_data(tmp_path / "train.npz", true_panda, 2, seed=1, n=20)
+    test_file = write_data(tmp_path / "test.npz", true_panda, 1, seed=2, n=40)
+    cfg = {"model": {"family": "test_friction", "settings": {"init": 50.0}}, "robot": ROBOT,
+           "data": {"train": ["train.npz"], "val": None}, "training": training_dict(epochs=1, lr=1e-9),
+           "output": "out"}
+    assert main(["train", "--config", str(write_config(tmp_path, cfg)), "--no-progress"]) == 0
+    capsys.readouterr()
+    assert main(["evaluate", "--model", str(tmp_path / "out"), "--data", str(test_file)]) == 0
+    err = capsys.readouterr().err
+    assert re.search(r"hybrid-felan evaluate: WARNING: the model predicts worse than the mean torque: mean nMSE "
+                     r"[\d.e+]+ >= 1 on the test data", err), err
+    m = strict_json(tmp_path / "out" / "metrics_test.json")
+    ds = TrajectoryDataset.load(test_file)
+    pred = load(tmp_path / "out" / "model").predict(ds.q, ds.v, ds.a)
+    manual = np.mean(np.mean((ds.tau - pred) ** 2, axis=0) / np.var(ds.tau, axis=0))
+    assert m["nmse_mean"] == pytest.approx(manual, rel=1e-9) and manual > 1
+    assert m["worse_than_mean"] is True and m["not_computable"] == {}
+    assert main(["evaluate", "--model", str(tmp_path / "out"), "--data", str(test_file), "--strict",
+                 "--force"]) == 2

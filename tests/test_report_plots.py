@@ -126,8 +126,8 @@ def test_missing_values_are_na_markers_not_zero_bars(panda_payload, tmp_path):
     rep.write(tmp_path)
     md = (tmp_path / "comparison.md").read_text()
     head, rows = _table(md, "### Chain masses [kg]")
-    assert len(rows) == 1 and dict(zip(head, rows[0]))["learned mass"] == "n/a"
-    assert dict(zip(head, rows[0]))["truth mass"] != "n/a"
+    assert len(rows) == 1 and dict(zip(head, rows[0]))["learned mass [kg]"] == "n/a"
+    assert dict(zip(head, rows[0]))["truth mass [kg]"] != "n/a"
 
 
 def _table(md: str, heading: str) -> tuple[list[str], list[list[str]]]:

@@ -272,6 +272,110 @@ def test_a_hybrid_resume_skips_its_warm_start_and_continues_exactly(tmp_path, pa
     capsys.readouterr()
     assert main(["train", "--config", cfg("out", 4), "--resume"]) == 0
     err = capsys.readouterr().err
-    assert "resuming from" in err and "warm start:" not in err, err
+    # no Levenberg-Marquardt before the epochs (the hybrid's term selection may refit after them)
+    assert "resuming from" in err and "warm start:" not in err.split("train:")[0], err
     a, b = weights(tmp_path / "straight"), weights(tmp_path / "out")
     assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_resume_refuses_other_data_in_the_same_files(data, panda, capsys):
+    """The checkpoint records the sha256 of its training and validation tensors: new content in the same file
+    (which the config check cannot see) is refused with exit 2, and the checkpoint and the run stay as they were."""
+    assert main(["train", "--config", str(config(data, epochs=2, **FAST)), "--no-progress"]) == 0
+    ckpt = data / "out" / "checkpoint.pt"
+    kept = {p: p.read_bytes() for p in (data / "out").rglob("*") if p.is_file()}
+    for name, what in (("train.npz", "training"), ("val.npz", "validation")):
+        original = (data / name).read_bytes()
+        write_data(data / name, panda, 2 if name == "train.npz" else 1, seed=9)
+        capsys.readouterr()
+        assert main(["train", "--config", str(config(data, epochs=4, **FAST)), "--resume", "--no-progress"]) == 2
+        err = capsys.readouterr().err.strip()
+        rows = 80 if name == "train.npz" else 40
+        assert re.fullmatch(rf"hybrid-felan train: error: checkpoint .*checkpoint.pt was trained on other {what} data "
+                            rf"\({rows} rows, sha256 [0-9a-f]{{12}}\) than this run's \({rows} rows, sha256 "
+                            r"[0-9a-f]{12}\); resume with the data it was trained on or start a new run", err), err
+        assert {p: p.read_bytes() for p in kept} == kept
+        (data / name).write_bytes(original)
+    # the same data again: the resume goes through
+    assert main(["train", "--config", str(config(data, epochs=4, **FAST)), "--resume", "--no-progress"]) == 0
+    assert json.loads((data / "out" / "history.json").read_text())["resumed_from_epoch"] == 2
+    assert ckpt.read_bytes() != kept[ckpt]
+
+
+def test_train_refuses_a_resume_on_other_tensors():
+    """The same rule in the library: ``train(resume=True)`` on other rows raises ConfigError; on the same rows
+    it continues."""
+    from hybrid_felan.errors import ConfigError
+    from hybrid_felan.models.training import data_fingerprint
+
+    def loss_fn(module, batch):
+        return ((module(batch["x"]) - batch["y"]) ** 2).mean(), {}
+
+    x = torch.linspace(0, 1, 8)[:, None]
+    d1, d2 = {"x": x, "y": 2 * x}, {"x": x, "y": 2 * x + 1e-12}
+    assert data_fingerprint(d1) == data_fingerprint({"y": 2 * x, "x": x.clone()})
+    assert data_fingerprint(d1)["sha256"] != data_fingerprint(d2)["sha256"]
+    assert data_fingerprint({"x": x.double(), "y": (2 * x).double()})["sha256"] != data_fingerprint(d1)["sha256"]
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = TrainingConfig(epochs=2, checkpoint_path=f"{tmp}/c.pt")
+        train(torch.nn.Linear(1, 1), loss_fn, d1, None, cfg)
+        resumed = cfg.replace(epochs=3, resume=True)
+        with pytest.raises(ConfigError, match=r"c.pt was trained on other training data \(8 rows"):
+            train(torch.nn.Linear(1, 1), loss_fn, d2, None, resumed)
+        assert train(torch.nn.Linear(1, 1), loss_fn, d1, None, resumed).resumed_from_epoch == 2
+
+
+def test_checkpoint_write_is_atomic(data, monkeypatch, capsys):
+    """A crash while the checkpoint is written (torch.save fails half-way) leaves the previous checkpoint byte for
+    byte and no temporary file (before: ``checkpoint.pt.tmp`` stayed behind), and the command exits 2."""
+    assert main(["train", "--config", str(config(data, epochs=2, **FAST)), "--no-progress"]) == 0
+    ckpt = data / "out" / "checkpoint.pt"
+    before = ckpt.read_bytes()
+    save = torch.save
+
+    def torn(obj, f, *args, **kwargs):
+        Path(f).write_bytes(before[: len(before) // 2])
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(torch, "save", torn)
+    capsys.readouterr()
+    assert main(["train", "--config", str(config(data, epochs=3, **FAST)), "--resume", "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert re.fullmatch(r"hybrid-felan train: error: cannot write .*checkpoint.pt: No space left on device", err), err
+    monkeypatch.setattr(torch, "save", save)
+    assert ckpt.read_bytes() == before
+    assert sorted(p.name for p in (data / "out").iterdir()) == ["checkpoint.pt", "config.json", "history.json",
+                                                                 "model", "train.json"]
+
+
+def test_weights_files_never_unpickle_objects(tmp_path):
+    """``load_weights`` (torch.load with weights_only=True) refuses a pickle that would run code, a truncated file
+    and a file of other objects, each with one line naming the file; a state dict round-trips atomically."""
+    from hybrid_felan.errors import ConfigError
+    from hybrid_felan.models.persistence import load_weights, save_weights
+
+    marker = tmp_path / "pwned"
+
+    class Payload:
+        def __reduce__(self):
+            return (Path.touch, (marker,))
+
+    torch.save({"w": Payload()}, tmp_path / "evil.pt", _use_new_zipfile_serialization=True)
+    with pytest.raises(ConfigError, match=r"cannot read weights file .*evil.pt: UnpicklingError") as err:
+        load_weights(tmp_path / "evil.pt")
+    assert "\n" not in str(err.value) and not marker.exists()
+    state = {"a": torch.arange(3.0), "b": torch.eye(2)}
+    save_weights(state, tmp_path / "w.pt")
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []
+    back = load_weights(tmp_path / "w.pt")
+    assert all(torch.equal(back[k], state[k]) for k in state)
+    (tmp_path / "cut.pt").write_bytes((tmp_path / "w.pt").read_bytes()[:100])
+    with pytest.raises(ConfigError, match=r"cannot read weights file .*cut.pt: "):
+        load_weights(tmp_path / "cut.pt")
+    torch.save([1, 2], tmp_path / "list.pt")
+    with pytest.raises(ConfigError, match=r"list.pt holds no state dict"):
+        load_weights(tmp_path / "list.pt")
+    with pytest.raises(ConfigError, match=r"is a folder, not a file"):
+        load_weights(tmp_path)

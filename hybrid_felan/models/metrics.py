@@ -4,6 +4,11 @@ nMSE follows the seeds' definition, per generalised-force row ``j``:
 ``nMSE_j = mean_n((τ_nj − τ̂_nj)²) / var_n(τ_nj)`` (population variance over the test samples).
 On a floating base in contact, the target is the full generalised force ``Sᵀτ + Σ_c J_cᵀ f_c`` (what the
 models predict), see :func:`hybrid_felan.data.generalized_force_target`.
+
+A metric that cannot be computed (the nMSE of a row whose target does not vary, as on motionless data; any
+score of a prediction that is not finite) is never written as ``null`` or ``Infinity``:
+:meth:`EvaluationReport.to_dict` writes ``{"not_computable": REASON}`` in its place and lists every such
+metric with its reason under ``"not_computable"``, so the JSON is strict (``allow_nan=False``).
 """
 
 from __future__ import annotations
@@ -30,11 +35,24 @@ __all__ = [
     "model_robot",
     "DECOMPOSITION_TERMS",
     "TRUTH_KEY_PATTERNS",
+    "NOT_COMPUTABLE",
+    "MIN_VARIANCE",
+    "is_worse_than_mean",
 ]
 
 DECOMPOSITION_TERMS = ("inertial", "coriolis", "gravity", "friction")
 #: extras names searched (in order) for the true torque of a term
 TRUTH_KEY_PATTERNS = ("{term}", "tau_{term}", "true_{term}", "{term}_torque", "tau_{term}_true")
+#: the JSON key that stands in for a metric that cannot be computed (its value: the reason)
+NOT_COMPUTABLE = "not_computable"
+#: target variance, (N·m)² or N², at or below which a row's nMSE is not computable
+MIN_VARIANCE = 1e-12
+
+
+def is_worse_than_mean(nmse_mean) -> bool:
+    """Whether a mean nMSE says the model predicts worse than the mean target (nMSE ≥ 1: the constant mean
+    torque has nMSE 1); False for a score that is None or not finite (not computable)."""
+    return nmse_mean is not None and bool(np.isfinite(nmse_mean)) and float(nmse_mean) >= 1.0
 
 
 def _pair(tau, tau_hat) -> tuple[np.ndarray, np.ndarray]:
@@ -47,7 +65,7 @@ def _pair(tau, tau_hat) -> tuple[np.ndarray, np.ndarray]:
     return tau, tau_hat
 
 
-def nmse_per_joint(tau: np.ndarray, tau_hat: np.ndarray, *, min_variance: float = 1e-12) -> np.ndarray:
+def nmse_per_joint(tau: np.ndarray, tau_hat: np.ndarray, *, min_variance: float = MIN_VARIANCE) -> np.ndarray:
     """Per-row nMSE ``mean((τ − τ̂)²) / var(τ)``, (n,).
 
     Parameters
@@ -100,8 +118,8 @@ def decomposition_errors(decomposition, truth: Mapping[str, np.ndarray]) -> dict
 
     Returns
     -------
-    dict term -> {"mse": float, "nmse_per_joint": list (NaN where the true term does not vary),
-    "relative_rms": ‖τ̂ − τ‖ / ‖τ‖ over all samples and rows}
+    dict term -> {"mse": float (N·m)², "nmse_per_joint": list (NaN where the true term does not vary),
+    "relative_rms": ‖τ̂ − τ‖ / ‖τ‖ over all samples and rows (NaN for a true term that is zero)}
     """
     out = {}
     for term, true in truth.items():
@@ -210,7 +228,13 @@ def model_parameter_count(model) -> int | None:
 
 @dataclass(frozen=True)
 class EvaluationReport:
-    """Scores of one model on one test set (see :func:`evaluate_model`); ``to_dict`` gives JSON."""
+    """Scores of one model on one test set (see :func:`evaluate_model`); ``to_dict`` gives strict JSON.
+
+    ``not_computable`` maps the path of every metric that cannot be computed (``"nmse_mean"``,
+    ``"nmse_per_joint.<row>"``, ``"torque_mse"``, ``"decomposition.<term>.<metric>[.<row>]"``) to the reason;
+    those metrics are NaN here. ``degenerate`` lists the headline ones among them (the mean nMSE, the torque
+    MSE, the nMSE of an actuated joint): a score without them says nothing about the model.
+    """
 
     robot: str
     n_samples: int
@@ -222,20 +246,66 @@ class EvaluationReport:
     decomposition: Mapping[str, Any] = field(default_factory=dict)
     chain_mass: ChainMassErrors | None = None
     parameter_count: int | None = None
+    not_computable: Mapping[str, str] = field(default_factory=dict)
+    actuated_rows: tuple[str, ...] = ()
+
+    @property
+    def degenerate(self) -> tuple[str, ...]:
+        """The headline metrics that are not computable (empty for a usable score)."""
+        headline = {"nmse_mean", "torque_mse", *(f"nmse_per_joint.{r}" for r in self.actuated_rows)}
+        return tuple(k for k in self.not_computable if k in headline)
+
+    @property
+    def worse_than_mean(self) -> bool:
+        """The mean nMSE is at least 1 (see :func:`is_worse_than_mean`)."""
+        return is_worse_than_mean(self.nmse_mean)
 
     def to_dict(self) -> dict:
-        def clean(x):
-            return None if isinstance(x, float) and not np.isfinite(x) else x
+        """JSON-able dict without NaN or infinity: a metric that is not computable is
+        ``{"not_computable": reason}``, and ``"not_computable"`` lists them all."""
+        reasons = self.not_computable
 
+        def clean(x, key):
+            if isinstance(x, (float, np.floating)) and not np.isfinite(x):
+                return {NOT_COMPUTABLE: reasons.get(key, f"not a finite number ({x})")}
+            return x
+
+        def per_row(values, key):
+            return [clean(float(x), f"{key}.{name}") for x, name in zip(values, self.row_names)]
+
+        decomposition = {}
+        for term, metrics in self.decomposition.items():
+            decomposition[term] = {k: per_row(v, f"decomposition.{term}.{k}") if isinstance(v, list)
+                                   else clean(v, f"decomposition.{term}.{k}") for k, v in metrics.items()}
         return {
             "robot": self.robot, "n_samples": self.n_samples, "row_names": list(self.row_names),
-            "nmse_per_joint": [clean(x) for x in self.nmse_per_joint], "nmse_mean": clean(self.nmse_mean),
-            "torque_mse": self.torque_mse, "torque_mse_per_joint": list(self.torque_mse_per_joint),
-            "decomposition": {k: {kk: ([clean(x) for x in vv] if isinstance(vv, list) else clean(vv))
-                                  for kk, vv in v.items()} for k, v in self.decomposition.items()},
+            "nmse_per_joint": per_row(self.nmse_per_joint, "nmse_per_joint"),
+            "nmse_mean": clean(self.nmse_mean, "nmse_mean"),
+            "torque_mse": clean(self.torque_mse, "torque_mse"),
+            "torque_mse_per_joint": per_row(self.torque_mse_per_joint, "torque_mse_per_joint"),
+            "decomposition": decomposition,
             "chain_mass": None if self.chain_mass is None else self.chain_mass.to_dict(),
             "parameter_count": self.parameter_count,
+            "worse_than_mean": self.worse_than_mean,
+            NOT_COMPUTABLE: dict(reasons),
         }
+
+
+def _row_reasons(key: str, target: np.ndarray, pred: np.ndarray, values, names, what: str) -> dict[str, str]:
+    """Why each non-finite per-row metric of ``target`` / ``pred`` (N, n) is not computable."""
+    out = {}
+    n = target.shape[0]
+    var = np.var(target, axis=0)
+    finite_pred = np.isfinite(pred).all(axis=0)
+    for j, (x, name) in enumerate(zip(values, names)):
+        if np.isfinite(x):
+            continue
+        if not finite_pred[j]:
+            out[f"{key}.{name}"] = f"the model's {what} of row {name} is not finite"
+        else:
+            out[f"{key}.{name}"] = (f"the true {what} of row {name} does not vary over the {n} samples (variance "
+                                    f"{var[j]:.3g} <= {MIN_VARIANCE:g}): the nMSE divides by it")
+    return out
 
 
 def _row_names(robot, nv: int) -> tuple[str, ...]:
@@ -279,13 +349,36 @@ def evaluate_model(model, dataset, *, robot=None, true_robot=None, truth_keys=No
     view = model.for_robot(dataset.robot) if getattr(model, "multi_robot", False) else model
     dec = view.decompose(dataset.q, dataset.v, dataset.a)
     pred = dec.total
+    names = _row_names(robot, dataset.nv)
     nmse = nmse_per_joint(target, pred)
     rows = slice(None)
     if actuated_only and robot is not None:
         rows = robot.actuated_v_slice
     mean_rows = nmse[rows]
     nmse_mean = float(np.nanmean(mean_rows)) if np.isfinite(mean_rows).any() else float("nan")
+    reasons = _row_reasons("nmse_per_joint", target, pred, nmse, names, "generalised force")
+    if not np.isfinite(nmse_mean):
+        reasons["nmse_mean"] = (f"no {'actuated ' if actuated_only and robot is not None else ''}row has a "
+                                f"computable nMSE (the targets do not vary over the {len(dataset)} samples, as on "
+                                "motionless data, or the prediction is not finite)")
+    mse = torque_mse(target[:, rows], pred[:, rows])
+    mse_rows = torque_mse(target, pred, per_joint=True)
+    if not np.isfinite(mse):
+        reasons["torque_mse"] = "the model's prediction is not finite"
+    for j in np.flatnonzero(~np.isfinite(mse_rows)):
+        reasons[f"torque_mse_per_joint.{names[j]}"] = f"the model's prediction of row {names[j]} is not finite"
     truth = truth_decomposition(dataset, truth_keys)
+    decomposition = decomposition_errors(dec, truth)
+    for term, true in truth.items():
+        est = np.asarray(getattr(dec, term), dtype=float)
+        reasons.update(_row_reasons(f"decomposition.{term}.nmse_per_joint", true, est,
+                                    decomposition[term]["nmse_per_joint"], names, f"{term} term"))
+        if not np.isfinite(decomposition[term]["relative_rms"]):
+            reasons[f"decomposition.{term}.relative_rms"] = (f"the true {term} term is zero on every sample"
+                                                             if np.isfinite(est).all() else
+                                                             f"the model's {term} term is not finite")
+        if not np.isfinite(decomposition[term]["mse"]):
+            reasons[f"decomposition.{term}.mse"] = f"the model's {term} term is not finite"
     chain_mass = None
     if true_robot is not None:
         q0 = robot.neutral() if robot is not None else dataset.q[0]
@@ -293,10 +386,10 @@ def evaluate_model(model, dataset, *, robot=None, true_robot=None, truth_keys=No
         if ci:  # empty for a model without composite inertias (DeLaN)
             chain_mass = chain_mass_errors({k: float(np.ravel(v.mass)[0]) for k, v in ci.items()}, true_robot)
     return EvaluationReport(
-        robot=dataset.robot, n_samples=len(dataset), row_names=_row_names(robot, dataset.nv),
+        robot=dataset.robot, n_samples=len(dataset), row_names=names,
         nmse_per_joint=tuple(float(x) for x in nmse), nmse_mean=nmse_mean,
-        torque_mse=torque_mse(target[:, rows], pred[:, rows]),
-        torque_mse_per_joint=tuple(float(x) for x in torque_mse(target, pred, per_joint=True)),
-        decomposition=decomposition_errors(dec, truth), chain_mass=chain_mass,
-        parameter_count=model_parameter_count(model),
+        torque_mse=mse, torque_mse_per_joint=tuple(float(x) for x in mse_rows),
+        decomposition=decomposition, chain_mass=chain_mass,
+        parameter_count=model_parameter_count(model), not_computable=reasons,
+        actuated_rows=tuple(names[rows]),
     )

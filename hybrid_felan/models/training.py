@@ -2,8 +2,10 @@
 
 Every learned model of the toolkit (DeLaN, FeLaN, modular FeLaN, the hybrid) calls :func:`train` from its
 ``fit``. The loop is deliberately plain: Adam(W), an optional learning-rate schedule, gradient clipping,
-validation-based early stopping that restores the best weights, atomic checkpoints (``tmp`` + ``os.replace``)
-and a resume that continues bit-exactly as if the run had not been interrupted (on CPU, for a given seed).
+validation-based early stopping that restores the best weights, atomic checkpoints (temporary file, fsync,
+rename: :func:`hybrid_felan.io.atomic_path`) and a resume that continues bit-exactly as if the run had not been
+interrupted (on CPU, for a given seed). A checkpoint records a fingerprint of its training and validation data
+(:func:`data_fingerprint`); a resume with other data is refused.
 
 ``loss_fn(module, batch) -> (loss, logs)`` receives a dict of tensors (the rows of one mini-batch) and returns
 the scalar loss tensor and a dict of floats to log; the logs are averaged over each epoch (weighted by the
@@ -20,6 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import hashlib
 import math
 import os
 import signal
@@ -35,6 +38,7 @@ import torch
 
 from ..config import Config, is_integer, is_number
 from ..errors import ConfigError, DatasetError
+from ..io import atomic_path
 
 __all__ = [
     "TrainingConfig",
@@ -42,6 +46,7 @@ __all__ = [
     "LossFn",
     "train",
     "check_checkpoint",
+    "data_fingerprint",
     "dataset_tensors",
     "split_tensors_by_trajectory",
     "parameter_count",
@@ -57,7 +62,8 @@ OPTIMIZERS = ("adam", "adamw")
 _DTYPES = {"float64": torch.float64, "float32": torch.float32}
 #: settings that may differ between a checkpointed run and its resumption
 _RESUMABLE_CHANGES = frozenset({"epochs", "max_seconds", "progress", "checkpoint_every", "checkpoint_path", "resume"})
-_CHECKPOINT_VERSION = 1
+_CHECKPOINT_VERSION = 2  # 2: the data fingerprints
+_CHECKPOINT_KEYS = ("version", "config", "data", "module", "optimizer", "torch_rng", "shuffle_rng", "state")
 
 
 def torch_dtype(name: str) -> torch.dtype:
@@ -106,11 +112,13 @@ class TrainingConfig(Config):
     seed : int
         Seeds the shuffling generator and torch's global generator: the same seed repeats a CPU run exactly.
     checkpoint_path : str or None
-        File of the atomic checkpoint (module, optimizer, schedule, epoch, RNG states, config, history).
+        File of the atomic checkpoint (module, optimizer, schedule, epoch, RNG states, config, history and the
+        fingerprints of the training and validation data).
     checkpoint_every : int
         Write a checkpoint every this many epochs (0: only at the end) when ``checkpoint_path`` is set.
     resume : bool
-        Continue from ``checkpoint_path`` when it exists (bit-exact continuation on CPU).
+        Continue from ``checkpoint_path`` when it exists (bit-exact continuation on CPU); the data must be the
+        checkpoint's (same fingerprints).
     progress : bool
         Show a tqdm bar with the losses (on stderr), one step per epoch.
     max_seconds : float or None
@@ -364,10 +372,40 @@ def _evaluate(module, loss_fn, data: dict, n: int, batch_size: int) -> tuple[flo
 
 
 def _atomic_save(obj, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        torch.save(obj, tmp)
+
+
+def data_fingerprint(data: Mapping[str, torch.Tensor] | None) -> dict | None:
+    """A fingerprint of tensor data: ``{"sha256": hex, "rows": N, "fields": {name: [dtype, shape]}}`` (None for
+    None). The sha256 covers every field's name, dtype, shape and bytes (in name order): equal data give equal
+    fingerprints, and any changed value, row, field or dtype another one."""
+    if data is None:
+        return None
+    digest = hashlib.sha256()
+    fields = {}
+    for name in sorted(data):
+        x = data[name]
+        x = x.detach().cpu().contiguous() if isinstance(x, torch.Tensor) else torch.as_tensor(np.asarray(x))
+        fields[name] = [str(x.dtype).removeprefix("torch."), list(x.shape)]
+        digest.update(f"{name}|{fields[name][0]}|{fields[name][1]}|".encode())
+        digest.update(x.numpy().tobytes() if x.dtype != torch.bfloat16 else x.float().numpy().tobytes())
+    rows = next((int(f[1][0]) for f in fields.values() if f[1]), 0)
+    return {"sha256": digest.hexdigest(), "rows": rows, "fields": fields}
+
+
+def _check_same_data(saved: dict, now: dict, path: Path) -> None:
+    """Refuse to resume a checkpoint on other training or validation data than it was trained on."""
+    for key, what in (("train", "training"), ("val", "validation")):
+        a, b = saved.get(key), now.get(key)
+        if (a or {}).get("sha256") == (b or {}).get("sha256"):
+            continue
+
+        def describe(fp):
+            return "none" if fp is None else f"{fp['rows']} rows, sha256 {fp['sha256'][:12]}"
+
+        raise ConfigError(f"checkpoint {path} was trained on other {what} data ({describe(a)}) than this run's "
+                          f"({describe(b)}); resume with the data it was trained on or start a new run")
 
 
 def _check_resumable(saved: dict, config: TrainingConfig, path: Path) -> None:
@@ -380,13 +418,16 @@ def _check_resumable(saved: dict, config: TrainingConfig, path: Path) -> None:
 
 
 def _read_checkpoint(path: Path) -> dict:
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # noqa: BLE001 - any unreadable file is the user's problem to see
-        raise ConfigError(f"cannot read checkpoint {path}: {err}") from err
+    from .persistence import read_torch_file
+
+    ckpt = read_torch_file(path, what="checkpoint")
     if not isinstance(ckpt, dict) or ckpt.get("version") != _CHECKPOINT_VERSION:
         version = ckpt.get("version") if isinstance(ckpt, dict) else None
-        raise ConfigError(f"checkpoint {path} has version {version!r}, expected {_CHECKPOINT_VERSION}")
+        raise ConfigError(f"checkpoint {path} has version {version!r}, expected {_CHECKPOINT_VERSION} (written by "
+                          "another version of hybrid_felan: start a new run)")
+    missing = [k for k in _CHECKPOINT_KEYS if k not in ckpt]
+    if missing or not isinstance(ckpt["state"], dict) or "epoch" not in ckpt["state"]:
+        raise ConfigError(f"checkpoint {path} is damaged: it lacks {', '.join(missing) or 'state.epoch'}")
     return ckpt
 
 
@@ -443,7 +484,8 @@ def train(
     Raises
     ------
     ConfigError
-        Bad settings, a module without parameters, a checkpoint written with other settings.
+        Bad settings, a module without parameters, a checkpoint written with other settings or on other
+        training / validation data (see :func:`data_fingerprint`), an unreadable checkpoint.
     DatasetError
         Empty or ragged data, a requested validation split that is impossible.
     """
@@ -451,17 +493,19 @@ def train(
         raise ConfigError(f"config must be a TrainingConfig, got {type(config).__name__}")
     dt = torch_dtype(config.dtype)
     module.to(dt)
+    fingerprints = {"train": data_fingerprint(train_data), "val": data_fingerprint(val_data)}
     train_data, val_data = _prepare_data(train_data, val_data, config, dt)
     torch.manual_seed(config.seed)
     gen = torch.Generator().manual_seed(config.seed)
     optimizer = _make_optimizer(module, config)
     ckpt_path = None if config.checkpoint_path is None else Path(config.checkpoint_path)
-    state, resumed_from = _resume(ckpt_path, config, module, optimizer, gen)
+    state, resumed_from = _resume(ckpt_path, config, module, optimizer, gen, fingerprints)
 
     def checkpoint():
         if ckpt_path is not None:
             _atomic_save({
-                "version": _CHECKPOINT_VERSION, "config": config.to_dict(), "module": module.state_dict(),
+                "version": _CHECKPOINT_VERSION, "config": config.to_dict(), "data": fingerprints,
+                "module": module.state_dict(),
                 "optimizer": optimizer.state_dict(), "torch_rng": torch.get_rng_state(),
                 "shuffle_rng": gen.get_state(), "state": state,
             }, ckpt_path)
@@ -555,15 +599,21 @@ def _prepare_data(train_data, val_data, config: TrainingConfig, dt: torch.dtype)
     return train_data, val_data
 
 
-def _resume(ckpt_path: Path | None, config: TrainingConfig, module, optimizer, gen) -> tuple[dict, int | None]:
-    """The run's state: fresh, or restored (module, optimizer, RNGs) from the checkpoint when resuming."""
+def _resume(ckpt_path: Path | None, config: TrainingConfig, module, optimizer, gen,
+            fingerprints: dict) -> tuple[dict, int | None]:
+    """The run's state: fresh, or restored (module, optimizer, RNGs) from the checkpoint when resuming (on the
+    data whose ``fingerprints`` it recorded)."""
     state = {"epoch": 0, "train_loss": [], "val_loss": [], "logs": [], "lr": [], "best_val": math.inf,
              "best_epoch": -1, "best_state": None, "bad_epochs": 0, "wall_time": 0.0}
     if not (config.resume and ckpt_path is not None and ckpt_path.exists()):
         return state, None
     ckpt = _read_checkpoint(ckpt_path)
     _check_resumable(ckpt["config"], config, ckpt_path)
-    module.load_state_dict(ckpt["module"])
+    _check_same_data(ckpt["data"], fingerprints, ckpt_path)
+    try:
+        module.load_state_dict(ckpt["module"])
+    except RuntimeError as err:
+        raise ConfigError(f"checkpoint {ckpt_path} does not fit this model: {err}") from err
     optimizer.load_state_dict(ckpt["optimizer"])
     torch.set_rng_state(ckpt["torch_rng"])
     gen.set_state(ckpt["shuffle_rng"])

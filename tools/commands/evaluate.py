@@ -4,22 +4,32 @@ Metrics (see :mod:`hybrid_felan.models.metrics`): per-joint nMSE ``mean((τ − 
 the decomposition errors against the simulator's true terms (when the data carry them), per-chain mass errors
 against the true robot (``--true``: a simulated data set, whose metadata describe its truth, or a
 ``TrueRobotSpec`` JSON file), the parameter count.
+
+A score that says nothing is an error: when a headline metric cannot be computed (the nMSE of an actuated
+joint whose torque does not vary over the test data, as on motionless data, or a prediction that is not
+finite) the command names the metrics and the reason and exits 2 without writing (``--allow-not-computable``
+writes them anyway, each as ``{"not_computable": REASON}``; the file is strict JSON, never ``null`` or
+``Infinity`` for a number). A model that predicts worse than the mean torque (mean nMSE ≥ 1) gets a warning on
+stderr and ``"worse_than_mean": true`` in the file, and with ``--strict`` the exit code 2 (as ``train``).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
+import sys
 from pathlib import Path
 
 from hybrid_felan.config import read_json
 from hybrid_felan.errors import ConfigError, DatasetError
 from hybrid_felan.io import atomic_write_text, check_output
 from hybrid_felan.robots.source import check_fingerprint
+from hybrid_felan.tools.commands.train import worse_than_mean_message
 
 HELP = "Evaluate a trained model on a test data set; writes metrics JSON next to the model."
 
-__all__ = ["HELP", "add_arguments", "run", "load_model", "load_true_robot", "model_files"]
+__all__ = ["HELP", "add_arguments", "run", "load_model", "load_true_robot", "model_files", "not_computable_summary"]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -31,6 +41,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--output", type=Path, default=None,
                         help="metrics file (default: DIR/metrics_<data name>.json)")
     parser.add_argument("--force", action="store_true", help="replace an existing metrics file")
+    parser.add_argument("--allow-not-computable", "--allow-degenerate", dest="allow_not_computable",
+                        action="store_true",
+                        help="write the metrics (exit 0) even when some cannot be computed (motionless data: "
+                             "var(τ) = 0); they are marked not computable with the reason")
+    parser.add_argument("--strict", action="store_true",
+                        help="exit with 2 when the model predicts worse than the mean (mean nMSE >= 1)")
 
 
 def load_model(folder: Path):
@@ -88,17 +104,40 @@ def run(args: argparse.Namespace) -> int:
     for robot in (r for r in model.robots if r.name == data.robot):
         check_fingerprint(robot, data.metadata, f"data set {args.data}")
     true_robot = load_true_robot(args.true) if args.true else None
+    if true_robot is not None and true_robot.robot.name != data.robot:
+        raise DatasetError(f"--true {args.true} is the truth of robot {true_robot.robot.name!r}; the data set "
+                           f"{args.data} is of robot {data.robot!r}")
+    if true_robot is not None:
+        check_fingerprint(true_robot.robot, data.metadata, f"data set {args.data} (against the truth {args.true})")
     report = evaluate_model(model, data, true_robot=true_robot)
+    if report.degenerate and not args.allow_not_computable:
+        raise DatasetError(f"cannot score the model on {args.data}: {not_computable_summary(report)}; nothing "
+                           "written (--allow-not-computable writes the metrics anyway)")
     truth = None
     if true_robot is not None:
         truth = {"source": str(args.true), "spec": None if true_robot.spec is None else true_robot.spec.to_dict()}
     result = {"model": str(args.model), "family": model.family, "data": str(args.data), "true_robot": truth,
               **report.to_dict()}
-    atomic_write_text(out, json.dumps(result, indent=2))
-    print(f"{model.family} on {args.data.name} ({report.n_samples} samples): "
-          f"mean nMSE {report.nmse_mean:.4g}, torque MSE {report.torque_mse:.4g}")
+    atomic_write_text(out, json.dumps(result, indent=2, allow_nan=False))
+    nmse = "not computable" if not math.isfinite(report.nmse_mean) else f"{report.nmse_mean:.4g}"
+    mse = "not computable" if not math.isfinite(report.torque_mse) else f"{report.torque_mse:.4g}"
+    print(f"{model.family} on {args.data.name} ({report.n_samples} samples): mean nMSE {nmse}, torque MSE {mse}")
     if report.chain_mass is not None:
         cm = report.chain_mass
         print(f"  |Δm| total {cm.total:.3f} kg, base {cm.base}, arm {cm.arm}, legs {cm.legs}")
     print(f"  wrote {out}")
+    if report.degenerate:
+        print(f"hybrid-felan evaluate: WARNING: {not_computable_summary(report)}; {out} marks them not computable",
+              file=sys.stderr)
+    if report.worse_than_mean:
+        print(f"hybrid-felan evaluate: WARNING: {worse_than_mean_message(report.nmse_mean, 'test')}; {out} says "
+              "worse_than_mean", file=sys.stderr)
+        if args.strict:
+            return 2
     return 0
+
+
+def not_computable_summary(report) -> str:
+    """One line naming the headline metrics of ``report`` that are not computable and the first one's reason."""
+    keys = report.degenerate
+    return f"{', '.join(keys)} not computable: {report.not_computable[keys[0]]}"

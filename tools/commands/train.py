@@ -23,13 +23,15 @@ The command talks to its user on stderr: a progress bar per epoch with the train
 (``--no-progress``, or ``"progress": false`` in the config, turns it off) and the hybrid's warm-start lines.
 
 * ``--resume`` continues the run from its checkpoint (the config may change only ``epochs`` and
-  ``max_seconds``; an error when there is no checkpoint or other settings changed). It writes into the
-  run's own output folder without ``--force``.
+  ``max_seconds``; an error when there is no checkpoint, other settings changed, or the training or
+  validation data differ from the ones the checkpoint recorded by sha256, even in the same files). It writes
+  into the run's own output folder without ``--force``.
 * Ctrl-C stops after the current batch, writes the checkpoint and the best model so far into the output
   folder, prints one line saying how to resume and exits with 130.
 * After training, the mean over joints of the nMSE on the validation files (the training files without
   them) is checked: at 1 or more the model predicts worse than the mean torque; a warning on stderr and
-  ``"worse_than_mean": true`` in ``train.json``; with ``--strict`` the exit code is 2.
+  ``"worse_than_mean": true`` in ``train.json``; with ``--strict`` the exit code is 2 (also when the nMSE
+  cannot be computed: the data's torques do not vary).
 """
 
 from __future__ import annotations
@@ -61,9 +63,13 @@ CHECKPOINT_FILE = "checkpoint.pt"
 EXIT_INTERRUPTED = 130
 #: the logger whose INFO lines (the hybrid's warm start) the command shows while it shows progress
 WARM_START_LOGGER = "hybrid_felan.models._hybrid_warm_start"
+#: why a fit has no score
+UNSCORABLE = ("the mean nMSE is not computable (the torques do not vary, as on motionless data, or the prediction "
+              "is not finite)")
 
 __all__ = ["HELP", "add_arguments", "run", "load_config", "load_data", "build_model", "check_outputs", "template",
-           "run_training", "fit_score", "CONFIG_KEYS", "CHECKPOINT_FILE", "EXIT_INTERRUPTED"]
+           "run_training", "fit_score", "worse_than_mean_message", "CONFIG_KEYS", "CHECKPOINT_FILE",
+           "EXIT_INTERRUPTED"]
 
 
 # ---------------------------------------------------------------------------------------------- config
@@ -239,7 +245,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", dest="progress", action="store_false",
                         help="no progress bar and no warm-start lines on stderr")
     parser.add_argument("--strict", action="store_true",
-                        help="exit with 2 when the trained model predicts worse than the mean (mean nMSE >= 1)")
+                        help="exit with 2 when the trained model predicts worse than the mean (mean nMSE >= 1) "
+                             "or its nMSE cannot be computed")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -275,18 +282,19 @@ def run(args: argparse.Namespace) -> int:
     wall = time.perf_counter() - t0
     history = getattr(model, "history_", None)
     interrupted = getattr(history, "stopped_reason", None) == "interrupted"
-    from hybrid_felan.models.metrics import model_parameter_count
+    from hybrid_felan.models.metrics import NOT_COMPUTABLE, is_worse_than_mean, model_parameter_count
 
     score_on = "val" if val_data is not None else "train"
     nmse = fit_score(model, val_data if val_data is not None else train_data)
-    worse = bool(nmse is not None and nmse >= 1.0)
+    worse = is_worse_than_mean(nmse)
     summary = {"family": cfg["model"]["family"], "n_train": len(train_data), "wall_time_s": wall,
                "model_path": str(out / "model"), "parameter_count": model_parameter_count(model),
                "stopped_reason": getattr(history, "stopped_reason", None),
                "best_epoch": getattr(history, "best_epoch", None),
                "epochs_run": getattr(history, "epochs_run", None),
                "checkpoint": None if training is None else training["checkpoint_path"],
-               f"nmse_mean_{score_on}": nmse, "worse_than_mean": worse}
+               f"nmse_mean_{score_on}": nmse if nmse is not None else {NOT_COMPUTABLE: UNSCORABLE},
+               "worse_than_mean": worse}
     if training is not None:  # the model file keeps the config's training, not this invocation's
         from hybrid_felan.models.training import TrainingConfig
 
@@ -296,7 +304,7 @@ def run(args: argparse.Namespace) -> int:
         model.save(staged / "model")
         if history is not None:
             atomic_write_text(staged / "history.json", json.dumps(to_jsonable(history.to_dict()), indent=2))
-        atomic_write_text(staged / "train.json", json.dumps(summary, indent=2))
+        atomic_write_text(staged / "train.json", json.dumps(summary, indent=2, allow_nan=False))
     if interrupted:
         resume = f"hybrid-felan train --config {shlex.quote(str(args.config))} --resume"
         print(f"hybrid-felan train: interrupted after {history.epochs_run} epochs; checkpoint "
@@ -304,13 +312,25 @@ def run(args: argparse.Namespace) -> int:
               file=sys.stderr)
         return EXIT_INTERRUPTED
     print(f"trained {cfg['model']['family']} on {len(train_data)} samples in {wall:.1f} s -> {out}")
+    scored_on = "validation" if score_on == "val" else "training"
     if worse:
-        print(f"hybrid-felan train: WARNING: the model predicts worse than the mean torque: mean nMSE {nmse:.3g} "
-              f">= 1 on the {'validation' if score_on == 'val' else 'training'} data (train longer, lower lr, or "
-              f"check the data); train.json says worse_than_mean", file=sys.stderr)
+        print(f"hybrid-felan train: WARNING: {worse_than_mean_message(nmse, scored_on)}; train.json says "
+              "worse_than_mean", file=sys.stderr)
+        if args.strict:
+            return 2
+    elif nmse is None:
+        print(f"hybrid-felan train: WARNING: the fit cannot be scored on the {scored_on} data: {UNSCORABLE}; "
+              f"train.json says nmse_mean_{score_on} not computable", file=sys.stderr)
         if args.strict:
             return 2
     return 0
+
+
+def worse_than_mean_message(nmse: float, data: str) -> str:
+    """The warning for a model that predicts worse than the mean torque, scored on ``data`` ("validation",
+    "test", ...)."""
+    return (f"the model predicts worse than the mean torque: mean nMSE {nmse:.3g} >= 1 on the {data} data (train "
+            "longer, lower lr, or check the data)")
 
 
 def _check_same_run(cfg: dict) -> None:
