@@ -124,8 +124,12 @@ class LearnedFriction(InverseDynamicsModel):
         return 2 * self.robot.n_actuated
 
     def _write_state(self, folder: Path) -> None:
-        torch.save(self.params_.state_dict(), folder / self.weights_file)
+        from hybrid_felan.models.persistence import save_weights
+
+        save_weights(self.params_.state_dict(), folder / self.weights_file)
 
     def _read_state(self, folder: Path, meta: dict) -> None:
-        state = torch.load(folder / self.weights_file, weights_only=True)
+        from hybrid_felan.models.persistence import load_weights
+
+        state = load_weights(folder / self.weights_file)
         self.params_ = torch.nn.ParameterDict({k: torch.nn.Parameter(v) for k, v in state.items()})

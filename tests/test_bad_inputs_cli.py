@@ -451,13 +451,7 @@ CASES = _cases()
 #: failures in files this sweep's author does not own, reported with their owners' fix; strict: a fix turns the
 #: case into an XPASS failure, so the entry goes when the fix lands
 KNOWN = {
-    "evaluate:model-weights-garbage": "models/lagrangian.py _read_state: torch.load's UnpicklingError is not "
-                                      "re-raised (use models.persistence.load_weights)",
-    "compare:model-weights-garbage": "models/lagrangian.py _read_state: torch.load's UnpicklingError is not "
-                                     "re-raised (use models.persistence.load_weights)",
     "compare:calibration-unknown-key": "calibration/identification.py CalibrationResult.load accepts unknown keys",
-    "estimate:log-empty": "tools/commands/estimate.py: an empty log says 'the stream gave no complete sample' "
-                          "without naming the log",
 }
 
 

@@ -834,7 +834,9 @@ def copy_chains(module: FeLaNNetwork, folder: Path) -> tuple[str, ...]:
     meta = folder / MODEL_FILE
     if not path.is_file() or not meta.is_file():
         raise ConfigError(f"chains_from {folder} is not a saved model folder (no {MODEL_FILE} / weights.pt)")
-    state = torch.load(path, weights_only=True)
+    from .persistence import load_weights
+
+    state = load_weights(path, what="chains_from weights")
     copied = []
     for name in module.chain_names:
         prefix = f"chain_nets.{name}."

@@ -898,7 +898,9 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
         path = Path(src) / self.weights_file
         if not path.is_file():
             raise ConfigError(f"chains_from: no weights file {path} (a folder written by HybridModel.save)")
-        state = torch.load(path, weights_only=True)
+        from .persistence import load_weights
+
+        state = load_weights(path, what="chains_from weights")
         params = dict(self.module_.named_parameters())
         copied = []
         for chain in self.module_.chain_names:

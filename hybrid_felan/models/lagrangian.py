@@ -391,23 +391,24 @@ class TorchInverseDynamicsModel:
         """Write ``weights.pt`` (the module's state_dict) into ``folder``, atomically."""
         from pathlib import Path
 
-        folder = Path(folder)
-        tmp = folder / (self.weights_file + ".tmp")
-        torch.save(self.module_.state_dict(), tmp)
-        tmp.replace(folder / self.weights_file)
+        from .persistence import save_weights
+
+        save_weights(self.module_.state_dict(), Path(folder) / self.weights_file)
 
     def _read_state(self, folder, meta: dict) -> None:
         """Build the module from the settings and load ``weights.pt`` (``weights_only=True``)."""
         from pathlib import Path
 
         from ..errors import ConfigError as _ConfigError
+        from .persistence import load_weights
 
         path = Path(folder) / self.weights_file
         if not path.is_file():
             raise _ConfigError(f"no weights file {path}")
         module = self._build_module()
+        state = load_weights(path)
         try:
-            module.load_state_dict(torch.load(path, weights_only=True))
+            module.load_state_dict(state)
         except RuntimeError as err:
             raise _ConfigError(f"weights {path} do not fit the settings of its model.json: {err}") from err
         self.module_ = module

@@ -52,13 +52,10 @@ def commit() -> str | None:
 
 
 def write_results(path: Path, payload: dict) -> Path:
-    """Write the results JSON atomically (tmp file + rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(payload, indent=2, default=float))
-    tmp.replace(path)
-    return path
+    """Write the results JSON atomically (temporary file, fsync, rename)."""
+    from hybrid_felan.io import atomic_write_text
+
+    return atomic_write_text(Path(path), json.dumps(payload, indent=2, default=float))
 
 
 def save_results(name: str, payload: dict, *, quick: bool, output: Path | None = None) -> Path:

@@ -282,10 +282,13 @@ def run(args: argparse.Namespace) -> int:
             estimator = build_estimator(name, dynamics, robot, mapping.imu.frame, settings, wrench_frame=wrench_frame)
             assembler, buses, samples = _samples(args, mapping, codec, args.tick, start)
             bar = tqdm(desc=f"estimate {name}", unit=" ticks", disable=args.no_progress, file=sys.stderr)
+            source = f"log {args.log}" if args.log else f"interface {args.interface}"
             try:
                 record = run_estimator(samples, estimator, name=name, frames=tuple(robot.contact_frames),
                                        contact_at=contact_at if name == "quasi_static" else None,
                                        progress=lambda n: bar.update(1))
+            except DatasetError as err:
+                raise DatasetError(f"{source}: {err}") from err
             finally:
                 bar.close()
                 for bus in buses or ():
