@@ -15,11 +15,14 @@ from .excitation_design import (
 from .identifiability import (
     BaseParameters, Identifiability, IdentifiabilityReport, QuantityFlag, analyse, flag_quantity,
 )
-from .identification import DEFAULT_PAYLOAD_BOX, CalibrationResult, InconsistentPriorWarning, identify
-from .jobs import calibrate_arm_on_quadruped, calibrate_payload, transfer_bodies
+from .identification import (
+    DEFAULT_PAYLOAD_BOX, MIN_BASE_FRACTION, CalibrationResult, InconsistentPriorWarning, UnfingerprintedWarning, identify,
+    joint_fingerprints, requested_quantities,
+)
+from .jobs import calibrate_arm_on_quadruped, calibrate_payload, shared_bodies, transfer_bodies
 from .regressor import (
-    FreeSpec, ParameterLayout, StackedRegressor, build_regressor, full_regressor, parse_free, payload_map,
-    predict_torque,
+    FreeSpec, ParameterLayout, StackedRegressor, build_regressor, full_regressor, link_bodies, parse_free,
+    payload_map, predict_torque,
 )
 from .report import Comparison, compare, load_learned_model, load_truth
 from .solver import PSD_METHODS, Certificate, ConsistentLeastSquares, IdentificationError, SolverSettings
@@ -31,7 +34,8 @@ __all__ = [
     "trajectory_states", "BaseParameters", "Identifiability", "IdentifiabilityReport", "QuantityFlag", "analyse",
     "flag_quantity",
     "DEFAULT_PAYLOAD_BOX", "CalibrationResult", "InconsistentPriorWarning", "identify", "calibrate_arm_on_quadruped",
-    "calibrate_payload", "transfer_bodies",
+    "calibrate_payload", "transfer_bodies", "shared_bodies", "MIN_BASE_FRACTION", "UnfingerprintedWarning",
+    "joint_fingerprints", "requested_quantities", "link_bodies",
     "FreeSpec", "ParameterLayout", "StackedRegressor", "build_regressor", "full_regressor", "parse_free", "payload_map",
     "predict_torque", "Comparison", "compare", "load_learned_model", "load_truth", "PSD_METHODS",
     "Certificate", "ConsistentLeastSquares", "IdentificationError", "SolverSettings", "read_link_inertials",

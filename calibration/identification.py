@@ -20,25 +20,44 @@ import pinocchio as pin
 from hybrid_felan.conventions import (
     N_INERTIAL, friction_torque, mass_com_inertia_from_parameters, parameters_from_mass_com_inertia, pseudo_inertia,
 )
+from hybrid_felan.config import check_keys
 from hybrid_felan.errors import ConfigError
 from hybrid_felan.robots import RobotModel
+from hybrid_felan.robots.source import FINGERPRINT_KEY, check_fingerprint
 
 from .constraints import (
     BodyCheck, Box, ConsistencyReport, LinearConstraint, body_constraints, check_parameters, collision_boxes,
 )
 from .identifiability import Identifiability, IdentifiabilityReport, QuantityFlag, analyse, flag_quantity
 from .regressor import (
-    FreeSpec, ParameterLayout, StackedRegressor, build_regressor, payload_attachment, payload_map, predict_torque,
+    FreeSpec, ParameterLayout, StackedRegressor, build_regressor, full_regressor, parse_free, payload_attachment,
+    payload_map, predict_torque,
 )
 from .solver import Block, Certificate, ConsistentLeastSquares, IdentificationError, SolverSettings
 
 __all__ = ["CalibrationResult", "identify", "DEFAULT_PAYLOAD_BOX", "DEFAULT_MASS_BOUNDS", "RESULT_FORMAT",
-           "InconsistentPriorWarning", "AT_BOUND_NOTE"]
+           "InconsistentPriorWarning", "AT_BOUND_NOTE", "UnfingerprintedWarning", "MIN_BASE_FRACTION",
+           "requested_quantities", "joint_fingerprints"]
+
+
+RESULT_KEYS = (
+    "format", "robot", FINGERPRINT_KEY, "joint_fingerprints", "nq", "nv", "layout", "free", "theta", "prior",
+    "free_indices", "certificate", "identifiability", "base_parameters", "prior_base_parameters", "cad_consistency",
+    "boxes", "fit_rmse", "timings", "settings", "generalized_force", "payload", "n_samples", "cad_masses",
+    "mass_limits", "masses", "total_mass_limits", "structure", "chains", "prior_source", "requested",
+    "unidentified_requested", "bodies", "friction",
+)
+"""The top-level keys of a saved calibration result (:meth:`CalibrationResult.to_dict`); others are refused."""
 
 
 class InconsistentPriorWarning(UserWarning):
     """The prior (CAD) has bodies whose inertia is not realisable inside their geometry (reported in the
     result's ``cad_consistency`` as well)."""
+
+
+class UnfingerprintedWarning(UserWarning):
+    """A calibration result written before results recorded their robot's kinematic fingerprint: its robot is
+    matched by name and bodies only."""
 
 
 RESULT_FORMAT = "hybrid_felan.calibration/1"
@@ -50,6 +69,13 @@ more than a factor of two is not a plausible manufacturing error, and on the rea
 link masses by factors up to 15 (``tools/benchmarks/calibration_panda_real.py``)."""
 AT_BOUND_NOTE = "at bound: the data do not pin it"
 _AT_BOUND_RTOL = 1e-3  # within 0.1 % of a bound: the bound, not the data, set it
+MIN_BASE_FRACTION = 0.9
+"""``--free all`` asks for the base parameters: the data must determine at least this fraction of those the
+robot's structure lets the used rows determine (:attr:`CalibrationResult.structural_rank`). Some combinations
+are never identifiable (a fixed base's first link mass, the trunk / hip split of a floating base): they are not
+in the structural rank, so ``all`` on a well-excited real Panda (rank 65 of 65) passes, a motionless or one-joint
+data set (a fraction of them) does not."""
+_STRUCTURAL_SEED = 0
 
 
 @dataclass(frozen=True, eq=False)
@@ -92,6 +118,24 @@ class CalibrationResult:
         The fractions of the CAD mass that gave ``mass_limits`` (None: only ``mass_min``).
     total_mass_limits : (lower, upper) or None, kg
         The known total mass (bodies plus payload) and its tolerance, when given.
+    robot_fingerprint : str or None
+        :meth:`RobotModel.fingerprint` of the robot calibrated (None in results written before it was saved);
+        :meth:`load` checks it against the robot it attaches.
+    joint_fingerprints : dict joint -> str
+        :func:`joint_fingerprints` of that robot: a prior of another robot lends the bodies whose joints match.
+    structural_rank : int or None
+        Base parameters that the used rows could determine with any excitation (the rank of the regressor at
+        random states); ``identifiability.rank`` below it means the data left some of them to the prior.
+    identifiable : tuple of str or None
+        The flagged quantities that such an excitation would determine (:meth:`identification_gaps` asks the
+        data only for these).
+    chains : tuple of dict
+        One entry per chain holding a freed body (see :meth:`chain_table`).
+    prior_source : str
+        What the prior was (``CAD``, an earlier calibration, bodies transferred from another robot's).
+    requested : tuple of str
+        What the caller asked the data for (:func:`requested_quantities`; empty: not recorded); the saved
+        result lists under ``unidentified_requested`` what of it the data did not determine.
     cad : RobotModel or None
         The CAD model the parameters apply to (needed by the Dynamics methods; not saved).
     """
@@ -122,6 +166,13 @@ class CalibrationResult:
     mass_limits: dict = field(default_factory=dict)
     mass_bounds: tuple | None = None
     total_mass_limits: tuple | None = None
+    robot_fingerprint: str | None = None
+    joint_fingerprints: dict = field(default_factory=dict)
+    structural_rank: int | None = None
+    identifiable: tuple[str, ...] | None = None
+    chains: tuple = ()
+    prior_source: str = "CAD"
+    requested: tuple[str, ...] = ()
     cad: RobotModel | None = field(default=None, repr=False)
 
     def __post_init__(self):
@@ -165,6 +216,48 @@ class CalibrationResult:
     def flag(self, name: str) -> QuantityFlag:
         """The identifiability flag of a quantity (``body.mass``, ``chain:arm.mass``, ``payload.com``, …)."""
         return self.identifiability.flag(name)
+
+    def chain_table(self) -> list[dict]:
+        """The identified mass of every chain holding a freed body, with its standard deviation.
+
+        Returns
+        -------
+        list of dict
+            Per chain: ``chain``, ``bodies`` (its joints), ``freed`` (those identified), ``mass``, ``cad_mass``
+            and ``prior_mass`` (kg, bodies only, the payload apart), ``mass_identified`` (the data determine
+            the sum), ``mass_std`` (kg, 1σ from the residual noise, None when not identified),
+            ``first_moment_identified``, and ``not_separately_identified``: freed bodies whose own mass the
+            data do not determine (only the chain's sum, or nothing).
+        """
+        return [dict(c) for c in self.chains]
+
+    def identification_gaps(self, requested) -> list[str]:
+        """What the data fail to determine of what was asked for, one phrase each (empty: nothing).
+
+        Parameters
+        ----------
+        requested : iterable of str
+            Quantity names (:func:`requested_quantities`); ``"base_parameters"`` asks for at least
+            :data:`MIN_BASE_FRACTION` of the structurally identifiable base parameters. Quantities that no
+            excitation of these rows determines (not in :attr:`identifiable`) are not asked of the data.
+        """
+        gaps = []
+        names = {f.name for f in self.identifiability.quantities}
+        identifiable = set(names if self.identifiable is None else self.identifiable)
+        for q in requested:
+            if q == "base_parameters":
+                structural = self.structural_rank
+                rank = self.identifiability.rank
+                if structural and rank < MIN_BASE_FRACTION * structural:
+                    lost = [f.name for f in self.identifiability.quantities
+                            if f.name in identifiable and not f.identified]
+                    among = "" if not lost else f"; among them {', '.join(lost[:6])}" + (
+                        f" and {len(lost) - 6} more" if len(lost) > 6 else "")
+                    gaps.append(f"the base parameters (rank {rank} of the {structural} these rows can determine, "
+                                f"below {MIN_BASE_FRACTION:.0%}{among})")
+            elif q in names and q in identifiable and not self.flag(q).identified:
+                gaps.append(q)
+        return gaps
 
     def with_robot(self, cad: RobotModel) -> "CalibrationResult":
         """This result with its CAD robot attached (for the Dynamics methods)."""
@@ -269,7 +362,10 @@ class CalibrationResult:
             bodies.append({"body": name, "free": name in self.free.bodies, "parameters": self.parameters[k].tolist(),
                            "merged_parameters": merged[k].tolist(), "prior": prior[k].tolist()})
         return {
-            "format": RESULT_FORMAT, "robot": self.robot, "nq": self.nq, "nv": self.nv,
+            "format": RESULT_FORMAT, "robot": self.robot, FINGERPRINT_KEY: self.robot_fingerprint,
+            "joint_fingerprints": dict(self.joint_fingerprints), "nq": self.nq, "nv": self.nv,
+            "prior_source": self.prior_source, "requested": list(self.requested),
+            "unidentified_requested": self.identification_gaps(self.requested),
             "free": {"bodies": list(self.free.bodies), "payload": self.free.payload, "friction": self.free.friction,
                      "offsets": self.free.offsets},
             "layout": {"body_names": list(lay.body_names), "joint_names": list(lay.joint_names),
@@ -285,6 +381,9 @@ class CalibrationResult:
                          "viscous": self.viscous.tolist(), "offset": self.offset.tolist()},
             "certificate": self.certificate.to_dict(),
             "identifiability": self.identifiability.to_dict(),
+            "structure": {"rank": self.structural_rank,
+                          "identifiable": None if self.identifiable is None else list(self.identifiable)},
+            "chains": self.chain_table(),
             "base_parameters": self.base_parameters, "prior_base_parameters": self.prior_base_parameters,
             "cad_consistency": self.cad_consistency.to_dict(),
             "boxes": {k: {"lower": list(b.lower), "upper": list(b.upper)} for k, b in self.boxes.items()},
@@ -314,12 +413,14 @@ class CalibrationResult:
         """
         if d.get("format") != RESULT_FORMAT:
             raise ConfigError(f"not a calibration result (format {d.get('format')!r}, expected {RESULT_FORMAT!r})")
+        check_keys(d, RESULT_KEYS, "calibration result")
         lay = ParameterLayout(d["robot"], tuple(d["layout"]["body_names"]), tuple(d["layout"]["joint_names"]),
                               d["layout"]["payload_frame"])
         f = d["free"]
         payload = d.get("payload")
         target = d.get("generalized_force", {})
         nq, nv = d.get("nq"), d.get("nv")
+        structure = d.get("structure") or {}
         if nq is None or nv is None:  # results written before the sizes were saved
             if robot is None:
                 raise ConfigError(f"calibration result of {d['robot']!r} lacks nq / nv: load it with robot=")
@@ -344,31 +445,56 @@ class CalibrationResult:
             mass_limits={k: tuple(v) for k, v in d.get("mass_limits", {}).items()},
             mass_bounds=None if d.get("masses", {}).get("bounds") is None else tuple(d["masses"]["bounds"]),
             total_mass_limits=None if d.get("total_mass_limits") is None else tuple(d["total_mass_limits"]),
+            robot_fingerprint=d.get(FINGERPRINT_KEY), joint_fingerprints=dict(d.get("joint_fingerprints") or {}),
+            structural_rank=structure.get("rank"),
+            identifiable=None if structure.get("identifiable") is None else tuple(structure["identifiable"]),
+            chains=tuple(dict(c) for c in d.get("chains", ())), prior_source=str(d.get("prior_source", "CAD")),
+            requested=tuple(d.get("requested", ())),
             cad=robot,
         )
 
     @classmethod
     def load(cls, path, *, robot: RobotModel | None = None) -> "CalibrationResult":
         """Read a result written by :meth:`save`; ``robot`` (default: the catalogue robot of that name, when
-        there is one) is attached for the Dynamics methods.
+        there is one with the recorded fingerprint) is attached for the Dynamics methods.
+
+        A given ``robot`` must have the kinematic fingerprint the result recorded (:func:`check_fingerprint`);
+        results written before fingerprints were saved load with an :class:`UnfingerprintedWarning`.
 
         Raises
         ------
         ConfigError
-            Missing file, not JSON, not a calibration result, or a robot that does not match it.
+            Missing file, not JSON, not a calibration result, or a robot that does not match it (another
+            kinematic tree, another name or other bodies).
         """
         path = Path(path)
         if not path.is_file():
             raise ConfigError(f"calibration result not found: {path}")
         try:
             d = json.loads(path.read_text())
-        except json.JSONDecodeError as err:
+        except (json.JSONDecodeError, UnicodeDecodeError) as err:
             raise ConfigError(f"{path} is not JSON: {err}") from err
-        if robot is None and isinstance(d, dict) and d.get("robot") in RobotModel.available():
+        if not isinstance(d, dict):
+            raise ConfigError(f"{path} is not a calibration result (a JSON {type(d).__name__}, not an object)")
+        recorded = d.get(FINGERPRINT_KEY)
+        what = f"calibration {path} (of robot {d.get('robot')!r})"
+        if robot is not None:
+            if recorded is None:
+                warnings.warn(f"{what} records no kinematic fingerprint (written by an older version): robot "
+                              f"{robot.name!r} is matched by name and bodies only", UnfingerprintedWarning,
+                              stacklevel=2)
+            check_fingerprint(robot, {FINGERPRINT_KEY: recorded}, what)
+        elif d.get("robot") in RobotModel.available():
             catalogue = RobotModel.from_name(d["robot"])
-            if tuple(d.get("layout", {}).get("body_names", ())) == catalogue.body_names:
+            if (tuple(d.get("layout", {}).get("body_names", ())) == catalogue.body_names
+                    and recorded in (None, catalogue.fingerprint())):
                 robot = catalogue
-        return cls.from_dict(d, robot=robot)
+        try:
+            return cls.from_dict(d, robot=robot)
+        except ConfigError as err:
+            raise ConfigError(f"{path}: {err}") from err
+        except (KeyError, TypeError, ValueError) as err:
+            raise ConfigError(f"{path} is not a valid calibration result: {type(err).__name__}: {err}") from err
 
 
 def _certificate_from_dict(cert: dict) -> Certificate:
@@ -546,6 +672,7 @@ def identify(
     clock.lap("solve")
     ident = analyse(R, reg.names, rss=problem.data_residual(x), n_rows=reg.A.shape[0], rtol=rtol, ntol=ntol)
     ident = ident.with_flags(_flags(ident, robot, layout, free, position))
+    structure = _structural(robot, layout, free, reg, position, rtol, ntol)
     clock.lap("identifiability")
     theta = theta_prior.copy()
     theta[reg.free] = x
@@ -559,8 +686,96 @@ def identify(
         rows_used=tuple(int(r) for r in reg.rows), target_source=reg.source,
         payload_placement=placement, payload_body=payload_body, n_samples=len(data),
         cad_masses=tuple(float(m) for m in cad_masses), mass_limits=limits, mass_bounds=mass_bounds,
-        total_mass_limits=total_limits, cad=robot,
+        total_mass_limits=total_limits, robot_fingerprint=robot.fingerprint(),
+        joint_fingerprints=joint_fingerprints(robot), structural_rank=structure.base.rank,
+        identifiable=tuple(f.name for f in structure.flags if f.identified),
+        chains=_chain_table(robot, layout, free, theta, theta_prior, ident.flags), cad=robot,
     )
+
+
+def joint_fingerprints(robot: RobotModel) -> dict[str, str]:
+    """:meth:`RobotModel.joint_fingerprints`: per joint a hash of its place in the kinematic tree."""
+    return robot.joint_fingerprints()
+
+
+def requested_quantities(robot: RobotModel, tokens, *, payload_frame: str | None = None) -> tuple[str, ...]:
+    """The quantities a ``--free`` request asks the data for, by flag name (:meth:`CalibrationResult.flag`).
+
+    Every request asks for the base parameters (``"base_parameters"``: at least :data:`MIN_BASE_FRACTION`
+    of those the used rows can determine; all of them would refuse real data for one weak direction, and on
+    most robots some single masses are never identifiable, so ``all`` asks for nothing more). Besides:
+    ``payload``: its mass, CoM and inertia; ``chain:NAMES``: each chain's mass and first moment (not its
+    bodies one by one: a chain's mass split is often not identifiable, its sum is); ``bodies:NAMES``: each
+    body's mass, CoM and inertia, and the sums over the freed bodies of its chain; ``friction``: every joint's
+    Coulomb and viscous friction and offset. :meth:`CalibrationResult.identification_gaps` asks the data only
+    for what the used rows could determine at all.
+
+    Raises
+    ------
+    ConfigError
+        An unknown token, chain or body (:func:`parse_free`'s message).
+    """
+    tokens = [tokens] if isinstance(tokens, str) else list(tokens)
+    out: list[str] = []
+    for token in tokens:
+        kind, _, rest = token.partition(":")
+        if kind == "payload":
+            out += ["payload.mass", "payload.com", "payload.inertia"]
+        elif kind == "chain":
+            parse_free(robot, token)  # checks the names
+            out += [f"chain:{n}.{q}" for n in rest.split(",") if n for q in ("mass", "first_moment")]
+        elif kind == "bodies":
+            bodies = parse_free(robot, token, payload_frame=payload_frame).bodies
+            out += [f"{b}.{q}" for b in bodies for q in ("mass", "com", "inertia")]
+            chains = dict.fromkeys(robot.chain_of_joint(b).name for b in bodies)
+            out += [f"chain:{c}.{q}" for c in chains for q in ("mass", "first_moment")]
+        elif kind == "friction":
+            out += [f"{k}.{j}" for k in ("coulomb", "viscous", "offset") for j in robot.joint_names]
+        elif kind != "all":
+            parse_free(robot, token)  # raises the unknown-token error
+    return tuple(dict.fromkeys(["base_parameters", *out]))
+
+
+def _structural(robot: RobotModel, layout: ParameterLayout, free: FreeSpec, reg: StackedRegressor, position: dict,
+                rtol: float, ntol: float) -> Identifiability:
+    """Identifiability of the same free columns on the same rows at random states (seeded): what any excitation
+    of these rows could determine, the reference of what the data did."""
+    rng = np.random.default_rng(_STRUCTURAL_SEED)
+    n = max(20, int(np.ceil(4 * reg.free.size / max(reg.rows.size, 1))))
+    q = robot.random_configurations(n, rng)
+    v, a = rng.standard_normal((2, n, robot.nv))
+    attach = payload_attachment(robot, free.payload) if free.payload else None
+    y = full_regressor(robot, layout, q, v, a, attach)[:, reg.rows][:, :, reg.free]
+    A = (y * reg.weights[reg.rows][None, :, None]).reshape(-1, reg.free.size)
+    ident = analyse(A, reg.names, rtol=rtol, ntol=ntol)
+    return ident.with_flags(_flags(ident, robot, layout, free, position))
+
+
+def _chain_table(robot: RobotModel, layout: ParameterLayout, free: FreeSpec, theta, theta_prior, flags) -> tuple:
+    """The :meth:`CalibrationResult.chain_table` entries (chains holding a freed body)."""
+    by_name = {f.name: f for f in flags}
+    cad = robot.inertial_parameters()[:, 0]
+    masses = theta[layout.inertial].reshape(-1, N_INERTIAL)[:, 0]
+    prior = theta_prior[layout.inertial].reshape(-1, N_INERTIAL)[:, 0]
+    out = []
+    for chain in robot.all_chains:
+        names = [robot.body_names[b] for b in chain.body_indices]
+        freed = [b for b in names if b in free.bodies]
+        if not freed:
+            continue
+        flag = by_name.get(f"chain:{chain.name}.mass")
+        moment = by_name.get(f"chain:{chain.name}.first_moment")
+        idx = list(chain.body_indices)
+        out.append({
+            "chain": chain.name, "bodies": names, "freed": freed, "mass": float(masses[idx].sum()),
+            "cad_mass": float(cad[idx].sum()), "prior_mass": float(prior[idx].sum()),
+            "mass_identified": bool(flag is not None and flag.identified),
+            "mass_std": None if flag is None or not flag.identified or flag.std is None or not np.isfinite(flag.std)
+            else float(flag.std),
+            "first_moment_identified": bool(moment is not None and moment.identified),
+            "not_separately_identified": [b for b in freed if not by_name[f"{b}.mass"].identified],
+        })
+    return tuple(out)
 
 
 class _Clock:

@@ -2,45 +2,93 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 
 from hybrid_felan.errors import ConfigError
 from hybrid_felan.robots import RobotModel
 
 from .constraints import Box
-from .identification import CalibrationResult, identify
+from .identification import CalibrationResult, UnfingerprintedWarning, identify, joint_fingerprints
 from .regressor import parse_free
 from .solver import SolverSettings
 
-__all__ = ["calibrate_payload", "calibrate_arm_on_quadruped", "transfer_bodies"]
+__all__ = ["calibrate_payload", "calibrate_arm_on_quadruped", "transfer_bodies", "shared_bodies"]
 
 
-def transfer_bodies(earlier: CalibrationResult, robot: RobotModel, *, bodies=None) -> np.ndarray:
-    """(n_bodies, 10) prior of ``robot``: its CAD bodies, with the bodies of an earlier calibration (of this or
-    another robot, e.g. ``b1`` for ``b1_z1``) matched by joint name.
+def shared_bodies(earlier: CalibrationResult, robot: RobotModel, *, bodies=None) -> tuple[str, ...]:
+    """The bodies of ``robot`` that an earlier calibration (of it or of another robot) can lend: same joint
+    name and the same place in the kinematic tree (:func:`~hybrid_felan.calibration.identification.joint_fingerprints`:
+    the joint and its ancestors have the same types and placements), in ``robot``'s order.
 
     Parameters
     ----------
     earlier : CalibrationResult
     robot : RobotModel
     bodies : iterable of str, optional
-        Bodies to take (default: every body of the earlier calibration's chains except the floating base,
-        whose trunk differs between the robots).
+        Bodies asked for (default: every body of both but the floating base, whose trunk differs between the
+        robots, e.g. ``b1_z1``'s carries the arm's mounting plate).
 
     Raises
     ------
     ConfigError
-        A requested body is missing from either robot.
+        A body asked for is missing from either robot, a body of the same name sits elsewhere in the tree
+        (both robots and the joints named), or no body is shared.
+
+    Warns
+    -----
+    UnfingerprintedWarning
+        The earlier result records no joint fingerprints (an older file): bodies are matched by name only.
+    """
+    names = list(earlier.layout.body_names)
+    if bodies is None:
+        base = robot.base.joint_names[0] if robot.base is not None else None
+        bodies = [b for b in robot.body_names if b in names and b != base]
+        if not bodies:
+            raise ConfigError(f"calibration of {earlier.robot!r} shares no body (joint name) with robot "
+                              f"{robot.name!r}: nothing to transfer")
+    bodies = list(bodies)
+    for b in bodies:
+        if b not in names or b not in robot.body_names:
+            raise ConfigError(f"body {b!r} is not in both {earlier.robot!r} and {robot.name!r}")
+    if not earlier.joint_fingerprints:
+        warnings.warn(f"calibration of {earlier.robot!r} records no joint fingerprints (an older file): its bodies "
+                      f"are matched to {robot.name!r}'s by joint name only", UnfingerprintedWarning, stacklevel=2)
+        return tuple(b for b in robot.body_names if b in set(bodies))
+    ours = joint_fingerprints(robot)
+    moved = [b for b in bodies if earlier.joint_fingerprints.get(b) != ours[b]]
+    if moved:
+        raise ConfigError(
+            f"calibration of {earlier.robot!r} and robot {robot.name!r} both have bodies {', '.join(moved)} but "
+            "at another place in their kinematic trees (joint type or placement, or an ancestor's, differ): "
+            "their inertial parameters do not carry over"
+        )
+    return tuple(b for b in robot.body_names if b in set(bodies))
+
+
+def transfer_bodies(earlier: CalibrationResult, robot: RobotModel, *, bodies=None) -> np.ndarray:
+    """(n_bodies, 10) prior of ``robot``: its CAD bodies, with the bodies of an earlier calibration (of this or
+    another robot, e.g. ``b1`` for ``b1_z1``) that it shares (:func:`shared_bodies`: joint name and place in
+    the kinematic tree).
+
+    Parameters
+    ----------
+    earlier : CalibrationResult
+    robot : RobotModel
+    bodies : iterable of str, optional
+        Bodies to take (default: every shared body except the floating base, whose trunk differs between the
+        robots).
+
+    Raises
+    ------
+    ConfigError
+        As :func:`shared_bodies`.
     """
     params = robot.inertial_parameters()
     earlier_params = earlier.merged_parameters()
     names = list(earlier.layout.body_names)
-    if bodies is None:
-        base = robot.base.joint_names[0] if robot.base is not None else None
-        bodies = [b for b in names if b in robot.body_names and b != base]
-    for b in bodies:
-        if b not in names or b not in robot.body_names:
-            raise ConfigError(f"body {b!r} is not in both {earlier.robot!r} and {robot.name!r}")
+    for b in shared_bodies(earlier, robot, bodies=bodies):
         params[robot.body_names.index(b)] = earlier_params[names.index(b)]
     return params
 

@@ -451,7 +451,6 @@ CASES = _cases()
 #: failures in files this sweep's author does not own, reported with their owners' fix; strict: a fix turns the
 #: case into an XPASS failure, so the entry goes when the fix lands
 KNOWN = {
-    "compare:calibration-unknown-key": "calibration/identification.py CalibrationResult.load accepts unknown keys",
 }
 
 

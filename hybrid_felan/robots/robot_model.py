@@ -52,6 +52,23 @@ class ChainInertia:
         return f"ChainInertia(mass={self.mass!r})"
 
 
+
+def _rounded_text(values) -> list[str]:
+    """Values rounded to 1e-9 as text (``+ 0.0`` turns -0.0 into 0.0: a sign of zero never changes a hash)."""
+    return [f"{x:.9f}" for x in (np.round(np.asarray(values, dtype=float).ravel(), 9) + 0.0)]
+
+
+def _placement_text(se3: pin.SE3) -> list[str]:
+    return _rounded_text(se3.translation) + _rounded_text(se3.rotation)
+
+
+def _short_hash(content) -> str:
+    """The first 16 hex digits of the SHA-256 of ``content`` as compact JSON."""
+    import hashlib
+    import json
+
+    return hashlib.sha256(json.dumps(content, separators=(",", ":")).encode()).hexdigest()[:16]
+
 class RobotModel:
     """A Pinocchio model with its kinematic chains and batched nominal dynamics.
 
@@ -281,32 +298,45 @@ class RobotModel:
         str
             16 lowercase hex characters.
         """
-        import hashlib
-        import json
-
-        def rounded(values) -> list[str]:
-            # + 0.0 turns -0.0 into 0.0, so that a sign of zero never changes the hash
-            return [f"{x:.9f}" for x in (np.round(np.asarray(values, dtype=float).ravel(), 9) + 0.0)]
-
-        def placement(se3: pin.SE3) -> list[str]:
-            return rounded(se3.translation) + rounded(se3.rotation)
-
         model = self._model
-        joints = []
-        for j in range(1, model.njoints):
-            joint = model.joints[j]
-            entry = [model.names[j], joint.shortname(), model.names[model.parents[j]],
-                     placement(model.jointPlacements[j])]
-            axis = getattr(joint.extract(), "axis", None) if "Unaligned" in joint.shortname() else None
-            if axis is not None:
-                entry.append(rounded(axis))
-            joints.append(entry)
+        joints = [self._joint_entry(j) for j in range(1, model.njoints)]
         contacts = []
         for name in self.contact_frames:
             frame = model.frames[self.frame_id(name)]
-            contacts.append([name, model.names[frame.parentJoint], placement(frame.placement)])
-        text = json.dumps({"joints": joints, "contact_frames": contacts}, separators=(",", ":"))
-        return hashlib.sha256(text.encode()).hexdigest()[:16]
+            contacts.append([name, model.names[frame.parentJoint], _placement_text(frame.placement)])
+        return _short_hash({"joints": joints, "contact_frames": contacts})
+
+    def joint_fingerprints(self) -> dict[str, str]:
+        """Per joint, a short stable hash of its place in the kinematic tree: the entries of :meth:`fingerprint`
+        of every joint from the root to it. Two robots that share a leg (``b1`` and ``b1_z1``) give its joints
+        the same hashes; a joint moved by 1 mm, or one of its ancestors, does not.
+
+        Returns
+        -------
+        dict
+            Joint name (the free flyer included) -> 16 lowercase hex characters.
+        """
+        model = self._model
+        entries = [None] + [self._joint_entry(j) for j in range(1, model.njoints)]
+        out = {}
+        for j in range(1, model.njoints):
+            path, k = [], j
+            while k > 0:
+                path.append(entries[k])
+                k = model.parents[k]
+            out[model.names[j]] = _short_hash(path[::-1])
+        return out
+
+    def _joint_entry(self, j: int) -> list:
+        """Joint ``j``'s entry of :meth:`fingerprint`: name, type, parent name, placement (and an unaligned axis)."""
+        model = self._model
+        joint = model.joints[j]
+        entry = [model.names[j], joint.shortname(), model.names[model.parents[j]],
+                 _placement_text(model.jointPlacements[j])]
+        axis = getattr(joint.extract(), "axis", None) if "Unaligned" in joint.shortname() else None
+        if axis is not None:
+            entry.append(_rounded_text(axis))
+        return entry
 
     def __repr__(self) -> str:
         chains = ", ".join(f"{c.name}:{c.nv}" for c in self.chains)

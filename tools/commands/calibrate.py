@@ -1,10 +1,24 @@
-"""``hybrid-felan calibrate``: physically consistent identification of a payload / chain / bodies from a data set."""
+"""``hybrid-felan calibrate``: physically consistent identification of a payload / chain / bodies from a data set.
+
+What the data cannot identify is refused, not guessed: every ``--free`` token asks the data for some quantities
+(``calibration.identification.requested_quantities``: a payload's mass, CoM and inertia; a chain's mass and
+first moment; a body's mass, CoM and inertia; with ``all`` only the base parameters, at least 90 % of those the
+used rows can determine, since single link masses of most robots are never identifiable). Of those, the ones
+the used rows could determine with some excitation but these data do not make the command exit 2 with one line
+naming them and why, writing nothing, unless ``--allow-unidentified`` (then the prior fills them, with a
+warning, and ``calibration.json`` lists them under ``unidentified_requested``).
+
+``--prior`` takes an earlier calibration of this robot (its fingerprint checked) or of another robot that shares
+bodies with it (a ``b1`` calibration for a ``b1_z1``): the shared bodies (same joint names and places in the
+kinematic tree, the floating base's trunk excepted) are transferred, the others stay CAD.
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
 import warnings
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -24,10 +38,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--floating-base", action="store_true", help="with a URDF path: add a free flyer")
     parser.add_argument("--data", required=True, help="TrajectoryDataset .npz")
     parser.add_argument("--free", required=True, action="append",
-                        help="payload | chain:NAME[,NAME] | bodies:JOINT[,JOINT] | all | friction (repeatable)")
+                        help="payload | chain:NAME[,NAME] | bodies:JOINT|LINK[,...] | all | friction (repeatable)")
     parser.add_argument("--payload-frame", default=None, help="frame of the payload (default the end effector)")
     parser.add_argument("--payload-box", type=float, default=0.25, help="half side (m) of the payload's box")
-    parser.add_argument("--prior", default=None, help="an earlier calibration result JSON (frozen values, ridge target)")
+    parser.add_argument("--prior", default=None,
+                        help="an earlier calibration result JSON (frozen values, ridge target): of this robot, or of "
+                             "another one sharing bodies (a b1 calibration for b1_z1: the legs are transferred)")
     parser.add_argument("--no-friction", action="store_true", help="do not identify friction and offsets")
     parser.add_argument("--method", default="lmi", choices=["lmi", "log_cholesky"], help="PSD constraint method")
     parser.add_argument("--prior-weight", type=float, default=None,
@@ -53,10 +69,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--allow-unconverged", action="store_true",
                         help="write the result even when the solver did not converge or the result is not consistent "
                              "(it is marked uncertified); by default such a run writes nothing and exits 2")
+    parser.add_argument("--allow-unidentified", action="store_true",
+                        help="write the result even when the data do not identify what --free asks for (those "
+                             "values are the prior's, listed as unidentified); by default such a run writes nothing "
+                             "and exits 2")
 
 
 def run(args: argparse.Namespace) -> int:
-    from hybrid_felan.calibration import Box, CalibrationResult, SolverSettings, identify, parse_free, write_calibrated_urdf
+    from hybrid_felan.calibration import Box, SolverSettings, identify, parse_free, write_calibrated_urdf
+    from hybrid_felan.calibration.identification import requested_quantities
     from hybrid_felan.calibration.solver import IdentificationError
     from hybrid_felan.tools.commands.info import load_robot
 
@@ -87,7 +108,8 @@ def run(args: argparse.Namespace) -> int:
     check_fingerprint(robot, data.metadata, f"data set {args.data}")
     free = parse_free(robot, args.free, payload_frame=args.payload_frame, friction=not args.no_friction,
                       offsets=not args.no_friction)
-    prior = CalibrationResult.load(args.prior, robot=robot) if args.prior else None
+    requested = requested_quantities(robot, args.free, payload_frame=args.payload_frame)
+    prior, prior_source = _load_prior(args.prior, robot) if args.prior else (None, "CAD")
     if args.payload_box <= 0:
         raise ConfigError("--payload-box must be positive")
     h = args.payload_box
@@ -97,12 +119,23 @@ def run(args: argparse.Namespace) -> int:
         total_mass=args.total_mass, total_mass_tolerance=args.total_mass_tolerance, mass_bounds=mass_bounds,
         settings=SolverSettings(method=args.method, regularization=prior_weight),
     )
+    result = replace(result, prior_source=prior_source, requested=requested)
     cert = result.certificate
     if not cert.certified and not args.allow_unconverged:
         _print_summary(robot, result)
         raise IdentificationError(f"the identification is not certified ({'not converged: ' if not cert.converged else ''}"
                                f"{cert.status}, consistent={cert.consistent}); nothing written to {args.out} "
                                "(--allow-unconverged writes it anyway, marked uncertified)")
+    gaps = result.identification_gaps(requested)
+    if gaps and not args.allow_unidentified:
+        _print_summary(robot, result)
+        raise IdentificationError(f"the data do not identify {', '.join(gaps)}: {_why(robot, data, result, gaps)}; "
+                                  f"nothing written to {args.out} (--allow-unidentified writes it, the prior standing "
+                                  "in for them)")
+    if gaps:
+        warnings.warn(f"writing a calibration whose data do NOT identify {', '.join(gaps)}; "
+                      f"{_why(robot, data, result, gaps)}; their values come from the prior ({prior_source}) and "
+                      "the constraints, not from the data", stacklevel=1)
     if not cert.refined:
         warnings.warn(f"the solver's outer loop stopped at its iteration limit ({cert.status}): the result is "
                       "consistent and every QP converged, but its objective may still improve", stacklevel=1)
@@ -118,6 +151,32 @@ def run(args: argparse.Namespace) -> int:
     _print_summary(robot, result)
     print(f"  wrote {result_path} and {urdf_path}")
     return 0
+
+
+def _load_prior(path, robot):
+    """The prior of ``--prior`` and its description: the earlier result itself when it is of this robot (its
+    fingerprint checked), else the bodies it shares with this robot (:func:`transfer_bodies`) over CAD."""
+    from hybrid_felan.calibration import CalibrationResult, transfer_bodies
+    from hybrid_felan.calibration.jobs import shared_bodies
+
+    earlier = CalibrationResult.load(path)
+    if earlier.robot == robot.name and earlier.layout.body_names == robot.body_names:
+        return CalibrationResult.load(path, robot=robot), f"calibration {path}"
+    shared = shared_bodies(earlier, robot)
+    return (transfer_bodies(earlier, robot, bodies=shared),
+            f"{len(shared)} bodies from the calibration of {earlier.robot!r} {path} ({', '.join(shared)}), the others "
+            "CAD")
+
+
+def _why(robot, data, result, gaps) -> str:
+    """Why the data fall short: how much the actuated joints move (and the rank reached, unless a gap says it)."""
+    act = robot.actuated_v_slice
+    span = float(np.ptp(data.v[:, act], axis=0).max()) if data.v.shape[1] > act.start else 0.0
+    speed = float(np.abs(data.v[:, act]).max(initial=0.0))
+    moves = "the joints barely move" if speed < 1e-3 else "the motion does not excite them"
+    rank = "" if any(g.startswith("the base parameters") for g in gaps) else (
+        f"rank {result.identifiability.rank} of the {result.structural_rank} base parameters these rows can determine; ")
+    return f"{rank}{moves} (fastest joint speed {speed:.3g} rad/s, widest speed range {span:.3g} rad/s)"
 
 
 def _prior_weight(args) -> float:
@@ -159,6 +218,9 @@ def _print_summary(robot, result) -> None:
     if result.payload is not None:
         p = result.to_dict()["payload"]
         print(f"  payload on {p['frame']}: mass {p['mass']:.4f} kg, CoM {np.round(p['com'], 4).tolist()} m")
+    if result.prior_source != "CAD":
+        print(f"  prior: {result.prior_source}")
+    _print_chains(result)
     if ident.unidentified:
         print(f"  not identified (prior values): {', '.join(ident.unidentified)}")
     _print_masses(result)
@@ -184,3 +246,25 @@ def _print_masses(result) -> None:
     limits = "" if t["lower"] is None else f"  (known {t['lower']:.4g}..{t['upper']:.4g})"
     note = f"  {t['note']} ({t['at_bound']})" if t["at_bound"] else ""
     print(f"    {'total':<{width}}  {t['mass']:9.4f}  CAD {t['cad_mass']:9.4f}  ratio {ratio}{limits}{note}")
+
+
+def _print_chains(result) -> None:
+    """Per chain of the freed bodies: its mass (the sum) ± 1σ when the data determine it, and plainly which of
+    its freed bodies the data do not weigh one by one."""
+    chains = result.chain_table()
+    if not chains:
+        return
+    print("  chain masses (kg, bodies only; ± 1 std from the fit's noise):")
+    width = max(len(c["chain"]) for c in chains)
+    for c in chains:
+        if c["mass_identified"]:
+            std = "" if c["mass_std"] is None else f" ± {c['mass_std']:.2g}"
+            value = f"{c['mass']:9.4f}{std}  identified"
+        else:
+            value = f"{c['mass']:9.4f}  NOT identified (the prior's sum)"
+        print(f"    {c['chain']:<{width}}  {value}  CAD {c['cad_mass']:.4f}")
+        alone = c["not_separately_identified"]
+        if alone and c["mass_identified"]:
+            print(f"    {'':<{width}}  only the sum: {', '.join(alone)} not separately identified")
+        elif alone:
+            print(f"    {'':<{width}}  not identified: {', '.join(alone)}")

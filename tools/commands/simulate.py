@@ -16,7 +16,9 @@ Config file layout (every key optional; ``true_robot`` holds the ``TrueRobotSpec
       "simulation": {...the scenario's config keys (ExcitationConfig, FreeFloatingConfig, ContactSimConfig)...}
     }
 
-A payload without a ``frame`` goes on the robot's end effector.
+A payload without a ``frame`` goes on the robot's end effector. ``--perturb-only chain:arm`` (or
+``bodies:J,...``, repeatable; the config's ``true_robot.perturb_bodies``) perturbs only those bodies, the others
+stay CAD; the spec records them as ``perturb_bodies`` (joint names).
 
 Physically invalid requests are refused before anything is simulated or written (exit 2, one line): durations,
 periods and sample counts that are not finite and positive, negative seeds, perturbation bounds that could give
@@ -72,6 +74,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     true.add_argument("--perturb", type=float, metavar="REL",
                       help="relative bound of the mass and inertia perturbation (0: CAD bodies)")
     true.add_argument("--perturb-com", type=float, metavar="M", help="bound of the CoM shift per axis, m")
+    true.add_argument("--perturb-only", action="append", metavar="chain:NAMES|bodies:NAMES",
+                      help="perturb only these chains' or bodies' bodies, the others stay CAD (repeatable)")
     true.add_argument("--payload-mass", type=float, metavar="KG", help="add a payload of this mass")
     true.add_argument("--payload-frame", help="frame carrying the payload (default: the robot's end effector)")
     true.add_argument("--payload-com", type=float, nargs=3, metavar=("X", "Y", "Z"),
@@ -104,11 +108,33 @@ def true_robot_spec(cad: RobotModel, section: dict) -> TrueRobotSpec:
     return TrueRobotSpec.from_dict({**section, "robot": cad.name})
 
 
+def perturbed_bodies(cad: RobotModel, tokens) -> tuple[str, ...]:
+    """Joint names of the bodies that ``--perturb-only`` tokens (``chain:NAMES``, ``bodies:NAMES``) name, in
+    the robot's order.
+
+    Raises
+    ------
+    ConfigError
+        Another kind of token, or an unknown chain or body (the valid ones listed).
+    """
+    from hybrid_felan.calibration import parse_free
+
+    bodies: set[str] = set()
+    for token in tokens:
+        if token.partition(":")[0] not in ("chain", "bodies"):
+            raise ConfigError(f"--perturb-only {token!r}: give chain:NAMES or bodies:NAMES (chains of {cad.name}: "
+                              f"{', '.join(c.name for c in cad.all_chains)})")
+        bodies.update(parse_free(cad, token, friction=False, offsets=False).bodies)
+    return tuple(b for b in cad.body_names if b in bodies)
+
+
 def describe_true_robot(true: TrueRobot) -> dict:
     """JSON-serialisable description of a true robot (parameters in Pinocchio's order, per body)."""
     return {
         "seed": int(true.seed),
         "bounds": true.bounds.to_dict(),
+        "perturb_bodies": None if true.spec is None or true.spec.perturb_bodies is None
+        else list(true.spec.perturb_bodies),
         "payload": None if true.payload is None else {
             "frame": true.payload.frame, "mass": true.payload.mass, "com": list(true.payload.com),
             "inertia": [list(row) for row in true.payload.inertia],
@@ -265,6 +291,8 @@ def run(args: argparse.Namespace) -> int:
     for key in ("armature", "coulomb", "viscous"):
         if getattr(args, key) is not None:
             true_spec[key] = getattr(args, key)
+    if args.perturb_only:
+        true_spec["perturb_bodies"] = list(perturbed_bodies(cad, args.perturb_only))
     spec = true_robot_spec(cad, true_spec)
     true = spec.build(cad)
 
