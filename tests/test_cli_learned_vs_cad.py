@@ -49,9 +49,8 @@ def job(tmp_path_factory):
                      "--no-progress", "--out", str(tmp / f"{name}.npz")]) == 0
     hashes = {p: digest(tmp / p) for p in ("train.npz", "test.npz")}
     (tmp / "cfg.json").write_text(json.dumps({
-        # holdout_fraction 0: 3 epochs on one of the two trajectories (the default holds a quarter out) gave a
-        # test nMSE of 3.1 (worse than the mean, as evaluate then says); on both 0.13
-        "model": {"family": "hybrid", "settings": {"width": 8, "lm_iterations": 8, "holdout_fraction": 0.0}},
+        # two trajectories: the default holdout (a quarter) keeps both for training
+        "model": {"family": "hybrid", "settings": {"width": 8, "lm_iterations": 8}},
         "robot": "panda",
         "data": {"train": ["train.npz"], "val": None}, "training": {"epochs": 3, "batch_size": 200, "lr": 1e-2},
         "output": "run"}))

@@ -131,10 +131,11 @@ def test_validation_keeps_the_head_the_truth_needs_and_drops_a_residual_that_doe
 
 
 def test_one_trajectory_holds_nothing_out_and_says_so(panda):
+    """One trajectory (or fewer than four at the default quarter): nothing held out, nothing selected, all kept."""
     data, _ = _out_of_class(panda, 64, 3, JointEffects())
     data = dataclasses.replace(data, trajectory=np.zeros(len(data), dtype=int), t=0.01 * np.arange(len(data)))
     model = _fitted(panda, data, joint_heads=("offset",), lm_iterations=2)
-    assert not model.selection_["selected"] and "one trajectory" in model.selection_["reason"]
+    assert not model.selection_["selected"] and "fewer than 1 / holdout_fraction" in model.selection_["reason"]
     assert model.kept_terms() == ("offset",)
 
 

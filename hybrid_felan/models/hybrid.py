@@ -113,8 +113,9 @@ class HybridSettings(Config):
     residual_prior : weight of the mean squared output-layer weight of the residual networks (a prior toward
         ``ΔH = 0``: the residual inertia stays small unless the torques need it)
     holdout_fraction : when training has no validation set (``val_fraction`` 0, no ``val_data``), this fraction of
-        the training trajectories (whole ones, at least one) is held out for validation: early stopping, the best
-        epoch and the selection of terms; 0 holds nothing out (with one trajectory nothing can be)
+        the training trajectories (whole ones) is held out for validation: early stopping, the best epoch and the
+        selection of terms; nothing is held out when it would be less than one trajectory (a quarter: fewer than
+        four trajectories, where one held out would cost a third or half of the data) or with 0
     select_terms : after training, keep the residual networks and each joint head only where they lower the
         validation loss against the same model with that term switched off (:attr:`HybridModel.selection_`)
     freeze_chains : chains whose networks and body corrections are not trained
@@ -848,7 +849,8 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
         if not self.settings.select_terms:
             return {"selected": False, "reason": "select_terms is off", "terms": {t: {"kept": True} for t in terms}}
         if val_t is None:
-            return {"selected": False, "reason": "no validation trajectories (one trajectory, or holdout_fraction 0)",
+            return {"selected": False, "reason": "no validation trajectories (fewer than 1 / holdout_fraction "
+                    "trajectories, or holdout_fraction 0)",
                     "terms": {t: {"kept": True} for t in terms}}
         loss = self.validation_loss(val_t)
         out = {"selected": True, "validation_samples": int(val_t["q"].shape[0]), "validation_loss": loss, "terms": {}}
@@ -941,7 +943,8 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
             return train_t, val_t
         if config.val_fraction > 0:
             return split_tensors_by_trajectory(train_t, config.val_fraction, seed=config.seed)
-        if self.settings.holdout_fraction > 0 and len(torch.unique(train_t["trajectory"])) >= 2:
+        n_traj = len(torch.unique(train_t["trajectory"]))
+        if int(self.settings.holdout_fraction * n_traj) >= 1:  # e.g. a quarter: 4 trajectories or more
             return split_tensors_by_trajectory(train_t, self.settings.holdout_fraction, seed=config.seed)
         return train_t, val_t
 
