@@ -767,7 +767,8 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
     tuple of them, ``settings`` a :class:`HybridSettings`, ``training`` a
     :class:`~hybrid_felan.models.training.TrainingConfig`. Learned state: ``module_`` (:class:`HybridNetwork`),
     ``history_``, ``warm_start_`` (the Levenberg–Marquardt result or None), ``loaded_chains_``, ``selection_``
-    (which learned terms the validation kept, see :meth:`_select_terms`; saved with the model).
+    (which learned terms the validation kept, see :meth:`_select_terms`; saved with the model) and ``refit_`` (the
+    warm start run again without the dropped terms, or None).
     """
 
     family = "hybrid"
@@ -801,6 +802,7 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
                                                     max_samples=self.settings.lm_samples, seed=self.settings.seed)
         self._train_module(train_t, val_t)
         if fresh or not hasattr(self, "selection_"):
+            self.refit_ = None
             self.selection_ = self._select_terms(val_t)
             dropped = [t for t, r in self.selection_["terms"].items() if not r["kept"]]
             if dropped and self.settings.levenberg_marquardt:
@@ -810,8 +812,8 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
                 for term in dropped:
                     for p in self._term_parameters(term):
                         p.requires_grad_(False)
-                self.warm_start_ = warm_start_rigid(self.module_, train_t, iterations=self.settings.lm_iterations,
-                                                    max_samples=self.settings.lm_samples, seed=self.settings.seed)
+                self.refit_ = warm_start_rigid(self.module_, train_t, iterations=self.settings.lm_iterations,
+                                               max_samples=self.settings.lm_samples, seed=self.settings.seed)
                 self.selection_["refit"] = "warm start again without " + ", ".join(dropped)
                 self.selection_["validation_loss_refit"] = self.validation_loss(val_t)
 

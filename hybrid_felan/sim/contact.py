@@ -69,6 +69,7 @@ from ..conventions import GRAVITY, friction_torque
 from ..data.dataset import TrajectoryDataset
 from ..errors import ConfigError, SimulationError, unknown_name_error
 from ..robots.robot_model import RobotModel
+from .joint_effects import delayed
 from .true_robot import as_true_robot, truth_metadata
 from .mujoco_model import MjcfOptions, MujocoRobot, build_mujoco_model, foot_geometries, quat_xyzw_to_matrix
 
@@ -925,11 +926,14 @@ def _step_and_record(true, mjr: MujocoRobot, d: mujoco.MjData, plan: _ControlPla
         bar = tqdm(total=plan.n_steps, desc=f"MuJoCo {robot.name}", unit="step")
     record_every = config.decimation
     r = rec_arrays
+    effects = true.effects
     for k in range(plan.n_steps):
         qj, vj = d.qpos[jq], d.qvel[jv]
         tau = plan.tau_ff[k] + plan.kp * (plan.q_ref[k] - qj) + plan.kd * (plan.dv_ref[k] - vj)
         np.clip(tau, -plan.effort, plan.effort, out=tau)
         fric = friction_torque(vj, true.coulomb, true.viscous)  # = true.friction(v) on the joints
+        if effects is not None:  # joint effects oppose like friction; MuJoCo's joint angles are Pinocchio's
+            fric = fric + effects.torque(qj, vj)
         d.ctrl[ctrl_ids] = tau
         d.qfrc_applied[:] = 0.0
         d.qfrc_applied[jv] = -fric
@@ -1067,9 +1071,21 @@ def simulate_contact(true_robot, config: ContactSimConfig | None = None, *,
     tau_full = np.zeros((config.n_record, robot.nv))
     tau_full[:, robot.actuated_v_slice] = rec.tau_motor
     extras = _truth_extras(robot, q, v, a, rec)
+    if true.effects is not None:  # the joint effects were applied with the friction: move their q-only part
+        conservative, _ = true.joint_effects(q, v)
+        extras["gravity"][:, robot.actuated_v_slice] += conservative
+        extras["friction"][:, robot.actuated_v_slice] -= conservative
+        extras["joint_effects"] = np.zeros_like(extras["friction"])
+        extras["joint_effects"][:, robot.actuated_v_slice] = rec.friction - true.friction(v)
     contact_forces, contact_extras = _contact_records(robot, mjr, q, rec)
     extras.update(contact_extras)
     t = np.arange(config.n_record) * config.timestep * config.decimation
+    delay = 0.0 if true.effects is None else true.effects.delay
+    if delay:  # the sensors report the states of t − delay beside the torques and forces of t
+        extras.update(q_true=q, v_true=v, a_true=a)
+        q, v, a = (delayed(t, x, delay) for x in (q, v, a))
+        if robot.floating_base:
+            q[:, 3:7] /= np.linalg.norm(q[:, 3:7], axis=1, keepdims=True)
     metadata = {
         "simulator": "mujoco",
         "mujoco_version": mujoco.__version__,
@@ -1085,6 +1101,9 @@ def simulate_contact(true_robot, config: ContactSimConfig | None = None, *,
         "contact_frames": [f.frame for f in mjr.feet],
         "solver_acceleration_gap": float(rec.gap.max()),
         "conventions": "Pinocchio: q quaternion xyzw, base twist local; forces world frame, on the robot",
+        "sensor_delay": (f"q, v, a are the states of t − {delay} s (linear interpolation, the first sample held) "
+                         "beside the torques and forces of t; extras q_true, v_true, a_true the states of t"
+                         if delay else None),
     }
     return TrajectoryDataset(
         t=t, q=q, v=v, a=a, tau=tau_full, robot=robot.name, contact_forces=contact_forces, extras=extras,

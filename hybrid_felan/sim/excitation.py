@@ -299,19 +299,30 @@ def _per_joint(value, n: int, name: str) -> np.ndarray:
 def decomposition_truth(true_robot: TrueRobot, q: np.ndarray, v: np.ndarray, a: np.ndarray) -> dict[str, np.ndarray]:
     """Ground-truth split of the true robot's generalised forces, each (N, nv).
 
-    ``inertial = H(q) a`` (armature included), ``coriolis = C(q, ν) ν``, ``gravity = g(q)``, ``friction`` the
-    joint friction on the actuated rows (zero on the base); their sum is
-    :meth:`TrueRobot.generalized_forces`.
+    ``inertial = H(q) a`` (armature included), ``coriolis = C(q, ν) ν``, ``gravity = g(q)`` plus the joint
+    effects' conservative torque (springs, cable, ripple: what depends on ``q`` alone), ``friction`` the joint
+    friction plus the effects' dissipative torque (Stribeck, position-dependent), on the actuated rows (zero on
+    the base); their sum is :meth:`TrueRobot.generalized_forces`. With joint effects, ``joint_effects`` (N, nv)
+    holds their whole torque (already inside ``gravity`` and ``friction``).
     """
     robot = true_robot.robot
+    act = robot.actuated_v_slice
     friction = np.zeros_like(np.asarray(v, dtype=float))
-    friction[:, robot.actuated_v_slice] = true_robot.friction(v)
-    return {
+    conservative, dissipative = true_robot.joint_effects(q, v)
+    friction[:, act] = true_robot.friction(v) + dissipative
+    gravity = robot.gravity(q)
+    gravity[:, act] += conservative
+    out = {
         "inertial": np.einsum("nij,nj->ni", robot.mass_matrix(q), a),
         "coriolis": np.einsum("nij,nj->ni", robot.coriolis_matrix(q, v), v),
-        "gravity": robot.gravity(q),
+        "gravity": gravity,
         "friction": friction,
     }
+    if true_robot.effects is not None:
+        effects = np.zeros_like(friction)
+        effects[:, act] = conservative + dissipative
+        out["joint_effects"] = effects
+    return out
 
 
 def _acceleration_limits(robot: RobotModel, config: ExcitationConfig) -> np.ndarray:
@@ -379,6 +390,8 @@ def simulate_excitation(true_robot, config: ExcitationConfig | None = None, *,
     rng = np.random.default_rng(config.seed)
     t_one = np.arange(config.n_samples) * config.dt
     qs, vs, as_, cs, trajs = [], [], [], [], []
+    delay = 0.0 if true.effects is None else true.effects.delay
+    qs_meas, vs_meas, as_meas = [], [], []  # the states the sensors report, ``delay`` late (with a delay)
     iterator = range(config.n_trajectories)
     if progress:
         from tqdm.auto import tqdm
@@ -388,16 +401,19 @@ def simulate_excitation(true_robot, config: ExcitationConfig | None = None, *,
             rng, rest[:k], *bounds, n_sinusoids=config.n_sinusoids, omega_f=config.omega_f,
             mode=config.coefficient_bound,
         )
-        qj, vj, aj = traj.evaluate(t_one)
-        q = np.tile(robot.neutral(), (config.n_samples, 1))
-        v = np.zeros((config.n_samples, robot.nv))
-        a = np.zeros((config.n_samples, robot.nv))
-        qa, va = slice(robot.nq - n, robot.nq), robot.actuated_v_slice
-        q[:, qa] = rest
-        q[:, qa.start:qa.start + k] = qj
-        v[:, va.start:va.start + k] = vj
-        a[:, va.start:va.start + k] = aj
-        qs.append(q), vs.append(v), as_.append(a), cs.append(c.tolist())
+        evaluations = ((t_one, (qs, vs, as_)),) + (((t_one - delay, (qs_meas, vs_meas, as_meas)),) if delay else ())
+        for t_eval, out in evaluations:
+            qj, vj, aj = traj.evaluate(t_eval)
+            q = np.tile(robot.neutral(), (config.n_samples, 1))
+            v = np.zeros((config.n_samples, robot.nv))
+            a = np.zeros((config.n_samples, robot.nv))
+            qa, va = slice(robot.nq - n, robot.nq), robot.actuated_v_slice
+            q[:, qa] = rest
+            q[:, qa.start:qa.start + k] = qj
+            v[:, va.start:va.start + k] = vj
+            a[:, va.start:va.start + k] = aj
+            out[0].append(q), out[1].append(v), out[2].append(a)
+        cs.append(c.tolist())
         trajs.append(np.full(config.n_samples, index, dtype=np.int64))
     q, v, a = np.concatenate(qs), np.concatenate(vs), np.concatenate(as_)
     t = np.tile(t_one, config.n_trajectories)
@@ -411,6 +427,10 @@ def simulate_excitation(true_robot, config: ExcitationConfig | None = None, *,
     contact = {}
     if robot.floating_base:
         contact[robot.model.names[1]] = generalized[:, :6].copy()
+    extras = {"tau_noiseless": tau_clean, **truth}
+    if delay:  # the torques at t, the states the sensors give at t (those of t − delay); the truth at t
+        extras.update(q_true=q, v_true=v, a_true=a)
+        q, v, a = np.concatenate(qs_meas), np.concatenate(vs_meas), np.concatenate(as_meas)
 
     metadata = {
         "simulator": "excitation",
@@ -430,8 +450,10 @@ def simulate_excitation(true_robot, config: ExcitationConfig | None = None, *,
             "is contact_forces[that frame]" if robot.floating_base else None
         ),
         "noise": f"Gaussian, std {config.noise_std} N·m on the actuated rows of tau; extras['tau_noiseless'] without",
+        "sensor_delay": (f"q, v, a are the states of t − {delay} s beside the torques of t; extras q_true, v_true, "
+                         "a_true the states of t" if delay else None),
     }
     return TrajectoryDataset(
         t=t, q=q, v=v, a=a, tau=tau, robot=robot.name, contact_forces=contact,
-        trajectory=np.concatenate(trajs), extras={"tau_noiseless": tau_clean, **truth}, metadata=metadata,
+        trajectory=np.concatenate(trajs), extras=extras, metadata=metadata,
     )

@@ -29,7 +29,7 @@ from ..config import Config, is_integer, is_number
 from ..conventions import COULOMB_VELOCITY_SCALE
 from ..errors import ConfigError
 
-__all__ = ["JointEffects", "BoundJointEffects", "EFFECT_TERMS"]
+__all__ = ["JointEffects", "BoundJointEffects", "EFFECT_TERMS", "delayed"]
 
 EFFECT_TERMS = ("spring", "cable", "ripple", "stribeck", "position_friction")
 """Names of the torque terms of :meth:`BoundJointEffects.terms`, conservative ones first."""
@@ -206,3 +206,10 @@ class BoundJointEffects:
     def torque(self, q: np.ndarray, v: np.ndarray) -> np.ndarray:
         """N·m (…, n): every term, the torque the drives add to the rigid-body robot's."""
         return sum(self.terms(q, v).values())
+
+
+def delayed(t: np.ndarray, x: np.ndarray, delay: float) -> np.ndarray:
+    """``x`` (N, d) sampled at times ``t`` (N,) as a sensor ``delay`` s late reports it: each column linearly
+    interpolated at ``t − delay``, the first sample held before the start."""
+    t, x = np.asarray(t, dtype=float), np.asarray(x, dtype=float)
+    return np.stack([np.interp(t - delay, t, x[:, j]) for j in range(x.shape[1])], axis=1)

@@ -1,4 +1,5 @@
-"""The "true robot": the CAD model perturbed within bounds, a payload, armature and joint friction.
+"""The "true robot": the CAD model perturbed within bounds, a payload, armature, joint friction and (optionally)
+joint effects outside the rigid-body class.
 
 Simulators produce data from a :class:`TrueRobot`; identification and learning start from its ``cad``
 model and are scored against its ``robot``. A :class:`TrueRobotSpec` describes one as plain data; the
@@ -22,6 +23,7 @@ from ..data.dataset import TrajectoryDataset
 from ..errors import ConfigError, DatasetError, RobotModelError
 from ..robots.robot_model import RobotModel
 from ..robots.source import FINGERPRINT_KEY, RobotSource
+from .joint_effects import BoundJointEffects, JointEffects
 
 __all__ = ["Payload", "PerturbationBounds", "TrueRobot", "TrueRobotSpec", "make_true_robot", "add_payload",
            "as_true_robot", "true_robot_from_dataset", "truth_metadata", "check_physically_consistent",
@@ -136,6 +138,9 @@ class TrueRobot:
         Seed of the shared design error, if the error was split into design and unit parts.
     spec : TrueRobotSpec or None
         The spec it was built from (:meth:`TrueRobotSpec.build`), which simulators record.
+    effects : BoundJointEffects or None
+        Joint effects outside the rigid-body class (springs, cable torques, ripple, Stribeck and
+        position-dependent friction, a sensor delay; :mod:`hybrid_felan.sim.joint_effects`), or None.
     """
 
     robot: RobotModel
@@ -147,16 +152,28 @@ class TrueRobot:
     bounds: PerturbationBounds = field(default_factory=PerturbationBounds)
     design_seed: int | None = None
     spec: "TrueRobotSpec | None" = None
+    effects: BoundJointEffects | None = None
 
     def friction(self, v: np.ndarray) -> np.ndarray:
-        """(…, n_actuated) friction torque at generalised velocities ``v`` (…, nv)."""
+        """(…, n_actuated) Coulomb + viscous friction torque at generalised velocities ``v`` (…, nv)."""
         v = np.asarray(v, dtype=float)
         return friction_torque(v[..., self.robot.actuated_v_slice], self.coulomb, self.viscous)
 
+    def joint_effects(self, q: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(conservative, dissipative)`` torques of the joint effects (…, n_actuated) at generalised ``q``
+        (…, nq) and ``v`` (…, nv): springs, cable and ripple (``∂V/∂q``), then Stribeck and position-dependent
+        friction; zeros without effects."""
+        q, v = np.asarray(q, dtype=float), np.asarray(v, dtype=float)
+        qj, vj = q[..., self.robot.nq - self.robot.n_actuated:], v[..., self.robot.actuated_v_slice]
+        if self.effects is None:
+            return np.zeros_like(vj), np.zeros_like(vj)
+        return self.effects.position_torque(qj), self.effects.friction(qj, vj)
+
     def generalized_forces(self, q: np.ndarray, v: np.ndarray, a: np.ndarray) -> np.ndarray:
-        """``rnea(q, v, a)`` of the true robot plus joint friction on the actuated part, (…, nv)."""
+        """``rnea(q, v, a)`` of the true robot plus joint friction and joint effects on the actuated part,
+        (…, nv)."""
         tau = self.robot.rnea(q, v, a)
-        tau[..., self.robot.actuated_v_slice] += self.friction(v)
+        tau[..., self.robot.actuated_v_slice] += self.friction(v) + sum(self.joint_effects(q, v))
         return tau
 
     def true_parameters(self) -> np.ndarray:
@@ -205,6 +222,7 @@ def make_true_robot(
     perturb_bodies: tuple[str, ...] | None = None,
     design_seed: int | None = None,
     unit_bounds: PerturbationBounds | None = None,
+    effects: JointEffects | None = None,
 ) -> TrueRobot:
     """Make a physically consistent "true robot" from a CAD model (deterministic for a seed).
 
@@ -231,6 +249,8 @@ def make_true_robot(
         Seed of the design error shared by robots with the same body names (see above).
     unit_bounds : PerturbationBounds, optional
         Bounds of the unit error, used with ``design_seed`` (default 2 % mass, 2 mm CoM, 2 % inertia).
+    effects : JointEffects, optional
+        Joint effects outside the rigid-body class (off by default; see :mod:`hybrid_felan.sim.joint_effects`).
 
     Raises
     ------
@@ -280,6 +300,7 @@ def make_true_robot(
     return TrueRobot(
         robot=robot, cad=cad, coulomb=per_joint(coulomb, "coulomb"), viscous=per_joint(viscous, "viscous"),
         payload=payload, seed=seed, bounds=bounds, design_seed=design_seed,
+        effects=None if effects is None or not effects.active else effects.bind(n),
     )
 
 
@@ -357,7 +378,7 @@ class TrueRobotSpec(Config):
     robot : RobotSource
         The CAD robot; a catalogue name (``"panda"``) or a :class:`~hybrid_felan.robots.source.RobotSource`
         mapping is accepted.
-    seed, bounds, payload, armature, coulomb, viscous, perturb_bodies, design_seed, unit_bounds
+    seed, bounds, payload, armature, coulomb, viscous, perturb_bodies, design_seed, unit_bounds, effects
         As in :func:`make_true_robot`; per-joint values are a float (every joint) or one per actuated joint.
     """
 
@@ -373,6 +394,7 @@ class TrueRobotSpec(Config):
     perturb_bodies: tuple[str, ...] | None = None
     design_seed: int | None = None
     unit_bounds: PerturbationBounds | None = None
+    effects: JointEffects | None = None
 
     def __post_init__(self):
         if not isinstance(self.robot, (str, Mapping, RobotSource)):
@@ -384,6 +406,8 @@ class TrueRobotSpec(Config):
                 raise ConfigError(f"true_robot.{name} must be an integer >= 0, got {value!r}")
         if isinstance(self.payload, Mapping):
             object.__setattr__(self, "payload", Payload.from_dict(self.payload, where="true_robot.payload"))
+        if isinstance(self.effects, Mapping):
+            object.__setattr__(self, "effects", JointEffects.from_dict(self.effects, where="true_robot.effects"))
         for name in ("bounds", "unit_bounds"):
             if isinstance(getattr(self, name), Mapping):
                 object.__setattr__(self, name, PerturbationBounds.from_dict(getattr(self, name),
@@ -427,7 +451,7 @@ class TrueRobotSpec(Config):
         true = make_true_robot(
             cad, seed=int(self.seed), bounds=self.bounds, payload=self.payload, armature=self.armature,
             coulomb=self.coulomb, viscous=self.viscous, perturb_bodies=self.perturb_bodies,
-            design_seed=self.design_seed, unit_bounds=self.unit_bounds,
+            design_seed=self.design_seed, unit_bounds=self.unit_bounds, effects=self.effects,
         )
         return dataclasses.replace(true, spec=self)
 
