@@ -85,3 +85,50 @@ def test_robot_free_delan_fits_and_round_trips(rng, tmp_path):
     back = load(model.save(tmp_path / "m"))
     assert back.robot is None and back.n_dof == 2
     np.testing.assert_array_equal(back.predict(q, v, a), model.predict(q, v, a))
+
+
+# ---------------------------------------------------------------------------------------------- issue 11 benchmark
+@pytest.fixture(scope="module")
+def delan_panda_quick(tmp_path_factory):
+    """The quick run of tools/benchmarks/delan_panda.py (seed 0, the second seed's protocol, 2 test trajectories)."""
+    import json
+
+    from hybrid_felan.tools.benchmarks import delan_panda
+
+    out = tmp_path_factory.mktemp("bench") / "delan_panda_quick.json"
+    assert delan_panda.main(["--quick", "--output", str(out)]) == 0
+    return json.loads(out.read_text())
+
+
+def test_delan_panda_quick_runs_and_training_to_convergence_helps(delan_panda_quick):
+    res = delan_panda_quick
+    assert res["quick"] is True and res["config"]["seeds"] == [0] and "machine" in res
+    models = res["simulated"]["seed"]["0"]["models"]
+    # measured: before 122.6 (100 Adam steps at 1e-3: train nMSE 166), after 1.76 (train 0.25)
+    assert models["delan after"]["nmse_mean"] < 0.1 * models["delan before"]["nmse_mean"]
+    assert models["delan after"]["train_nmse_mean"] < 0.5
+    # the identification of friction and offsets on the CAD bodies: measured 0.0070
+    assert models["cad+friction"]["nmse_mean"] < 0.02
+
+
+@pytest.mark.xfail(strict=True, reason="issue 11 target not met: on one 500-sample, 50-s trajectory (1/6 of the "
+                   "fundamental period) the test configurations lie outside the training patch; even a per-joint "
+                   "linear least-squares model reaches 0.93 (measured), DeLaN after 1.76 against CAD's 1.23")
+def test_delan_after_beats_cad_on_the_simulated_panda(delan_panda_quick):
+    models = delan_panda_quick["simulated"]["seed"]["0"]["models"]
+    assert models["delan after"]["nmse_mean"] < models["cad"]["nmse_mean"]
+
+
+def test_exported_delan_equals_torch_on_the_benchmark_panda(robots):
+    from hybrid_felan.sim.excitation import ExcitationConfig, simulate_excitation
+    from hybrid_felan.sim.true_robot import make_true_robot
+    from hybrid_felan.tools.benchmarks.delan_panda import AFTER, TRUE_ROBOT
+
+    panda = robots["panda"]
+    train = simulate_excitation(make_true_robot(panda, seed=0, **TRUE_ROBOT), ExcitationConfig(n_samples=200, seed=0))
+    model = DeLaN(panda, DeLaNSettings(**AFTER["settings"]),
+                  training=TrainingConfig(**dict(AFTER["training"], epochs=20))).fit(train)
+    ev = model.export()
+    ref = model.predict(train.q, train.v, train.a)
+    np.testing.assert_allclose(ev.inverse_dynamics(train.q, train.v, train.a), ref, atol=1e-12, rtol=0)
+    np.testing.assert_allclose(ev.inverse_dynamics(train.q[7], train.v[7], train.a[7]), ref[7], atol=1e-12, rtol=0)

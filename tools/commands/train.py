@@ -139,6 +139,12 @@ def load_config(path: str | Path) -> dict:
             "training": training, "output": _resolve(cfg["output"], base)}
 
 
+TEMPLATE_TRAINING = {"delan": {"epochs": 600, "lr": 3e-3}}
+"""Training settings of a family's template beside ``TrainingConfig``'s defaults, where measured better: DeLaN
+at 100 epochs / lr 1e-3 stops far from convergence (test nMSE 6.67 -> 4.74 on the simulated Panda, 1.42 -> 0.52 on
+the real one at 600 / 3e-3; ``tools/benchmarks/delan_panda.py``)."""
+
+
 def template(family: str) -> dict:
     """A complete config for ``family`` with its default settings and training (to edit)."""
     from hybrid_felan.models import model_family
@@ -148,7 +154,7 @@ def template(family: str) -> dict:
     if cls.trains:
         from hybrid_felan.models.training import TrainingConfig
 
-        training = TrainingConfig().to_dict()
+        training = TrainingConfig(**TEMPLATE_TRAINING.get(family, {})).to_dict()
     return {"model": {"family": family, "settings": cls.Settings().to_dict()}, "robot": "b1_z1",
             "data": {"train": ["train.npz"], "val": None}, "training": training, "output": f"runs/{family}"}
 
