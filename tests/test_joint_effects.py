@@ -55,6 +55,10 @@ def test_seeded_and_off_by_default():
     ({"ripple": "big"}, "'ripple' must be a number or a list"),
     ({"delay": -0.01}, "'delay' must be a finite number >= 0"),
     ({"seed": -1}, "'seed' must be an integer >= 0"),
+    ({"flexibility": -5.0, "motor_inertia": 0.1}, "'flexibility' must be finite and >= 0"),
+    ({"flexibility": 100.0}, r"'motor_inertia' must be > 0 .* joint index 0 has flexibility 100.0"),
+    ({"flexibility": (0.0, 50.0), "motor_inertia": (0.1, 0.0)}, "joint index 1 has flexibility 50.0"),
+    ({"motor_inertia": float("inf")}, "'motor_inertia' must be finite"),
 ])
 def test_bad_values_are_refused(kwargs, match):
     with pytest.raises(ConfigError, match=match):
@@ -66,3 +70,28 @@ def test_per_joint_length_must_match_the_robot():
         ALL_ON.bind(7)
     with pytest.raises(ConfigError, match="q must have 3 joint columns"):
         ALL_ON.bind(3).potential(np.zeros((2, 4)))
+
+
+def test_flexible_joint_motor_side_by_hand():
+    """θ = q + τ/K, θ̇ = q̇ + τ̇/K, θ̈ = q̈ + τ̈/K and τ_m = τ + B θ̈ on the flexible joint (K = 200, B = 0.5), the
+    link's motion and τ on the rigid one; a motor inertia alone switches nothing on."""
+    fx = JointEffects(flexibility=(200.0, 0.0), motor_inertia=0.5).bind(2)
+    q, v, a = np.array([[0.1, -0.2]]), np.array([[1.0, 2.0]]), np.array([[3.0, -4.0]])
+    tau, rate, curvature = np.array([[20.0, 7.0]]), np.array([[-40.0, 1.0]]), np.array([[100.0, 9.0]])
+    m = fx.motor_side(q, v, a, tau, rate, curvature)
+    np.testing.assert_allclose(m.position, [[0.1 + 0.1, -0.2]])
+    np.testing.assert_allclose(m.velocity, [[1.0 - 0.2, 2.0]])
+    np.testing.assert_allclose(m.acceleration, [[3.0 + 0.5, -4.0]])
+    np.testing.assert_allclose(m.torque, [[20.0 + 0.5 * 3.5, 7.0]])
+    assert fx.flexible.tolist() == [True, False]
+    assert not JointEffects(motor_inertia=0.5).active and JointEffects(flexibility=1.0, motor_inertia=0.5).active
+    JointEffects(spring=1.0).bind(2).require_rigid("the contact simulation")
+    again = JointEffects.from_dict(JointEffects(flexibility=[200.0, 0.0], motor_inertia=0.5).to_dict())
+    assert again.flexibility == (200.0, 0.0) and again.motor_inertia == 0.5
+
+
+def test_flexibility_length_must_match_the_robot():
+    with pytest.raises(ConfigError, match="'flexibility' has 2 values for a robot of 7 actuated joints"):
+        JointEffects(flexibility=(1.0, 2.0), motor_inertia=0.1).bind(7)
+    with pytest.raises(ConfigError, match="'motor_inertia' has 3 values for a robot of 2 actuated joints"):
+        JointEffects(flexibility=(1.0, 2.0), motor_inertia=(0.1, 0.1, 0.1)).bind(2)

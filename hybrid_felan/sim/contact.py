@@ -1054,6 +1054,8 @@ def simulate_contact(true_robot, config: ContactSimConfig | None = None, *,
     """
     config = config or ContactSimConfig()
     true = as_true_robot(true_robot)
+    if true.effects is not None:
+        true.effects.require_rigid("the MuJoCo contact simulation")
     robot = true.robot
     _check_can_stand(robot)
     mjr: MujocoRobot = build_mujoco_model(robot, MjcfOptions(

@@ -55,6 +55,7 @@ __all__ = [
     "draw_multisine",
     "joint_limits",
     "decomposition_truth",
+    "flexible_derivative_step",
     "ACCELERATION_LIMITS",
     "DEFAULT_VELOCITY_LIMIT",
     "DEFAULT_ACCELERATION_LIMIT",
@@ -335,6 +336,25 @@ def _acceleration_limits(robot: RobotModel, config: ExcitationConfig) -> np.ndar
     return np.full(n, DEFAULT_ACCELERATION_LIMIT)
 
 
+def flexible_derivative_step(config: ExcitationConfig) -> float:
+    """s, the time step ``h`` of the central differences that give ``τ̇_link`` and ``τ̈_link`` along the excitation.
+
+    ``h = min(1e-4 s, 0.01 / ω_max)`` with ``ω_max = ω_f L`` the multisine's highest frequency. The 5-point
+    stencils' truncation errors are ``h⁴ f⁽⁵⁾ / 30`` and ``h⁴ f⁽⁶⁾ / 90``, relative ``(h / T)⁴ / 90`` for a torque
+    varying on a time scale ``T``: 1e-10 at ``T = 1 / ω_max``, 1e-5 for the 0.55 ms a Coulomb friction law takes to
+    reverse (``v_c / q̈`` at 18 rad/s²). Rounding adds about ``5.3 ε |τ| / h² ≈ 1.2e-7 |τ|`` s⁻² at 1e-4 s.
+    """
+    return min(1e-4, 0.01 / (config.omega_f * config.n_sinusoids))
+
+
+def _time_derivatives(f, t: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
+    """First and second time derivatives of ``f(t)`` (N, d) by 5-point central differences of step ``h`` s."""
+    fm2, fm1, f0, fp1, fp2 = (f(t + s * h) for s in (-2.0, -1.0, 0.0, 1.0, 2.0))
+    first = (fm2 - 8.0 * fm1 + 8.0 * fp1 - fp2) / (12.0 * h)
+    second = (-fm2 + 16.0 * fm1 - 30.0 * f0 + 16.0 * fp1 - fp2) / (12.0 * h * h)
+    return first, second
+
+
 def simulate_excitation(true_robot, config: ExcitationConfig | None = None, *,
                         progress: bool = False) -> TrajectoryDataset:
     """Sample the seed's excitation protocol on the true robot.
@@ -353,6 +373,12 @@ def simulate_excitation(true_robot, config: ExcitationConfig | None = None, *,
         ``q, v, a`` analytic; ``tau`` the noisy actuated generalised forces (zero on a floating base's rows);
         extras ``tau_noiseless`` (N, nv) and the truth ``inertial``, ``coriolis``, ``gravity``, ``friction``
         (N, nv) (see :func:`decomposition_truth`); a floating base's fixture wrench in ``contact_forces``.
+        With flexible joints (:mod:`hybrid_felan.sim.joint_effects`) ``q, v, a`` are the *links'* planned motion and
+        ``tau`` the drives' torque ``τ_m = τ_link + B θ̈``; the truth terms split ``τ_link`` and extras
+        ``motor_inertial`` (N, nv) holds ``B θ̈`` (zero on rigid joints), so the five sum to ``tau_noiseless``;
+        ``motor_position``, ``motor_velocity``, ``motor_acceleration`` (N, n_actuated) are the motors' ``θ, θ̇, θ̈``
+        (the links' on rigid joints). ``τ̇_link``, ``τ̈_link`` are central differences in time of ``τ_link`` on
+        the analytic trajectory (:func:`flexible_derivative_step`).
 
     Raises
     ------
@@ -396,23 +422,31 @@ def simulate_excitation(true_robot, config: ExcitationConfig | None = None, *,
     if progress:
         from tqdm.auto import tqdm
         iterator = tqdm(iterator, desc=f"excitation {robot.name}", unit="traj")
+    qa, va = slice(robot.nq - n, robot.nq), robot.actuated_v_slice
+
+    def states(traj: MultisineTrajectory, t_eval: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Generalised q (N, nq), v, a (N, nv) of the multisine at times ``t_eval`` (the rest held elsewhere)."""
+        qj, vj, aj = traj.evaluate(t_eval)
+        q = np.tile(robot.neutral(), (t_eval.size, 1))
+        v, a = np.zeros((t_eval.size, robot.nv)), np.zeros((t_eval.size, robot.nv))
+        q[:, qa] = rest
+        q[:, qa.start:qa.start + k] = qj
+        v[:, va.start:va.start + k] = vj
+        a[:, va.start:va.start + k] = aj
+        return q, v, a
+
+    multisines = []
     for index in iterator:
         traj, c = draw_multisine(
             rng, rest[:k], *bounds, n_sinusoids=config.n_sinusoids, omega_f=config.omega_f,
             mode=config.coefficient_bound,
         )
-        evaluations = ((t_one, (qs, vs, as_)),) + (((t_one - delay, (qs_meas, vs_meas, as_meas)),) if delay else ())
-        for t_eval, out in evaluations:
-            qj, vj, aj = traj.evaluate(t_eval)
-            q = np.tile(robot.neutral(), (config.n_samples, 1))
-            v = np.zeros((config.n_samples, robot.nv))
-            a = np.zeros((config.n_samples, robot.nv))
-            qa, va = slice(robot.nq - n, robot.nq), robot.actuated_v_slice
-            q[:, qa] = rest
-            q[:, qa.start:qa.start + k] = qj
-            v[:, va.start:va.start + k] = vj
-            a[:, va.start:va.start + k] = aj
-            out[0].append(q), out[1].append(v), out[2].append(a)
+        for out, x in zip((qs, vs, as_), states(traj, t_one)):
+            out.append(x)
+        if delay:
+            for out, x in zip((qs_meas, vs_meas, as_meas), states(traj, t_one - delay)):
+                out.append(x)
+        multisines.append(traj)
         cs.append(c.tolist())
         trajs.append(np.full(config.n_samples, index, dtype=np.int64))
     q, v, a = np.concatenate(qs), np.concatenate(vs), np.concatenate(as_)
@@ -422,12 +456,25 @@ def simulate_excitation(true_robot, config: ExcitationConfig | None = None, *,
     generalized = true.generalized_forces(q, v, a)
     tau_clean = np.zeros_like(generalized)
     tau_clean[:, robot.actuated_v_slice] = generalized[:, robot.actuated_v_slice]
-    tau = tau_clean.copy()
-    tau[:, robot.actuated_v_slice] += rng.normal(0.0, config.noise_std, (tau.shape[0], n)) if config.noise_std else 0.0
     contact = {}
     if robot.floating_base:
         contact[robot.model.names[1]] = generalized[:, :6].copy()
+    flexible = true.effects is not None and bool(true.effects.flexible.any())
+    if flexible:  # the drive's torque τ_m = τ_link + B θ̈, τ_link's time derivatives by stencils along the plan
+        step = flexible_derivative_step(config)
+        rates = [_time_derivatives(lambda te, m=m: true.generalized_forces(*states(m, te))[:, va], t_one, step)
+                 for m in multisines]
+        motor = true.effects.motor_side(q[:, qa], v[:, va], a[:, va], generalized[:, va],
+                                        *(np.concatenate(r) for r in zip(*rates)))
+        tau_clean[:, va] = motor.torque
+    tau = tau_clean.copy()
+    tau[:, robot.actuated_v_slice] += rng.normal(0.0, config.noise_std, (tau.shape[0], n)) if config.noise_std else 0.0
     extras = {"tau_noiseless": tau_clean, **truth}
+    if flexible:
+        motor_inertial = np.zeros_like(tau_clean)
+        motor_inertial[:, va] = motor.torque - generalized[:, va]
+        extras.update(motor_position=motor.position, motor_velocity=motor.velocity,
+                      motor_acceleration=motor.acceleration, motor_inertial=motor_inertial)
     if delay:  # the torques at t, the states the sensors give at t (those of t − delay); the truth at t
         extras.update(q_true=q, v_true=v, a_true=a)
         q, v, a = np.concatenate(qs_meas), np.concatenate(vs_meas), np.concatenate(as_meas)
@@ -450,6 +497,12 @@ def simulate_excitation(true_robot, config: ExcitationConfig | None = None, *,
             "is contact_forces[that frame]" if robot.floating_base else None
         ),
         "noise": f"Gaussian, std {config.noise_std} N·m on the actuated rows of tau; extras['tau_noiseless'] without",
+        "flexible_joints": (
+            f"joints {[robot.joint_names[j] for j in np.flatnonzero(true.effects.flexible)]} flexible: q, v, a are "
+            "the links' states, tau the drives' torque tau_link + B theta_ddot; extras motor_position, "
+            "motor_velocity, motor_acceleration (N, n_actuated) the motors', motor_inertial (N, nv) B theta_ddot; "
+            f"tau_link's time derivatives by 5-point central differences, h = {flexible_derivative_step(config)!r} s"
+            if flexible else None),
         "sensor_delay": (f"q, v, a are the states of t − {delay} s beside the torques of t; extras q_true, v_true, "
                          "a_true the states of t" if delay else None),
     }

@@ -176,6 +176,10 @@ def simulate_free_floating(true_robot, config: FreeFloatingConfig | None = None,
     """
     config = config or FreeFloatingConfig()
     true = as_true_robot(true_robot)
+    if true.effects is not None and true.effects.effects.active:
+        raise SimulationError("the free-floating simulation has no joint effects (springs, cable, ripple, Stribeck, "
+                              "position-dependent friction, delay, flexibility): simulate them with the excitation or "
+                              "the MuJoCo contact simulation")
     robot = true.robot
     if not robot.floating_base:
         raise SimulationError(f"{robot.name} has a fixed base: use the 'excitation' scenario")

@@ -17,6 +17,21 @@ residual can be tested on a truth it cannot represent exactly. Each is off by de
 with ``v_c`` the project's Coulomb velocity scale (:data:`hybrid_felan.conventions.COULOMB_VELOCITY_SCALE`). The
 first three are conservative: they are ``∂V/∂q`` of the potential :meth:`BoundJointEffects.potential`. ``delay``
 is a sensor delay: the simulators record the joint states ``delay`` seconds late relative to the torques.
+
+Joint flexibility (a motor inertia behind a spring)
+---------------------------------------------------
+A joint with ``flexibility`` ``K_i > 0`` has a rotor of inertia ``B_i`` (``motor_inertia``, about the joint axis)
+at motor position ``θ_i``, coupled to the link (position ``q_i``) by a torsional spring (the reduced model of
+Spong 1987: the rotor's gyroscopic coupling with its carrier is neglected, as MuJoCo's joint armature neglects it)::
+
+    link:   τ_link,i(q, q̇, q̈) = K_i (θ_i − q_i)
+    motor:  τ_m,i = B_i θ̈_i + K_i (θ_i − q_i)
+
+with ``τ_link`` every link-side torque of the rigid true robot (``rnea``, its friction and the terms above). Along a
+planned link motion the motor must therefore follow ``θ = q + τ_link / K``, ``θ̈ = q̈ + τ̈_link / K``, and the drive
+applies ``τ_m = τ_link + B θ̈`` (:meth:`BoundJointEffects.motor_side`); ``K → ∞`` is a rigid joint with armature
+``B``. ``flexibility = 0`` (the default) is a rigid joint, where ``motor_inertia`` is unused. Link-side Coulomb
+friction reverses within ``v_c / q̈`` (about 1 ms), so ``θ̈`` and ``τ_m`` spike at every velocity reversal.
 """
 
 from __future__ import annotations
@@ -27,14 +42,15 @@ import numpy as np
 
 from ..config import Config, is_integer, is_number
 from ..conventions import COULOMB_VELOCITY_SCALE
-from ..errors import ConfigError
+from ..errors import ConfigError, SimulationError
 
-__all__ = ["JointEffects", "BoundJointEffects", "EFFECT_TERMS", "delayed"]
+__all__ = ["JointEffects", "BoundJointEffects", "MotorSide", "EFFECT_TERMS", "delayed"]
 
 EFFECT_TERMS = ("spring", "cable", "ripple", "stribeck", "position_friction")
 """Names of the torque terms of :meth:`BoundJointEffects.terms`, conservative ones first."""
 
-_PER_JOINT = ("spring", "spring_rest", "stribeck", "position_friction", "ripple")
+_PER_JOINT = ("spring", "spring_rest", "stribeck", "position_friction", "ripple", "flexibility", "motor_inertia")
+_NOT_A_TORQUE = ("spring_rest", "motor_inertia")  # settings that switch nothing on by themselves
 
 
 def _per_joint(value, name: str):
@@ -67,6 +83,14 @@ class JointEffects(Config):
     position_friction : N·m, amplitude of the position-dependent Coulomb friction, ≥ 0
     delay : s, sensor delay of the joint states, ≥ 0
     seed : seed of the phases (and the cable amplitudes' spread), ≥ 0
+    flexibility : N·m/rad, joint stiffness ``K`` between motor and link (a number or one per actuated joint), ≥ 0;
+        0 is a rigid joint
+    motor_inertia : kg·m², rotor inertia ``B`` behind each flexible joint's spring, > 0 wherever ``K > 0``
+
+    Raises
+    ------
+    ConfigError
+        Naming the first bad field (negative, non-finite, a flexible joint without a motor inertia).
     """
 
     config_name = "joint_effects"
@@ -82,6 +106,8 @@ class JointEffects(Config):
     position_friction: float | tuple[float, ...] = 0.0
     delay: float = 0.0
     seed: int = 0
+    flexibility: float | tuple[float, ...] = 0.0
+    motor_inertia: float | tuple[float, ...] = 0.0
 
     def __post_init__(self):
         for name in _PER_JOINT:
@@ -103,12 +129,15 @@ class JointEffects(Config):
                 raise ConfigError(f"joint effect {name!r} must be an integer >= 1, got {getattr(self, name)!r}")
         if not (is_integer(self.seed) and self.seed >= 0):
             raise ConfigError(f"joint effect 'seed' must be an integer >= 0, got {self.seed!r}")
+        k, b = np.atleast_1d(self.flexibility), np.atleast_1d(self.motor_inertia)
+        if k.size == b.size or 1 in (k.size, b.size):  # other lengths are refused by bind, per robot
+            _check_motor_inertia(*np.broadcast_arrays(k, b))
 
     @property
     def active(self) -> bool:
         """Any effect switched on (a torque term or a delay)."""
         return self.delay > 0 or self.cable > 0 or any(
-            np.any(np.atleast_1d(getattr(self, n)) != 0) for n in _PER_JOINT if n != "spring_rest")
+            np.any(np.atleast_1d(getattr(self, n)) != 0) for n in _PER_JOINT if n not in _NOT_A_TORQUE)
 
     def bind(self, n_joints: int) -> "BoundJointEffects":
         """The effects on a robot of ``n_joints`` actuated joints (per-joint values checked, phases drawn)."""
@@ -122,6 +151,8 @@ class JointEffects(Config):
                                   "actuated joints: give one number or one per joint")
             return np.broadcast_to(value, (n_joints,)).copy()
 
+        flexibility, motor_inertia = vector("flexibility"), vector("motor_inertia")
+        _check_motor_inertia(flexibility, motor_inertia)
         rng = np.random.default_rng(self.seed)
         h = np.arange(1, self.cable_harmonics + 1)
         cable = self.cable * rng.uniform(0.5, 1.0, (n_joints, h.size)) / h
@@ -132,14 +163,41 @@ class JointEffects(Config):
             effects=self, spring=vector("spring"), spring_rest=vector("spring_rest"), harmonics=h.astype(float),
             cable=cable, cable_phase=cable_phase, ripple=vector("ripple"), ripple_phase=ripple_phase,
             stribeck=vector("stribeck"), position_friction=vector("position_friction"),
-            friction_phase=friction_phase)
+            friction_phase=friction_phase, flexibility=flexibility, motor_inertia=motor_inertia)
+
+
+def _check_motor_inertia(flexibility: np.ndarray, motor_inertia: np.ndarray) -> None:
+    missing = np.flatnonzero((flexibility > 0) & ~(motor_inertia > 0))
+    if missing.size:
+        raise ConfigError(f"joint effect 'motor_inertia' must be > 0 (kg·m²) on every flexible joint (flexibility "
+                          f"> 0), but joint index {int(missing[0])} has flexibility {float(flexibility[missing[0]])!r} "
+                          f"and motor_inertia {float(motor_inertia[missing[0]])!r}")
+
+
+@dataclass(frozen=True)
+class MotorSide:
+    """The motor side of the joints along a link motion (:meth:`BoundJointEffects.motor_side`), each (…, n).
+
+    On rigid joints the motor is the link (``θ = q``) and ``torque`` is ``τ_link``.
+
+    Attributes
+    ----------
+    position, velocity, acceleration : rad, rad/s, rad/s²: the motor's ``θ, θ̇, θ̈``
+    torque : N·m, ``τ_m = τ_link + B θ̈``, what the drive applies (the spring's torque on the link is ``τ_link``)
+    """
+
+    position: np.ndarray
+    velocity: np.ndarray
+    acceleration: np.ndarray
+    torque: np.ndarray
 
 
 @dataclass(frozen=True, eq=False)
 class BoundJointEffects:
     """:class:`JointEffects` on one robot: per-joint arrays (n,) and the seeded phases.
 
-    ``cable`` and ``cable_phase`` are (n, H) for the harmonics ``harmonics`` (H,).
+    ``cable`` and ``cable_phase`` are (n, H) for the harmonics ``harmonics`` (H,); ``flexibility`` (N·m/rad) and
+    ``motor_inertia`` (kg·m²) are (n,).
     """
 
     effects: JointEffects
@@ -153,10 +211,54 @@ class BoundJointEffects:
     stribeck: np.ndarray
     position_friction: np.ndarray
     friction_phase: np.ndarray
+    flexibility: np.ndarray
+    motor_inertia: np.ndarray
 
     @property
     def n_joints(self) -> int:
         return self.spring.shape[0]
+
+    @property
+    def flexible(self) -> np.ndarray:
+        """(n,) bool, the joints with a spring between motor and link (``flexibility > 0``)."""
+        return self.flexibility > 0
+
+    def require_rigid(self, simulator: str) -> None:
+        """Raise for a simulator that cannot model flexible joints.
+
+        Raises
+        ------
+        SimulationError
+            Naming the simulator and the flexible joints (indices among the actuated joints).
+        """
+        if self.flexible.any():
+            raise SimulationError(
+                f"{simulator} does not model flexible joints (joint effect 'flexibility' > 0 on actuated joints "
+                f"{np.flatnonzero(self.flexible).tolist()}): set flexibility to 0 or use the fixed-base excitation")
+
+    def motor_side(self, q: np.ndarray, v: np.ndarray, a: np.ndarray, tau: np.ndarray, tau_dot: np.ndarray,
+                   tau_ddot: np.ndarray) -> MotorSide:
+        """The motor motion and drive torque that make the links follow ``(q, q̇, q̈)`` (see the module docstring).
+
+        Parameters
+        ----------
+        q, v, a : (…, n) rad, rad/s, rad/s², the link motion of the actuated joints
+        tau, tau_dot, tau_ddot : (…, n) N·m, N·m/s, N·m/s², ``τ_link`` and its first two time derivatives along it
+
+        Returns
+        -------
+        MotorSide
+            ``θ = q + τ/K``, ``θ̇ = q̇ + τ̇/K``, ``θ̈ = q̈ + τ̈/K``, ``τ_m = τ + B θ̈`` on flexible joints; the link's
+            motion and ``τ`` on rigid ones.
+        """
+        q, v, a = (self._check(x, name) for x, name in ((q, "q"), (v, "v"), (a, "a")))
+        tau, tau_dot, tau_ddot = (self._check(x, name) for x, name in
+                                  ((tau, "tau"), (tau_dot, "tau_dot"), (tau_ddot, "tau_ddot")))
+        flex = self.flexible
+        compliance = np.divide(1.0, self.flexibility, out=np.zeros(self.n_joints), where=flex)  # rad/(N·m)
+        theta_ddot = a + tau_ddot * compliance
+        return MotorSide(position=q + tau * compliance, velocity=v + tau_dot * compliance, acceleration=theta_ddot,
+                         torque=tau + np.where(flex, self.motor_inertia * theta_ddot, 0.0))
 
     @property
     def delay(self) -> float:

@@ -23,6 +23,14 @@ generalised force      ``[Rᵀ f, τ]`` (dual of ``ν``)      ``[f (world), τ (
 =====================  =================================  ==================================
 
 Joints are matched by name (MuJoCo's order is not assumed to be Pinocchio's).
+
+Flexible joints (``MjcfOptions.flexible_joints`` with a :class:`~hybrid_felan.sim.true_robot.TrueRobot` whose joint
+effects have ``flexibility > 0``) become two bodies: the link, and a rotor body ``<joint>_rotor`` beside it in the
+parent body (same placement, a joint ``<joint>_rotor`` on the same axis, rotor inertia ``B`` as that joint's
+armature, which like the reduced flexible-joint model neglects the rotor's gyroscopic coupling with its carrier;
+the body itself carries :data:`ROTOR_BODY_MASS` kg on the axis, as MuJoCo needs a positive mass). A fixed tendon
+``<joint>_spring`` of length ``q − θ``, stiffness ``K`` and rest length 0 couples them (passive torque ``K (θ − q)``
+on the link, its opposite on the rotor), and the joint's motor (named as the joint) drives the rotor.
 """
 
 from __future__ import annotations
@@ -49,7 +57,18 @@ __all__ = [
     "foot_geometries",
     "DEFAULT_FOOT_RADIUS",
     "quat_xyzw_to_matrix",
+    "ROTOR_BODY_MASS",
+    "ROTOR_SUFFIX",
 ]
+
+ROTOR_BODY_MASS = 1e-9
+"""kg, the mass of a flexible joint's rotor body (on its axis; its inertia ``B`` is the rotor joint's armature)."""
+
+ROTOR_SUFFIX = "_rotor"
+"""A flexible joint's rotor body and rotor joint are ``<joint name>_rotor``; its spring tendon ``<joint>_spring``."""
+
+_ROTOR_BODY_INERTIA = 1e-12  # kg·m², the rotor body's own (MuJoCo needs a positive one); B is its joint's armature
+_INTEGRATORS = ("Euler", "implicitfast", "RK4")
 
 DEFAULT_FOOT_RADIUS = 0.025
 """m. Radius of a contact sphere when the URDF's foot link has no sphere collision."""
@@ -150,11 +169,12 @@ def foot_geometries(robot: RobotModel, *, foot_radius: float | None = None) -> t
     return tuple(feet)
 
 
-def _joint_xml(model: pin.Model, j: int) -> str:
+def _joint_xml(model: pin.Model, j: int, *, name: str | None = None, armature: float | None = None) -> str:
+    """The MJCF joint of Pinocchio joint ``j`` (``name`` and ``armature`` override its own: a rotor's joint)."""
     joint = model.joints[j]
     kind = joint.shortname()
-    name = model.names[j]
-    armature = float(model.armature[joint.idx_v])
+    name = model.names[j] if name is None else name
+    armature = float(model.armature[joint.idx_v]) if armature is None else float(armature)
     if kind in _REVOLUTE_AXES or kind == "JointModelRevoluteUnaligned":
         axis = _REVOLUTE_AXES.get(kind) or np.asarray(joint.extract().axis)
         mj_type = "hinge"
@@ -168,6 +188,28 @@ def _joint_xml(model: pin.Model, j: int) -> str:
         )
     return (f'<joint name="{name}" type="{mj_type}" axis="{_fmt(axis)}" armature="{armature!r}" '
             'damping="0" frictionloss="0" limited="false"/>')
+
+
+def _rotors(robot: RobotModel, flexibility, motor_inertia) -> dict[str, tuple[float, float]]:
+    """``{joint name: (K, B)}`` of the flexible actuated joints, in Pinocchio order."""
+    if flexibility is None:
+        return {}
+    n = robot.n_actuated
+    try:
+        k, b = (np.broadcast_to(np.asarray(x, dtype=float), (n,))
+                for x in (flexibility, 0.0 if motor_inertia is None else motor_inertia))
+    except ValueError as err:
+        raise RobotModelError(f"{robot.name}: flexibility and motor_inertia need one value (or one per actuated "
+                              f"joint, {n}), got {np.shape(flexibility)} and {np.shape(motor_inertia)}") from err
+    rotors = {}
+    for name, kj, bj in zip(robot.joint_names, k, b):
+        if not (np.isfinite(kj) and kj >= 0):
+            raise RobotModelError(f"{robot.name}: joint {name!r} has flexibility {float(kj)!r}; it must be finite and >= 0")
+        if kj > 0 and not (np.isfinite(bj) and bj > 0):
+            raise RobotModelError(f"{robot.name}: flexible joint {name!r} needs a motor inertia > 0, got {float(bj)!r}")
+        if kj > 0:
+            rotors[name] = (float(kj), float(bj))
+    return rotors
 
 
 def _inertial_xml(inertia: pin.Inertia, body: str) -> str:
@@ -196,6 +238,11 @@ class MjcfOptions(Config):
     solver_tolerance, solver_iterations
         MuJoCo's constraint solver (Newton) settings; a tight tolerance keeps the recorded accelerations
         consistent with the recorded contact forces.
+    integrator : {"Euler", "implicitfast", "RK4"}
+        MuJoCo's integrator (``"Euler"`` is semi-implicit Euler).
+    flexible_joints : bool
+        Model a TrueRobot's flexible joints as rotor + spring (see the module docstring); a TrueRobot with flexible
+        joints is refused without it.
     """
 
     timestep: float = 1e-3
@@ -204,18 +251,38 @@ class MjcfOptions(Config):
     foot_radius: float | None = None
     solver_tolerance: float = 1e-10
     solver_iterations: int = 100
+    integrator: str = "Euler"
+    flexible_joints: bool = False
 
     def __post_init__(self):
         self.require(is_number(self.timestep) and self.timestep > 0, "timestep", "a number > 0 (s)")
         self.require(is_number(self.friction) and self.friction >= 0, "friction", "a number >= 0")
         self.require(is_integer(self.solver_iterations) and self.solver_iterations >= 1, "solver_iterations",
                      "an integer >= 1")
+        self.require(self.integrator in _INTEGRATORS, "integrator", "one of " + ", ".join(map(repr, _INTEGRATORS)))
+        self.require(isinstance(self.flexible_joints, bool), "flexible_joints", "true or false")
 
 
-def mjcf_from_robot(robot: RobotModel, options: MjcfOptions | None = None) -> str:
+def mjcf_from_robot(robot: RobotModel, options: MjcfOptions | None = None, *,
+                    flexibility: np.ndarray | None = None, motor_inertia: np.ndarray | None = None) -> str:
     """The MJCF text of ``robot`` (see the module docstring for what is and is not modelled): its Pinocchio model
-    (inertias, armature, joint placements) converted body by body, with ``options``."""
+    (inertias, armature, joint placements) converted body by body, with ``options``.
+
+    Parameters
+    ----------
+    robot : RobotModel
+    options : MjcfOptions, optional
+    flexibility, motor_inertia : (n_actuated,), optional, N·m/rad and kg·m²
+        Joints with ``flexibility > 0`` get a rotor of inertia ``motor_inertia`` behind a spring (module docstring).
+
+    Raises
+    ------
+    RobotModelError
+        A joint type MuJoCo cannot take, a massless body, or flexibility / motor inertias of the wrong length or
+        a flexible joint without a positive motor inertia.
+    """
     o = options or MjcfOptions()
+    rotors = _rotors(robot, flexibility, motor_inertia)
     floor, friction = o.floor, o.friction
     model = robot.model
     floor = bool(robot.floating_base and robot.contact_frames) if floor is None else floor
@@ -249,6 +316,15 @@ def mjcf_from_robot(robot: RobotModel, options: MjcfOptions | None = None) -> st
         for child in children.get(j, []):
             lines.extend(body(child, depth + 1))
         lines.append(f"{pad}</body>")
+        if name in rotors:  # the rotor: beside the link in the parent body, on the same axis
+            rotor = name + ROTOR_SUFFIX
+            lines += [
+                f'{pad}<body name="{rotor}" pos="{_fmt(placement.translation)}" '
+                f'quat="{_fmt([quat[3], quat[0], quat[1], quat[2]])}">',
+                f"{pad}  " + _joint_xml(model, j, name=rotor, armature=rotors[name][1]),
+                f'{pad}  <inertial pos="0 0 0" mass="{ROTOR_BODY_MASS!r}" '
+                f'diaginertia="{_fmt([_ROTOR_BODY_INERTIA] * 3)}"/>',
+                f"{pad}</body>"]
         return lines
 
     gravity = np.asarray(model.gravity.linear)
@@ -259,16 +335,20 @@ def mjcf_from_robot(robot: RobotModel, options: MjcfOptions | None = None) -> st
     for root in children.get(0, []):
         world.extend(body(root, 2))
     actuated = [j for j in range(1, model.njoints) if model.joints[j].shortname() != "JointModelFreeFlyer"]
-    motors = [f'<motor name="{model.names[j]}" joint="{model.names[j]}" gear="1"/>' for j in actuated]
+    driven = {model.names[j]: model.names[j] + (ROTOR_SUFFIX if model.names[j] in rotors else "") for j in actuated}
+    motors = [f'<motor name="{name}" joint="{joint}" gear="1"/>' for name, joint in driven.items()]
+    springs = [f'<fixed name="{name}_spring" stiffness="{k!r}" springlength="0 0"><joint joint="{name}" coef="1"/>'
+               f'<joint joint="{name + ROTOR_SUFFIX}" coef="-1"/></fixed>' for name, (k, _) in rotors.items()]
     return "\n".join([
         f'<mujoco model="{robot.name}">',
         '  <compiler angle="radian" inertiafromgeom="false" balanceinertia="false" boundmass="0" '
         'boundinertia="0" autolimits="true"/>',
-        f'  <option timestep="{o.timestep!r}" gravity="{_fmt(gravity)}" integrator="Euler" solver="Newton" '
+        f'  <option timestep="{o.timestep!r}" gravity="{_fmt(gravity)}" integrator="{o.integrator}" solver="Newton" '
         f'tolerance="{o.solver_tolerance!r}" iterations="{int(o.solver_iterations)}" cone="pyramidal"/>',
         "  <worldbody>",
         *("    " + line if line.startswith("<geom") else line for line in world),
         "  </worldbody>",
+        *(["  <tendon>", *(f"    {x}" for x in springs), "  </tendon>"] if springs else []),
         "  <actuator>",
         *(f"    {m}" for m in motors),
         "  </actuator>",
@@ -303,7 +383,12 @@ class MujocoRobot:
     joint_qvel : (n_actuated,) int
         ``qvel`` / ``qacc`` / ``qfrc_*`` address of each actuated joint, in Pinocchio's order.
     actuator_ids : (n_actuated,) int
-        ``ctrl`` index of each actuated joint's motor (gear 1, torque in N·m), in Pinocchio's order.
+        ``ctrl`` index of each actuated joint's motor (gear 1, torque in N·m), in Pinocchio's order; a flexible
+        joint's motor drives its rotor.
+    flexible : (n_actuated,) bool
+        The joints modelled as rotor + spring (all False for a rigid model).
+    rotor_qpos, rotor_qvel : (n_flexible,) int
+        ``qpos`` and ``qvel`` addresses of the flexible joints' rotors, in Pinocchio's order.
     """
 
     def __init__(self, robot: RobotModel, model: mujoco.MjModel, xml: str, feet: Sequence[FootGeometry]):
@@ -316,6 +401,11 @@ class MujocoRobot:
         names = robot.joint_names
         self.joint_qpos = np.array([model.jnt_qposadr[self._jid(n)] for n in names], dtype=np.int64)
         self.joint_qvel = np.array([model.jnt_dofadr[self._jid(n)] for n in names], dtype=np.int64)
+        self.flexible = np.array([mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n + ROTOR_SUFFIX) >= 0
+                                  for n in names], dtype=bool)
+        rotors = [self._jid(n + ROTOR_SUFFIX) for n, f in zip(names, self.flexible) if f]
+        self.rotor_qpos = np.array([model.jnt_qposadr[j] for j in rotors], dtype=np.int64)
+        self.rotor_qvel = np.array([model.jnt_dofadr[j] for j in rotors], dtype=np.int64)
         self.actuator_ids = np.array(
             [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, n) for n in names], dtype=np.int64
         )
@@ -332,10 +422,12 @@ class MujocoRobot:
         if self._floating:
             free = self._jid(pm.names[1])
             self._free_qpos, self._free_qvel = int(model.jnt_qposadr[free]), int(model.jnt_dofadr[free])
-        if model.nq != robot.nq or model.nv != robot.nv or model.nu != robot.n_actuated:
+        n_rotors = len(rotors)
+        if model.nq != robot.nq + n_rotors or model.nv != robot.nv + n_rotors or model.nu != robot.n_actuated:
             raise SimulationError(
                 f"{robot.name}: MuJoCo model has nq={model.nq}, nv={model.nv}, nu={model.nu}; Pinocchio has "
                 f"nq={robot.nq}, nv={robot.nv}, n_actuated={robot.n_actuated}"
+                + (f" (and {n_rotors} rotors)" if n_rotors else "")
             )
 
     def _jid(self, name: str) -> int:
@@ -368,7 +460,8 @@ class MujocoRobot:
 
     # ------------------------------------------------------------------ configuration
     def qpos_from_q(self, q: np.ndarray) -> np.ndarray:
-        """MuJoCo ``qpos`` from Pinocchio ``q`` (quaternion xyzw -> wxyz, joints by name)."""
+        """MuJoCo ``qpos`` from Pinocchio ``q`` (quaternion xyzw -> wxyz, joints by name; rotors at their links'
+        positions, springs relaxed)."""
         q, single = self._rows(q, self.robot.nq, "q")
         out = np.zeros((q.shape[0], self.model.nq))
         first = 7 if self._floating else 0
@@ -378,6 +471,7 @@ class MujocoRobot:
             out[:, a + 3] = q[:, 6]
             out[:, a + 4:a + 7] = q[:, 3:6]
         out[:, self.joint_qpos] = q[:, first:]
+        out[:, self.rotor_qpos] = q[:, first:][:, self.flexible]
         return out[0] if single else out
 
     def q_from_qpos(self, qpos: np.ndarray) -> np.ndarray:
@@ -457,10 +551,21 @@ class MujocoRobot:
         """MuJoCo generalised force from a Pinocchio one (inverse of :meth:`force_from_qfrc`)."""
         return self._to_mujoco(q, force, "force")
 
-    def set_state(self, data: mujoco.MjData, q: np.ndarray, v: np.ndarray | None = None) -> None:
-        """Write one Pinocchio state ``(q, ν)`` into ``data`` (``ν`` default zero); no forward call."""
+    def set_state(self, data: mujoco.MjData, q: np.ndarray, v: np.ndarray | None = None, *,
+                  motor_position: np.ndarray | None = None, motor_velocity: np.ndarray | None = None) -> None:
+        """Write one Pinocchio state ``(q, ν)`` into ``data`` (``ν`` default zero); no forward call.
+
+        ``motor_position`` and ``motor_velocity`` (n_actuated,) rad, rad/s set the flexible joints' rotors (their
+        entries on rigid joints are ignored); by default a rotor moves with its link (spring relaxed).
+        """
         data.qpos[:] = self.qpos_from_q(q)
         data.qvel[:] = 0.0 if v is None else self.qvel_from_v(q, v)
+        data.qvel[self.rotor_qvel] = data.qvel[self.joint_qvel[self.flexible]]
+        for target, index, value, what in ((data.qpos, self.rotor_qpos, motor_position, "motor_position"),
+                                           (data.qvel, self.rotor_qvel, motor_velocity, "motor_velocity")):
+            if value is not None:
+                rows, _ = self._rows(value, self.robot.n_actuated, what)
+                target[index] = rows[0, self.flexible]
 
     def inverse_dynamics(self, q: np.ndarray, v: np.ndarray, a: np.ndarray) -> dict[str, np.ndarray]:
         """MuJoCo's inverse dynamics (``mj_inverse``) at Pinocchio states, in Pinocchio's force convention.
@@ -473,6 +578,9 @@ class MujocoRobot:
             ``"rigid_body"``: ``qfrc_inverse + qfrc_passive + qfrc_constraint = M a + bias`` (armature
             included), the quantity Pinocchio's ``rnea`` computes.
         """
+        if self.flexible.any():
+            raise SimulationError(f"{self.robot.name}: MuJoCo's inverse dynamics of a model with flexible joints "
+                                  "needs the rotors' states too; build the rigid model for it")
         q2, single = self._rows(q, self.robot.nq, "q")
         v2, _ = self._rows(v, self.robot.nv, "v")
         a2, _ = self._rows(a, self.robot.nv, "a")
@@ -499,7 +607,8 @@ def build_mujoco_model(robot, options: MjcfOptions | None = None) -> MujocoRobot
     Parameters
     ----------
     robot : RobotModel or TrueRobot
-        A TrueRobot is simulated with its true bodies and armature (``true_robot.robot``).
+        A TrueRobot is simulated with its true bodies and armature (``true_robot.robot``), and with
+        ``options.flexible_joints`` its flexible joints as rotor + spring (module docstring).
     options : MjcfOptions, optional
 
     Raises
@@ -507,13 +616,20 @@ def build_mujoco_model(robot, options: MjcfOptions | None = None) -> MujocoRobot
     RobotModelError
         A joint type MuJoCo cannot take or a massless body.
     SimulationError
-        MuJoCo rejected the generated model (the message names MuJoCo's reason).
+        MuJoCo rejected the generated model (the message names MuJoCo's reason); a TrueRobot with flexible joints
+        without ``options.flexible_joints``.
     """
     options = options or MjcfOptions()
+    effects = getattr(robot, "effects", None)
+    flexible = effects is not None and bool(effects.flexible.any())
     robot = getattr(robot, "robot", robot)
+    if flexible and not options.flexible_joints:
+        raise SimulationError(f"the true {robot.name} has flexible joints (joint effect 'flexibility' > 0): build its "
+                              "MuJoCo model with MjcfOptions(flexible_joints=True) (rotor + spring per joint)")
     if not isinstance(robot, RobotModel):
         raise RobotModelError(f"expected a RobotModel or TrueRobot, got {type(robot).__name__}")
-    xml = mjcf_from_robot(robot, options)
+    xml = mjcf_from_robot(robot, options, **({"flexibility": effects.flexibility,
+                                               "motor_inertia": effects.motor_inertia} if flexible else {}))
     try:
         model = mujoco.MjModel.from_xml_string(xml)
     except ValueError as err:

@@ -171,7 +171,8 @@ class TrueRobot:
 
     def generalized_forces(self, q: np.ndarray, v: np.ndarray, a: np.ndarray) -> np.ndarray:
         """``rnea(q, v, a)`` of the true robot plus joint friction and joint effects on the actuated part,
-        (…, nv)."""
+        (…, nv). With flexible joints this is the link-side torque ``τ_link``; the drive applies
+        ``τ_link + B θ̈`` (see :class:`~hybrid_felan.sim.joint_effects.MotorSide`)."""
         tau = self.robot.rnea(q, v, a)
         tau[..., self.robot.actuated_v_slice] += self.friction(v) + sum(self.joint_effects(q, v))
         return tau
