@@ -80,7 +80,10 @@ class SolverSettings(Config):
         Relative objective change that stops either outer loop.
     feasibility_tolerance : float
         Largest accepted residual of a linear constraint (scaled units, see ``Certificate``).
-    eps_abs, rho, max_iter, max_iter_in : settings of every QP (:class:`hybrid_felan.qp.QPSettings`).
+    eps_abs, rho, max_iter, max_iter_in : settings of every QP (:class:`hybrid_felan.qp.QPSettings`). A QP that
+        converges takes tens of outer iterations here; one that does not can take ``max_iter × max_iter_in`` inner
+        ones: at 2000 a re-centred LMI QP on slow b1_z1 fixture data ran 835k inner iterations (91 s), at 300 the
+        same result in 4.3 s (the real Panda: the same 13927 iterations either way).
     """
 
     config_name = "solver settings"
@@ -93,7 +96,7 @@ class SolverSettings(Config):
     feasibility_tolerance: float = 1e-8
     eps_abs: float = 1e-8
     rho: float = 1e-7
-    max_iter: int = 2000
+    max_iter: int = 300
     max_iter_in: int = 500
 
     def __post_init__(self):
