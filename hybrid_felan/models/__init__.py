@@ -20,13 +20,13 @@ __all__ = [
     "InverseDynamicsModel", "RobotView", "TorqueDecomposition", "as_batch", "NominalModel", "NominalSettings",
     "MODELS", "model_family", "save", "load", "RobotSource", "robot_source", "build_robot",
     "DeLaN", "DeLaNSettings", "FeLaN", "FeLaNSettings", "ModularFeLaN", "ModularFeLaNSettings", "HybridModel",
-    "HybridSettings",
+    "HybridSettings", "GIPModel", "GIPSettings",
     "HybridEvaluator", "DeLaNEvaluator", "FeLaNEvaluator", "load_evaluator",
 ]
 
 _LAZY = {"DeLaN": ".delan", "DeLaNSettings": ".delan", "FeLaN": ".felan", "FeLaNSettings": ".felan",
          "ModularFeLaN": ".felan", "ModularFeLaNSettings": ".felan", "HybridModel": ".hybrid",
-         "HybridSettings": ".hybrid",
+         "HybridSettings": ".hybrid", "GIPModel": ".gp", "GIPSettings": ".gp",
          "HybridEvaluator": ".export", "DeLaNEvaluator": ".export", "FeLaNEvaluator": ".export",
          "load_evaluator": ".export"}
 

@@ -20,6 +20,7 @@ FAMILIES = {
     "felan": ".felan:FeLaN",
     "modular_felan": ".felan:ModularFeLaN",
     "hybrid": ".hybrid:HybridModel",
+    "gip": ".gp:GIPModel",
 }
 
 

@@ -1,0 +1,682 @@
+"""Gaussian-process inverse dynamics with the geometrically inspired polynomial (GIP) kernel (second seed, sec. 3-6).
+
+One exact GP per joint torque (gpytorch ``ExactGP``, zero prior mean, Gaussian noise), on the features
+``x̄ = [cos q_r, sin q_r, q_p, q̈, q̇_v]`` (``q_r`` the revolute joints, ``q_p`` the prismatic ones, ``q̇_v``
+the products ``q̇_i q̇_j``, ``i <= j``). The multiplicative polynomial kernel of order ``p`` (eq. 5) is
+
+    k_MPK^(p)(x, x') = Π_{s=1..p} (σ_s² + xᵀ Σ_s x'),     Σ_s diagonal, distinct per factor,
+
+and the GIP kernel of joint ``i`` (eq. 6) is the product of one order-2 MPK per revolute joint ``b`` on
+``[cos q_b, sin q_b]``, one order-2 MPK per prismatic joint on ``q_b`` and one order-1 MPK on ``[q̈, q̇_v]``.
+The friction extension (sec. 6.2) adds, to the GP of joint ``i``, the linear kernel
+``w_v q̇_i q̇_i' + w_s sign(q̇_i) sign(q̇_i')`` (no offset: no friction at rest).
+
+The torque decomposition is the seed's sec. 5 on the rigid part of the posterior mean (the friction kernel's
+part ``k_F(x*, X) α`` removed first): ``g = f(q, 0, 0)``, ``m = f(q, 0, q̈) − g``, ``c = f(q, q̇, 0) − g``.
+With ``prior=True`` the GPs learn ``τ − rnea_CAD(q, q̇, q̈)`` and the CAD terms are added back.
+
+The kernel matrix is formed densely (not as gpytorch's lazy products, whose ``MulLinearOperator`` takes
+Lanczos root decompositions of its factors) and every solve is a Cholesky factorisation.
+"""
+
+from __future__ import annotations
+
+from contextlib import contextmanager
+from dataclasses import dataclass
+from functools import reduce
+
+import gpytorch
+import numpy as np
+import torch
+from linear_operator.utils.errors import NanError, NotPSDError
+
+from ..config import Config, is_integer, is_number
+from ..data.target import generalized_force_target
+from ..errors import ConfigError, DatasetError
+from .base import InverseDynamicsModel, TorqueDecomposition
+
+__all__ = ["GIPSettings", "GIPModel", "GIPLayout", "GPPosterior", "MPKernel", "GIPKernel", "JointGP", "joint_kinds",
+           "OPTIMIZERS"]
+
+#: hyperparameter optimisers of :class:`GIPSettings`
+OPTIMIZERS = ("lbfgs", "adam")
+
+_DTYPE = torch.float64
+
+
+@contextmanager
+def _exact(jitter: float):
+    """gpytorch's exact path: Cholesky for every size (never CG / Lanczos), exact predictive variances."""
+    with gpytorch.settings.max_cholesky_size(10**9), gpytorch.settings.cholesky_jitter(double_value=jitter), \
+            gpytorch.settings.fast_pred_var(False), gpytorch.settings.fast_computations(False, False, False):
+        yield
+
+
+def _product(x: torch.Tensor, dim: int) -> torch.Tensor:
+    """``x.prod(dim)`` as a chain of multiplications (torch's ``prod`` backward is several times slower)."""
+    return reduce(torch.mul, x.unbind(dim))
+
+
+def joint_kinds(robot) -> tuple[str, ...]:
+    """``"revolute"`` or ``"prismatic"`` for each joint of a fixed-base robot, in Pinocchio's order.
+
+    Raises
+    ------
+    ConfigError
+        A floating base, or a joint that is neither a one-coordinate revolute nor a prismatic joint (naming it).
+    """
+    if robot.floating_base or robot.nq != robot.nv:
+        raise ConfigError(f"the GIP kernel needs a fixed-base robot with nq == nv; {robot.name} has "
+                          f"floating_base={robot.floating_base}, nq={robot.nq}, nv={robot.nv}")
+    kinds = []
+    for name, joint in zip(robot.joint_names, list(robot.model.joints)[1:]):
+        kind = joint.shortname()
+        if kind.startswith("JointModelR") and not kind.startswith("JointModelRUB") and joint.nq == 1:
+            kinds.append("revolute")
+        elif kind.startswith("JointModelP") and joint.nq == 1:
+            kinds.append("prismatic")
+        else:
+            raise ConfigError(f"joint {name!r} of {robot.name} is a {kind}: the GIP kernel takes revolute "
+                              "(one coordinate) and prismatic joints only")
+    return tuple(kinds)
+
+
+def _cad_prior(robot):
+    """The robot's own rigid-body model without friction, as a fitted :class:`NominalModel` (its ``fit`` only
+    checks the robot: one sample at rest suffices)."""
+    from ..data.dataset import TrajectoryDataset
+    from .nominal import NominalModel
+
+    zero = np.zeros((1, robot.nv))
+    rest = TrajectoryDataset(t=np.zeros(1), q=robot.neutral()[None], v=zero, a=zero, tau=zero, robot=robot.name)
+    return NominalModel(robot).fit(rest)
+
+
+@dataclass(frozen=True)
+class GIPLayout:
+    """Columns of the GP input ``x̄ = [cos q_r, sin q_r, q_p, q̈, q̇_v, q̇, sign q̇]`` of one robot.
+
+    Attributes
+    ----------
+    kinds : tuple of str
+        ``"revolute"`` / ``"prismatic"`` per joint (:func:`joint_kinds`).
+    """
+
+    kinds: tuple[str, ...]
+
+    def __post_init__(self):
+        if not self.kinds or any(k not in ("revolute", "prismatic") for k in self.kinds):
+            raise ConfigError(f"GIPLayout.kinds must be a non-empty list of 'revolute' / 'prismatic', got {self.kinds!r}")
+
+    @property
+    def n_dof(self) -> int:
+        return len(self.kinds)
+
+    @property
+    def revolute(self) -> np.ndarray:
+        """(N_r,) int: the revolute joints."""
+        return np.array([i for i, k in enumerate(self.kinds) if k == "revolute"], dtype=int)
+
+    @property
+    def prismatic(self) -> np.ndarray:
+        """(N_p,) int: the prismatic joints."""
+        return np.array([i for i, k in enumerate(self.kinds) if k == "prismatic"], dtype=int)
+
+    @property
+    def pairs(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(i, j)`` with ``i <= j``, row-major: the factors of ``q̇_v``, n(n+1)/2 each."""
+        return np.triu_indices(self.n_dof)
+
+    @property
+    def n_features(self) -> int:
+        n = self.n_dof
+        return 2 * len(self.revolute) + len(self.prismatic) + n + n * (n + 1) // 2 + 2 * n
+
+    def position_columns(self, joint: int) -> list[int]:
+        """Columns of joint ``joint``'s position kernel: ``[cos, sin]`` (revolute) or ``[q]`` (prismatic)."""
+        n_r = len(self.revolute)
+        if self.kinds[joint] == "revolute":
+            b = int(np.flatnonzero(self.revolute == joint)[0])
+            return [b, n_r + b]
+        return [2 * n_r + int(np.flatnonzero(self.prismatic == joint)[0])]
+
+    @property
+    def dynamic_columns(self) -> slice:
+        """Columns of ``[q̈, q̇_v]`` (the order-1 kernel)."""
+        start = 2 * len(self.revolute) + len(self.prismatic)
+        n = self.n_dof
+        return slice(start, start + n + n * (n + 1) // 2)
+
+    def friction_columns(self, joint: int) -> list[int]:
+        """Columns ``[q̇_joint, sign q̇_joint]`` of the friction kernel of joint ``joint``'s GP."""
+        v0 = self.dynamic_columns.stop
+        return [v0 + joint, v0 + self.n_dof + joint]
+
+    def features(self, q: np.ndarray, v: np.ndarray, a: np.ndarray) -> torch.Tensor:
+        """The GP inputs ``x̄`` (N, n_features), float64, of positions ``q`` (rad or m), velocities ``v`` and
+        accelerations ``a`` (N, n_dof) each."""
+        q, v, a = (torch.as_tensor(np.asarray(x, dtype=float), dtype=_DTYPE) for x in (q, v, a))
+        r, p = torch.as_tensor(self.revolute), torch.as_tensor(self.prismatic)
+        i, j = (torch.as_tensor(x) for x in self.pairs)
+        return torch.cat([torch.cos(q[:, r]), torch.sin(q[:, r]), q[:, p], a, v[:, i] * v[:, j], v,
+                          torch.sign(v)], dim=-1)
+
+
+class MPKernel(gpytorch.kernels.Kernel):
+    """Multiplicative polynomial kernel of order ``p`` (the seed's eq. 5), dense.
+
+    ``k(x, x') = Π_{s=1..p} (σ_s² + xᵀ Σ_s x')`` with ``Σ_s = diag(w_s)``; ``offset=False`` drops the ``σ_s²``
+    (a homogeneous polynomial). Positive hyperparameters through softplus (gpytorch's ``Positive``):
+    ``offset`` (p,) = ``σ_s²`` and ``weights`` (p, d) = ``diag Σ_s``, in the squared inverse units of the inputs.
+
+    Parameters
+    ----------
+    order : int
+        ``p`` >= 1.
+    n_inputs : int
+        ``d``, the width of the inputs ``x`` (…, N, d) the kernel is called on.
+    offset : bool
+        Keep the ``σ_s²`` terms.
+    """
+
+    has_lengthscale = False
+
+    def __init__(self, order: int, n_inputs: int, *, offset: bool = True, **kwargs):
+        super().__init__(**kwargs)
+        if not (is_integer(order) and order >= 1 and is_integer(n_inputs) and n_inputs >= 1):
+            raise ConfigError(f"MPKernel needs order >= 1 and n_inputs >= 1, got {order!r}, {n_inputs!r}")
+        self.order, self.n_inputs, self.has_offset = int(order), int(n_inputs), bool(offset)
+        self.register_parameter("raw_weights", torch.nn.Parameter(torch.zeros(*self.batch_shape, order, n_inputs)))
+        self.register_constraint("raw_weights", gpytorch.constraints.Positive())
+        if offset:
+            self.register_parameter("raw_offset", torch.nn.Parameter(torch.zeros(*self.batch_shape, order)))
+            self.register_constraint("raw_offset", gpytorch.constraints.Positive())
+
+    @property
+    def weights(self) -> torch.Tensor:
+        return self.raw_weights_constraint.transform(self.raw_weights)
+
+    @weights.setter
+    def weights(self, value) -> None:
+        self.initialize(raw_weights=self.raw_weights_constraint.inverse_transform(torch.as_tensor(value, dtype=self.raw_weights.dtype)))
+
+    @property
+    def offset(self) -> torch.Tensor:
+        if not self.has_offset:
+            return torch.zeros(*self.batch_shape, self.order, dtype=self.raw_weights.dtype)
+        return self.raw_offset_constraint.transform(self.raw_offset)
+
+    @offset.setter
+    def offset(self, value) -> None:
+        if not self.has_offset:
+            raise ConfigError("this MPKernel has no offset")
+        self.initialize(raw_offset=self.raw_offset_constraint.inverse_transform(torch.as_tensor(value, dtype=self.raw_offset.dtype)))
+
+    def forward(self, x1: torch.Tensor, x2: torch.Tensor, diag: bool = False, last_dim_is_batch: bool = False,
+                **params) -> torch.Tensor:
+        if last_dim_is_batch:
+            raise NotImplementedError("MPKernel does not take last_dim_is_batch")
+        if x1.shape[-1] != self.n_inputs or x2.shape[-1] != self.n_inputs:
+            raise DatasetError(f"MPKernel of {self.n_inputs} inputs called on widths {x1.shape[-1]}, {x2.shape[-1]}")
+        return _product(self.factors(x1, x2, diag), -2 if diag else -3)
+
+    def factors(self, x1: torch.Tensor, x2: torch.Tensor, diag: bool = False) -> torch.Tensor:
+        """The ``p`` linear kernels ``σ_s² + x1ᵀ Σ_s x2``, (…, p, N1, N2) (``diag``: (…, p, N))."""
+        weights, offset = self.weights, self.offset  # (…, p, d), (…, p)
+        x1w = x1.unsqueeze(-3) * weights.unsqueeze(-2)  # (…, p, N1, d)
+        if diag:
+            return (x1w * x2.unsqueeze(-3)).sum(-1) + offset[..., None]
+        # in place: one pass less over the (p, N1, N2) block
+        return torch.matmul(x1w, x2.unsqueeze(-3).transpose(-1, -2)).add_(offset[..., None, None])
+
+
+class GIPKernel(gpytorch.kernels.Kernel):
+    """The GIP kernel of one joint's GP (eq. 6), plus the friction kernel of sec. 6.2, on :class:`GIPLayout` inputs.
+
+    ``k = [Π_b k_MPK^(2)(pos_b, pos_b')] · k_MPK^(1)([q̈, q̇_v], ·) + k_F([q̇_i, sign q̇_i], ·)``. The order-2 MPKs
+    of the revolute joints are one :class:`MPKernel` of batch shape (N_r,) (joint ``b``'s hyperparameters in
+    row ``b``), those of the prismatic joints one of batch shape (N_p,).
+
+    Parameters
+    ----------
+    layout : GIPLayout
+    joint : int
+        The joint whose torque the GP models (its friction columns).
+    friction : bool
+        Add the friction kernel.
+    """
+
+    has_lengthscale = False
+
+    def __init__(self, layout: GIPLayout, joint: int, *, friction: bool = False, **kwargs):
+        super().__init__(**kwargs)
+        self.layout, self.joint = layout, int(joint)
+        groups = [(layout.revolute, 2), (layout.prismatic, 1)]
+        self._position_columns = [torch.as_tensor([layout.position_columns(int(b)) for b in joints]).reshape(-1, n)
+                                  for joints, n in groups]
+        self.revolute, self.prismatic = (MPKernel(2, n, batch_shape=torch.Size([len(joints)])) if len(joints) else None
+                                         for joints, n in groups)
+        d = layout.dynamic_columns
+        self._dynamic_columns = torch.arange(d.start, d.stop)
+        self._friction_columns = torch.as_tensor(layout.friction_columns(self.joint))
+        self.dynamic = MPKernel(1, len(self._dynamic_columns))
+        self.friction = MPKernel(1, 2, offset=False) if friction else None
+
+    @property
+    def batch_shape(self) -> torch.Size:
+        # its own (empty): the per-joint batch of the position MPKs is internal (gpytorch would broadcast it)
+        return self._batch_shape
+
+    @batch_shape.setter
+    def batch_shape(self, value) -> None:
+        self._batch_shape = torch.Size(value)
+
+    def _kernels(self):
+        """(kernel, input columns) of every factor and term; columns (…, n_inputs)."""
+        pos = [(k, c) for k, c in zip((self.revolute, self.prismatic), self._position_columns) if k is not None]
+        return pos, (self.dynamic, self._dynamic_columns), (self.friction, self._friction_columns)
+
+    def position_part(self, x1, x2, diag: bool = False) -> torch.Tensor:
+        """``Π_b k_MPK^(2)`` over the joints' position inputs."""
+        out = None
+        for kernel, cols in self._kernels()[0]:
+            # (…, N, n_joints, n_in) -> (…, n_joints, N, n_in): one batch member per joint; then the product of
+            # the n_joints × 2 linear factors in one reduction
+            f = kernel.factors(x1[..., cols].transpose(-3, -2), x2[..., cols].transpose(-3, -2), diag=diag)
+            k = _product(f.flatten(-4 if not diag else -3, -3 if not diag else -2), -2 if diag else -3)
+            out = k if out is None else out * k
+        return out
+
+    def rigid_part(self, x1, x2, diag: bool = False) -> torch.Tensor:
+        """The GIP kernel of eq. 6 (no friction)."""
+        c = self._dynamic_columns
+        return self.position_part(x1, x2, diag) * self.dynamic.forward(x1[..., c], x2[..., c], diag=diag)
+
+    def friction_part(self, x1, x2, diag: bool = False) -> torch.Tensor:
+        """The friction kernel (zeros without friction)."""
+        if self.friction is None:
+            shape = x1.shape[:-1] if diag else (*x1.shape[:-1], x2.shape[-2])
+            return torch.zeros(shape, dtype=x1.dtype)
+        c = self._friction_columns
+        return self.friction.forward(x1[..., c], x2[..., c], diag=diag)
+
+    def forward(self, x1, x2, diag: bool = False, last_dim_is_batch: bool = False, **params) -> torch.Tensor:
+        if last_dim_is_batch:
+            raise NotImplementedError("GIPKernel does not take last_dim_is_batch")
+        out = self.rigid_part(x1, x2, diag)
+        return out if self.friction is None else out + self.friction_part(x1, x2, diag)
+
+    def initialize_from(self, x: torch.Tensor) -> None:
+        """Data-scaled starting hyperparameters: each linear factor ``σ² + xᵀΣx`` about 1 on the data ``x``
+        (N, n_features), its weight split evenly over its inputs, the two factors of an order-2 MPK distinct."""
+        second = x.pow(2).mean(0)
+        second = torch.where(second > 1e-12, second, torch.ones_like(second))
+        pos, dynamic, friction = self._kernels()
+        for kernel, cols in (*pos, dynamic, *([friction] if self.friction is not None else [])):
+            base = 0.5 / (cols.shape[-1] * second[cols])
+            kernel.weights = torch.stack([base * (1.0 + 0.5 * s) for s in range(kernel.order)], dim=-2)
+            if kernel.has_offset:
+                offset = torch.tensor([0.5 / (1.0 + 0.5 * s) for s in range(kernel.order)], dtype=_DTYPE)
+                kernel.offset = offset.expand(*kernel.batch_shape, kernel.order)
+
+
+class JointGP(gpytorch.models.ExactGP):
+    """The exact GP of one joint torque: zero mean, a :class:`GIPKernel`, a Gaussian likelihood.
+
+    Parameters
+    ----------
+    x : (N, n_features) tensor
+        Training inputs (:meth:`GIPLayout.features`).
+    y : (N,) tensor
+        Training torques of the joint, scaled (dimensionless).
+    kernel : GIPKernel
+    noise_floor : float
+        Lower bound of the noise variance (of the scaled torques).
+    """
+
+    def __init__(self, x: torch.Tensor, y: torch.Tensor, kernel: GIPKernel, noise_floor: float):
+        likelihood = gpytorch.likelihoods.GaussianLikelihood(
+            noise_constraint=gpytorch.constraints.GreaterThan(noise_floor))
+        super().__init__(x, y, likelihood)
+        self.mean_module = gpytorch.means.ZeroMean()
+        self.covar_module = kernel
+
+    def forward(self, x):
+        return gpytorch.distributions.MultivariateNormal(self.mean_module(x), self.covar_module(x))
+
+
+@dataclass(frozen=True)
+class GPPosterior:
+    """Posterior of the joint torques at N states.
+
+    Attributes
+    ----------
+    mean : (N, n) N·m (N on prismatic joints)
+        Posterior mean (with ``prior=True``: CAD ``rnea`` plus the GP's mean).
+    variance : (N, n) N²·m²
+        Posterior variance of the latent torque (noise excluded).
+    """
+
+    mean: np.ndarray
+    variance: np.ndarray
+
+    def __post_init__(self):
+        if np.shape(self.mean) != np.shape(self.variance):
+            raise ValueError(f"mean and variance have shapes {np.shape(self.mean)}, {np.shape(self.variance)}")
+
+    @property
+    def std(self) -> np.ndarray:
+        return np.sqrt(self.variance)
+
+
+@dataclass(frozen=True)
+class GIPSettings(Config):
+    """Settings of :class:`GIPModel`.
+
+    Attributes
+    ----------
+    friction : bool
+        Add the friction kernel of sec. 6.2 to each joint's GP.
+    prior : bool
+        Learn the residual ``τ − rnea(q, q̇, q̈)`` of the robot's own (CAD) model; the CAD terms are added back.
+    optimizer : {"lbfgs", "adam"}
+        Marginal-likelihood maximiser: torch's L-BFGS with a strong-Wolfe line search, or Adam.
+    iterations : int
+        L-BFGS iterations (function evaluations are at most 1.25× that) or Adam steps, per joint; 0 keeps the
+        data-scaled starting hyperparameters.
+    learning_rate : float
+        Adam's step size (L-BFGS takes steps of 1 with its line search).
+    noise_floor : float
+        Lower bound of the noise variance, as a fraction of the joint torque's mean square.
+    jitter : float
+        First diagonal jitter gpytorch adds when a Cholesky factorisation fails (then ×10, three tries), as a
+        fraction of the scaled torques' variance.
+    """
+
+    friction: bool = False
+    prior: bool = False
+    optimizer: str = "lbfgs"
+    iterations: int = 50
+    learning_rate: float = 0.05
+    noise_floor: float = 1e-8
+    jitter: float = 1e-8
+
+    def __post_init__(self):
+        self.require(isinstance(self.friction, bool), "friction", "true or false")
+        self.require(isinstance(self.prior, bool), "prior", "true or false")
+        self.require(self.optimizer in OPTIMIZERS, "optimizer", f"one of {', '.join(OPTIMIZERS)}")
+        self.require(is_integer(self.iterations) and self.iterations >= 0, "iterations", "an integer >= 0")
+        for name in ("learning_rate", "noise_floor", "jitter"):
+            value = getattr(self, name)
+            self.require(is_number(value) and np.isfinite(value) and value > 0, name, "a finite number > 0")
+
+
+class GIPModel(InverseDynamicsModel):
+    """GP inverse dynamics of a fixed-base robot with the GIP kernel, one exact GP per joint (the contract of ``base``).
+
+    ``fit`` maximises each joint's exact marginal likelihood over its kernel hyperparameters and noise
+    (gpytorch ``ExactMarginalLogLikelihood``, float64, Cholesky only), then keeps ``α = (K + σ²I)⁻¹ y``.
+    Predictions are the posterior mean ``k(x*, X) α``; :meth:`posterior` adds the variance.
+
+    Parameters
+    ----------
+    robot : RobotModel
+        A fixed-base robot of revolute and prismatic joints (its CAD terms are the prior with ``prior=True``).
+    settings : GIPSettings, optional
+    training : None
+        The GP does not take a TrainingConfig.
+
+    Learned state: ``gps_`` (one :class:`JointGP` per joint), ``alpha_`` (n, N), ``x_train_`` (N, n_features),
+    ``y_scale_`` (n,) N·m (the root mean square of each joint's target), ``mll_`` (n,) the final marginal
+    log-likelihood per sample of each joint (of the scaled torques).
+    """
+
+    family = "gip"
+    Settings = GIPSettings
+    trains = False
+    weights_file = "weights.pt"
+
+    def __init__(self, robot, settings: GIPSettings | None = None, *, training=None, warm_start: bool = False):
+        super().__init__(robot, settings, training=training, warm_start=warm_start)
+        if training is not None:
+            raise ConfigError("the GIP model does not take a training config: pass training=None and set "
+                              "GIPSettings.iterations / optimizer")
+        if robot is None:
+            raise ConfigError("the GIP model needs a robot (its joint kinds shape the kernel)")
+        self.layout = GIPLayout(joint_kinds(robot))
+
+    # ------------------------------------------------------------------------------------------- fit
+    def _target(self, data) -> np.ndarray:
+        """(N, n) what the GPs learn: the generalised force, less the CAD ``rnea`` with ``prior``."""
+        if not hasattr(data, "q"):
+            raise DatasetError("the GIP model fits one robot's TrajectoryDataset")
+        y = generalized_force_target(data, self.robot).values
+        if self.settings.prior:
+            self.prior_ = _cad_prior(self.robot)
+            y = y - self.prior_.predict(data.q, data.v, data.a)
+        return y
+
+    def _fit(self, data, val_data) -> None:
+        y = self._target(data)
+        x = self.layout.features(data.q, data.v, data.a)
+        scale = np.sqrt(np.mean(y ** 2, axis=0))
+        scale = np.where(scale > 0, scale, 1.0)
+        previous = None if self._starts_from_scratch() else self.gps_
+        gps, alphas, mll = [], [], []
+        for j in range(self.layout.n_dof):
+            yj = torch.as_tensor(y[:, j] / scale[j], dtype=_DTYPE)
+            gp = self._new_gp(x, yj, j)
+            if previous is not None:
+                gp.load_state_dict(previous[j].state_dict(), strict=False)
+                gp.set_train_data(x, yj, strict=False)
+            else:
+                gp.covar_module.initialize_from(x)
+                gp.likelihood.noise = max(1e-4, 10 * self.settings.noise_floor)
+            mll.append(self._optimise(gp, j))
+            alphas.append(self._alpha(gp, j))
+            gps.append(gp)
+        self.gps_, self.alpha_, self.x_train_ = gps, torch.stack(alphas), x
+        self.y_scale_, self.mll_ = scale, np.array(mll)
+
+    def _new_gp(self, x, y, joint: int) -> JointGP:
+        kernel = GIPKernel(self.layout, joint, friction=self.settings.friction)
+        return JointGP(x, y, kernel, self.settings.noise_floor).to(_DTYPE)
+
+    def _not_pd(self, gp: JointGP, joint: int, err: Exception) -> DatasetError:
+        name, n = self.robot.joint_names[joint], gp.train_inputs[0].shape[0]
+        return DatasetError(f"GIP GP of joint {name!r}: the kernel matrix K + σ²I of {n} samples "
+                            f"is not positive definite even with jitter (from {self.settings.jitter:g}, 3 tries); "
+                            "duplicate samples, a degenerate joint or too small a noise_floor / jitter "
+                            f"({err})")
+
+    def _optimise(self, gp: JointGP, joint: int) -> float:
+        """Maximise the exact marginal likelihood of joint ``joint``'s GP; its final value per sample."""
+        s = self.settings
+        gp.train()
+        mll = gpytorch.mlls.ExactMarginalLogLikelihood(gp.likelihood, gp)
+        x, y = gp.train_inputs[0], gp.train_targets
+        params = [p for p in gp.parameters() if p.requires_grad]
+
+        def loss_value():
+            return -mll(gp(x), y)
+
+        try:
+            with _exact(s.jitter):
+                if s.iterations and s.optimizer == "lbfgs":
+                    opt = torch.optim.LBFGS(params, lr=1.0, max_iter=s.iterations, line_search_fn="strong_wolfe",
+                                            tolerance_grad=1e-9, tolerance_change=1e-12, history_size=20)
+
+                    def closure():
+                        opt.zero_grad()
+                        loss = loss_value()
+                        loss.backward()
+                        return loss
+
+                    opt.step(closure)
+                elif s.iterations:
+                    opt = torch.optim.Adam(params, lr=s.learning_rate)
+                    for _ in range(s.iterations):
+                        opt.zero_grad()
+                        loss = loss_value()
+                        loss.backward()
+                        opt.step()
+                with torch.no_grad():
+                    value = -float(loss_value())
+        except (NotPSDError, NanError) as err:
+            raise self._not_pd(gp, joint, err) from err
+        if not np.isfinite(value):
+            raise self._not_pd(gp, joint, ValueError(f"marginal likelihood {value}"))
+        return value
+
+    def _alpha(self, gp: JointGP, joint: int) -> torch.Tensor:
+        """``(K + σ²I)⁻¹ y`` (N,), gpytorch's own mean cache of the posterior."""
+        gp.eval()
+        try:
+            with torch.no_grad(), _exact(self.settings.jitter):
+                gp(gp.train_inputs[0][:1])
+                return gp.prediction_strategy.mean_cache.detach().clone()
+        except (NotPSDError, NanError) as err:
+            raise self._not_pd(gp, joint, err) from err
+
+    # ------------------------------------------------------------------------------------- evaluation
+    def _parts(self, x: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+        """Rigid and friction parts of the posterior mean at inputs ``x`` (M, n_features): (M, n) each, N·m."""
+        rigid, friction = [], []
+        with torch.no_grad():
+            for j, gp in enumerate(self.gps_):
+                k = gp.covar_module
+                rigid.append(k.rigid_part(x, self.x_train_) @ self.alpha_[j])
+                friction.append(k.friction_part(x, self.x_train_) @ self.alpha_[j])
+        scale = self.y_scale_[None, :]
+        return torch.stack(rigid, -1).numpy() * scale, torch.stack(friction, -1).numpy() * scale
+
+    def _gp_decompose(self, q, v, a) -> TorqueDecomposition:
+        """Seed's sec. 5 on the rigid part of the GPs' mean (the friction part removed first)."""
+        n, zero = q.shape[0], np.zeros_like(v)
+        x = self.layout.features(np.concatenate([q, q, q]), np.concatenate([zero, zero, v]),
+                                 np.concatenate([zero, a, zero]))
+        rigid, _ = self._parts(x)
+        g, ga, gv = rigid[:n], rigid[n:2 * n], rigid[2 * n:]
+        _, friction = self._parts(self.layout.features(q, v, zero))
+        return TorqueDecomposition(ga - g, gv - g, g, friction)
+
+    def predict(self, q: np.ndarray, v: np.ndarray, a: np.ndarray) -> np.ndarray:
+        """Posterior mean of the joint torques ((N, n) or (n,), N·m): one kernel evaluation, the same as
+        ``decompose(q, v, a).total`` (the GIP mean is affine in ``q̈`` and ``q̇_v``)."""
+        from ..data.batch import as_batch
+
+        self._check_fitted()
+        n = self.layout.n_dof
+        qb, vb, ab = as_batch(q, n, "q"), as_batch(v, n, "v"), as_batch(a, n, "a")
+        if not (qb.shape[0] == vb.shape[0] == ab.shape[0]):
+            raise DatasetError(f"q, v, a have different numbers of samples: {qb.shape[0]}, {vb.shape[0]}, {ab.shape[0]}")
+        rigid, friction = self._parts(self.layout.features(qb, vb, ab))
+        out = rigid + friction
+        if self.settings.prior:
+            out = out + self.prior_.predict(qb, vb, ab)
+        return out[0] if np.ndim(q) == 1 else out
+
+    def _decompose(self, q, v, a, robot=None) -> TorqueDecomposition:
+        d = self._gp_decompose(q, v, a)
+        if not self.settings.prior:
+            return d
+        p = self.prior_.decompose(q, v, a)
+        return TorqueDecomposition(d.inertial + p.inertial, d.coriolis + p.coriolis, d.gravity + p.gravity,
+                                   d.friction + p.friction)
+
+    def _mass_matrix(self, q, robot=None) -> np.ndarray:
+        """``H(q)`` column by column, ``H e_j = m(q, e_j)`` (not symmetrised: the GIP kernel does not impose it)."""
+        n, N = self.layout.n_dof, q.shape[0]
+        eye = np.tile(np.eye(n), (N, 1))
+        d = self._gp_decompose(np.repeat(q, n, axis=0), np.zeros_like(eye), eye)
+        H = d.inertial.reshape(N, n, n).transpose(0, 2, 1)
+        return H + self.prior_.mass_matrix(q) if self.settings.prior else H
+
+    def _friction(self, v, robot=None) -> np.ndarray:
+        q = np.zeros_like(v)
+        return self._parts(self.layout.features(q, v, np.zeros_like(v)))[1]
+
+    def _chain_inertia(self, q, robot=None) -> dict:
+        """Empty: the GIP GP learns torques, no body or chain inertia to report."""
+        return {}
+
+    def posterior(self, q: np.ndarray, v: np.ndarray, a: np.ndarray) -> GPPosterior:
+        """Posterior mean and variance of the joint torques (gpytorch's exact predictive distribution).
+
+        Parameters
+        ----------
+        q, v, a : (N, n) or (n,)
+            Positions (rad, m), velocities, accelerations.
+
+        Returns
+        -------
+        GPPosterior
+            ``mean``, ``variance`` (N, n) (or (n,) for one sample); the variance excludes the noise.
+        """
+        from ..data.batch import as_batch
+
+        self._check_fitted()
+        n = self.layout.n_dof
+        qb, vb, ab = as_batch(q, n, "q"), as_batch(v, n, "v"), as_batch(a, n, "a")
+        if not (qb.shape[0] == vb.shape[0] == ab.shape[0]):
+            raise DatasetError(f"q, v, a have different numbers of samples: {qb.shape[0]}, {vb.shape[0]}, {ab.shape[0]}")
+        x = self.layout.features(qb, vb, ab)
+        means, variances = [], []
+        with torch.no_grad(), _exact(self.settings.jitter):
+            for gp in self.gps_:
+                gp.eval()
+                out = gp(x)
+                means.append(out.mean)
+                variances.append(out.variance)
+        scale = self.y_scale_[None, :]
+        mean = torch.stack(means, -1).numpy() * scale
+        var = torch.stack(variances, -1).numpy() * scale ** 2
+        if self.settings.prior:
+            mean = mean + self.prior_.predict(qb, vb, ab)
+        single = np.ndim(q) == 1
+        return GPPosterior(mean[0], var[0]) if single else GPPosterior(mean, var)
+
+    # ------------------------------------------------------------------------------------ persistence
+    def _json_state(self) -> dict:
+        return {"y_scale": self.y_scale_.tolist(), "mll": self.mll_.tolist()}
+
+    def _write_state(self, folder) -> None:
+        """``weights.pt``: every joint GP's state_dict (``joint<j>.``…) and the training inputs and targets."""
+        from pathlib import Path
+
+        from .persistence import save_weights
+
+        state = {"x_train": self.x_train_}
+        for j, gp in enumerate(self.gps_):
+            state[f"y_train.{j}"] = gp.train_targets
+            state.update({f"joint{j}.{k}": t for k, t in gp.state_dict().items()})
+        save_weights(state, Path(folder) / self.weights_file)
+
+    def _read_state(self, folder, meta: dict) -> None:
+        """Rebuild the GPs from ``weights.pt`` and recompute ``α`` (one Cholesky per joint)."""
+        from pathlib import Path
+
+        from .persistence import load_weights
+
+        path = Path(folder) / self.weights_file
+        state = load_weights(path)
+        n = self.layout.n_dof
+        try:
+            x = state["x_train"].to(_DTYPE)
+            if x.ndim != 2 or x.shape[1] != self.layout.n_features:
+                raise ValueError(f"x_train has shape {tuple(x.shape)}, expected (N, {self.layout.n_features})")
+            scale = np.asarray(meta["state"]["y_scale"], dtype=float).reshape(n)
+            self.mll_ = np.asarray(meta["state"]["mll"], dtype=float).reshape(n)
+            gps = []
+            for j in range(n):
+                gp = self._new_gp(x, state[f"y_train.{j}"].to(_DTYPE), j)
+                prefix = f"joint{j}."
+                gp.load_state_dict({k[len(prefix):]: t for k, t in state.items() if k.startswith(prefix)})
+                gps.append(gp)
+        except (KeyError, ValueError, TypeError, RuntimeError) as err:
+            raise ConfigError(f"saved GIP model {path} does not fit the settings and robot of its model.json: "
+                              f"{err}") from err
+        self.gps_, self.x_train_, self.y_scale_ = gps, x, scale
+        self.alpha_ = torch.stack([self._alpha(gp, j) for j, gp in enumerate(gps)])
+        if self.settings.prior:
+            self.prior_ = _cad_prior(self.robot)

@@ -1,0 +1,270 @@
+"""The GIP-kernel GP (``hybrid_felan.models.gp``): the kernel against hand and NumPy evaluations of eq. 5-6, the
+posterior against an exactly polynomial 2-DOF arm (Pinocchio's terms as truth), marginal-likelihood gradients
+against finite differences, the residual on the CAD prior, friction, errors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from hybrid_felan.data.dataset import TrajectoryDataset
+from hybrid_felan.errors import ConfigError, DatasetError, NotFittedError
+from hybrid_felan.models.gp import GIPKernel, GIPLayout, GIPModel, GIPSettings, joint_kinds
+from hybrid_felan.robots import RobotModel
+
+ARM_URDF = """<robot name="arm2">
+  <link name="base"/>
+  <link name="l1"><inertial><origin xyz="0.25 0 0.02"/><mass value="2.0"/>
+    <inertia ixx="0.01" ixy="0" ixz="0" iyy="0.05" iyz="0" izz="0.05"/></inertial></link>
+  <link name="l2"><inertial><origin xyz="0.2 0.01 0"/><mass value="1.0"/>
+    <inertia ixx="0.005" ixy="0" ixz="0" iyy="0.02" iyz="0" izz="0.02"/></inertial></link>
+  <joint name="j1" type="revolute"><parent link="base"/><child link="l1"/><axis xyz="0 1 0"/>
+    <limit lower="-3.2" upper="3.2" effort="100" velocity="3"/></joint>
+  <joint name="j2" type="revolute"><parent link="l1"/><child link="l2"/><origin xyz="0.5 0 0"/><axis xyz="0 1 0"/>
+    <limit lower="-3.2" upper="3.2" effort="100" velocity="3"/></joint>
+</robot>"""
+
+
+@pytest.fixture(scope="module")
+def arm(tmp_path_factory) -> RobotModel:
+    path = tmp_path_factory.mktemp("arm") / "arm2.urdf"
+    path.write_text(ARM_URDF)
+    return RobotModel.from_urdf(path, floating_base=False)
+
+
+def _states(robot, n, seed, *, noise=0.0, coulomb=0.0, viscous=0.0, true=None):
+    """Random states over the whole circle; torques of ``true`` (default the robot) + exact sign friction."""
+    rng = np.random.default_rng(seed)
+    q = rng.uniform(-np.pi, np.pi, (n, 2))
+    v = rng.uniform(-2, 2, (n, 2))
+    a = rng.uniform(-5, 5, (n, 2))
+    true = robot if true is None else true
+    friction = coulomb * np.sign(v) + viscous * v
+    tau = true.rnea(q, v, a) + friction
+    g = true.gravity(q)
+    c = true.nonlinear_effects(q, v) - g
+    truth = {"inertial": tau - friction - c - g, "coriolis": c, "gravity": g, "friction": friction}
+    return TrajectoryDataset(t=np.arange(n) * 0.01, q=q, v=v, a=a, tau=tau + noise * rng.standard_normal(tau.shape),
+                             robot=robot.name, extras={"tau_noiseless": tau, **truth})
+
+
+def _nmse(pred, truth):
+    return ((pred - truth) ** 2).mean(0) / truth.var(0)
+
+
+def _random_hyperparameters(kernel, seed):
+    gen = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for name, p in kernel.named_parameters():
+            p.copy_(torch.randn(p.shape, generator=gen, dtype=p.dtype))
+
+
+# ------------------------------------------------------------------------------------------------ kernel
+MIXED = ("revolute", "prismatic", "revolute")
+
+
+def _numpy_gip(kernel, q1, v1, a1, q2, v2, a2):
+    """Eq. 5-6 (+ sec. 6.2 friction) written out in NumPy, from the raw states and the kernel's hyperparameters."""
+    kinds, joint = kernel.layout.kinds, kernel.joint
+    hp = {n: p.detach().numpy() for n, p in
+          [("rw", kernel.revolute.weights), ("ro", kernel.revolute.offset), ("pw", kernel.prismatic.weights),
+           ("po", kernel.prismatic.offset), ("dw", kernel.dynamic.weights), ("do", kernel.dynamic.offset),
+           ("fw", kernel.friction.weights)]}
+    K = np.ones((q1.shape[0], q2.shape[0]))
+    r = p = 0
+    for b, kind in enumerate(kinds):
+        if kind == "revolute":
+            f1, f2 = np.stack([np.cos(q1[:, b]), np.sin(q1[:, b])], 1), np.stack([np.cos(q2[:, b]), np.sin(q2[:, b])], 1)
+            w, o, r = hp["rw"][r], hp["ro"][r], r + 1
+        else:
+            f1, f2 = q1[:, b:b + 1], q2[:, b:b + 1]
+            w, o, p = hp["pw"][p], hp["po"][p], p + 1
+        for s in range(2):
+            K *= o[s] + (f1 * w[s]) @ f2.T
+    n = q1.shape[1]
+    pairs = [(i, j) for i in range(n) for j in range(i, n)]
+    d1 = np.concatenate([a1, np.stack([v1[:, i] * v1[:, j] for i, j in pairs], 1)], 1)
+    d2 = np.concatenate([a2, np.stack([v2[:, i] * v2[:, j] for i, j in pairs], 1)], 1)
+    K *= hp["do"][0] + (d1 * hp["dw"][0]) @ d2.T
+    e1 = np.stack([v1[:, joint], np.sign(v1[:, joint])], 1)
+    e2 = np.stack([v2[:, joint], np.sign(v2[:, joint])], 1)
+    return K + (e1 * hp["fw"][0]) @ e2.T
+
+
+def _random_states(n, dof, seed):
+    rng = np.random.default_rng(seed)
+    v = rng.uniform(-2, 2, (n, dof))
+    v[0, 1] = 0.0  # sign(0) = 0
+    return rng.uniform(-3, 3, (n, dof)), v, rng.uniform(-4, 4, (n, dof))
+
+
+def test_kernel_matrix_equals_numpy_and_is_symmetric_psd():
+    layout = GIPLayout(MIXED)
+    kernel = GIPKernel(layout, joint=1, friction=True).double()
+    _random_hyperparameters(kernel, 0)
+    q, v, a = _random_states(60, 3, 1)
+    qs, vs, as_ = _random_states(7, 3, 2)
+    x, xs = layout.features(q, v, a), layout.features(qs, vs, as_)
+    with torch.no_grad():
+        K = kernel(x).to_dense().numpy()
+        Ks = kernel(xs, x).to_dense().numpy()
+        diag = kernel(x, diag=True).numpy()
+    ref = _numpy_gip(kernel, q, v, a, q, v, a)
+    np.testing.assert_allclose(K, ref, rtol=1e-12, atol=1e-12 * np.abs(ref).max())
+    np.testing.assert_allclose(Ks, _numpy_gip(kernel, qs, vs, as_, q, v, a), rtol=1e-12, atol=1e-12 * np.abs(ref).max())
+    np.testing.assert_allclose(diag, np.diag(ref), rtol=1e-12)
+    np.testing.assert_allclose(K, K.T, rtol=0, atol=1e-13 * np.abs(K).max())
+    eig = np.linalg.eigvalsh(0.5 * (K + K.T))
+    assert eig.min() > -1e-10 * eig.max(), eig.min() / eig.max()
+
+
+def test_kernel_reproduces_a_hand_computed_value():
+    """One revolute and one prismatic joint, friction on joint 0; every factor of eq. 5-6 by hand."""
+    layout = GIPLayout(("revolute", "prismatic"))
+    kernel = GIPKernel(layout, joint=0, friction=True).double()
+    kernel.revolute.weights = [[[1.0, 2.0], [0.5, 3.0]]]
+    kernel.revolute.offset = [[0.25, 2.0]]
+    kernel.prismatic.weights = [[[4.0], [0.1]]]
+    kernel.prismatic.offset = [[1.0, 0.5]]
+    kernel.dynamic.weights = [[1.0, 2.0, 0.5, 0.25, 3.0]]  # [q̈1, q̈2, q̇1², q̇1q̇2, q̇2²]
+    kernel.dynamic.offset = [0.3]
+    kernel.friction.weights = [[2.0, 0.7]]  # [q̇1, sign q̇1]
+    q1, v1, a1 = np.array([0.3, 0.2]), np.array([0.5, -1.0]), np.array([1.0, 2.0])
+    q2, v2, a2 = np.array([-1.1, 0.4]), np.array([-2.0, 0.5]), np.array([0.5, -1.0])
+    c1, s1, c2, s2 = np.cos(0.3), np.sin(0.3), np.cos(-1.1), np.sin(-1.1)
+    k_rev = (0.25 + 1.0 * c1 * c2 + 2.0 * s1 * s2) * (2.0 + 0.5 * c1 * c2 + 3.0 * s1 * s2)
+    k_pri = (1.0 + 4.0 * 0.2 * 0.4) * (0.5 + 0.1 * 0.2 * 0.4)
+    k_dyn = 0.3 + 1.0 * 1.0 * 0.5 + 2.0 * 2.0 * -1.0 + 0.5 * 0.25 * 4.0 + 0.25 * (-0.5) * (-1.0) + 3.0 * 1.0 * 0.25
+    k_fric = 2.0 * 0.5 * -2.0 + 0.7 * 1.0 * -1.0
+    expected = k_rev * k_pri * k_dyn + k_fric
+    x1, x2 = layout.features(q1[None], v1[None], a1[None]), layout.features(q2[None], v2[None], a2[None])
+    with torch.no_grad():
+        value = float(kernel(x1, x2).to_dense()[0, 0])
+    assert value == pytest.approx(expected, rel=1e-13)
+
+
+def test_joint_kinds_and_layout(arm, panda):
+    assert joint_kinds(arm) == ("revolute", "revolute")
+    assert joint_kinds(panda) == ("revolute",) * 7
+    layout = GIPLayout(joint_kinds(panda))
+    assert layout.n_features == 7 + 7 + 7 + 28 + 14  # cos, sin, q̈, q̇_v, [q̇, sign q̇]
+    with pytest.raises(ConfigError, match="fixed-base robot with nq == nv; b1"):
+        GIPModel(RobotModel.from_name("b1"))
+
+
+# --------------------------------------------------------------------------------------------- posterior
+@pytest.fixture(scope="module")
+def fitted(arm):
+    train = _states(arm, 300, 0, noise=0.01)
+    return GIPModel(arm, GIPSettings()).fit(train), _states(arm, 400, 1)
+
+
+def test_gip_recovers_two_link_dynamics_and_its_decomposition(fitted):
+    model, test = fitted
+    pred = model.predict(test.q, test.v, test.a)
+    nmse = _nmse(pred, test.extras["tau_noiseless"])
+    assert nmse.max() < 1e-3, nmse  # measured 2e-7, 7e-6
+    d = model.decompose(test.q, test.v, test.a)
+    for term in ("inertial", "coriolis", "gravity"):
+        err = _nmse(getattr(d, term), test.extras[term])
+        assert err.max() < 1e-2, (term, err)  # measured at most 6e-4 (Coriolis of joint 2)
+    assert np.abs(d.friction).max() == 0.0  # no friction kernel
+    # exact in exact arithmetic (the mean is affine in q̈ and q̇_v); α ~ 1/σ² amplifies rounding: measured 2e-6
+    np.testing.assert_allclose(d.total, pred, rtol=0, atol=1e-4 * np.abs(pred).max())
+    H = model.mass_matrix(test.q[:20])
+    np.testing.assert_allclose(H, model.robot.mass_matrix(test.q[:20]), atol=2e-2 * np.abs(H).max())
+
+
+def test_posterior_mean_and_variance(fitted):
+    model, test = fitted
+    post = model.posterior(test.q[:50], test.v[:50], test.a[:50])
+    np.testing.assert_allclose(post.mean, model.predict(test.q[:50], test.v[:50], test.a[:50]), rtol=1e-8, atol=1e-9)
+    assert (post.variance > 0).all()
+    # far from the data (velocities 10× the training range) the posterior is less certain
+    far = model.posterior(test.q[:50], 10 * test.v[:50], test.a[:50])
+    assert (far.variance.mean(0) > 10 * post.variance.mean(0)).all()
+    one = model.posterior(test.q[0], test.v[0], test.a[0])
+    assert one.mean.shape == (2,)
+
+
+def test_marginal_likelihood_gradients_match_finite_differences(arm):
+    import gpytorch
+
+    data = _states(arm, 40, 3, noise=0.05, coulomb=0.3, viscous=0.2)
+    model = GIPModel(arm, GIPSettings(friction=True, iterations=0)).fit(data)
+    gp = model.gps_[1]
+    gp.train()
+    mll = gpytorch.mlls.ExactMarginalLogLikelihood(gp.likelihood, gp)
+    x, y = gp.train_inputs[0], gp.train_targets
+    params = list(gp.named_parameters())
+    assert len(params) == 6  # revolute weights / offsets, dynamic weights / offset, friction, noise
+
+    def loss():
+        return -mll(gp(x), y)
+
+    gp.zero_grad()
+    loss().backward()
+    checked = 0
+    for name, p in params:
+        grad = p.grad.detach().clone().reshape(-1)
+        for k in range(p.numel()):
+            h = 1e-6
+            with torch.no_grad():
+                flat = p.view(-1)
+                flat[k] += h
+                up = float(loss())
+                flat[k] -= 2 * h
+                down = float(loss())
+                flat[k] += h
+            fd = (up - down) / (2 * h)
+            assert grad[k].item() == pytest.approx(fd, rel=1e-5, abs=1e-8), (name, k)
+            checked += 1
+    assert checked == 2 * 2 * 2 + 2 * 2 + 5 + 1 + 2 + 1
+
+
+# -------------------------------------------------------------------------------------- friction, prior
+def test_friction_kernel_separates_friction(arm):
+    train = _states(arm, 300, 4, noise=0.01, coulomb=0.5, viscous=0.3)
+    test = _states(arm, 300, 5, coulomb=0.5, viscous=0.3)
+    model = GIPModel(arm, GIPSettings(friction=True)).fit(train)
+    assert _nmse(model.predict(test.q, test.v, test.a), test.extras["tau_noiseless"]).max() < 1e-3
+    d = model.decompose(test.q, test.v, test.a)
+    assert _nmse(d.friction, test.extras["friction"]).max() < 1e-2
+    assert _nmse(d.gravity, test.extras["gravity"]).max() < 1e-2
+    np.testing.assert_allclose(model.friction(test.v), d.friction, atol=1e-10)
+
+
+def test_residual_on_the_cad_prior(arm):
+    params = arm.inertial_parameters().copy()
+    params[-1] *= 1.3  # the true second link is 30 % heavier than CAD says (all its parameters)
+    true = arm.with_inertial_parameters(params, name=arm.name)
+    train, test = _states(arm, 40, 6, noise=0.01, true=true), _states(arm, 300, 7, true=true)
+    plain = GIPModel(arm, GIPSettings()).fit(train)
+    residual = GIPModel(arm, GIPSettings(prior=True)).fit(train)
+    y = test.extras["tau_noiseless"]
+    e_plain = _nmse(plain.predict(test.q, test.v, test.a), y)
+    e_res = _nmse(residual.predict(test.q, test.v, test.a), y)
+    # measured: residual [2.3e-6, 3.0e-5], plain [2.4e-6, 3.3e-5] (40 samples)
+    assert e_res.max() < 1e-3 and (e_res < e_plain).all(), (e_res, e_plain)
+    d = residual.decompose(test.q, test.v, test.a)
+    assert _nmse(d.gravity, test.extras["gravity"]).max() < 1e-2
+    pred = residual.predict(test.q, test.v, test.a)
+    np.testing.assert_allclose(d.total, pred, rtol=0, atol=1e-4 * np.abs(pred).max())
+
+
+# ------------------------------------------------------------------------------------------------ errors
+def test_errors(arm, tmp_path):
+    model = GIPModel(arm)
+    with pytest.raises(NotFittedError, match="GIPModel is not fitted"):
+        model.predict(np.zeros(2), np.zeros(2), np.zeros(2))
+    with pytest.raises(ConfigError, match="GIPSettings.optimizer must be one of lbfgs, adam"):
+        GIPSettings(optimizer="sgd")
+    with pytest.raises(ConfigError, match="does not take a training config"):
+        GIPModel(arm, training=object())
+    data = _states(arm, 30, 8)
+    v = data.v.copy()
+    v[3] = 1e170  # q̇_v overflows: the kernel matrix is not finite
+    bad = TrajectoryDataset(t=data.t, q=data.q, v=v, a=data.a, tau=data.tau, robot=arm.name)
+    with pytest.raises(DatasetError, match="GIP GP of joint 'j1': the kernel matrix .* not positive definite"):
+        GIPModel(arm, GIPSettings(iterations=2)).fit(bad)
