@@ -83,6 +83,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     true.add_argument("--armature", type=float, help="rotor armature of every joint, kg·m²")
     true.add_argument("--coulomb", type=float, help="Coulomb friction of every joint, N·m")
     true.add_argument("--viscous", type=float, help="viscous friction of every joint, N·m·s/rad")
+    true.add_argument("--effect", action="append", default=[], metavar="KEY=VALUE",
+                      help="a joint effect outside the rigid-body class (hybrid_felan.sim.joint_effects.JointEffects: "
+                           "spring, spring_rest, cable, ripple, stribeck, position_friction, delay, flexibility, "
+                           "motor_inertia, seed, ...; a number or a list per joint; repeatable), e.g. --effect spring=3")
 
 
 def _read_config(path: Path | None) -> dict:
@@ -142,6 +146,7 @@ def describe_true_robot(true: TrueRobot) -> dict:
         "armature": true.robot.armature.tolist(),
         "coulomb": np.asarray(true.coulomb).tolist(),
         "viscous": np.asarray(true.viscous).tolist(),
+        "effects": None if true.spec is None or true.spec.effects is None else true.spec.effects.to_dict(),
         "joint_names": list(true.robot.joint_names),
         "body_names": list(true.robot.body_names),
         "parameters": true.true_parameters().tolist(),
@@ -293,6 +298,8 @@ def run(args: argparse.Namespace) -> int:
             true_spec[key] = getattr(args, key)
     if args.perturb_only:
         true_spec["perturb_bodies"] = list(perturbed_bodies(cad, args.perturb_only))
+    if args.effect:
+        true_spec["effects"] = {**(true_spec.get("effects") or {}), **parse_assignments(args.effect, flag="--effect")}
     spec = true_robot_spec(cad, true_spec)
     true = spec.build(cad)
 
