@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import os
 from pathlib import Path
 
@@ -46,3 +47,18 @@ def shared_data() -> Path:
     if path is None:
         pytest.skip("../shared/data is absent (a fresh clone has no reference data sets)")
     return path
+
+
+def digest_files(paths) -> dict:
+    """sha256 of each existing file of ``paths`` (to check that a command left its inputs alone)."""
+    return {str(p): hashlib.sha256(Path(p).read_bytes()).hexdigest() for p in paths if Path(p).is_file()}
+
+
+def run_cli(args, capsys) -> tuple[int, str, str]:
+    """``hybrid-felan ARGS`` in-process: (exit code, stdout, stderr) of this call only."""
+    from hybrid_felan.tools.cli import main
+
+    capsys.readouterr()
+    rc = main([str(a) for a in args])
+    out = capsys.readouterr()
+    return rc, out.out, out.err

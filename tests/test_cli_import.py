@@ -5,7 +5,6 @@ calibration from the command line alone (the benchmark's figure)."""
 from __future__ import annotations
 
 import csv
-import hashlib
 import json
 from pathlib import Path
 
@@ -17,21 +16,10 @@ from hybrid_felan.data import TrajectoryDataset, load_panda_gaz2019
 from hybrid_felan.robots import RobotModel
 from hybrid_felan.tools.cli import main
 
-from conftest import shared_data_dir
+from conftest import digest_files as _digest, run_cli as _run, shared_data_dir
 
 SIM = ["simulate", "--robot", "panda", "--scenario", "excitation", "--trajectories", "1", "--perturb", "0",
        "--perturb-com", "0", "--set", "noise_std=0", "--no-progress"]
-
-
-def _digest(paths) -> dict:
-    return {str(p): hashlib.sha256(Path(p).read_bytes()).hexdigest() for p in paths if Path(p).is_file()}
-
-
-def _run(args, capsys) -> tuple[int, str, str]:
-    capsys.readouterr()
-    rc = main([str(a) for a in args])
-    out = capsys.readouterr()
-    return rc, out.out, out.err
 
 
 def _write_csv(path: Path, columns: dict, rows: np.ndarray, order: list[str]) -> None:

@@ -4,7 +4,6 @@ the worse-than-the-mean warning; a floating base scored on the rows its calibrat
 from __future__ import annotations
 
 import csv
-import hashlib
 import json
 import re
 from pathlib import Path
@@ -18,20 +17,11 @@ from hybrid_felan.robots import RobotModel
 from hybrid_felan.sim.true_robot import Payload, PerturbationBounds, make_true_robot
 from hybrid_felan.tools.cli import main
 
+from conftest import digest_files as _digest, run_cli as _run
+
 SIM = ["simulate", "--robot", "panda", "--scenario", "excitation", "--trajectories", "1", "--samples", "3000",
        "--dt", "0.01", "--perturb", "0", "--perturb-com", "0", "--no-progress"]
 PAYLOAD = ["--payload-mass", "1.5", "--payload-com", "0.01", "0.02", "0.05"]
-
-
-def _digest(paths) -> dict:
-    return {str(p): hashlib.sha256(Path(p).read_bytes()).hexdigest() for p in paths if Path(p).is_file()}
-
-
-def _run(args, capsys) -> tuple[int, str, str]:
-    capsys.readouterr()
-    rc = main([str(a) for a in args])
-    out = capsys.readouterr()
-    return rc, out.out, out.err
 
 
 def _nmse(tau, pred):
