@@ -39,6 +39,8 @@ class Case:
     data: object
     robot: str  # the robot whose view the checks use
     chains: set  # the keys of chain_inertia
+    linear_in_a: bool = True  # H(q) a is the inertial term (False for the black boxes: H e_k = m(q, e_k))
+    export_atol: float = 1e-12  # evaluator vs model, N·m
 
 
 def _friction(v):
@@ -91,8 +93,35 @@ def _hybrid(robots, rng):
     return Case("hybrid", make, data, "b1_z1", {"base", "FL", "FR", "RL", "RR", "arm"})
 
 
+def _gp(family):
+    def build(robots, rng):
+        from hybrid_felan.models.gp import GIPSettings, RBFGPSettings
+
+        panda = robots["panda"]
+        data = random_state_dataset(panda, 120, rng)
+        cls, settings = {"gip": (models.GIPModel, GIPSettings(friction=True, iterations=0)),
+                         "rbf_gp": (models.RBFGPModel, RBFGPSettings(iterations=0))}[family]
+        make = lambda settings_=None, warm_start=False: cls(panda, settings_ or settings,  # noqa: E731
+                                                            warm_start=warm_start)
+        # GIP: α ~ 1/σ² amplifies the rounding of a reordered sum (Panda, 500 samples: 3e-12 N·m on 60 N·m)
+        return Case(family, lambda settings=None, warm_start=False: make(settings, warm_start), data, "panda",
+                    set(), linear_in_a=family == "gip", export_atol=1e-10)
+    return build
+
+
+def _dnn(robots, rng):
+    panda = robots["panda"]
+    data = random_state_dataset(panda, 200, rng)
+    make = lambda settings=None, warm_start=False: models.DNN(  # noqa: E731
+        panda, settings or models.DNNSettings(width=32, seed=5), training=TRAINING, warm_start=warm_start)
+    return Case("dnn", make, data, "panda", set(), linear_in_a=False)
+
+
 FAMILIES = {
     "nominal": _nominal,
+    "gip": _gp("gip"),
+    "rbf_gp": _gp("rbf_gp"),
+    "dnn": _dnn,
     "delan": _delan,
     "felan": _felan,
     "modular_felan": _modular_felan,
@@ -166,7 +195,12 @@ def test_shapes_single_and_batched_and_terms_sum(case, fitted):
                                rtol=0, atol=1e-9)
     np.testing.assert_allclose(view.inverse_dynamics(q, v, a), pred, rtol=0, atol=0)
     H = view.mass_matrix(q)
-    np.testing.assert_allclose(np.einsum("nij,nj->ni", H, a), dec.inertial, rtol=1e-9, atol=1e-9)
+    if case.linear_in_a:
+        np.testing.assert_allclose(np.einsum("nij,nj->ni", H, a), dec.inertial, rtol=1e-9, atol=1e-9)
+    else:  # a black box: the columns of H are the inertial terms of unit accelerations
+        e1 = np.zeros_like(a)
+        e1[:, 1] = 1.0
+        np.testing.assert_allclose(H[:, :, 1], view.decompose(q, 0 * v, e1).inertial, rtol=1e-9, atol=1e-9)
 
 
 def test_chain_inertia_is_a_dict_of_chain_inertias(case, fitted):
@@ -227,10 +261,10 @@ def test_unknown_settings_key_lists_the_valid_ones(case):
 
 
 #: families whose models export a torch-free NumPy evaluator (``model.export()``)
-EXPORTED = ("delan", "felan", "modular_felan", "hybrid")
+EXPORTED = ("delan", "felan", "modular_felan", "hybrid", "gip")
 
 
-def test_export_equals_the_model(case, fitted):
+def test_export_equals_the_model(case, fitted, tmp_path):
     if case.family not in EXPORTED:
         with pytest.raises(NotImplementedError, match="has no NumPy evaluator"):
             fitted.export()
@@ -240,13 +274,16 @@ def test_export_equals_the_model(case, fitted):
     assert is_dynamics(ev)
     d = _robot_data(case)
     q, v, a = d.q[:6], d.v[:6], d.a[:6]
-    np.testing.assert_allclose(ev.inverse_dynamics(q, v, a), view.predict(q, v, a), rtol=0, atol=1e-12)
+    tol = case.export_atol
+    np.testing.assert_allclose(ev.inverse_dynamics(q, v, a), view.predict(q, v, a), rtol=0, atol=tol)
     np.testing.assert_allclose(ev.inverse_dynamics(q[0], v[0], a[0]), view.predict(q[0], v[0], a[0]),
-                               rtol=0, atol=1e-12)
-    np.testing.assert_allclose(ev.mass_matrix(q), view.mass_matrix(q), rtol=0, atol=1e-12)
+                               rtol=0, atol=tol)
+    np.testing.assert_allclose(ev.mass_matrix(q), view.mass_matrix(q), rtol=0, atol=tol)
     for term in ("inertial", "coriolis", "gravity", "friction"):
         np.testing.assert_allclose(getattr(ev.decompose(q, v, a), term), getattr(view.decompose(q, v, a), term),
-                                   rtol=0, atol=1e-12, err_msg=term)
+                                   rtol=0, atol=tol, err_msg=term)
+    back = type(ev).load(ev.save(tmp_path / "evaluator.npz"))
+    np.testing.assert_array_equal(back.inverse_dynamics(q, v, a), ev.inverse_dynamics(q, v, a))
     ours, theirs = view.chain_inertia(q[0]), ev.chain_inertia(q[0])
     assert set(theirs) == set(ours)
     for k in ours:

@@ -10,7 +10,8 @@ import torch
 
 from hybrid_felan.data.dataset import TrajectoryDataset
 from hybrid_felan.errors import ConfigError, DatasetError, NotFittedError
-from hybrid_felan.models.gp import GIPKernel, GIPLayout, GIPModel, GIPSettings, joint_kinds
+from hybrid_felan.models.export import GIPEvaluator, load_evaluator
+from hybrid_felan.models.gp import GIPKernel, GIPLayout, GIPModel, GIPSettings, RBFGPModel, RBFGPSettings, joint_kinds
 from hybrid_felan.robots import RobotModel
 
 ARM_URDF = """<robot name="arm2">
@@ -105,7 +106,7 @@ def test_kernel_matrix_equals_numpy_and_is_symmetric_psd():
     _random_hyperparameters(kernel, 0)
     q, v, a = _random_states(60, 3, 1)
     qs, vs, as_ = _random_states(7, 3, 2)
-    x, xs = layout.features(q, v, a), layout.features(qs, vs, as_)
+    x, xs = (torch.as_tensor(layout.features(*s)) for s in ((q, v, a), (qs, vs, as_)))
     with torch.no_grad():
         K = kernel(x).to_dense().numpy()
         Ks = kernel(xs, x).to_dense().numpy()
@@ -138,7 +139,7 @@ def test_kernel_reproduces_a_hand_computed_value():
     k_dyn = 0.3 + 1.0 * 1.0 * 0.5 + 2.0 * 2.0 * -1.0 + 0.5 * 0.25 * 4.0 + 0.25 * (-0.5) * (-1.0) + 3.0 * 1.0 * 0.25
     k_fric = 2.0 * 0.5 * -2.0 + 0.7 * 1.0 * -1.0
     expected = k_rev * k_pri * k_dyn + k_fric
-    x1, x2 = layout.features(q1[None], v1[None], a1[None]), layout.features(q2[None], v2[None], a2[None])
+    x1, x2 = (torch.as_tensor(layout.features(q[None], v[None], a[None])) for q, v, a in ((q1, v1, a1), (q2, v2, a2)))
     with torch.no_grad():
         value = float(kernel(x1, x2).to_dense()[0, 0])
     assert value == pytest.approx(expected, rel=1e-13)
@@ -179,7 +180,8 @@ def test_gip_recovers_two_link_dynamics_and_its_decomposition(fitted):
 def test_posterior_mean_and_variance(fitted):
     model, test = fitted
     post = model.posterior(test.q[:50], test.v[:50], test.a[:50])
-    np.testing.assert_allclose(post.mean, model.predict(test.q[:50], test.v[:50], test.a[:50]), rtol=1e-8, atol=1e-9)
+    # predict sums the decomposed terms, gpytorch sums k(x*, X) α: α ~ 1/σ² amplifies rounding, measured 6e-6
+    np.testing.assert_allclose(post.mean, model.predict(test.q[:50], test.v[:50], test.a[:50]), rtol=3e-5, atol=1e-6)
     assert (post.variance > 0).all()
     # far from the data (velocities 10× the training range) the posterior is less certain
     far = model.posterior(test.q[:50], 10 * test.v[:50], test.a[:50])
@@ -268,3 +270,45 @@ def test_errors(arm, tmp_path):
     bad = TrajectoryDataset(t=data.t, q=data.q, v=v, a=data.a, tau=data.tau, robot=arm.name)
     with pytest.raises(DatasetError, match="GIP GP of joint 'j1': the kernel matrix .* not positive definite"):
         GIPModel(arm, GIPSettings(iterations=2)).fit(bad)
+
+
+# ------------------------------------------------------------------------------------- NumPy evaluator
+def test_export_equals_the_model_and_round_trips(arm, tmp_path):
+    """Friction and the CAD prior on; the evaluator against the torch model and against gpytorch's own mean."""
+    import sys
+
+    train = _states(arm, 150, 9, noise=0.01, coulomb=0.4, viscous=0.2)
+    test = _states(arm, 100, 10, coulomb=0.4, viscous=0.2)
+    model = GIPModel(arm, GIPSettings(friction=True, prior=True, iterations=15)).fit(train)
+    ev = model.export()
+    assert isinstance(ev, GIPEvaluator)
+    pred = model.predict(test.q, test.v, test.a)
+    scale = np.abs(pred).max()
+    out = ev.inverse_dynamics(test.q, test.v, test.a)
+    assert np.abs(out - pred).max() < 1e-10 * scale, np.abs(out - pred).max() / scale
+    post = model.posterior(test.q, test.v, test.a).mean  # gpytorch's k(x*, X) α: an independent summation
+    assert np.abs(out - post).max() < 1e-5 * scale, np.abs(out - post).max() / scale
+    np.testing.assert_allclose(ev.inverse_dynamics(test.q[0], test.v[0], test.a[0]), out[0], rtol=0, atol=1e-12 * scale)
+    d, e = model.decompose(test.q, test.v, test.a), ev.decompose(test.q, test.v, test.a)
+    for term in ("inertial", "coriolis", "gravity", "friction"):
+        np.testing.assert_allclose(getattr(e, term), getattr(d, term), rtol=0, atol=1e-10 * scale, err_msg=term)
+    np.testing.assert_allclose(ev.mass_matrix(test.q[:5]), model.mass_matrix(test.q[:5]), rtol=0, atol=1e-10 * scale)
+    back = load_evaluator(ev.save(tmp_path / "gip.npz"))
+    np.testing.assert_array_equal(back.inverse_dynamics(test.q, test.v, test.a), out)
+    assert back.prior is not None and back.has_friction
+
+
+def test_rbf_gp_fits_and_decomposes_by_zeroed_inputs(arm):
+    train, test = _states(arm, 300, 11, noise=0.01), _states(arm, 200, 12)
+    model = RBFGPModel(arm, RBFGPSettings(iterations=30)).fit(train)
+    y = test.extras["tau_noiseless"]
+    e_rbf = _nmse(model.predict(test.q, test.v, test.a), y)
+    e_gip = _nmse(GIPModel(arm, GIPSettings(iterations=30)).fit(train).predict(test.q, test.v, test.a), y)
+    assert e_rbf.max() < 0.2 and (e_gip < e_rbf).all(), (e_rbf, e_gip)  # the seed's ranking
+    d = model.decompose(test.q, test.v, test.a)
+    zero = np.zeros_like(test.v)
+    np.testing.assert_allclose(d.gravity, model.predict(test.q, zero, zero), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(d.inertial + d.gravity, model.predict(test.q, zero, test.a), rtol=0, atol=1e-6)
+    assert np.abs(d.friction).max() == 0.0
+    with pytest.raises(NotImplementedError, match="RBFGPModel has no NumPy evaluator"):
+        model.export()

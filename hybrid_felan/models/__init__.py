@@ -20,13 +20,15 @@ __all__ = [
     "InverseDynamicsModel", "RobotView", "TorqueDecomposition", "as_batch", "NominalModel", "NominalSettings",
     "MODELS", "model_family", "save", "load", "RobotSource", "robot_source", "build_robot",
     "DeLaN", "DeLaNSettings", "FeLaN", "FeLaNSettings", "ModularFeLaN", "ModularFeLaNSettings", "HybridModel",
-    "HybridSettings", "GIPModel", "GIPSettings",
+    "HybridSettings", "GIPModel", "GIPSettings", "RBFGPModel", "RBFGPSettings", "DNN", "DNNSettings",
+    "GIPEvaluator",
     "HybridEvaluator", "DeLaNEvaluator", "FeLaNEvaluator", "load_evaluator",
 ]
 
 _LAZY = {"DeLaN": ".delan", "DeLaNSettings": ".delan", "FeLaN": ".felan", "FeLaNSettings": ".felan",
          "ModularFeLaN": ".felan", "ModularFeLaNSettings": ".felan", "HybridModel": ".hybrid",
          "HybridSettings": ".hybrid", "GIPModel": ".gp", "GIPSettings": ".gp",
+         "RBFGPModel": ".gp", "RBFGPSettings": ".gp", "DNN": ".dnn", "DNNSettings": ".dnn", "GIPEvaluator": ".export",
          "HybridEvaluator": ".export", "DeLaNEvaluator": ".export", "FeLaNEvaluator": ".export",
          "load_evaluator": ".export"}
 

@@ -13,7 +13,12 @@ The friction extension (sec. 6.2) adds, to the GP of joint ``i``, the linear ker
 
 The torque decomposition is the seed's sec. 5 on the rigid part of the posterior mean (the friction kernel's
 part ``k_F(x*, X) α`` removed first): ``g = f(q, 0, 0)``, ``m = f(q, 0, q̈) − g``, ``c = f(q, q̇, 0) − g``.
-With ``prior=True`` the GPs learn ``τ − rnea_CAD(q, q̇, q̈)`` and the CAD terms are added back.
+Because the GIP mean is affine in ``[q̈, q̇_v]``, all three come from one position-kernel evaluation (the
+decomposed form of ``hybrid_felan.models.export.gp``) and ``predict`` is their sum. With ``prior=True`` the GPs
+learn ``τ − rnea_CAD(q, q̇, q̈)`` and the CAD terms are added back.
+
+The seed's RBF-GP baseline (:class:`RBFGPModel`, ARD squared-exponential kernel on ``[q, q̇, q̈]``) shares the
+fitting machinery (:class:`ExactGPModel`); its decomposition is the zeroed-input one of a black box.
 
 The kernel matrix is formed densely (not as gpytorch's lazy products, whose ``MulLinearOperator`` takes
 Lanczos root decompositions of its factors) and every solve is a Cholesky factorisation.
@@ -34,11 +39,12 @@ from ..config import Config, is_integer, is_number
 from ..data.target import generalized_force_target
 from ..errors import ConfigError, DatasetError
 from .base import InverseDynamicsModel, TorqueDecomposition
+from .export.gp import GIPEvaluator, GIPLayout, cad_prior, zeroed_input_decomposition, zeroed_input_mass_matrix
 
-__all__ = ["GIPSettings", "GIPModel", "GIPLayout", "GPPosterior", "MPKernel", "GIPKernel", "JointGP", "joint_kinds",
-           "OPTIMIZERS"]
+__all__ = ["GPSettings", "GIPSettings", "RBFGPSettings", "ExactGPModel", "GIPModel", "RBFGPModel", "GIPLayout",
+           "GPPosterior", "MPKernel", "GIPKernel", "JointGP", "joint_kinds", "OPTIMIZERS"]
 
-#: hyperparameter optimisers of :class:`GIPSettings`
+#: hyperparameter optimisers of :class:`GPSettings`
 OPTIMIZERS = ("lbfgs", "adam")
 
 _DTYPE = torch.float64
@@ -79,87 +85,6 @@ def joint_kinds(robot) -> tuple[str, ...]:
             raise ConfigError(f"joint {name!r} of {robot.name} is a {kind}: the GIP kernel takes revolute "
                               "(one coordinate) and prismatic joints only")
     return tuple(kinds)
-
-
-def _cad_prior(robot):
-    """The robot's own rigid-body model without friction, as a fitted :class:`NominalModel` (its ``fit`` only
-    checks the robot: one sample at rest suffices)."""
-    from ..data.dataset import TrajectoryDataset
-    from .nominal import NominalModel
-
-    zero = np.zeros((1, robot.nv))
-    rest = TrajectoryDataset(t=np.zeros(1), q=robot.neutral()[None], v=zero, a=zero, tau=zero, robot=robot.name)
-    return NominalModel(robot).fit(rest)
-
-
-@dataclass(frozen=True)
-class GIPLayout:
-    """Columns of the GP input ``x̄ = [cos q_r, sin q_r, q_p, q̈, q̇_v, q̇, sign q̇]`` of one robot.
-
-    Attributes
-    ----------
-    kinds : tuple of str
-        ``"revolute"`` / ``"prismatic"`` per joint (:func:`joint_kinds`).
-    """
-
-    kinds: tuple[str, ...]
-
-    def __post_init__(self):
-        if not self.kinds or any(k not in ("revolute", "prismatic") for k in self.kinds):
-            raise ConfigError(f"GIPLayout.kinds must be a non-empty list of 'revolute' / 'prismatic', got {self.kinds!r}")
-
-    @property
-    def n_dof(self) -> int:
-        return len(self.kinds)
-
-    @property
-    def revolute(self) -> np.ndarray:
-        """(N_r,) int: the revolute joints."""
-        return np.array([i for i, k in enumerate(self.kinds) if k == "revolute"], dtype=int)
-
-    @property
-    def prismatic(self) -> np.ndarray:
-        """(N_p,) int: the prismatic joints."""
-        return np.array([i for i, k in enumerate(self.kinds) if k == "prismatic"], dtype=int)
-
-    @property
-    def pairs(self) -> tuple[np.ndarray, np.ndarray]:
-        """``(i, j)`` with ``i <= j``, row-major: the factors of ``q̇_v``, n(n+1)/2 each."""
-        return np.triu_indices(self.n_dof)
-
-    @property
-    def n_features(self) -> int:
-        n = self.n_dof
-        return 2 * len(self.revolute) + len(self.prismatic) + n + n * (n + 1) // 2 + 2 * n
-
-    def position_columns(self, joint: int) -> list[int]:
-        """Columns of joint ``joint``'s position kernel: ``[cos, sin]`` (revolute) or ``[q]`` (prismatic)."""
-        n_r = len(self.revolute)
-        if self.kinds[joint] == "revolute":
-            b = int(np.flatnonzero(self.revolute == joint)[0])
-            return [b, n_r + b]
-        return [2 * n_r + int(np.flatnonzero(self.prismatic == joint)[0])]
-
-    @property
-    def dynamic_columns(self) -> slice:
-        """Columns of ``[q̈, q̇_v]`` (the order-1 kernel)."""
-        start = 2 * len(self.revolute) + len(self.prismatic)
-        n = self.n_dof
-        return slice(start, start + n + n * (n + 1) // 2)
-
-    def friction_columns(self, joint: int) -> list[int]:
-        """Columns ``[q̇_joint, sign q̇_joint]`` of the friction kernel of joint ``joint``'s GP."""
-        v0 = self.dynamic_columns.stop
-        return [v0 + joint, v0 + self.n_dof + joint]
-
-    def features(self, q: np.ndarray, v: np.ndarray, a: np.ndarray) -> torch.Tensor:
-        """The GP inputs ``x̄`` (N, n_features), float64, of positions ``q`` (rad or m), velocities ``v`` and
-        accelerations ``a`` (N, n_dof) each."""
-        q, v, a = (torch.as_tensor(np.asarray(x, dtype=float), dtype=_DTYPE) for x in (q, v, a))
-        r, p = torch.as_tensor(self.revolute), torch.as_tensor(self.prismatic)
-        i, j = (torch.as_tensor(x) for x in self.pairs)
-        return torch.cat([torch.cos(q[:, r]), torch.sin(q[:, r]), q[:, p], a, v[:, i] * v[:, j], v,
-                          torch.sign(v)], dim=-1)
 
 
 class MPKernel(gpytorch.kernels.Kernel):
@@ -321,7 +246,7 @@ class GIPKernel(gpytorch.kernels.Kernel):
 
 
 class JointGP(gpytorch.models.ExactGP):
-    """The exact GP of one joint torque: zero mean, a :class:`GIPKernel`, a Gaussian likelihood.
+    """The exact GP of one joint torque: zero mean, a kernel, a Gaussian likelihood.
 
     Parameters
     ----------
@@ -329,7 +254,8 @@ class JointGP(gpytorch.models.ExactGP):
         Training inputs (:meth:`GIPLayout.features`).
     y : (N,) tensor
         Training torques of the joint, scaled (dimensionless).
-    kernel : GIPKernel
+    kernel : gpytorch.kernels.Kernel
+        A :class:`GIPKernel` (or the RBF baseline's kernel).
     noise_floor : float
         Lower bound of the noise variance (of the scaled torques).
     """
@@ -369,14 +295,13 @@ class GPPosterior:
         return np.sqrt(self.variance)
 
 
+
 @dataclass(frozen=True)
-class GIPSettings(Config):
-    """Settings of :class:`GIPModel`.
+class GPSettings(Config):
+    """Settings shared by the exact-GP families (:class:`GIPModel`, :class:`RBFGPModel`).
 
     Attributes
     ----------
-    friction : bool
-        Add the friction kernel of sec. 6.2 to each joint's GP.
     prior : bool
         Learn the residual ``τ − rnea(q, q̇, q̈)`` of the robot's own (CAD) model; the CAD terms are added back.
     optimizer : {"lbfgs", "adam"}
@@ -393,7 +318,6 @@ class GIPSettings(Config):
         fraction of the scaled torques' variance.
     """
 
-    friction: bool = False
     prior: bool = False
     optimizer: str = "lbfgs"
     iterations: int = 50
@@ -402,7 +326,6 @@ class GIPSettings(Config):
     jitter: float = 1e-8
 
     def __post_init__(self):
-        self.require(isinstance(self.friction, bool), "friction", "true or false")
         self.require(isinstance(self.prior, bool), "prior", "true or false")
         self.require(self.optimizer in OPTIMIZERS, "optimizer", f"one of {', '.join(OPTIMIZERS)}")
         self.require(is_integer(self.iterations) and self.iterations >= 0, "iterations", "an integer >= 0")
@@ -411,66 +334,109 @@ class GIPSettings(Config):
             self.require(is_number(value) and np.isfinite(value) and value > 0, name, "a finite number > 0")
 
 
-class GIPModel(InverseDynamicsModel):
-    """GP inverse dynamics of a fixed-base robot with the GIP kernel, one exact GP per joint (the contract of ``base``).
+@dataclass(frozen=True)
+class GIPSettings(GPSettings):
+    """Settings of :class:`GIPModel`: those of :class:`GPSettings` and
+
+    Attributes
+    ----------
+    friction : bool
+        Add the friction kernel of sec. 6.2 to each joint's GP.
+    """
+
+    friction: bool = False
+
+    def __post_init__(self):
+        super().__post_init__()
+        self.require(isinstance(self.friction, bool), "friction", "true or false")
+
+
+@dataclass(frozen=True)
+class RBFGPSettings(GPSettings):
+    """Settings of :class:`RBFGPModel` (those of :class:`GPSettings`; a black box has no friction kernel)."""
+
+
+class ExactGPModel(InverseDynamicsModel):
+    """Base of the exact-GP families: one gpytorch ``ExactGP`` per joint torque of a fixed-base robot.
 
     ``fit`` maximises each joint's exact marginal likelihood over its kernel hyperparameters and noise
     (gpytorch ``ExactMarginalLogLikelihood``, float64, Cholesky only), then keeps ``α = (K + σ²I)⁻¹ y``.
-    Predictions are the posterior mean ``k(x*, X) α``; :meth:`posterior` adds the variance.
-
-    Parameters
-    ----------
-    robot : RobotModel
-        A fixed-base robot of revolute and prismatic joints (its CAD terms are the prior with ``prior=True``).
-    settings : GIPSettings, optional
-    training : None
-        The GP does not take a TrainingConfig.
+    Predictions are the posterior mean ``k(x*, X) α``; :meth:`posterior` adds the variance. A family fills
+    ``_features`` (the GP inputs), ``_new_kernel``, ``_initialize`` and ``_gp_decompose`` / ``_gp_mass_matrix``
+    / ``_gp_friction`` (the GPs' part, N·m; the CAD prior's terms are added here).
 
     Learned state: ``gps_`` (one :class:`JointGP` per joint), ``alpha_`` (n, N), ``x_train_`` (N, n_features),
     ``y_scale_`` (n,) N·m (the root mean square of each joint's target), ``mll_`` (n,) the final marginal
     log-likelihood per sample of each joint (of the scaled torques).
     """
 
-    family = "gip"
-    Settings = GIPSettings
     trains = False
     weights_file = "weights.pt"
 
-    def __init__(self, robot, settings: GIPSettings | None = None, *, training=None, warm_start: bool = False):
+    def __init__(self, robot, settings=None, *, training=None, warm_start: bool = False):
         super().__init__(robot, settings, training=training, warm_start=warm_start)
         if training is not None:
-            raise ConfigError("the GIP model does not take a training config: pass training=None and set "
-                              "GIPSettings.iterations / optimizer")
+            raise ConfigError(f"the {type(self).__name__} does not take a training config: pass training=None "
+                              f"and set {self.Settings.__name__}.iterations / optimizer")
         if robot is None:
-            raise ConfigError("the GIP model needs a robot (its joint kinds shape the kernel)")
-        self.layout = GIPLayout(joint_kinds(robot))
+            raise ConfigError(f"the {type(self).__name__} needs a robot")
+        self.kinds = joint_kinds(robot)
+
+    @property
+    def n_dof(self) -> int:
+        return len(self.kinds)
+
+    # ------------------------------------------------------------------------------------------ hooks
+    def _features(self, q, v, a) -> torch.Tensor:
+        """GP inputs (N, n_features), float64."""
+        raise NotImplementedError
+
+    @property
+    def n_features(self) -> int:
+        raise NotImplementedError
+
+    def _new_kernel(self, joint: int) -> gpytorch.kernels.Kernel:
+        raise NotImplementedError
+
+    def _initialize(self, kernel, x: torch.Tensor) -> None:
+        """Data-scaled starting hyperparameters of a new kernel."""
+        raise NotImplementedError
+
+    def _gp_decompose(self, q, v, a) -> TorqueDecomposition:
+        raise NotImplementedError
+
+    def _gp_mass_matrix(self, q) -> np.ndarray:
+        raise NotImplementedError
+
+    def _gp_friction(self, v) -> np.ndarray:
+        return np.zeros_like(v)
 
     # ------------------------------------------------------------------------------------------- fit
     def _target(self, data) -> np.ndarray:
         """(N, n) what the GPs learn: the generalised force, less the CAD ``rnea`` with ``prior``."""
         if not hasattr(data, "q"):
-            raise DatasetError("the GIP model fits one robot's TrajectoryDataset")
+            raise DatasetError(f"the {type(self).__name__} fits one robot's TrajectoryDataset")
         y = generalized_force_target(data, self.robot).values
         if self.settings.prior:
-            self.prior_ = _cad_prior(self.robot)
+            self.prior_ = cad_prior(self.robot)
             y = y - self.prior_.predict(data.q, data.v, data.a)
         return y
 
     def _fit(self, data, val_data) -> None:
         y = self._target(data)
-        x = self.layout.features(data.q, data.v, data.a)
+        x = self._features(data.q, data.v, data.a)
         scale = np.sqrt(np.mean(y ** 2, axis=0))
         scale = np.where(scale > 0, scale, 1.0)
         previous = None if self._starts_from_scratch() else self.gps_
         gps, alphas, mll = [], [], []
-        for j in range(self.layout.n_dof):
+        for j in range(self.n_dof):
             yj = torch.as_tensor(y[:, j] / scale[j], dtype=_DTYPE)
             gp = self._new_gp(x, yj, j)
             if previous is not None:
                 gp.load_state_dict(previous[j].state_dict(), strict=False)
                 gp.set_train_data(x, yj, strict=False)
             else:
-                gp.covar_module.initialize_from(x)
+                self._initialize(gp.covar_module, x)
                 gp.likelihood.noise = max(1e-4, 10 * self.settings.noise_floor)
             mll.append(self._optimise(gp, j))
             alphas.append(self._alpha(gp, j))
@@ -479,12 +445,11 @@ class GIPModel(InverseDynamicsModel):
         self.y_scale_, self.mll_ = scale, np.array(mll)
 
     def _new_gp(self, x, y, joint: int) -> JointGP:
-        kernel = GIPKernel(self.layout, joint, friction=self.settings.friction)
-        return JointGP(x, y, kernel, self.settings.noise_floor).to(_DTYPE)
+        return JointGP(x, y, self._new_kernel(joint), self.settings.noise_floor).to(_DTYPE)
 
     def _not_pd(self, gp: JointGP, joint: int, err: Exception) -> DatasetError:
         name, n = self.robot.joint_names[joint], gp.train_inputs[0].shape[0]
-        return DatasetError(f"GIP GP of joint {name!r}: the kernel matrix K + σ²I of {n} samples "
+        return DatasetError(f"{self.family.upper()} GP of joint {name!r}: the kernel matrix K + σ²I of {n} samples "
                             f"is not positive definite even with jitter (from {self.settings.jitter:g}, 3 tries); "
                             "duplicate samples, a degenerate joint or too small a noise_floor / jitter "
                             f"({err})")
@@ -539,42 +504,8 @@ class GIPModel(InverseDynamicsModel):
             raise self._not_pd(gp, joint, err) from err
 
     # ------------------------------------------------------------------------------------- evaluation
-    def _parts(self, x: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
-        """Rigid and friction parts of the posterior mean at inputs ``x`` (M, n_features): (M, n) each, N·m."""
-        rigid, friction = [], []
-        with torch.no_grad():
-            for j, gp in enumerate(self.gps_):
-                k = gp.covar_module
-                rigid.append(k.rigid_part(x, self.x_train_) @ self.alpha_[j])
-                friction.append(k.friction_part(x, self.x_train_) @ self.alpha_[j])
-        scale = self.y_scale_[None, :]
-        return torch.stack(rigid, -1).numpy() * scale, torch.stack(friction, -1).numpy() * scale
-
-    def _gp_decompose(self, q, v, a) -> TorqueDecomposition:
-        """Seed's sec. 5 on the rigid part of the GPs' mean (the friction part removed first)."""
-        n, zero = q.shape[0], np.zeros_like(v)
-        x = self.layout.features(np.concatenate([q, q, q]), np.concatenate([zero, zero, v]),
-                                 np.concatenate([zero, a, zero]))
-        rigid, _ = self._parts(x)
-        g, ga, gv = rigid[:n], rigid[n:2 * n], rigid[2 * n:]
-        _, friction = self._parts(self.layout.features(q, v, zero))
-        return TorqueDecomposition(ga - g, gv - g, g, friction)
-
-    def predict(self, q: np.ndarray, v: np.ndarray, a: np.ndarray) -> np.ndarray:
-        """Posterior mean of the joint torques ((N, n) or (n,), N·m): one kernel evaluation, the same as
-        ``decompose(q, v, a).total`` (the GIP mean is affine in ``q̈`` and ``q̇_v``)."""
-        from ..data.batch import as_batch
-
-        self._check_fitted()
-        n = self.layout.n_dof
-        qb, vb, ab = as_batch(q, n, "q"), as_batch(v, n, "v"), as_batch(a, n, "a")
-        if not (qb.shape[0] == vb.shape[0] == ab.shape[0]):
-            raise DatasetError(f"q, v, a have different numbers of samples: {qb.shape[0]}, {vb.shape[0]}, {ab.shape[0]}")
-        rigid, friction = self._parts(self.layout.features(qb, vb, ab))
-        out = rigid + friction
-        if self.settings.prior:
-            out = out + self.prior_.predict(qb, vb, ab)
-        return out[0] if np.ndim(q) == 1 else out
+    def _sizes(self) -> tuple[int, int]:
+        return self.n_dof, self.n_dof
 
     def _decompose(self, q, v, a, robot=None) -> TorqueDecomposition:
         d = self._gp_decompose(q, v, a)
@@ -585,20 +516,32 @@ class GIPModel(InverseDynamicsModel):
                                    d.friction + p.friction)
 
     def _mass_matrix(self, q, robot=None) -> np.ndarray:
-        """``H(q)`` column by column, ``H e_j = m(q, e_j)`` (not symmetrised: the GIP kernel does not impose it)."""
-        n, N = self.layout.n_dof, q.shape[0]
-        eye = np.tile(np.eye(n), (N, 1))
-        d = self._gp_decompose(np.repeat(q, n, axis=0), np.zeros_like(eye), eye)
-        H = d.inertial.reshape(N, n, n).transpose(0, 2, 1)
+        H = self._gp_mass_matrix(q)
         return H + self.prior_.mass_matrix(q) if self.settings.prior else H
 
     def _friction(self, v, robot=None) -> np.ndarray:
-        q = np.zeros_like(v)
-        return self._parts(self.layout.features(q, v, np.zeros_like(v)))[1]
+        return self._gp_friction(v)
 
     def _chain_inertia(self, q, robot=None) -> dict:
-        """Empty: the GIP GP learns torques, no body or chain inertia to report."""
+        """Empty: the GPs learn torques, no body or chain inertia to report."""
         return {}
+
+    def _batch(self, q, v, a):
+        from ..data.batch import as_batch
+
+        self._check_fitted()
+        n = self.n_dof
+        qb, vb, ab = as_batch(q, n, "q"), as_batch(v, n, "v"), as_batch(a, n, "a")
+        if not (qb.shape[0] == vb.shape[0] == ab.shape[0]):
+            raise DatasetError(f"q, v, a have different numbers of samples: {qb.shape[0]}, {vb.shape[0]}, {ab.shape[0]}")
+        return qb, vb, ab
+
+    def _mean(self, q, v, a) -> np.ndarray:
+        """Posterior mean of the GPs (M, n) N·m at states (M, n), ``k(x*, X) α`` per joint."""
+        x = self._features(q, v, a)
+        with torch.no_grad():
+            out = [gp.covar_module.forward(x, self.x_train_) @ self.alpha_[j] for j, gp in enumerate(self.gps_)]
+        return torch.stack(out, -1).numpy() * self.y_scale_[None, :]
 
     def posterior(self, q: np.ndarray, v: np.ndarray, a: np.ndarray) -> GPPosterior:
         """Posterior mean and variance of the joint torques (gpytorch's exact predictive distribution).
@@ -613,14 +556,8 @@ class GIPModel(InverseDynamicsModel):
         GPPosterior
             ``mean``, ``variance`` (N, n) (or (n,) for one sample); the variance excludes the noise.
         """
-        from ..data.batch import as_batch
-
-        self._check_fitted()
-        n = self.layout.n_dof
-        qb, vb, ab = as_batch(q, n, "q"), as_batch(v, n, "v"), as_batch(a, n, "a")
-        if not (qb.shape[0] == vb.shape[0] == ab.shape[0]):
-            raise DatasetError(f"q, v, a have different numbers of samples: {qb.shape[0]}, {vb.shape[0]}, {ab.shape[0]}")
-        x = self.layout.features(qb, vb, ab)
+        qb, vb, ab = self._batch(q, v, a)
+        x = self._features(qb, vb, ab)
         means, variances = [], []
         with torch.no_grad(), _exact(self.settings.jitter):
             for gp in self.gps_:
@@ -660,11 +597,11 @@ class GIPModel(InverseDynamicsModel):
 
         path = Path(folder) / self.weights_file
         state = load_weights(path)
-        n = self.layout.n_dof
+        n = self.n_dof
         try:
             x = state["x_train"].to(_DTYPE)
-            if x.ndim != 2 or x.shape[1] != self.layout.n_features:
-                raise ValueError(f"x_train has shape {tuple(x.shape)}, expected (N, {self.layout.n_features})")
+            if x.ndim != 2 or x.shape[1] != self.n_features:
+                raise ValueError(f"x_train has shape {tuple(x.shape)}, expected (N, {self.n_features})")
             scale = np.asarray(meta["state"]["y_scale"], dtype=float).reshape(n)
             self.mll_ = np.asarray(meta["state"]["mll"], dtype=float).reshape(n)
             gps = []
@@ -674,9 +611,157 @@ class GIPModel(InverseDynamicsModel):
                 gp.load_state_dict({k[len(prefix):]: t for k, t in state.items() if k.startswith(prefix)})
                 gps.append(gp)
         except (KeyError, ValueError, TypeError, RuntimeError) as err:
-            raise ConfigError(f"saved GIP model {path} does not fit the settings and robot of its model.json: "
-                              f"{err}") from err
+            raise ConfigError(f"saved {self.family} model {path} does not fit the settings and robot of its "
+                              f"model.json: {err}") from err
         self.gps_, self.x_train_, self.y_scale_ = gps, x, scale
         self.alpha_ = torch.stack([self._alpha(gp, j) for j, gp in enumerate(gps)])
         if self.settings.prior:
-            self.prior_ = _cad_prior(self.robot)
+            self.prior_ = cad_prior(self.robot)
+
+
+class GIPModel(ExactGPModel):
+    """GP inverse dynamics of a fixed-base robot with the GIP kernel, one exact GP per joint (the contract of ``base``).
+
+    The posterior mean is evaluated in the decomposed form of ``hybrid_felan.models.export.gp`` (one position
+    kernel evaluation gives gravity, inertial and Coriolis terms; ``H_jk = w_jk γ_jk``), so ``predict`` is
+    ``decompose(...).total`` exactly; :meth:`export` gives the same in NumPy.
+
+    Parameters
+    ----------
+    robot : RobotModel
+        A fixed-base robot of revolute and prismatic joints (its CAD terms are the prior with ``prior=True``).
+    settings : GIPSettings, optional
+    training : None
+        The GP does not take a TrainingConfig.
+    """
+
+    family = "gip"
+    Settings = GIPSettings
+
+    def __init__(self, robot, settings: GIPSettings | None = None, *, training=None, warm_start: bool = False):
+        if robot is None:
+            raise ConfigError("the GIP model needs a robot (its joint kinds shape the kernel)")
+        super().__init__(robot, settings, training=training, warm_start=warm_start)
+        self.layout = GIPLayout(self.kinds)
+
+    def _features(self, q, v, a) -> torch.Tensor:
+        return torch.as_tensor(self.layout.features(q, v, a), dtype=_DTYPE)
+
+    @property
+    def n_features(self) -> int:
+        return self.layout.n_features
+
+    def _new_kernel(self, joint: int) -> GIPKernel:
+        return GIPKernel(self.layout, joint, friction=self.settings.friction)
+
+    def _initialize(self, kernel, x) -> None:
+        kernel.initialize_from(x)
+
+    def _gamma(self, q) -> tuple[torch.Tensor, torch.Tensor]:
+        """``β (M, n)`` and ``γ (M, n, n_d)`` of ``hybrid_felan.models.export.gp`` at positions q (M, n), scaled."""
+        x = self._features(q, np.zeros_like(q), np.zeros_like(q))
+        X = self.x_train_
+        D = X[:, self.layout.dynamic_columns]
+        scale = torch.as_tensor(self.y_scale_, dtype=_DTYPE)
+        with torch.no_grad():
+            B = torch.stack([gp.covar_module.position_part(x, X) * (self.alpha_[j] * scale[j])
+                             for j, gp in enumerate(self.gps_)], 1)  # (M, n, N)
+            return B.sum(-1), B @ D
+
+    def _dynamic_hyper(self):
+        """``(o (n,), w (n, n_d))`` of the order-1 kernels on ``[q̈, q̇_v]``."""
+        with torch.no_grad():
+            o = torch.stack([gp.covar_module.dynamic.offset[0] for gp in self.gps_]).numpy()
+            w = torch.stack([gp.covar_module.dynamic.weights[0] for gp in self.gps_]).numpy()
+        return o, w
+
+    def _gp_decompose(self, q, v, a) -> TorqueDecomposition:
+        """Seed's sec. 5 on the rigid part of the GPs' mean (the friction part apart)."""
+        n = self.n_dof
+        beta, gamma = (t.numpy() for t in self._gamma(q))
+        o, w = self._dynamic_hyper()
+        i, j = self.layout.pairs
+        m = np.einsum("mk,jk,mjk->mj", a, w[:, :n], gamma[..., :n])
+        c = np.einsum("mk,jk,mjk->mj", v[:, i] * v[:, j], w[:, n:], gamma[..., n:])
+        return TorqueDecomposition(m, c, o * beta, self._gp_friction(v))
+
+    def _gp_mass_matrix(self, q) -> np.ndarray:
+        """``H_jk = w_jk γ_jk`` (not symmetrised: the GIP kernel does not impose it)."""
+        n = self.n_dof
+        _, w = self._dynamic_hyper()
+        return w[:, :n] * self._gamma(q)[1].numpy()[..., :n]
+
+    def _gp_friction(self, v) -> np.ndarray:
+        if not self.settings.friction:
+            return np.zeros_like(v)
+        x = self._features(np.zeros_like(v), v, np.zeros_like(v))
+        with torch.no_grad():
+            out = [gp.covar_module.friction_part(x, self.x_train_) @ self.alpha_[j] for j, gp in enumerate(self.gps_)]
+        return torch.stack(out, -1).numpy() * self.y_scale_[None, :]
+
+    def export(self, robot: str | None = None) -> GIPEvaluator:
+        """The torch-free :class:`~hybrid_felan.models.export.GIPEvaluator` of the fitted GPs."""
+        self._check_fitted()
+        if robot is not None and robot != self.robot.name:
+            raise ConfigError(f"this GIPModel is of robot {self.robot.name!r}, not {robot!r}")
+        n, lay = self.n_dof, self.layout
+        n_r, n_p = len(lay.revolute), len(lay.prismatic)
+
+        def stack(get, shape):
+            with torch.no_grad():
+                return np.stack([get(gp.covar_module).detach().numpy() if get(gp.covar_module) is not None
+                                 else np.zeros(shape) for gp in self.gps_]).reshape((n, *shape))
+
+        group = {}
+        for key, size, m in (("revolute", n_r, 2), ("prismatic", n_p, 1)):
+            group[f"{key}_weights"] = stack(lambda k: None if getattr(k, key) is None else getattr(k, key).weights,
+                                            (size, 2, m))
+            group[f"{key}_offset"] = stack(lambda k: None if getattr(k, key) is None else getattr(k, key).offset,
+                                           (size, 2))
+        o, w = self._dynamic_hyper()
+        friction = stack(lambda k: k.friction.weights, (2,)) if self.settings.friction else None
+        alpha = self.alpha_.numpy() * self.y_scale_[:, None]
+        return GIPEvaluator(lay.kinds, self.x_train_.numpy(), alpha, **group, dynamic_weights=w, dynamic_offset=o,
+                            friction_weights=friction, prior=self.robot if self.settings.prior else None)
+
+
+class RBFGPModel(ExactGPModel):
+    """The seed's RBF-GP baseline: one exact GP per joint on ``x = [q, q̇, q̈]`` with an ARD squared-exponential
+    kernel ``k(x, x') = s² exp(−½ Σ_k (x_k − x'_k)² / ℓ_k²)`` (gpytorch ``ScaleKernel(RBFKernel(ard_num_dims=3n))``).
+
+    Same fitting machinery as :class:`GIPModel` (exact marginal likelihood, Cholesky); the torque decomposition
+    is the zeroed-input one of a black box (``hybrid_felan.models.export.gp.zeroed_input_decomposition``),
+    friction zero (with ``prior=True`` the CAD terms are added to each).
+
+    Parameters
+    ----------
+    robot : RobotModel
+        A fixed-base robot (its CAD terms are the prior with ``prior=True``).
+    settings : RBFGPSettings, optional
+    training : None
+    """
+
+    family = "rbf_gp"
+    Settings = RBFGPSettings
+
+    def _features(self, q, v, a) -> torch.Tensor:
+        return torch.as_tensor(np.concatenate([q, v, a], axis=-1), dtype=_DTYPE)
+
+    @property
+    def n_features(self) -> int:
+        return 3 * self.n_dof
+
+    def _new_kernel(self, joint: int):
+        return gpytorch.kernels.ScaleKernel(gpytorch.kernels.RBFKernel(ard_num_dims=self.n_features))
+
+    def _initialize(self, kernel, x) -> None:
+        """Length scales the inputs' standard deviations (1 where an input does not vary), output scale 1."""
+        std = x.std(0) if x.shape[0] > 1 else torch.ones(x.shape[1], dtype=x.dtype)
+        kernel.base_kernel.lengthscale = torch.where(std > 1e-9, std, torch.ones_like(std))[None]
+        kernel.outputscale = 1.0
+
+    def _gp_decompose(self, q, v, a) -> TorqueDecomposition:
+        return zeroed_input_decomposition(self._mean, q, v, a)
+
+    def _gp_mass_matrix(self, q) -> np.ndarray:
+        return zeroed_input_mass_matrix(self._mean, q)

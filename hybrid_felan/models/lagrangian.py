@@ -54,6 +54,7 @@ ACTIVATIONS: dict[str, Callable[[], nn.Module]] = {
     "relu": nn.ReLU,
     "elu": nn.ELU,
     "silu": nn.SiLU,
+    "sigmoid": nn.Sigmoid,
 }
 
 

@@ -21,6 +21,8 @@ FAMILIES = {
     "modular_felan": ".felan:ModularFeLaN",
     "hybrid": ".hybrid:HybridModel",
     "gip": ".gp:GIPModel",
+    "rbf_gp": ".gp:RBFGPModel",
+    "dnn": ".dnn:DNN",
 }
 
 

@@ -8,6 +8,7 @@ the ``export_*`` functions read a torch module's tensors without importing torch
 * :func:`export_delan` (``DeLaNNetwork``) -> :class:`DeLaNEvaluator`
 * :func:`export_felan` (``FeLaNNetwork``, FeLaN or modular FeLaN, one robot) -> :class:`FeLaNEvaluator`
 * ``HybridModel.export()`` -> :class:`HybridEvaluator`
+* ``GIPModel.export()`` -> :class:`GIPEvaluator`
 """
 
 from __future__ import annotations
@@ -17,14 +18,15 @@ from ._base import FILE_FORMAT, NumpyEvaluator, read_evaluator_file
 from ._network import NUMPY_ACTIVATIONS
 from .delan import DeLaNEvaluator, export_delan
 from .felan import FeLaNEvaluator, export_felan
+from .gp import GIPEvaluator
 from .hybrid import HybridEvaluator
 
-__all__ = ["NumpyEvaluator", "DeLaNEvaluator", "FeLaNEvaluator", "HybridEvaluator", "export_delan", "export_felan",
+__all__ = ["NumpyEvaluator", "DeLaNEvaluator", "FeLaNEvaluator", "HybridEvaluator", "GIPEvaluator", "export_delan", "export_felan",
            "load_evaluator", "EVALUATORS", "FILE_FORMAT", "NUMPY_ACTIVATIONS"]
 
 #: family name -> evaluator class
 EVALUATORS: dict[str, type[NumpyEvaluator]] = {
-    family: cls for cls in (DeLaNEvaluator, FeLaNEvaluator, HybridEvaluator) for family in cls.families}
+    family: cls for cls in (DeLaNEvaluator, FeLaNEvaluator, HybridEvaluator, GIPEvaluator) for family in cls.families}
 
 
 def load_evaluator(path) -> NumpyEvaluator:

@@ -32,6 +32,11 @@ def _tanh_and_slope(x):
     return t, 1.0 - t * t
 
 
+def _sigmoid_and_slope(x):
+    s = 0.5 * (1.0 + np.tanh(0.5 * x))  # = 1 / (1 + e^-x), without overflow
+    return s, s * (1.0 - s)
+
+
 def _relu_and_slope(x):
     pos = x > 0
     return np.where(pos, x, 0.0), pos.astype(float)
@@ -50,7 +55,7 @@ def _silu_and_slope(x):
 
 #: activation name -> ``f(z) -> (value, slope)``, the twins of ``hybrid_felan.models.lagrangian.ACTIVATIONS``
 NUMPY_ACTIVATIONS = {"softplus": softplus_and_slope, "tanh": _tanh_and_slope, "relu": _relu_and_slope,
-                     "elu": _elu_and_slope, "silu": _silu_and_slope}
+                     "elu": _elu_and_slope, "silu": _silu_and_slope, "sigmoid": _sigmoid_and_slope}
 
 
 def as_numpy(tensor) -> np.ndarray:
