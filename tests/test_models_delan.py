@@ -87,6 +87,115 @@ def test_robot_free_delan_fits_and_round_trips(rng, tmp_path):
     np.testing.assert_array_equal(back.predict(q, v, a), model.predict(q, v, a))
 
 
+# ---------------------------------------------------------------------------------------------- input scaling, heads
+def test_joint_limit_scaling_of_the_panda_and_its_fallbacks(robots):
+    from types import SimpleNamespace
+
+    from hybrid_felan.models.delan import joint_limit_scaling
+
+    c, r = joint_limit_scaling(robots["panda"], 7)
+    # Franka's datasheet limits: joint 4 [-3.0718, -0.0698], joint 6 [-0.0175, 3.7525], the others ±2.8973 / ±1.7628
+    np.testing.assert_allclose(c, [0, 0, 0, -1.5708, 0, 1.8675, 0], atol=1e-12)
+    np.testing.assert_allclose(r, [2.8973, 1.7628, 2.8973, 1.5010, 2.8973, 1.8850, 2.8973], atol=1e-12)
+    c, r = joint_limit_scaling(None, 3)
+    assert c.tolist() == [0, 0, 0] and r.tolist() == [1, 1, 1]
+    limits = SimpleNamespace(model=SimpleNamespace(lowerPositionLimit=[-1.0, -np.inf, -3.4e38, 2.0],
+                                                   upperPositionLimit=[3.0, 1.0, 3.4e38, 2.0]))
+    c, r = joint_limit_scaling(limits, 4)  # infinite, "no limit" and empty ranges fall back to no scaling
+    assert c.tolist() == [1, 0, 0, 0] and r.tolist() == [2, 1, 1, 1]
+    # a robot-free model ignores joint_limits: its network reads q itself
+    m = DeLaN(None, DeLaNSettings(n_dof=2, input_scaling="joint_limits"))
+    assert m._build_module().input_half_range.tolist() == [1.0, 1.0]
+
+
+def _scaled_network(seed=3, heads=("potential", "offset", "position_friction")):
+    from hybrid_felan.models.lagrangian import perturb_parameters
+
+    centre, half = np.array([0.1, -1.5, 0.3, 1.8]), np.array([2.9, 1.5, 0.7, 1.9])
+    net = DeLaNNetwork(4, DeLaNSettings(width=16, depth=2, friction=True, potential_scale=10.0, joint_heads=heads,
+                                        head_harmonics=2, seed=seed), input_centre=centre, input_half_range=half)
+    return perturb_parameters(net, seed=seed + 1), centre, half
+
+
+def test_scaled_network_gravity_is_the_gradient_in_joint_units(rng):
+    net, centre, half = _scaled_network()
+    q = torch.as_tensor(rng.uniform(-2, 2, (3, 4)))
+    out = net.terms(q, torch.zeros_like(q), torch.zeros_like(q))
+    for b in range(3):  # central differences of V in rad (the chain rule through (q − c)/r, step 1e-6 rad)
+        V = lambda x: float(net.mass_and_potential(torch.as_tensor(x)[None])[1][0].detach())  # noqa: E731
+        fd = [(V(q[b].numpy() + 1e-6 * e) - V(q[b].numpy() - 1e-6 * e)) / 2e-6 for e in np.eye(4)]
+        np.testing.assert_allclose(out["gravity"][b].detach().numpy(), fd, atol=1e-6, rtol=0)  # measured ~1e-8
+    # the network really reads (q − c)/r and scales its potential by 10
+    x = (q - torch.as_tensor(centre)) / torch.as_tensor(half)
+    V_net = 10.0 * net.net(x)[:, -1] + net.heads.potential(q)
+    torch.testing.assert_close(net.mass_and_potential(q)[1], V_net, atol=1e-12, rtol=0)
+
+
+def test_exported_scaled_delan_with_heads_equals_torch(rng, tmp_path):
+    from hybrid_felan.models.export import DeLaNEvaluator, export_delan
+
+    net, _, _ = _scaled_network()
+    q, v, a = rng.uniform(-2, 2, (30, 4)), rng.standard_normal((30, 4)), rng.standard_normal((30, 4))
+    t = net.terms(*(torch.as_tensor(x) for x in (q, v, a)))
+    ref = {k: t[k].detach().numpy() for k in ("inertial", "coriolis", "gravity", "friction")}
+    assert np.abs(ref["gravity"]).max() > 1.0 and np.abs(ref["friction"] - net.friction(torch.as_tensor(v)).detach()
+                                                         .numpy()).max() > 0.1  # the heads are not zero
+    for ev in (export_delan(net), DeLaNEvaluator.load(export_delan(net).save(tmp_path / "d.npz"))):
+        d = ev.decompose(q, v, a)
+        for k in ref:
+            np.testing.assert_allclose(getattr(d, k), ref[k], atol=1e-12, rtol=0)
+        np.testing.assert_allclose(ev.inverse_dynamics(q, v, a), sum(ref.values()), atol=1e-12, rtol=0)
+        np.testing.assert_allclose(ev.inverse_dynamics(q[4], v[4], a[4]), sum(ref.values())[4], atol=1e-12, rtol=0)
+        with torch.no_grad():
+            H = net.mass_matrix(torch.as_tensor(q)).numpy()
+        np.testing.assert_allclose(ev.mass_matrix(q), H, atol=1e-12, rtol=0)
+
+
+def test_new_settings_are_checked():
+    with pytest.raises(ConfigError, match="input_scaling 'limits' is unknown; valid: none, joint_limits"):
+        DeLaNSettings(input_scaling="limits")
+    with pytest.raises(ConfigError, match=r"DeLaNSettings.potential_scale must be a finite number > 0, got 0"):
+        DeLaNSettings(potential_scale=0)
+    with pytest.raises(ConfigError, match=r"joint_heads names unknown heads \['bias'\]; heads: potential"):
+        DeLaNSettings(joint_heads=("offset", "bias"))
+    with pytest.raises(ConfigError, match="head_harmonics must be an integer >= 1"):
+        DeLaNSettings(head_harmonics=0)
+    assert DeLaNSettings.from_dict({"joint_heads": ["offset"]}).joint_heads == ("offset",)
+
+
+def test_a_model_saved_before_the_scaling_settings_loads_and_predicts_as_before(robots, rng, tmp_path):
+    """A model.json without input_scaling / potential_scale / joint_heads and a weights.pt without the scaling
+    buffers (the earlier format) load, whatever today's defaults are, and predict bit-identically."""
+    import json
+
+    from hybrid_felan.models import load
+
+    panda = robots["panda"]
+    train = random_state_dataset(panda, 64, rng)
+    old = DeLaN(panda, DeLaNSettings(width=8, friction=True, input_scaling="none", potential_scale=1.0, joint_heads=()),
+                training=TrainingConfig(epochs=2, batch_size=32)).fit(train)
+    folder = old.save(tmp_path / "old")
+    meta = json.loads((folder / "model.json").read_text())
+    for key in ("input_scaling", "potential_scale", "joint_heads", "head_harmonics"):
+        del meta["settings"][key]
+    (folder / "model.json").write_text(json.dumps(meta))
+    state = torch.load(folder / "weights.pt", weights_only=True)
+    for key in ("input_centre", "input_half_range", "potential_scale"):
+        del state[key]
+    torch.save(state, folder / "weights.pt")
+    back = load(folder)
+    assert back.settings.input_scaling == "none" and back.settings.potential_scale == 1.0
+    np.testing.assert_array_equal(back.predict(train.q, train.v, train.a), old.predict(train.q, train.v, train.a))
+    # and a model of today's format with every new setting on round-trips
+    new = DeLaN(panda, DeLaNSettings(width=8, friction=True, input_scaling="joint_limits", potential_scale=10.0,
+                                     joint_heads=("offset",)), training=TrainingConfig(epochs=2, batch_size=32)).fit(train)
+    back = load(new.save(tmp_path / "new"))
+    assert back.module_.input_half_range[3] == pytest.approx(1.501)
+    np.testing.assert_array_equal(back.predict(train.q, train.v, train.a), new.predict(train.q, train.v, train.a))
+    np.testing.assert_allclose(back.export().inverse_dynamics(train.q, train.v, train.a),
+                               new.predict(train.q, train.v, train.a), atol=1e-12, rtol=0)
+
+
 # ---------------------------------------------------------------------------------------------- issue 11 benchmark
 @pytest.fixture(scope="module")
 def delan_panda_quick(tmp_path_factory):
@@ -109,25 +218,28 @@ def test_delan_panda_quick_runs_and_training_to_convergence_helps(delan_panda_qu
     assert models["delan after"]["train_nmse_mean"] < 0.5
     # the identification of friction and offsets on the CAD bodies: measured 0.0070
     assert models["cad+friction"]["nmse_mean"] < 0.02
+    # the default scaling + potential x10 + offset: measured 1.05 (full run, seed 0) against after's 4.74
+    assert models["+ all three"]["nmse_mean"] < 0.5 * models["delan after"]["nmse_mean"]
 
 
 @pytest.mark.xfail(strict=True, reason="issue 11 target not met: on one 500-sample, 50-s trajectory (1/6 of the "
-                   "fundamental period) the test configurations lie outside the training patch; even a per-joint "
-                   "linear least-squares model reaches 0.93 (measured), DeLaN after 1.76 against CAD's 1.23")
-def test_delan_after_beats_cad_on_the_simulated_panda(delan_panda_quick):
+                   "fundamental period) the test configurations lie outside the training patch; with joint-limit "
+                   "scaling, potential x10 and offsets DeLaN reaches 1.15 (3 seeds) against CAD's 0.46")
+def test_delan_ten_times_below_cad_on_the_simulated_panda(delan_panda_quick):
     models = delan_panda_quick["simulated"]["seed"]["0"]["models"]
-    assert models["delan after"]["nmse_mean"] < models["cad"]["nmse_mean"]
+    assert models["+ all three"]["nmse_mean"] < 0.1 * models["cad"]["nmse_mean"]
 
 
 def test_exported_delan_equals_torch_on_the_benchmark_panda(robots):
     from hybrid_felan.sim.excitation import ExcitationConfig, simulate_excitation
     from hybrid_felan.sim.true_robot import make_true_robot
-    from hybrid_felan.tools.benchmarks.delan_panda import AFTER, TRUE_ROBOT
+    from hybrid_felan.tools.benchmarks.delan_panda import TRUE_ROBOT, VARIANTS
 
     panda = robots["panda"]
     train = simulate_excitation(make_true_robot(panda, seed=0, **TRUE_ROBOT), ExcitationConfig(n_samples=200, seed=0))
-    model = DeLaN(panda, DeLaNSettings(**AFTER["settings"]),
-                  training=TrainingConfig(**dict(AFTER["training"], epochs=20))).fit(train)
+    spec = VARIANTS["+ all three"]  # the chain rule of the joint-limit scaling, the potential scale and the offsets
+    model = DeLaN(panda, DeLaNSettings(**spec["settings"]),
+                  training=TrainingConfig(**dict(spec["training"], epochs=20))).fit(train)
     ev = model.export()
     ref = model.predict(train.q, train.v, train.a)
     np.testing.assert_allclose(ev.inverse_dynamics(train.q, train.v, train.a), ref, atol=1e-12, rtol=0)

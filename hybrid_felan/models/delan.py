@@ -9,6 +9,12 @@ with ``Ḣq̇`` by one forward-mode JVP and the gradients by reverse passes (see
 the torque residual (normalised per joint by the training torques' standard deviation) plus, with weight
 ``energy_loss``, the energy residual of eq. 10: ``Ê = q̇ᵀ H q̈ + ½ q̇ᵀ Ḣ q̇ + q̇ᵀ ∂V/∂q`` against
 ``Ė = q̇ᵀ(τ − friction)`` (the friction extension of the seed's section 6.2).
+
+The network reads scaled positions ``x = (q − c) / r`` (``input_scaling="joint_limits"``: ``c`` the centre and
+``r`` the half range of each joint's limits), so every input spans about ``[−1, 1]`` whatever the joint's
+range; the potential is ``V(q) = s_V · V_net(x) + Σ_i V_i(q_i)`` with an output scale ``s_V`` (the network's
+outputs start O(1), a 7-DOF arm's potential differences are O(10–100) J) and optional per-joint heads
+(:mod:`~hybrid_felan.models.joint_heads`: offsets, a joint potential, position-dependent friction).
 """
 
 from __future__ import annotations
@@ -22,6 +28,7 @@ from torch import nn
 from ..config import Config, is_integer
 from ..errors import ConfigError, DatasetError
 from .base import InverseDynamicsModel, TorqueDecomposition
+from .joint_heads import HEAD_NAMES, JointHeads
 from .lagrangian import (
     ACTIVATIONS,
     MLP,
@@ -34,7 +41,30 @@ from .lagrangian import (
     tril_from_vector,
 )
 
-__all__ = ["DeLaNSettings", "DeLaNNetwork", "DeLaN"]
+__all__ = ["DeLaNSettings", "DeLaNNetwork", "DeLaN", "INPUT_SCALINGS", "joint_limit_scaling"]
+
+#: ``DeLaNSettings.input_scaling`` values
+INPUT_SCALINGS = ("none", "joint_limits")
+#: the settings a ``model.json`` written before them lacks, with the values that format used
+_FORMAT_BEFORE_SCALING = {"input_scaling": "none", "potential_scale": 1.0, "joint_heads": ()}
+#: joint limits beyond this (rad or m) count as infinite (URDFs write ±1e10 or ±3.4e38 for "none")
+_LIMIT_CAP = 1e3
+
+
+def joint_limit_scaling(robot, n_dof: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(c, r)``, each (n_dof,): centre ``(lo + hi)/2`` and half range ``(hi − lo)/2`` of each joint's limits.
+
+    Joints without finite limits (or with ``hi <= lo``), and every joint when ``robot`` is None, get ``c = 0``,
+    ``r = 1`` (no scaling).
+    """
+    centre, half = np.zeros(n_dof), np.ones(n_dof)
+    if robot is None:
+        return centre, half
+    lo = np.array(robot.model.lowerPositionLimit, dtype=float)
+    hi = np.array(robot.model.upperPositionLimit, dtype=float)
+    ok = np.isfinite(lo) & np.isfinite(hi) & (np.abs(lo) < _LIMIT_CAP) & (np.abs(hi) < _LIMIT_CAP) & (hi > lo)
+    centre[ok], half[ok] = 0.5 * (lo[ok] + hi[ok]), 0.5 * (hi[ok] - lo[ok])
+    return centre, half
 
 
 @dataclass(frozen=True)
@@ -57,6 +87,19 @@ class DeLaNSettings(Config):
         Weight of the energy residual (0: torque loss only).
     seed : int
         Initialisation seed (same seed → same weights).
+    input_scaling : {"none", "joint_limits"}
+        The network reads ``(q − c)/r`` with ``c``, ``r`` the centre and half range of the robot's joint limits
+        (:func:`joint_limit_scaling`; no robot or no finite limits: ``q`` itself).
+    potential_scale : float
+        ``s_V > 0`` (J) multiplying the network's potential output.
+    joint_heads : tuple of str
+        Per-joint heads that are on, a subset of ``("potential", "offset", "position_friction")``
+        (:class:`~hybrid_felan.models.joint_heads.JointHeads`, zero-initialised).
+    head_harmonics : int
+        Harmonics of the potential and position-dependent friction heads (>= 1).
+
+    A ``model.json`` written before ``input_scaling``, ``potential_scale`` and ``joint_heads`` existed is read
+    with the values of that format (``"none"``, 1, none): the model it saved predicts as it did.
     """
 
     n_dof: int | None = None
@@ -67,6 +110,10 @@ class DeLaNSettings(Config):
     friction: bool = False
     energy_loss: float = 0.0
     seed: int = 0
+    input_scaling: str = "joint_limits"
+    potential_scale: float = 10.0
+    joint_heads: tuple[str, ...] = ("offset",)
+    head_harmonics: int = 3
 
     def __post_init__(self):
         if self.n_dof is not None and not (is_integer(self.n_dof) and self.n_dof >= 1):
@@ -84,6 +131,20 @@ class DeLaNSettings(Config):
         if not isinstance(self.friction, bool) or not is_integer(self.seed):
             raise ConfigError(f"DeLaNSettings: friction must be a bool and seed an integer, got "
                               f"{self.friction!r}, {self.seed!r}")
+        if self.input_scaling not in INPUT_SCALINGS:
+            raise ConfigError(f"DeLaNSettings.input_scaling {self.input_scaling!r} is unknown; valid: "
+                              f"{', '.join(INPUT_SCALINGS)}")
+        self.require(isinstance(self.potential_scale, (int, float)) and not isinstance(self.potential_scale, bool)
+                     and np.isfinite(self.potential_scale) and self.potential_scale > 0, "potential_scale",
+                     "a finite number > 0")
+        self.require(isinstance(self.joint_heads, (tuple, list)) and all(isinstance(h, str) for h in self.joint_heads),
+                     "joint_heads", f"a list of head names from {list(HEAD_NAMES)}")
+        object.__setattr__(self, "joint_heads", tuple(self.joint_heads))
+        unknown = sorted(set(self.joint_heads) - set(HEAD_NAMES))
+        if unknown:
+            raise ConfigError(f"DeLaNSettings.joint_heads names unknown heads {unknown}; heads: {', '.join(HEAD_NAMES)}")
+        self.require(is_integer(self.head_harmonics) and self.head_harmonics >= 1, "head_harmonics",
+                     "an integer >= 1")
 
 
 class DeLaNNetwork(nn.Module):
@@ -94,10 +155,17 @@ class DeLaNNetwork(nn.Module):
     n_dof : int
         Number of joints (``q``, ``q̇``, ``τ`` all (B, n_dof)).
     settings : DeLaNSettings, optional
-        Network settings (default ``DeLaNSettings()``; its ``n_dof`` is ignored).
+        Network settings (default ``DeLaNSettings()``; its ``n_dof`` and ``input_scaling`` are ignored: the
+        scaling is ``input_centre`` / ``input_half_range``).
+    input_centre, input_half_range : (n_dof,) array, optional
+        ``c`` (rad) and ``r`` (rad, > 0) of the network's input ``(q − c)/r`` (default 0 and 1: ``q`` itself).
+
+    Buffers (saved with the weights): ``tau_scale`` (n,), ``input_centre`` (n,), ``input_half_range`` (n,),
+    ``potential_scale`` (), J.
     """
 
-    def __init__(self, n_dof: int, settings: DeLaNSettings | None = None):
+    def __init__(self, n_dof: int, settings: DeLaNSettings | None = None, *, input_centre=None,
+                 input_half_range=None):
         super().__init__()
         s = DeLaNSettings() if settings is None else settings
         if not isinstance(s, DeLaNSettings):
@@ -111,28 +179,61 @@ class DeLaNNetwork(nn.Module):
         self.net = MLP(self.n_dof, n_tril(self.n_dof) + 1, width=s.width, depth=s.depth, activation=s.activation,
                        generator=gen)
         self.friction = JointFriction(self.n_dof) if s.friction else None
+        self.heads = JointHeads(self.n_dof, s.joint_heads, harmonics=s.head_harmonics) if s.joint_heads else None
         self.register_buffer("tau_scale", torch.ones(self.n_dof, dtype=torch.float64))
+        centre = np.zeros(self.n_dof) if input_centre is None else np.asarray(input_centre, float)
+        half = np.ones(self.n_dof) if input_half_range is None else np.asarray(input_half_range, float)
+        if centre.shape != (self.n_dof,) or half.shape != (self.n_dof,) or not (
+                np.isfinite(centre).all() and np.isfinite(half).all() and (half > 0).all()):
+            raise ConfigError(f"DeLaN input scaling needs a finite centre and a positive half range of shape "
+                              f"({self.n_dof},), got {centre!r}, {half!r}")
+        self.register_buffer("input_centre", torch.as_tensor(centre, dtype=torch.float64))
+        self.register_buffer("input_half_range", torch.as_tensor(half, dtype=torch.float64))
+        self.register_buffer("potential_scale", torch.tensor(float(s.potential_scale), dtype=torch.float64))
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # a weights file of the format before the input scaling lacks its buffers: that format had none
+        n = self.n_dof
+        for name, value in (("input_centre", torch.zeros(n)), ("input_half_range", torch.ones(n)),
+                            ("potential_scale", torch.tensor(1.0))):
+            state_dict.setdefault(prefix + name, value.to(torch.float64))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    def _outputs(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(L (B, n, n), V (B,))``: the factor of ``H`` and the potential ``s_V V_net((q − c)/r) + Σ V_i(q_i)``."""
+        x = (q - self.input_centre.to(q.dtype)) / self.input_half_range.to(q.dtype)
+        out = self.net(x)
+        L = tril_from_vector(out[..., :-1], self.n_dof, diag=nn.functional.softplus)
+        V = self.potential_scale.to(q.dtype) * out[..., -1]
+        if self.heads is not None:
+            V = V + self.heads.potential(q)
+        return L, V
 
     def mass_and_potential(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(H (B, n, n), V (B,))`` at joint positions ``q`` (B, n)."""
-        out = self.net(q)
-        L = tril_from_vector(out[..., :-1], self.n_dof, diag=nn.functional.softplus)
+        L, V = self._outputs(q)
         H = L @ L.transpose(-1, -2) + self.diag_eps * torch.eye(self.n_dof, dtype=q.dtype)
-        return H, out[..., -1]
+        return H, V
+
+    def joint_friction(self, q: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        """N·m (B, n): Coulomb + viscous friction plus the position-dependent friction head (zero when off)."""
+        out = self.friction(v) if self.friction is not None else torch.zeros_like(v)
+        if self.heads is not None and "position_friction" in self.heads.heads:
+            out = out + self.heads.terms(q, v)["position_friction"]
+        return out
 
     def mass_matrix(self, q: torch.Tensor) -> torch.Tensor:
         return self.mass_and_potential(q)[0]
 
     def _products(self, q: torch.Tensor, v: torch.Tensor, a: torch.Tensor):
         """``(H v, H a, V)`` without forming ``H``: ``H x = L(Lᵀx) + εx``."""
-        out = self.net(q)
-        L = tril_from_vector(out[..., :-1], self.n_dof, diag=nn.functional.softplus)
+        L, V = self._outputs(q)
         Lt = L.transpose(-1, -2)
 
         def prod(x):
             return torch.einsum("bij,bj->bi", L, torch.einsum("bij,bj->bi", Lt, x)) + self.diag_eps * x
 
-        return prod(v), prod(a), out[..., -1]
+        return prod(v), prod(a), V
 
     def terms(self, q, v, a, *, create_graph: bool = False, separate: bool = True) -> dict[str, torch.Tensor]:
         """Inertial, Coriolis, gravity and friction torques (B, n) and the energy rate ``Ê`` (B,).
@@ -141,7 +242,7 @@ class DeLaNNetwork(nn.Module):
         """
         t = lagrangian_terms(lambda x: (self._products(x, v, a), {}), q, v, a, n_base=0,
                              create_graph=create_graph, separate=separate)
-        friction = self.friction(v) if self.friction is not None else torch.zeros_like(v)
+        friction = self.joint_friction(q, v)
         return {"inertial": t.inertial, "coriolis": t.coriolis, "gravity": t.gravity, "friction": friction,
                 "energy_rate": (v * (t.inertial + t.coriolis + t.gravity)).sum(-1)}
 
@@ -203,7 +304,18 @@ class DeLaN(TorchInverseDynamicsModel, InverseDynamicsModel):
         return self.n_dof, self.n_dof
 
     def _build_module(self) -> DeLaNNetwork:
-        return DeLaNNetwork(self.n_dof, self.settings)
+        centre = half = None
+        if self.settings.input_scaling == "joint_limits":
+            centre, half = joint_limit_scaling(self.robot, self.n_dof)
+        return DeLaNNetwork(self.n_dof, self.settings, input_centre=centre, input_half_range=half)
+
+    def _read_state(self, folder, meta: dict) -> None:
+        """Read ``weights.pt``; a model saved before the input scaling, the potential scale and the joint heads
+        existed (its settings lack their keys, its weights the scaling buffers) is read with that format's values."""
+        missing = {k: v for k, v in _FORMAT_BEFORE_SCALING.items() if k not in (meta.get("settings") or {})}
+        if missing:
+            self.settings = self.settings.replace(**missing)
+        super()._read_state(folder, meta)
 
     def tensors(self, data) -> dict:
         """Training tensors ``q, v, a, tau`` (float64) and ``trajectory`` of a TrajectoryDataset."""
@@ -235,6 +347,7 @@ class DeLaN(TorchInverseDynamicsModel, InverseDynamicsModel):
             return self.module_.mass_matrix(torch.as_tensor(q, dtype=torch.float64)).numpy()
 
     def _friction(self, v, robot=None) -> np.ndarray:
+        """Coulomb + viscous friction; the position-dependent head needs ``q`` and is in ``decompose`` only."""
         f = self.module_.friction
         if f is None:
             return np.zeros_like(v)

@@ -1,4 +1,5 @@
-"""DeLaN on the 7-DOF Panda: test nMSE of CAD, CAD + friction, DeLaN (the template's settings) and DeLaN (tuned).
+"""DeLaN on the 7-DOF Panda: test nMSE of CAD, CAD + friction, DeLaN (the template's settings), DeLaN trained to
+convergence and its input scaling / potential scale / per-joint offset, each alone and combined.
 
 (a) The in-class simulated Panda, the second seed's protocol: a true robot ``make_true_robot(panda, seed=s,
 coulomb=0.3, viscous=0.05)`` (CAD bodies perturbed ±10 % mass / 1 cm CoM / ±10 % inertia), one 500-sample training
@@ -11,8 +12,11 @@ fundamental period ``2π/ω_f`` (``dt = 2π/(ω_f · 500)``), training and test 
 nMSE_j = MSE_j / Var(τ_j) on the test set, mean over the 7 joints. CAD + friction is
 ``calibration.identify(panda, train, parse_free(panda, "friction"))`` (friction and offsets only). ``lstsq`` is a
 diagnostic: per joint, least squares on ``[1, q − q̄, tanh(q̇/v_s), q̇]``, the best a locally linear model does.
+The DeLaN rows (:data:`VARIANTS`) all train 600 full-batch Adam steps at 3e-3 and differ only in
+``input_scaling`` (joint limits), ``potential_scale`` (×10) and ``joint_heads`` (``offset``).
+The cases (protocol × seed, the real Panda) run in ``--workers`` processes (default 2, one torch thread each).
 
-Usage: ``python tools/benchmarks/delan_panda.py [--quick] [--seeds 0 1 2] [--output PATH] [--folder PATH]``.
+Usage: ``python tools/benchmarks/delan_panda.py [--quick] [--seeds 0 1 2] [--workers 2] [--output PATH] [--folder PATH]``.
 """
 
 from __future__ import annotations
@@ -44,9 +48,29 @@ DEFAULT_FOLDER = Path(__file__).resolve().parents[3] / "shared" / "data" / "pand
 TRUE_ROBOT = {"coulomb": 0.3, "viscous": 0.05}
 TEST_TRAJECTORIES = 5
 #: the ``hybrid-felan train --template delan`` model with friction (today's defaults)
-BEFORE = {"settings": {"friction": True}, "training": {}}
-#: the same network trained to convergence: 600 full-batch Adam steps at 3e-3 (the template: 100 at 1e-3)
-AFTER = {"settings": {"friction": True}, "training": {"epochs": 600, "lr": 3e-3}}
+BEFORE = {"settings": {"friction": True, "input_scaling": "none", "potential_scale": 1.0, "joint_heads": []},
+          "training": {}}
+#: the same network trained to convergence: 600 full-batch Adam steps at 3e-3 (the template: 100 at 1e-3),
+#: without the input scaling, potential scale and offsets (the settings before them)
+AFTER = {"settings": {"friction": True, "input_scaling": "none", "potential_scale": 1.0, "joint_heads": []},
+         "training": {"epochs": 600, "lr": 3e-3}}
+_SCALING = {"input_scaling": "joint_limits"}
+_POTENTIAL = {"potential_scale": 10.0}
+_OFFSET = {"joint_heads": ["offset"]}
+#: row name -> DeLaN spec; ``delan after`` is the baseline of the others
+VARIANTS = {
+    "delan before": BEFORE,
+    "delan after": AFTER,
+    "+ scaling": {"settings": {**AFTER["settings"], **_SCALING}, "training": AFTER["training"]},
+    "+ potential x10": {"settings": {**AFTER["settings"], **_POTENTIAL}, "training": AFTER["training"]},
+    "+ offset": {"settings": {**AFTER["settings"], **_OFFSET}, "training": AFTER["training"]},
+    "+ scaling + potential x10": {"settings": {**AFTER["settings"], **_SCALING, **_POTENTIAL},
+                                  "training": AFTER["training"]},
+    "+ all three": {"settings": {**AFTER["settings"], **_SCALING, **_POTENTIAL, **_OFFSET},
+                    "training": AFTER["training"]},
+}
+#: the rows of ``--quick``
+QUICK_VARIANTS = ("delan before", "delan after", "+ all three")
 
 
 def nmse(pred: np.ndarray, tau: np.ndarray) -> np.ndarray:
@@ -74,7 +98,7 @@ def fit_delan(panda, train, spec: dict, *, seed: int, epochs_cap: int | None):
     return model, time.perf_counter() - t0
 
 
-def score_all(panda, train, test, *, seed: int, epochs_cap: int | None) -> dict:
+def score_all(panda, train, test, *, seed: int, epochs_cap: int | None, variants=tuple(VARIANTS)) -> dict:
     """Rows of one train / test pair: nMSE per joint and mean, wall time of the DeLaN fits."""
     rows = {"cad": {"pred": panda.rnea(test.q, test.v, test.a)}}
     with warnings.catch_warnings():
@@ -82,8 +106,8 @@ def score_all(panda, train, test, *, seed: int, epochs_cap: int | None) -> dict:
         fr = identify(panda, train, parse_free(panda, "friction"))
     rows["cad+friction"] = {"pred": fr.predict(panda, test.q, test.v, test.a)}
     rows["lstsq (diagnostic)"] = {"pred": lstsq_baseline(train, test)}
-    for name, spec in (("delan before", BEFORE), ("delan after", AFTER)):
-        model, wall = fit_delan(panda, train, spec, seed=seed, epochs_cap=epochs_cap)
+    for name in variants:
+        model, wall = fit_delan(panda, train, VARIANTS[name], seed=seed, epochs_cap=epochs_cap)
         rows[name] = {"pred": model.predict(test.q, test.v, test.a), "fit_s": wall,
                       "train_nmse_mean": float(nmse(model.predict(train.q, train.v, train.a), train.tau).mean())}
     out = {}
@@ -93,18 +117,18 @@ def score_all(panda, train, test, *, seed: int, epochs_cap: int | None) -> dict:
     return out
 
 
-def simulated(panda, seed: int, protocol: str, n_test: int, epochs_cap) -> dict:
+def simulated(panda, seed: int, protocol: str, n_test: int, epochs_cap, variants=tuple(VARIANTS)) -> dict:
     dt = ExcitationConfig().dt if protocol == "seed" else 2 * np.pi / (ExcitationConfig().omega_f * 500)
     true = make_true_robot(panda, seed=seed, **TRUE_ROBOT)
     train = simulate_excitation(true, ExcitationConfig(n_samples=500, dt=dt, seed=seed))
     test = simulate_excitation(true, ExcitationConfig(n_samples=500, dt=dt, seed=1000 + seed, noise_std=0.0,
                                                       n_trajectories=n_test))
-    out = score_all(panda, train, test, seed=seed, epochs_cap=epochs_cap)
+    out = score_all(panda, train, test, seed=seed, epochs_cap=epochs_cap, variants=variants)
     return {"dt_s": dt, "train_q_range_rad": np.ptp(train.q, 0).tolist(), "test_q_range_rad": np.ptp(test.q, 0).tolist(),
             "models": out}
 
 
-def real(panda, folder: Path, step: int, epochs_cap) -> dict | None:
+def real(panda, folder: Path, step: int, epochs_cap, variants=tuple(VARIANTS)) -> dict | None:
     from hybrid_felan.data.loaders import load_panda_gaz2019
 
     if not folder.is_dir():
@@ -113,14 +137,25 @@ def real(panda, folder: Path, step: int, epochs_cap) -> dict | None:
     data = data.select(np.arange(0, len(data), step))
     train, test = data.split_by_time(0.6)
     return {"step": step, "train_samples": len(train), "test_samples": len(test),
-            "models": score_all(panda, train, test, seed=0, epochs_cap=epochs_cap)}
+            "models": score_all(panda, train, test, seed=0, epochs_cap=epochs_cap, variants=variants)}
+
+
+def _run_case(case: tuple):
+    """One case in a worker process: ``("simulated", protocol, seed, n_test, variants)`` or ``("real", folder,
+    variants)``."""
+    torch.set_num_threads(1)
+    panda = RobotModel.from_name("panda")
+    if case[0] == "real":
+        return real(panda, case[1], 5, None, case[2])
+    _, protocol, seed, n_test, variants = case
+    return simulated(panda, seed, protocol, n_test, None, variants)
 
 
 def _print_table(title: str, models: dict) -> None:
     print(title)
-    print(f"  {'model':<20} " + " ".join(f"{'j' + str(k + 1):>7}" for k in range(7)) + f" {'mean':>8}")
+    print(f"  {'model':<26} " + " ".join(f"{'j' + str(k + 1):>7}" for k in range(7)) + f" {'mean':>8}")
     for name, r in models.items():
-        print(f"  {name:<20} " + " ".join(f"{v:>7.4f}" for v in r["nmse_per_joint"]) + f" {r['nmse_mean']:>8.4f}"
+        print(f"  {name:<26} " + " ".join(f"{v:>7.4f}" for v in r["nmse_per_joint"]) + f" {r['nmse_mean']:>8.4f}"
               + (f"   (fit {r['fit_s']:.0f} s, train nMSE {r['train_nmse_mean']:.4f})" if "fit_s" in r else ""))
 
 
@@ -129,24 +164,36 @@ def main(argv=None) -> int:
     parser.add_argument("--quick", action="store_true", help="one seed, 2 test trajectories, "
                         "no full-period protocol, no real Panda (< 60 s)")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--workers", type=int, default=2, help="processes running the cases (1: in this one)")
     parser.add_argument("--output", type=Path, default=None)
     parser.add_argument("--folder", type=Path, default=DEFAULT_FOLDER, help="the panda_gaz2019 folder")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     t0 = time.perf_counter()
-    panda = RobotModel.from_name("panda")
     seeds = args.seeds[:1] if args.quick else args.seeds
     cap = None
     n_test = 2 if args.quick else TEST_TRAJECTORIES
     protocols = ("seed",) if args.quick else ("seed", "full_period")
-    sim = {p: {str(s): simulated(panda, s, p, n_test, cap) for s in seeds} for p in protocols}
+    variants = QUICK_VARIANTS if args.quick else tuple(VARIANTS)
+    cases = [] if args.quick or not args.folder.is_dir() else [("real", args.folder, variants)]  # longest first
+    cases += [("simulated", p, s, n_test, variants) for p in protocols for s in seeds]
+    if args.workers > 1 and len(cases) > 1:
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(min(args.workers, len(cases))) as pool:
+            results = list(pool.map(_run_case, cases))
+    else:
+        results = [_run_case(c) for c in cases]
+    real_out = results.pop(0) if cases and cases[0][0] == "real" else None
+    sim = {p: {} for p in protocols}
+    for case, r in zip(cases[1 if real_out is not None else 0:], results):
+        sim[case[1]][str(case[2])] = r
     summary = {}
     for p, by_seed in sim.items():
         names = next(iter(by_seed.values()))["models"]
         summary[p] = {n: float(np.mean([r["models"][n]["nmse_mean"] for r in by_seed.values()])) for n in names}
         for s, r in by_seed.items():
             _print_table(f"simulated Panda, protocol {p}, seed {s} (dt {r['dt_s']:.3f} s): test nMSE", r["models"])
-    real_out = None if args.quick else real(panda, args.folder, 5, cap)
     if real_out is not None:
         _print_table(f"real Panda (every 5th sample, train {real_out['train_samples']} / test "
                      f"{real_out['test_samples']}): test nMSE", real_out["models"])
@@ -157,7 +204,8 @@ def main(argv=None) -> int:
            "config": {"seeds": seeds, "true_robot": {**TRUE_ROBOT, "bounds": "PerturbationBounds() defaults"},
                       "train": "ExcitationConfig(n_samples=500, seed=s)", "test_trajectories": n_test,
                       "test": "ExcitationConfig(n_samples=500, seed=1000+s, noise_std=0, n_trajectories=T)",
-                      "protocols": list(protocols), "delan_before": BEFORE, "delan_after": AFTER,
+                      "protocols": list(protocols), "delan_variants": {k: VARIANTS[k] for k in variants},
+                      "workers": args.workers,
                       "epochs_cap": cap,
                       "metric": "nMSE_j = MSE_j / Var(tau_j) on the test set, mean over the 7 joints"},
            "simulated": sim, "real": real_out, "summary": summary, "machine": machine_notes(),

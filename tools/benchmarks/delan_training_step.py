@@ -161,7 +161,9 @@ def project_network(n: int, width: int, depth: int, seed: int):
         from hybrid_felan.models.delan import DeLaNNetwork, DeLaNSettings
     except ImportError as err:
         return None, f"hybrid_felan.models.delan not importable: {err}"
-    net = DeLaNNetwork(n, DeLaNSettings(width=width, depth=depth, activation="softplus", seed=seed))
+    # the bare network (no input scaling, potential scale 1, no heads): the form the reference implementations compute
+    net = DeLaNNetwork(n, DeLaNSettings(width=width, depth=depth, activation="softplus", seed=seed, input_scaling="none",
+                                        potential_scale=1.0, joint_heads=()))
     x = torch.zeros(2, n, dtype=torch.float64)
     try:  # the project's module must answer the calls the benchmark makes
         net.loss({"q": x, "v": x, "a": x, "tau": x})

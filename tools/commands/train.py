@@ -141,8 +141,8 @@ def load_config(path: str | Path) -> dict:
 
 TEMPLATE_TRAINING = {"delan": {"epochs": 600, "lr": 3e-3}}
 """Training settings of a family's template beside ``TrainingConfig``'s defaults, where measured better: DeLaN
-at 100 epochs / lr 1e-3 stops far from convergence (test nMSE 6.67 -> 4.74 on the simulated Panda, 1.42 -> 0.52 on
-the real one at 600 / 3e-3; ``tools/benchmarks/delan_panda.py``)."""
+at 100 epochs / lr 1e-3 stops far from convergence (real Panda test nMSE 1.42 -> 0.52 at 600 / 3e-3, and 0.156 with
+the default joint-limit input scaling, potential scale 10 and offsets; ``tools/benchmarks/delan_panda.py``)."""
 
 
 def template(family: str) -> dict:

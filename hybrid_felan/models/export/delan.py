@@ -3,6 +3,11 @@
 ``τ = H q̈ + Ḣq̇ − ½∂(q̇ᵀHq̇)/∂q + ∂V/∂q + friction`` with ``Ḣq̇ = L̇(Lᵀq̇) + L(L̇ᵀq̇)`` from one tangent
 pass of the network (``L̇`` along ``q̇``) and both gradients from one reverse pass of two cotangents
 (``∂(½|Lᵀq̇|²)/∂L = q̇(Lᵀq̇)ᵀ`` on the lower triangle, and ``∂V/∂y``).
+
+The torch network reads ``x = (q − c)/r`` and scales its potential output by ``s_V``; :func:`export_delan` folds
+both into the weights (``W₀ ← W₀ diag(1/r)``, ``b₀ ← b₀ − W₀ (c/r)``, the potential row of the last layer times
+``s_V``), so the chain rule ``∂/∂q = diag(1/r) ∂/∂x`` is the network's own. The per-joint heads
+(:mod:`~hybrid_felan.models.export.heads`) add to the gravity (potential, offset) and friction terms.
 """
 
 from __future__ import annotations
@@ -13,6 +18,7 @@ from ...conventions import friction_torque
 from ...errors import ConfigError
 from ._base import NumpyEvaluator
 from ._network import StackedMLP, as_numpy, mv, softplus_and_slope
+from .heads import joint_heads_torque
 
 __all__ = ["DeLaNEvaluator", "export_delan"]
 
@@ -30,12 +36,17 @@ class DeLaNEvaluator(NumpyEvaluator):
         ``ε`` of ``H = LLᵀ + ε·1``, kg·m².
     coulomb, viscous : (n_dof,) or None
         Joint friction (N·m and N·m·s/rad); None: no friction.
+    heads : dict or None
+        Coefficients of the per-joint heads (``JointHeads.coefficients``, NumPy); None: no heads.
+    head_harmonics : int
+        Harmonics of the potential and position-dependent friction heads.
     """
 
     families = ("delan",)
     family = "delan"
 
-    def __init__(self, layers, *, activation: str, diag_eps: float, coulomb=None, viscous=None):
+    def __init__(self, layers, *, activation: str, diag_eps: float, coulomb=None, viscous=None,
+                 heads: dict | None = None, head_harmonics: int = 3):
         layers = [(np.array(W, float), np.array(b, float)) for W, b in layers]
         n = layers[0][0].shape[1]
         if layers[-1][0].shape[0] != n * (n + 1) // 2 + 1:
@@ -51,6 +62,8 @@ class DeLaNEvaluator(NumpyEvaluator):
         self.has_friction = coulomb is not None
         self.coulomb = np.zeros(n) if coulomb is None else np.array(coulomb, float).reshape(n)
         self.viscous = np.zeros(n) if viscous is None else np.array(viscous, float).reshape(n)
+        self.heads = {k: np.array(c, float) for k, c in (heads or {}).items()}
+        self.head_harmonics = int(head_harmonics)
         rows, cols = np.tril_indices(n, -1)
         self._diag = np.arange(n) * (n + 1)  # flat index of L[i, i]
         self._lower = rows * n + cols  # flat index of the strict lower triangle, row by row
@@ -75,6 +88,17 @@ class DeLaNEvaluator(NumpyEvaluator):
         L[..., self._diag] = diag
         L[..., self._lower] = y[..., n:self._n_tril]
         return L.reshape(y.shape[:-1] + (n, n))
+
+    def head_terms(self, q, v) -> tuple[np.ndarray, np.ndarray]:
+        """N·m, ``(potential + offset, position-dependent friction)`` of the per-joint heads, each like ``v``."""
+        conservative, dissipative = np.zeros_like(v), np.zeros_like(v)
+        t = joint_heads_torque(q, v, self.heads, self.head_harmonics)
+        for key in ("potential", "offset"):
+            if key in t:
+                conservative += t[key]
+        if "position_friction" in t:
+            dissipative += t["position_friction"]
+        return conservative, dissipative
 
     # ------------------------------------------------------------------------------------------ hooks
     def _pass(self, q, v):
@@ -104,7 +128,11 @@ class DeLaNEvaluator(NumpyEvaluator):
         ybar[..., 0, :n] = G[..., self._diag] * s
         ybar[..., 0, n:self._n_tril] = G[..., self._lower]
         grads = self.net.reverse(ybar, slopes)
-        return inertial, hdot_v - grads[..., 0, :], grads[..., 1, :], self._friction(v)
+        gravity, friction = grads[..., 1, :], self._friction(v)
+        if self.heads:
+            conservative, dissipative = self.head_terms(q, v)
+            gravity, friction = gravity + conservative, friction + dissipative
+        return inertial, hdot_v - grads[..., 0, :], gravity, friction
 
     def _inverse_dynamics(self, q, v, a):
         """``H a + Ḣq̇ − ½∂(q̇ᵀHq̇)/∂q + ∂V/∂q + friction`` with one cotangent ``∂(V − ½|Lᵀq̇|²)/∂y``."""
@@ -121,6 +149,9 @@ class DeLaNEvaluator(NumpyEvaluator):
         tau += self.net.reverse(ybar, slopes)[..., 0, :]
         if self.has_friction:
             tau += friction_torque(v, self.coulomb, self.viscous)
+        if self.heads:
+            conservative, dissipative = self.head_terms(q, v)
+            tau += conservative + dissipative
         return tau
 
     def _mass_matrix(self, q):
@@ -140,26 +171,41 @@ class DeLaNEvaluator(NumpyEvaluator):
     # ------------------------------------------------------------------------------------------ files
     def _header(self) -> dict:
         return {"n_dof": self.n_dof, "activation": self.activation, "diag_eps": self.diag_eps,
-                "n_layers": len(self.layers), "has_friction": self.has_friction}
+                "n_layers": len(self.layers), "has_friction": self.has_friction, "heads": sorted(self.heads),
+                "head_harmonics": self.head_harmonics}
 
     def _arrays(self) -> dict:
         out = {"coulomb": self.coulomb, "viscous": self.viscous}
         for k, (W, b) in enumerate(self.layers):
             out[f"net/{k}/W"], out[f"net/{k}/b"] = W, b
+        for name, c in self.heads.items():
+            out[f"heads/{name}"] = c
         return out
 
     @classmethod
     def _from_file(cls, header, arrays, path):
         layers = [(arrays[f"net/{k}/W"], arrays[f"net/{k}/b"]) for k in range(header["n_layers"])]
         fr = header["has_friction"]
+        # files written before the heads existed have neither key: no heads
         return cls(layers, activation=header["activation"], diag_eps=header["diag_eps"],
-                   coulomb=arrays["coulomb"] if fr else None, viscous=arrays["viscous"] if fr else None)
+                   coulomb=arrays["coulomb"] if fr else None, viscous=arrays["viscous"] if fr else None,
+                   heads={k: arrays[f"heads/{k}"] for k in header.get("heads", ())},
+                   head_harmonics=header.get("head_harmonics", 3))
 
 
 def export_delan(module) -> DeLaNEvaluator:
-    """The :class:`DeLaNEvaluator` of a ``hybrid_felan.models.delan.DeLaNNetwork`` (weights copied)."""
+    """The :class:`DeLaNEvaluator` of a ``hybrid_felan.models.delan.DeLaNNetwork`` (weights copied, the input
+    scaling folded into the first layer and the potential scale into the last one's potential row)."""
     layers = [(as_numpy(layer.weight), as_numpy(layer.bias)) for layer in module.net.layers]
-    f = module.friction
+    inv_r = 1.0 / as_numpy(module.input_half_range)
+    W0, b0 = layers[0]
+    layers[0] = (W0 * inv_r, b0 - W0 @ (as_numpy(module.input_centre) * inv_r))
+    W, b = layers[-1]
+    s_v = float(module.potential_scale)
+    W[-1], b[-1] = s_v * W[-1], s_v * b[-1]
+    f, h = module.friction, module.heads
     return DeLaNEvaluator(layers, activation=module.net.activation, diag_eps=module.diag_eps,
                           coulomb=None if f is None else as_numpy(f.coulomb),
-                          viscous=None if f is None else as_numpy(f.viscous))
+                          viscous=None if f is None else as_numpy(f.viscous),
+                          heads=None if h is None else {k: as_numpy(c) for k, c in h.coefficients().items()},
+                          head_harmonics=3 if h is None else h.harmonics)
