@@ -36,7 +36,11 @@ def test_quick_run_records_config_commit_and_a_table(quick):
     rows = {r["truth"]: r for r in result["rows"]}
     assert list(rows) == ["in class", "spring + cable"]
     table = out.with_suffix(".md").read_text()
-    assert all(f"| {name} |" in table for name in rows)
+    assert all(f"| panda | {name} | as recorded |" in table for name in rows)
+    # neither truth has a sensor delay: the estimate from the training data finds none, so no "delay estimated" row
+    for row in rows.values():
+        assert row["robot"] == "panda" and row["data"] == "as recorded" and row["true_delay_s"] == 0.0
+        assert row["estimated_delay_s"] < result["config"]["delay_estimate"]["min_delay"], row["delay_estimate"]
 
 
 def test_quick_spring_truth_hybrid_beats_both_baselines_and_keeps_the_potential(quick):
@@ -76,33 +80,92 @@ def test_the_metric_against_an_independent_computation():
     np.testing.assert_allclose(e, [0.09 / 4.5, 0.0025 / 0.125], rtol=1e-9)
 
 
-def test_unknown_truth_is_refused_and_writes_nothing(tmp_path):
+@pytest.mark.parametrize("args, message", [
+    (("--truths", "in class", "warp drive"), "unknown truths ['warp drive']; truths: in class, spring + cable"),
+    (("--workers", "0"), "--workers must be >= 1, got 0"),
+    (("--robots", "go2"), "argument --robots: invalid choice: 'go2'"),
+])
+def test_bad_arguments_are_refused_and_write_nothing(tmp_path, args, message):
     out = tmp_path / "r.json"
-    proc = _run("--truths", "in class", "warp drive", "--output", str(out), cwd=tmp_path)
+    proc = _run(*args, "--output", str(out), cwd=tmp_path)
     assert proc.returncode == 2
-    assert "unknown truths ['warp drive']" in proc.stderr and "spring + cable" in proc.stderr
+    assert message in proc.stderr, proc.stderr
     assert not out.exists() and not out.with_suffix(".md").exists()
 
 
-def test_committed_full_results():
-    """The full run: the hybrid meets the issue's targets on the in-class, spring + cable, Stribeck and ripple truths,
-    its body masses within 2x of the truth's everywhere. The 5 ms sensor delay is the recorded miss: no model here
-    has a term for it and its torque error is of the noise floor's size (all three models at 8.7e-4 to 9.1e-4)."""
+def _committed():
     path = BENCHMARKS / "results" / "out_of_class.json"
     assert path.is_file(), "the full run's results are not committed"
     result = json.loads(path.read_text())
     assert result["quick"] is False and result["commit"]
-    rows = {r["truth"]: r for r in result["rows"]}
-    assert set(rows) == {"in class", "spring + cable", "Stribeck + position friction", "torque ripple",
-                         "sensor delay 5 ms", "all combined"}
+    return result, {(r["robot"], r["truth"], r["data"]): r for r in result["rows"]}
+
+
+def test_committed_full_results_panda():
+    """The Panda as recorded: the hybrid meets the issue's targets on the in-class, spring + cable, Stribeck, ripple
+    and combined truths, its body masses within 2x of the truth's everywhere. The 5 ms sensor delay as recorded is
+    the miss no model term covers (all three models at 8.7e-4 to 9.1e-4, the noise floor 2.1e-4)."""
+    result, rows = _committed()
     assert (BENCHMARKS / "results" / "out_of_class.md").is_file()
-    for name in ("in class", "spring + cable", "Stribeck + position friction", "torque ripple"):
-        r = rows[name]
+    panda = {truth for robot, truth, data in rows if robot == "panda" and data == "as recorded"}
+    assert panda == {"in class", "spring + cable", "Stribeck + position friction", "torque ripple",
+                     "sensor delay 5 ms", "all combined"}
+    for name in ("in class", "spring + cable", "Stribeck + position friction", "torque ripple", "all combined"):
+        r = rows["panda", name, "as recorded"]
         assert r["target_met"], (name, r["ratio_to_identification"], r["ratio_to_residual_off"])
-    assert rows["in class"]["ratio_to_residual_off"] <= 1.1
-    assert rows["spring + cable"]["ratio_to_identification"] <= 0.5
-    assert rows["torque ripple"]["ratio_to_residual_off"] <= 0.5
-    for name, row in rows.items():
-        assert row["models"]["hybrid"]["max_mass_factor"] <= 2.0, (name, row["models"]["hybrid"]["mass_ratio_to_truth"])
+    assert rows["panda", "in class", "as recorded"]["ratio_to_residual_off"] <= 1.1
+    assert not rows["panda", "sensor delay 5 ms", "as recorded"]["target_met"]
+    for key, row in rows.items():
+        if key[0] == "panda":
+            hybrid = row["models"]["hybrid"]
+            assert hybrid["max_mass_factor"] <= 2.0, (key, hybrid["mass_ratio_to_truth"])
         # nobody beats the test torques' own noise
-        assert min(m["nmse_mean"] for m in row["models"].values()) > 0.5 * row["noise_floor_nmse"], name
+        assert min(m["nmse_mean"] for m in row["models"].values()) > 0.5 * row["noise_floor_nmse"], key
+
+
+def test_committed_delay_estimates_and_corrected_rows():
+    """The sensor delay estimated from each truth's training data: within 0.6 ms of the 5 ms truths (measured 4.967
+    and 5.006 ms on the Panda, 5.027 ms on b1_z1 all combined), 0 elsewhere (no corrected row). On the Panda's delay
+    truth every model gains from the corrected data (all three fitted on the same advanced data: hybrid 8.69e-4 ->
+    3.40e-4, residual-off 9.10e-4 -> 3.97e-4, identification 8.97e-4 -> 3.32e-4), so the hybrid's ratio to the
+    identification stays about 1 (1.02): the corrected truth is in class, where the hybrid is 0.86x its
+    residual-off model."""
+    result, rows = _committed()
+    for key, row in rows.items():
+        if row["true_delay_s"] > 0:
+            assert abs(row["estimated_delay_s"] - row["true_delay_s"]) < 6e-4, (key, row["estimated_delay_s"])
+            assert (key[0], key[1], "delay estimated") in rows, key
+        else:
+            assert row["estimated_delay_s"] < result["config"]["delay_estimate"]["min_delay"], key
+            assert key[2] == "as recorded"
+    recorded, corrected = rows["panda", "sensor delay 5 ms", "as recorded"], rows["panda", "sensor delay 5 ms",
+                                                                                  "delay estimated"]
+    for model in ("hybrid", "residual-off", "identification"):
+        assert corrected["models"][model]["nmse_mean"] < 0.6 * recorded["models"][model]["nmse_mean"], model
+    assert corrected["ratio_to_residual_off"] <= 1.1  # the in-class target, met once the delay is undone
+    assert set(corrected["hybrid_vs_recorded_baselines"]) == {"identification", "residual-off"}
+
+
+def test_committed_b1_z1_rows():
+    """The floating base (the fixture's wrench recorded: every row of the target known) runs all four truths and
+    all three models; every model's per-joint figures cover the 18 actuated joints. Measured: the hybrid meets the
+    targets on all four (spring + cable 0.0144 vs residual-off 1.49 / identification 0.333; Stribeck 0.052 vs
+    0.283 / 0.110, the tightest at 0.47x), masses within 1.11x; in class it is 0.04x its residual-off model but
+    25x the identification (9.5e-3 vs 3.8e-4): ten Levenberg-Marquardt Jacobians leave its rigid part short."""
+    result, rows = _committed()
+    b1 = {truth for robot, truth, data in rows if robot == "b1_z1" and data == "as recorded"}
+    assert b1 == {"in class", "spring + cable", "Stribeck + position friction", "all combined"}
+    for key, row in rows.items():
+        if key[0] != "b1_z1":
+            continue
+        for model in row["models"].values():
+            e = np.asarray(model["nmse_per_joint"])
+            assert e.shape == (18,) and np.isfinite(e).all()
+        assert len(row["train_coverage"]) == 18
+        assert row["target_met"] and row["masses_within_factor"], (key, row["ratio_to_identification"],
+                                                                   row["ratio_to_residual_off"])
+    # the spring truth lies outside every baseline's class
+    spring = rows["b1_z1", "spring + cable", "as recorded"]["models"]
+    assert spring["hybrid"]["nmse_mean"] < 0.1 * min(spring["residual-off"]["nmse_mean"],
+                                                     spring["identification"]["nmse_mean"])
+    assert result["wall_time_s"] < 30 * 60

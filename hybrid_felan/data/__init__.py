@@ -13,6 +13,7 @@ from .loaders import (
     panda_gaz2019_reference, resample_and_differentiate,
 )
 from .importers import dataset_from_log, import_csv, parse_column_map, read_csv
+from .delay import DELAY_METADATA_KEY, DelayEstimate, advance_states, delay_regression_residual, estimate_sensor_delay
 
 __all__ = [
     "DECOMPOSITION_TERMS", "TorqueDecomposition", "as_batch",
@@ -23,4 +24,5 @@ __all__ = [
     "fit_panda_gaz2019_delay", "load_delan_character", "load_panda_gaz2019", "load_sarcos", "panda_gaz2019_reference",
     "ResampledMotion", "check_filter", "resample_and_differentiate",
     "dataset_from_log", "import_csv", "parse_column_map", "read_csv",
+    "DELAY_METADATA_KEY", "DelayEstimate", "advance_states", "delay_regression_residual", "estimate_sensor_delay",
 ]
