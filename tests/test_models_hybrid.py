@@ -75,8 +75,8 @@ def test_settings_are_strict_and_round_trip():
         HybridSettings.from_dict({"correction": "mass"})
     with pytest.raises(ConfigError, match="'m_min_fraction' must be a number in \\(0, 1\\)"):
         HybridSettings(m_min_fraction=1.5)
-    with pytest.raises(ConfigError, match="unknown activation 'sigmoid'"):
-        HybridSettings(activation="sigmoid")
+    with pytest.raises(ConfigError, match="unknown activation 'swish'"):
+        HybridSettings(activation="swish")
     with pytest.raises(ConfigError, match="com_lo and com_hi must both be 'geometry'"):
         HybridSettings(com_lo="geometry", com_hi=None)
     with pytest.raises(ConfigError, match="'total_mass' names unknown robots \\['go2'\\]"):
