@@ -275,8 +275,6 @@ def test_errors(arm, tmp_path):
 # ------------------------------------------------------------------------------------- NumPy evaluator
 def test_export_equals_the_model_and_round_trips(arm, tmp_path):
     """Friction and the CAD prior on; the evaluator against the torch model and against gpytorch's own mean."""
-    import sys
-
     train = _states(arm, 150, 9, noise=0.01, coulomb=0.4, viscous=0.2)
     test = _states(arm, 100, 10, coulomb=0.4, viscous=0.2)
     model = GIPModel(arm, GIPSettings(friction=True, prior=True, iterations=15)).fit(train)

@@ -792,30 +792,33 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
             train_t, val_t = self._split_validation(train_t, val_t)
         self.warm_start_ = None
         if fresh and self.settings.levenberg_marquardt:
-            from ._hybrid_warm_start import warm_start_rigid
-
             t = self.training
-            if t is not None and t.resume and t.checkpoint_path and Path(t.checkpoint_path).is_file():
-                pass  # the checkpoint holds the warm-started (and further trained) state: no second warm start
-            else:
-                self.warm_start_ = warm_start_rigid(self.module_, train_t, iterations=self.settings.lm_iterations,
-                                                    max_samples=self.settings.lm_samples, seed=self.settings.seed)
+            if not (t is not None and t.resume and t.checkpoint_path and Path(t.checkpoint_path).is_file()):
+                # (a resumed run's checkpoint holds the warm-started, further trained state: no second warm start)
+                self.warm_start_ = self._warm_start(train_t)
         self._train_module(train_t, val_t)
         if fresh or not hasattr(self, "selection_"):
             self.refit_ = None
             self.selection_ = self._select_terms(val_t)
             dropped = [t for t, r in self.selection_["terms"].items() if not r["kept"]]
             if dropped and self.settings.levenberg_marquardt:
-                # the rigid part was fitted beside the dropped terms: fit it again without them
-                from ._hybrid_warm_start import warm_start_rigid
+                self._refit_without(dropped, train_t, val_t)
 
-                for term in dropped:
-                    for p in self._term_parameters(term):
-                        p.requires_grad_(False)
-                self.refit_ = warm_start_rigid(self.module_, train_t, iterations=self.settings.lm_iterations,
-                                               max_samples=self.settings.lm_samples, seed=self.settings.seed)
-                self.selection_["refit"] = "warm start again without " + ", ".join(dropped)
-                self.selection_["validation_loss_refit"] = self.validation_loss(val_t)
+    def _warm_start(self, train_t: dict):
+        """The Levenberg–Marquardt fit of the rigid-body variables (and heads) on ``train_t``."""
+        from ._hybrid_warm_start import warm_start_rigid
+
+        return warm_start_rigid(self.module_, train_t, iterations=self.settings.lm_iterations,
+                                max_samples=self.settings.lm_samples, seed=self.settings.seed)
+
+    def _refit_without(self, dropped: list[str], train_t: dict, val_t: dict) -> None:
+        """The rigid part was fitted beside the dropped terms: freeze them (zero) and fit it again (``refit_``)."""
+        for term in dropped:
+            for p in self._term_parameters(term):
+                p.requires_grad_(False)
+        self.refit_ = self._warm_start(train_t)
+        self.selection_["refit"] = "warm start again without " + ", ".join(dropped)
+        self.selection_["validation_loss_refit"] = self.validation_loss(val_t)
 
     # -------------------------------------------------------------------------------------- selection
     def _selectable_terms(self) -> list[str]:

@@ -37,16 +37,6 @@ from hybrid_felan.tools.benchmarks._common import machine_notes  # noqa: E402
 RESULTS = Path(__file__).resolve().parent / "results" / "delan_training_step.json"
 
 
-def _softplus_layers(layers, x):
-    """Hidden layers (softplus) and the linear output layer: (pre-activations, hidden outputs, output)."""
-    zs, h = [], x
-    for layer in layers[:-1]:
-        z = layer(h)
-        zs.append(z)
-        h = torch.nn.functional.softplus(z)
-    return zs, h, layers[-1](h)
-
-
 def _assemble(diag, off, n, tril):
     """(..., n, n) lower-triangular L from a diagonal (..., n) and the strict lower part (row by row)."""
     L = torch.diag_embed(diag)
