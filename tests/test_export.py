@@ -132,7 +132,8 @@ def test_felan_evaluator_equals_torch(bots, case):
 @pytest.mark.parametrize("activation", sorted(NUMPY_ACTIVATIONS))
 def test_every_activation_equals_torch_including_softplus_threshold(activation):
     """Large weights push pre-activations past torch's softplus threshold (20), where it returns x itself."""
-    module = _perturb(DeLaNNetwork(3, DeLaNSettings(width=16, depth=2, activation=activation, seed=4)), 5, scale=6.0)
+    module = _perturb(DeLaNNetwork(3, DeLaNSettings(width=16, depth=2, activation=activation, seed=4,
+                                                    input_scaling="none")), 5, scale=6.0)  # inputs q itself
     ev = export_delan(module)
     q, v, a = _samples(3, 8, seed=2)
     qt = torch.as_tensor(q)

@@ -85,7 +85,6 @@ def test_flexible_joint_motor_side_by_hand():
     np.testing.assert_allclose(m.torque, [[20.0 + 0.5 * 3.5, 7.0]])
     assert fx.flexible.tolist() == [True, False]
     assert not JointEffects(motor_inertia=0.5).active and JointEffects(flexibility=1.0, motor_inertia=0.5).active
-    JointEffects(spring=1.0).bind(2).require_rigid("the contact simulation")
     again = JointEffects.from_dict(JointEffects(flexibility=[200.0, 0.0], motor_inertia=0.5).to_dict())
     assert again.flexibility == (200.0, 0.0) and again.motor_inertia == 0.5
 

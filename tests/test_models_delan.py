@@ -108,33 +108,44 @@ def test_joint_limit_scaling_of_the_panda_and_its_fallbacks(robots):
     assert m._build_module().input_half_range.tolist() == [1.0, 1.0]
 
 
-def _scaled_network(seed=3, heads=("potential", "offset", "position_friction")):
+#: trig masks of the scaled-network tests: joint-limit scaling only, and joints 1 and 3 read as (cos q, sin q)
+TRIG_MASKS = {"scaled": np.zeros(4, dtype=bool), "mixed trig": np.array([True, False, True, False])}
+
+
+def _scaled_network(seed=3, heads=("potential", "offset", "position_friction"), trig=TRIG_MASKS["scaled"]):
     from hybrid_felan.models.lagrangian import perturb_parameters
 
     centre, half = np.array([0.1, -1.5, 0.3, 1.8]), np.array([2.9, 1.5, 0.7, 1.9])
     net = DeLaNNetwork(4, DeLaNSettings(width=16, depth=2, friction=True, potential_scale=10.0, joint_heads=heads,
-                                        head_harmonics=2, seed=seed), input_centre=centre, input_half_range=half)
+                                        head_harmonics=2, seed=seed), input_centre=centre, input_half_range=half,
+                       trig=trig)
     return perturb_parameters(net, seed=seed + 1), centre, half
 
 
-def test_scaled_network_gravity_is_the_gradient_in_joint_units(rng):
-    net, centre, half = _scaled_network()
+@pytest.mark.parametrize("mask", list(TRIG_MASKS))
+def test_scaled_network_gravity_is_the_gradient_in_joint_units(rng, mask):
+    trig = TRIG_MASKS[mask]
+    net, centre, half = _scaled_network(trig=trig)
     q = torch.as_tensor(rng.uniform(-2, 2, (3, 4)))
     out = net.terms(q, torch.zeros_like(q), torch.zeros_like(q))
     for b in range(3):  # central differences of V in rad (the chain rule through (q − c)/r, step 1e-6 rad)
         V = lambda x: float(net.mass_and_potential(torch.as_tensor(x)[None])[1][0].detach())  # noqa: E731
         fd = [(V(q[b].numpy() + 1e-6 * e) - V(q[b].numpy() - 1e-6 * e)) / 2e-6 for e in np.eye(4)]
         np.testing.assert_allclose(out["gravity"][b].detach().numpy(), fd, atol=1e-6, rtol=0)  # measured ~1e-8
-    # the network really reads (q − c)/r and scales its potential by 10
+    # the network really reads (q − c)/r of the scaled joints, cos q and sin q of the trig ones, and scales its
+    # potential by 10
     x = (q - torch.as_tensor(centre)) / torch.as_tensor(half)
+    x = torch.cat([x[:, ~trig], torch.cos(q[:, trig]), torch.sin(q[:, trig])], 1)
+    assert x.shape[1] == 4 + trig.sum()
     V_net = 10.0 * net.net(x)[:, -1] + net.heads.potential(q)
     torch.testing.assert_close(net.mass_and_potential(q)[1], V_net, atol=1e-12, rtol=0)
 
 
-def test_exported_scaled_delan_with_heads_equals_torch(rng, tmp_path):
+@pytest.mark.parametrize("mask", list(TRIG_MASKS))
+def test_exported_scaled_delan_with_heads_equals_torch(rng, tmp_path, mask):
     from hybrid_felan.models.export import DeLaNEvaluator, export_delan
 
-    net, _, _ = _scaled_network()
+    net, _, _ = _scaled_network(trig=TRIG_MASKS[mask])
     q, v, a = rng.uniform(-2, 2, (30, 4)), rng.standard_normal((30, 4)), rng.standard_normal((30, 4))
     t = net.terms(*(torch.as_tensor(x) for x in (q, v, a)))
     ref = {k: t[k].detach().numpy() for k in ("inertial", "coriolis", "gravity", "friction")}
@@ -199,7 +210,8 @@ def test_a_model_saved_before_the_scaling_settings_loads_and_predicts_as_before(
 # ---------------------------------------------------------------------------------------------- issue 11 benchmark
 @pytest.fixture(scope="module")
 def delan_panda_quick(tmp_path_factory):
-    """The quick run of tools/benchmarks/delan_panda.py (seed 0, the second seed's protocol, 2 test trajectories)."""
+    """The quick run of tools/benchmarks/delan_panda.py (seed 0, the full-period protocol, 2 test trajectories,
+    today's template only)."""
     import json
 
     from hybrid_felan.tools.benchmarks import delan_panda
@@ -209,25 +221,19 @@ def delan_panda_quick(tmp_path_factory):
     return json.loads(out.read_text())
 
 
-def test_delan_panda_quick_runs_and_training_to_convergence_helps(delan_panda_quick):
+def test_delan_ten_times_below_cad_on_the_simulated_panda(delan_panda_quick):
+    """Issue 11's target on the in-class Panda (seed 0, one 500-sample trajectory over one fundamental period):
+    the template's DeLaN at least 10x below CAD's test nMSE, and near its training fit."""
     res = delan_panda_quick
     assert res["quick"] is True and res["config"]["seeds"] == [0] and "machine" in res
-    models = res["simulated"]["seed"]["0"]["models"]
-    # measured: before 122.6 (100 Adam steps at 1e-3: train nMSE 166), after 1.76 (train 0.25)
-    assert models["delan after"]["nmse_mean"] < 0.1 * models["delan before"]["nmse_mean"]
-    assert models["delan after"]["train_nmse_mean"] < 0.5
-    # the identification of friction and offsets on the CAD bodies: measured 0.0070
-    assert models["cad+friction"]["nmse_mean"] < 0.02
-    # the default scaling + potential x10 + offset: measured 1.05 (full run, seed 0) against after's 4.74
-    assert models["+ all three"]["nmse_mean"] < 0.5 * models["delan after"]["nmse_mean"]
-
-
-@pytest.mark.xfail(strict=True, reason="issue 11 target not met: on one 500-sample, 50-s trajectory (1/6 of the "
-                   "fundamental period) the test configurations lie outside the training patch; with joint-limit "
-                   "scaling, potential x10 and offsets DeLaN reaches 1.15 (3 seeds) against CAD's 0.46")
-def test_delan_ten_times_below_cad_on_the_simulated_panda(delan_panda_quick):
-    models = delan_panda_quick["simulated"]["seed"]["0"]["models"]
-    assert models["+ all three"]["nmse_mean"] < 0.1 * models["cad"]["nmse_mean"]
+    assert res["config"]["dt_s"] == {"full_period": pytest.approx(2 * np.pi / (0.02 * 500))}
+    models = res["simulated"]["full_period"]["0"]["models"]
+    # the identification of friction and offsets on the CAD bodies: measured 0.0045; CAD 0.47
+    assert models["cad+friction"]["nmse_mean"] < 0.02 < 0.3 < models["cad"]["nmse_mean"]
+    # measured (5 test trajectories, 2000 cosine steps): 0.0206 at 3000 steps, 0.046 at 1000, CAD 0.47
+    delan = models["+ trig inputs"]
+    assert delan["nmse_mean"] < 0.1 * models["cad"]["nmse_mean"]
+    assert delan["train_nmse_mean"] < 0.01  # converged: measured 0.0013 at 3000 steps
 
 
 def test_exported_delan_equals_torch_on_the_benchmark_panda(robots):
@@ -237,7 +243,7 @@ def test_exported_delan_equals_torch_on_the_benchmark_panda(robots):
 
     panda = robots["panda"]
     train = simulate_excitation(make_true_robot(panda, seed=0, **TRUE_ROBOT), ExcitationConfig(n_samples=200, seed=0))
-    spec = VARIANTS["+ all three"]  # the chain rule of the joint-limit scaling, the potential scale and the offsets
+    spec = VARIANTS["+ trig inputs"]  # the chain rule of the trig inputs, the potential scale and the offsets
     model = DeLaN(panda, DeLaNSettings(**spec["settings"]),
                   training=TrainingConfig(**dict(spec["training"], epochs=20))).fit(train)
     ev = model.export()

@@ -3,6 +3,8 @@ the zeroed-input one, it trains through the project's loop, and bad settings are
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -43,3 +45,24 @@ def test_dnn_settings_are_checked(panda, b1):
     with pytest.raises(ConfigError, match="needs a fixed-base robot with nq == nv, got b1"):
         DNN(b1)
     assert DNN(panda)._build_module().net.activation == "sigmoid"
+
+
+def test_robot_free_dnn_fits_sarcos_and_round_trips(tmp_path):
+    """A black box on data without a URDF: ``n_dof`` instead of a robot, the data's tau as the target."""
+    from hybrid_felan.data import load_sarcos
+    from hybrid_felan.models.loader import load
+    data = load_sarcos(Path(__file__).resolve().parents[2] / "shared" / "data" / "sarcos").select(np.arange(400))
+    model = DNN(None, DNNSettings(n_dof=7, width=32), training=TrainingConfig(epochs=200, lr=3e-3)).fit(data)
+    pred = model.predict(data.q, data.v, data.a)
+    nmse = np.mean((pred - data.tau) ** 2, 0) / np.var(data.tau, 0)
+    assert nmse.mean() < 0.5  # fits its training data better than the mean (measured 0.08)
+    np.testing.assert_array_equal(load(model.save(tmp_path / "m")).predict(data.q, data.v, data.a), pred)
+
+
+def test_robot_free_dnn_bad_sizes_name_the_field(panda):
+    with pytest.raises(ConfigError, match="needs a robot or DNNSettings.n_dof"):
+        DNN(None)
+    with pytest.raises(ConfigError, match="n_dof must be None or an integer >= 1, got 0"):
+        DNNSettings(n_dof=0)
+    with pytest.raises(ConfigError, match=r"n_dof=3 contradicts robot panda \(nv=7\)"):
+        DNN(panda, DNNSettings(n_dof=3))

@@ -310,3 +310,129 @@ def test_rbf_gp_fits_and_decomposes_by_zeroed_inputs(arm):
     assert np.abs(d.friction).max() == 0.0
     with pytest.raises(NotImplementedError, match="RBFGPModel has no NumPy evaluator"):
         model.export()
+
+
+# ------------------------------------------------------------------------------------------ robot-free
+def _robot_free(data):
+    """The same samples as a data set of a robot without a URDF ("no_urdf")."""
+    return TrajectoryDataset(t=data.t, q=data.q, v=data.v, a=data.a, tau=data.tau, robot="no_urdf",
+                             extras=dict(data.extras))
+
+
+def test_robot_free_gip_equals_the_robot_one_and_round_trips(arm, tmp_path):
+    from hybrid_felan.models import load
+
+    train, test = _states(arm, 120, 13, noise=0.01), _states(arm, 80, 14)
+    settings = GIPSettings(iterations=5)
+    with_robot = GIPModel(arm, settings).fit(train)
+    free = GIPModel(None, settings.replace(joint_kinds=("revolute", "revolute"))).fit(_robot_free(train))
+    assert free.robots == () and free.n_dof == 2
+    pred = free.predict(test.q, test.v, test.a)
+    np.testing.assert_array_equal(pred, with_robot.predict(test.q, test.v, test.a))
+    # the decomposition and H(q) need only the kernel: against the simulator's terms, as for the robot model
+    d = free.decompose(test.q, test.v, test.a)
+    assert _nmse(d.gravity, test.extras["gravity"]).max() < 1e-2  # measured 5e-5
+    # measured max |ΔH| 7e-3 kg·m² (120 samples)
+    np.testing.assert_allclose(free.mass_matrix(test.q[:5]), arm.mass_matrix(test.q[:5]), atol=0.05)
+    back = load(free.save(tmp_path / "free"))
+    assert back.robot is None and back.settings.joint_kinds == ("revolute", "revolute")
+    np.testing.assert_array_equal(back.predict(test.q, test.v, test.a), pred)
+    np.testing.assert_allclose(back.export().inverse_dynamics(test.q, test.v, test.a), pred, rtol=0,
+                               atol=1e-10 * np.abs(pred).max())
+    rbf = RBFGPModel(None, RBFGPSettings(n_dof=2, iterations=5)).fit(_robot_free(train))
+    rbf_back = load(rbf.save(tmp_path / "rbf"))
+    np.testing.assert_array_equal(rbf_back.predict(test.q, test.v, test.a), rbf.predict(test.q, test.v, test.a))
+
+
+def test_robot_free_errors(arm):
+    with pytest.raises(ConfigError, match="needs a robot or GIPSettings.joint_kinds"):
+        GIPModel(None)
+    with pytest.raises(ConfigError, match="needs a robot or RBFGPSettings.n_dof"):
+        RBFGPModel(None)
+    with pytest.raises(ConfigError, match=r"GIPSettings.joint_kinds=\['revolute', 'prismatic'\] contradicts robot "
+                                          r"arm2 \(joint kinds \['revolute', 'revolute'\]\)"):
+        GIPModel(arm, GIPSettings(joint_kinds=("revolute", "prismatic")))
+    with pytest.raises(ConfigError, match=r"RBFGPSettings.n_dof=3 contradicts robot arm2 \(nv=2\)"):
+        RBFGPModel(arm, RBFGPSettings(n_dof=3))
+    with pytest.raises(ConfigError, match="GIPSettings.prior=True needs a robot"):
+        GIPModel(None, GIPSettings(joint_kinds=("revolute",), prior=True))
+    with pytest.raises(ConfigError, match="GIPSettings.joint_kinds must be None or a non-empty list of revolute"):
+        GIPSettings(joint_kinds=("hinge",))
+    with pytest.raises(ConfigError, match="RBFGPSettings.n_dof must be None or an integer >= 1"):
+        RBFGPSettings(n_dof=0)
+    data = _robot_free(_states(arm, 20, 15))
+    with pytest.raises(DatasetError, match="data have nq=2, nv=2; this GIPModel has n_dof=3"):
+        GIPModel(None, GIPSettings(joint_kinds=("revolute",) * 3, iterations=0)).fit(data)
+
+
+# ---------------------------------------------------------------------------------- inducing points (SGPR)
+@pytest.mark.parametrize("cls, settings", [(RBFGPModel, RBFGPSettings(iterations=0)),
+                                           (GIPModel, GIPSettings(iterations=0, friction=True))])
+def test_inducing_with_z_equal_x_reproduces_the_exact_gp(arm, cls, settings):
+    """With Z = X (n_inducing >= N) SGPR is the exact GP: same hyperparameters (the data-scaled start, no
+    optimisation), so the mean and variance must match gpytorch's exact predictive distribution."""
+    train, test = _states(arm, 150, 16, noise=0.01, coulomb=0.3, viscous=0.2), _states(arm, 60, 17)
+    exact = cls(arm, settings.replace(approximation="exact")).fit(train)
+    sgpr = cls(arm, settings.replace(approximation="inducing", n_inducing=10**6)).fit(train)
+    assert sgpr.approximation_ == "inducing" and exact.approximation_ == "exact"
+    pe, ps = exact.posterior(test.q, test.v, test.a), sgpr.posterior(test.q, test.v, test.a)
+    scale = np.abs(pe.mean).max()
+    # measured: RBF 3e-15, GIP 1e-13
+    assert np.abs(ps.mean - pe.mean).max() < 1e-8 * scale, np.abs(ps.mean - pe.mean).max() / scale
+    # measured: RBF 1e-15, GIP 2e-12 of the largest variance (tolerance for a jittered, rank-deficient K_ZZ)
+    assert np.abs(ps.variance - pe.variance).max() < 1e-3 * pe.variance.max()
+    np.testing.assert_allclose(sgpr.predict(test.q, test.v, test.a), pe.mean, rtol=0, atol=1e-8 * scale)
+
+
+def test_inducing_accuracy_against_exact_at_and_below_the_kernel_rank(arm, tmp_path):
+    """The 2-DOF GIP kernel spans 5² position functions ({1, cos q, sin q, cos 2q, sin 2q} per joint) times 6
+    dynamic ones ([1, q̈, q̇_v]): rank 150. With m = 150 generic inducing points the Nyström matrix
+    K_XZ K_ZZ⁻¹ K_ZX is K itself (Titsias' bound is then the exact likelihood), so SGPR must match the exact GP;
+    with m = 100 < 150 it must not."""
+    from hybrid_felan.models import load
+
+    train, test = _states(arm, 400, 21, noise=0.01), _states(arm, 300, 22)
+    y = test.extras["tau_noiseless"]
+    base = GIPSettings(iterations=10)
+    e = {}
+    for m in (None, 150, 100):
+        s = base.replace(approximation="exact") if m is None else base.replace(approximation="inducing", n_inducing=m)
+        model = GIPModel(arm, s).fit(train)
+        e[m] = _nmse(model.predict(test.q, test.v, test.a), y).mean()
+    # measured: exact 3.484e-6, m=150 3.489e-6 (ratio 1.0016), m=100 7.8e-4 (ratio 223)
+    assert e[150] < 1.05 * e[None] and e[100] > 10 * e[None], e
+    # the decomposition, the export and save / load on the m = 100 inducing points
+    pred = model.predict(test.q, test.v, test.a)
+    assert model.x_train_.shape == (100, model.n_features) and model.alpha_.shape == (2, 100)
+    d = model.decompose(test.q, test.v, test.a)
+    assert _nmse(d.gravity, test.extras["gravity"]).max() < 1e-2, _nmse(d.gravity, test.extras["gravity"])  # 9e-4
+    np.testing.assert_allclose(model.export().inverse_dynamics(test.q, test.v, test.a), pred, rtol=0,
+                               atol=1e-9 * np.abs(pred).max())
+    post = model.posterior(test.q, test.v, test.a)
+    np.testing.assert_allclose(post.mean, pred, rtol=0, atol=1e-6 * np.abs(pred).max())
+    assert (post.variance > 0).all()
+    back = load(model.save(tmp_path / "sgpr"))
+    assert back.approximation_ == "inducing"
+    np.testing.assert_allclose(back.predict(test.q, test.v, test.a), pred, rtol=0, atol=1e-12 * np.abs(pred).max())
+
+
+def test_auto_approximation_switches_above_the_limit_with_a_warning(arm, monkeypatch):
+    import hybrid_felan.models.gp as gp_module
+
+    monkeypatch.setattr(gp_module, "EXACT_LIMIT", 100)
+    train = _states(arm, 150, 19, noise=0.01)
+    with pytest.warns(UserWarning, match=r"GIPModel: 150 training samples > 100: fitting the SGPR approximation on "
+                                         r"40 inducing points"):
+        model = GIPModel(arm, GIPSettings(iterations=0, n_inducing=40)).fit(train)
+    assert model.approximation_ == "inducing" and model.x_train_.shape[0] == 40
+    small = GIPModel(arm, GIPSettings(iterations=0, n_inducing=40)).fit(_states(arm, 100, 20))
+    assert small.approximation_ == "exact" and small.x_train_.shape[0] == 100
+
+
+def test_bad_approximation_settings():
+    with pytest.raises(ConfigError, match="GIPSettings.approximation must be one of auto, exact, inducing, got 'sgpr'"):
+        GIPSettings(approximation="sgpr")
+    with pytest.raises(ConfigError, match="RBFGPSettings.n_inducing must be an integer >= 1, got 0"):
+        RBFGPSettings(n_inducing=0)
+    with pytest.raises(ConfigError, match="GIPSettings.seed must be an integer, got 0.5"):
+        GIPSettings(seed=0.5)

@@ -153,7 +153,5 @@ def test_the_mujoco_model_needs_the_option_and_is_two_bodies(panda):
     np.testing.assert_allclose(d.qfrc_passive[mjr.rotor_qvel], -K * (0.01 - panda.neutral()[[0, 6]]))
     with pytest.raises(SimulationError, match="inverse dynamics of a model with flexible joints"):
         mjr.inverse_dynamics(panda.neutral(), np.zeros(7), np.zeros(7))
-    with pytest.raises(SimulationError, match=r"the contact simulation does not model flexible joints .*\[0, 6\]"):
-        true.effects.require_rigid("the contact simulation")
     with pytest.raises(ConfigError, match="integrator"):
         MjcfOptions(integrator="RK5")

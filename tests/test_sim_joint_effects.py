@@ -117,14 +117,11 @@ def test_contact_simulation_records_the_effects_in_its_truth():
 
 
 def test_simulators_without_an_effect_refuse_it():
-    """The contact simulation has no flexible joints and the free-floating one no joint effects: both say so."""
+    """The free-floating simulation has no joint effects: it says so."""
     from hybrid_felan.errors import SimulationError
     from hybrid_felan.sim.free_floating import simulate_free_floating
 
     b1 = RobotModel.from_name("b1")
-    flexible = TrueRobotSpec(robot="b1", effects=JointEffects(flexibility=300.0, motor_inertia=0.05)).build(b1)
-    with pytest.raises(SimulationError, match="the MuJoCo contact simulation"):
-        simulate_contact(flexible, ContactSimConfig(duration=0.1))
     spring = TrueRobotSpec(robot="b1", effects=JointEffects(spring=1.0)).build(b1)
     with pytest.raises(SimulationError, match="the free-floating simulation has no joint effects"):
         simulate_free_floating(spring)

@@ -10,9 +10,9 @@ the torque residual (normalised per joint by the training torques' standard devi
 ``energy_loss``, the energy residual of eq. 10: ``Ê = q̇ᵀ H q̈ + ½ q̇ᵀ Ḣ q̇ + q̇ᵀ ∂V/∂q`` against
 ``Ė = q̇ᵀ(τ − friction)`` (the friction extension of the seed's section 6.2).
 
-The network reads scaled positions ``x = (q − c) / r`` (``input_scaling="joint_limits"``: ``c`` the centre and
-``r`` the half range of each joint's limits), so every input spans about ``[−1, 1]`` whatever the joint's
-range; the potential is ``V(q) = s_V · V_net(x) + Σ_i V_i(q_i)`` with an output scale ``s_V`` (the network's
+The network reads each revolute joint as ``(cos q, sin q)`` (``input_scaling="trig"``, the default) and the other
+joints as scaled positions ``(q − c) / r`` (``c`` the centre and ``r`` the half range of each joint's limits), so
+every input spans about ``[−1, 1]`` whatever the joint's range; the potential is ``V(q) = s_V · V_net(x) + Σ_i V_i(q_i)`` with an output scale ``s_V`` (the network's
 outputs start O(1), a 7-DOF arm's potential differences are O(10–100) J) and optional per-joint heads
 (:mod:`~hybrid_felan.models.joint_heads`: offsets, a joint potential, position-dependent friction).
 """
@@ -41,14 +41,22 @@ from .lagrangian import (
     tril_from_vector,
 )
 
-__all__ = ["DeLaNSettings", "DeLaNNetwork", "DeLaN", "INPUT_SCALINGS", "joint_limit_scaling"]
+__all__ = ["DeLaNSettings", "DeLaNNetwork", "DeLaN", "INPUT_SCALINGS", "joint_limit_scaling", "trig_joints"]
 
 #: ``DeLaNSettings.input_scaling`` values
-INPUT_SCALINGS = ("none", "joint_limits")
+INPUT_SCALINGS = ("none", "joint_limits", "trig")
 #: the settings a ``model.json`` written before them lacks, with the values that format used
 _FORMAT_BEFORE_SCALING = {"input_scaling": "none", "potential_scale": 1.0, "joint_heads": ()}
 #: joint limits beyond this (rad or m) count as infinite (URDFs write ±1e10 or ±3.4e38 for "none")
 _LIMIT_CAP = 1e3
+
+
+def trig_joints(robot, n_dof: int) -> np.ndarray:
+    """(n_dof,) bool: the joints the ``"trig"`` input scaling reads as ``(cos q, sin q)``: the revolute ones
+    (:attr:`~hybrid_felan.robots.RobotModel.joint_kinds`); every joint when ``robot`` is None."""
+    if robot is None:
+        return np.ones(n_dof, dtype=bool)
+    return np.array([k == "revolute" for k in robot.joint_kinds], dtype=bool)
 
 
 def joint_limit_scaling(robot, n_dof: int) -> tuple[np.ndarray, np.ndarray]:
@@ -87,14 +95,20 @@ class DeLaNSettings(Config):
         Weight of the energy residual (0: torque loss only).
     seed : int
         Initialisation seed (same seed → same weights).
-    input_scaling : {"none", "joint_limits"}
-        The network reads ``(q − c)/r`` with ``c``, ``r`` the centre and half range of the robot's joint limits
-        (:func:`joint_limit_scaling`; no robot or no finite limits: ``q`` itself).
+    input_scaling : {"trig", "joint_limits", "none"}
+        ``"joint_limits"``: the network reads ``(q − c)/r`` with ``c``, ``r`` the centre and half range of the
+        robot's joint limits (:func:`joint_limit_scaling`; no robot or no finite limits: ``q`` itself).
+        ``"trig"`` (the default): each revolute joint is read as ``(cos q, sin q)`` (:func:`trig_joints`; every
+        joint without a robot), the others as with ``"joint_limits"``. A revolute arm's inertia and gravity are
+        2π-periodic polynomials in these features (the GIP kernel's insight, second seed eq. 6): measured on the
+        7-DOF Panda (seed protocol, one 500-sample trajectory, 5 unseen ones) test nMSE 0.021 against 0.079 with
+        ``"joint_limits"`` (``tools/benchmarks/delan_panda.py``). ``"none"``: ``q`` itself.
     potential_scale : float
         ``s_V > 0`` (J) multiplying the network's potential output.
     joint_heads : tuple of str
         Per-joint heads that are on, a subset of ``("potential", "offset", "position_friction")``
-        (:class:`~hybrid_felan.models.joint_heads.JointHeads`, zero-initialised).
+        (:class:`~hybrid_felan.models.joint_heads.JointHeads`, zero-initialised; a fit from scratch starts the
+        offsets at the training torques' mean, :meth:`DeLaNNetwork.start_offsets`).
     head_harmonics : int
         Harmonics of the potential and position-dependent friction heads (>= 1).
 
@@ -110,7 +124,7 @@ class DeLaNSettings(Config):
     friction: bool = False
     energy_loss: float = 0.0
     seed: int = 0
-    input_scaling: str = "joint_limits"
+    input_scaling: str = "trig"
     potential_scale: float = 10.0
     joint_heads: tuple[str, ...] = ("offset",)
     head_harmonics: int = 3
@@ -159,13 +173,17 @@ class DeLaNNetwork(nn.Module):
         scaling is ``input_centre`` / ``input_half_range``).
     input_centre, input_half_range : (n_dof,) array, optional
         ``c`` (rad) and ``r`` (rad, > 0) of the network's input ``(q − c)/r`` (default 0 and 1: ``q`` itself).
+    trig : (n_dof,) bool array, optional
+        The joints read as ``(cos q, sin q)`` instead of ``(q − c)/r``; default: every joint when
+        ``settings.input_scaling == "trig"``, none otherwise. The network's inputs are ``(q − c)/r`` of the other
+        joints, then ``cos q`` and ``sin q`` of these.
 
     Buffers (saved with the weights): ``tau_scale`` (n,), ``input_centre`` (n,), ``input_half_range`` (n,),
-    ``potential_scale`` (), J.
+    ``potential_scale`` (), J, ``trig_mask`` (n,) bool.
     """
 
     def __init__(self, n_dof: int, settings: DeLaNSettings | None = None, *, input_centre=None,
-                 input_half_range=None):
+                 input_half_range=None, trig=None):
         super().__init__()
         s = DeLaNSettings() if settings is None else settings
         if not isinstance(s, DeLaNSettings):
@@ -176,7 +194,15 @@ class DeLaNNetwork(nn.Module):
         self.diag_eps = float(s.diag_eps)
         self.energy_loss = float(s.energy_loss)
         gen = seeded_generator(s.seed)
-        self.net = MLP(self.n_dof, n_tril(self.n_dof) + 1, width=s.width, depth=s.depth, activation=s.activation,
+        if trig is None:
+            trig = np.full(self.n_dof, s.input_scaling == "trig")
+        trig = np.asarray(trig)
+        if trig.shape != (self.n_dof,) or trig.dtype != bool:
+            raise ConfigError(f"DeLaN trig joints must be a bool array of shape ({self.n_dof},), got {trig!r}")
+        self.register_buffer("trig_mask", torch.as_tensor(trig))
+        self._lin_index = torch.as_tensor(np.flatnonzero(~trig))
+        self._trig_index = torch.as_tensor(np.flatnonzero(trig))
+        self.net = MLP(self.n_dof + int(trig.sum()), n_tril(self.n_dof) + 1, width=s.width, depth=s.depth, activation=s.activation,
                        generator=gen)
         self.friction = JointFriction(self.n_dof) if s.friction else None
         self.heads = JointHeads(self.n_dof, s.joint_heads, harmonics=s.head_harmonics) if s.joint_heads else None
@@ -197,17 +223,37 @@ class DeLaNNetwork(nn.Module):
         for name, value in (("input_centre", torch.zeros(n)), ("input_half_range", torch.ones(n)),
                             ("potential_scale", torch.tensor(1.0))):
             state_dict.setdefault(prefix + name, value.to(torch.float64))
+        state_dict.setdefault(prefix + "trig_mask", torch.zeros(n, dtype=torch.bool))  # that format had none
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def _outputs(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(L (B, n, n), V (B,))``: the factor of ``H`` and the potential ``s_V V_net((q − c)/r) + Σ V_i(q_i)``."""
-        x = (q - self.input_centre.to(q.dtype)) / self.input_half_range.to(q.dtype)
-        out = self.net(x)
+        """``(L (B, n, n), V (B,))``: the factor of ``H`` and the potential ``s_V V_net(x) + Σ V_i(q_i)``."""
+        out = self.net(self.inputs(q))
         L = tril_from_vector(out[..., :-1], self.n_dof, diag=nn.functional.softplus)
         V = self.potential_scale.to(q.dtype) * out[..., -1]
         if self.heads is not None:
             V = V + self.heads.potential(q)
         return L, V
+
+    def inputs(self, q: torch.Tensor) -> torch.Tensor:
+        """The network's inputs ``x`` (B, n + n_trig): ``(q − c)/r`` of the joints not in ``trig_mask``, then
+        ``cos q`` and ``sin q`` of those in it (``(q − c)/r`` of every joint when none is)."""
+        x = (q - self.input_centre.to(q.dtype)) / self.input_half_range.to(q.dtype)
+        if len(self._trig_index) == 0:
+            return x
+        qt = q[..., self._trig_index]
+        return torch.cat([x[..., self._lin_index], torch.cos(qt), torch.sin(qt)], -1)
+
+    def start_offsets(self, tau: torch.Tensor) -> None:
+        """Start the offset head (when on) at the mean training torque of each joint, N·m.
+
+        Adam moves a parameter by about its learning rate per step, so offsets started at zero need thousands of
+        steps to reach a 7-DOF arm's mean gravity torques (−34 N·m on the Panda's second joint in a seed-protocol
+        set): the network's potential then learns the torques' variation about their mean instead of their mean.
+        """
+        if self.heads is not None and "offset" in self.heads.heads:
+            with torch.no_grad():
+                self.heads.offset.copy_(tau.mean(0).to(self.heads.offset.dtype))
 
     def mass_and_potential(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(H (B, n, n), V (B,))`` at joint positions ``q`` (B, n)."""
@@ -305,9 +351,10 @@ class DeLaN(TorchInverseDynamicsModel, InverseDynamicsModel):
 
     def _build_module(self) -> DeLaNNetwork:
         centre = half = None
-        if self.settings.input_scaling == "joint_limits":
+        if self.settings.input_scaling in ("joint_limits", "trig"):
             centre, half = joint_limit_scaling(self.robot, self.n_dof)
-        return DeLaNNetwork(self.n_dof, self.settings, input_centre=centre, input_half_range=half)
+        trig = trig_joints(self.robot, self.n_dof) if self.settings.input_scaling == "trig" else None
+        return DeLaNNetwork(self.n_dof, self.settings, input_centre=centre, input_half_range=half, trig=trig)
 
     def _read_state(self, folder, meta: dict) -> None:
         """Read ``weights.pt``; a model saved before the input scaling, the potential scale and the joint heads
@@ -328,8 +375,11 @@ class DeLaN(TorchInverseDynamicsModel, InverseDynamicsModel):
     def _fit(self, data, val_data) -> None:
         train_data = self.tensors(data)
         val = None if val_data is None else self.tensors(val_data)
+        fresh = self._starts_from_scratch()
         module = self._module_for_fit()
         module.tau_scale.copy_(row_scale(train_data["tau"]))
+        if fresh:
+            module.start_offsets(train_data["tau"])
         self.module_ = module
         self._train_module(train_data, val)
 

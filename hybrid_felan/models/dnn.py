@@ -36,18 +36,24 @@ class DNNSettings(Config):
         One of :data:`DNN_ACTIVATIONS` (the seed's ``"sigmoid"``).
     seed : int
         Initialisation seed (same seed → same weights).
+    n_dof : int or None
+        Number of joints when the model has no robot (a black box on data without a URDF, e.g. SARCOS); with a
+        robot: None, or its ``nv``.
     """
 
     width: int = 512
     depth: int = 2
     activation: str = "sigmoid"
     seed: int = 0
+    n_dof: int | None = None
 
     def __post_init__(self):
         self.require(is_integer(self.width) and self.width >= 1, "width", "an integer >= 1")
         self.require(is_integer(self.depth) and self.depth >= 0, "depth", "an integer >= 0")
         self.require(self.activation in DNN_ACTIVATIONS, "activation", f"one of {', '.join(DNN_ACTIVATIONS)}")
         self.require(is_integer(self.seed), "seed", "an integer")
+        self.require(self.n_dof is None or (is_integer(self.n_dof) and self.n_dof >= 1), "n_dof",
+                     "None or an integer >= 1")
 
 
 class DNNNetwork(nn.Module):
@@ -87,8 +93,8 @@ class DNN(TorchInverseDynamicsModel, InverseDynamicsModel):
 
     Parameters
     ----------
-    robot : RobotModel
-        A fixed-base robot (``nq == nv``).
+    robot : RobotModel or None
+        A fixed-base robot (``nq == nv``); None with ``settings.n_dof`` set (the data's ``tau`` is the target).
     settings : DNNSettings, optional
     training : TrainingConfig, optional
     warm_start : bool
@@ -101,12 +107,24 @@ class DNN(TorchInverseDynamicsModel, InverseDynamicsModel):
 
     def __init__(self, robot, settings: DNNSettings | None = None, *, training=None, warm_start: bool = False):
         super().__init__(robot, settings, training=training, warm_start=warm_start)
-        if robot is None or robot.floating_base or robot.nq != robot.nv:
-            raise ConfigError("the DNN baseline needs a fixed-base robot with nq == nv, got "
-                              f"{None if robot is None else robot.name}")
+        n_dof = self.settings.n_dof
+        if robot is None:
+            if n_dof is None:
+                raise ConfigError("the DNN baseline needs a robot or DNNSettings.n_dof")
+        elif robot.floating_base or robot.nq != robot.nv:
+            raise ConfigError(f"the DNN baseline needs a fixed-base robot with nq == nv, got {robot.name}")
+        elif n_dof is not None and n_dof != robot.nv:
+            raise ConfigError(f"DNNSettings.n_dof={n_dof} contradicts robot {robot.name} (nv={robot.nv})")
+
+    @property
+    def n_dof(self) -> int:
+        return self.robot.nv if self.robot is not None else int(self.settings.n_dof)
+
+    def _sizes(self) -> tuple[int, int]:
+        return self.n_dof, self.n_dof
 
     def _build_module(self) -> DNNNetwork:
-        return DNNNetwork(self.robot.nv, self.settings)
+        return DNNNetwork(self.n_dof, self.settings)
 
     def tensors(self, data) -> dict:
         """Training tensors ``q, v, a, tau`` (float64, ``tau`` the generalised force) and ``trajectory``."""
@@ -114,8 +132,11 @@ class DNN(TorchInverseDynamicsModel, InverseDynamicsModel):
 
         if not hasattr(data, "q"):
             raise DatasetError("the DNN fits one robot's TrajectoryDataset")
+        if data.nq != self.n_dof or data.nv != self.n_dof:
+            raise DatasetError(f"data have nq={data.nq}, nv={data.nv}; this DNN has n_dof={self.n_dof}")
         out = {k: torch.as_tensor(np.asarray(getattr(data, k)), dtype=torch.float64) for k in ("q", "v", "a")}
-        out["tau"] = torch.as_tensor(generalized_force_target(data, self.robot).values, dtype=torch.float64)
+        tau = data.tau if self.robot is None else generalized_force_target(data, self.robot).values
+        out["tau"] = torch.as_tensor(np.asarray(tau), dtype=torch.float64)
         out["trajectory"] = torch.as_tensor(np.asarray(data.trajectory), dtype=torch.int64)
         return out
 

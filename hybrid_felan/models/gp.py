@@ -22,10 +22,20 @@ fitting machinery (:class:`ExactGPModel`); its decomposition is the zeroed-input
 
 The kernel matrix is formed densely (not as gpytorch's lazy products, whose ``MulLinearOperator`` takes
 Lanczos root decompositions of its factors) and every solve is a Cholesky factorisation.
+
+Scale: the exact GP up to :data:`EXACT_LIMIT` training samples; above, by default (``approximation="auto"``,
+with a warning), the SGPR approximation of Titsias (2009) through gpytorch's ``InducingPointKernel``: ``m``
+inducing points ``Z`` (a seeded subset of the training inputs, fixed and shared by every joint's GP),
+hyperparameters by the collapsed bound, posterior mean ``k(x*, Z) α_Z``. The mean keeps the exact GP's form with
+``Z`` in place of ``X``, so the decomposition, ``H(q)`` and the NumPy export are unchanged.
+
+Robot-free models (data without a URDF, such as SARCOS): ``GIPModel(None, GIPSettings(joint_kinds=...))`` and
+``RBFGPModel(None, RBFGPSettings(n_dof=...))`` learn the data's ``tau`` (no CAD prior).
 """
 
 from __future__ import annotations
 
+import warnings
 from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import reduce
@@ -33,28 +43,40 @@ from functools import reduce
 import gpytorch
 import numpy as np
 import torch
+from linear_operator import to_dense
+from linear_operator.utils.cholesky import psd_safe_cholesky
 from linear_operator.utils.errors import NanError, NotPSDError
 
 from ..config import Config, is_integer, is_number
 from ..data.target import generalized_force_target
 from ..errors import ConfigError, DatasetError
 from .base import InverseDynamicsModel, TorqueDecomposition
-from .export.gp import GIPEvaluator, GIPLayout, cad_prior, zeroed_input_decomposition, zeroed_input_mass_matrix
+from .export.gp import (JOINT_KINDS, GIPEvaluator, GIPLayout, cad_prior, zeroed_input_decomposition,
+                        zeroed_input_mass_matrix)
 
 __all__ = ["GPSettings", "GIPSettings", "RBFGPSettings", "ExactGPModel", "GIPModel", "RBFGPModel", "GIPLayout",
-           "GPPosterior", "MPKernel", "GIPKernel", "JointGP", "joint_kinds", "OPTIMIZERS"]
+           "GPPosterior", "MPKernel", "GIPKernel", "JointGP", "joint_kinds", "OPTIMIZERS", "APPROXIMATIONS",
+           "EXACT_LIMIT"]
 
 #: hyperparameter optimisers of :class:`GPSettings`
 OPTIMIZERS = ("lbfgs", "adam")
+#: ``GPSettings.approximation`` values
+APPROXIMATIONS = ("auto", "exact", "inducing")
+#: training samples up to which ``approximation="auto"`` fits the exact GP (about 5k on 2 cores)
+EXACT_LIMIT = 5000
 
 _DTYPE = torch.float64
 
 
 @contextmanager
-def _exact(jitter: float):
-    """gpytorch's exact path: Cholesky for every size (never CG / Lanczos), exact predictive variances."""
+def _exact(jitter: float, low_rank: bool = False):
+    """gpytorch's exact path: Cholesky for every size (never CG / Lanczos), exact predictive variances.
+
+    ``low_rank``: the SGPR likelihood through its operator's own ``inv_quad_logdet`` (Woodbury, O(N m²); a
+    dense Cholesky of the N × N matrix otherwise)."""
     with gpytorch.settings.max_cholesky_size(10**9), gpytorch.settings.cholesky_jitter(double_value=jitter), \
-            gpytorch.settings.fast_pred_var(False), gpytorch.settings.fast_computations(False, False, False):
+            gpytorch.settings.fast_pred_var(False), \
+            gpytorch.settings.fast_computations(False, log_prob=low_rank, solves=False):
         yield
 
 
@@ -245,8 +267,23 @@ class GIPKernel(gpytorch.kernels.Kernel):
                 kernel.offset = offset.expand(*kernel.batch_shape, kernel.order)
 
 
+class _InducingPointKernel(gpytorch.kernels.InducingPointKernel):
+    """gpytorch's SGPR kernel with its base kernel's batch shape (gpytorch would broadcast the GIP kernel's
+    internal per-joint batches into it)."""
+
+    @property
+    def batch_shape(self) -> torch.Size:
+        return self.base_kernel.batch_shape
+
+    @batch_shape.setter
+    def batch_shape(self, value) -> None:
+        self._batch_shape = torch.Size(value)
+
+
 class JointGP(gpytorch.models.ExactGP):
-    """The exact GP of one joint torque: zero mean, a kernel, a Gaussian likelihood.
+    """The GP of one joint torque: zero mean, a kernel, a Gaussian likelihood; exact, or SGPR (Titsias 2009)
+    through gpytorch's ``InducingPointKernel`` when ``inducing_points`` are given (kept fixed: every joint's GP
+    shares them, so the posterior mean is one ``k(x*, Z) α_Z`` per joint).
 
     Parameters
     ----------
@@ -258,14 +295,31 @@ class JointGP(gpytorch.models.ExactGP):
         A :class:`GIPKernel` (or the RBF baseline's kernel).
     noise_floor : float
         Lower bound of the noise variance (of the scaled torques).
+    inducing_points : (m, n_features) tensor, optional
+        ``Z`` of the SGPR approximation; None: the exact GP.
     """
 
-    def __init__(self, x: torch.Tensor, y: torch.Tensor, kernel: GIPKernel, noise_floor: float):
+    def __init__(self, x: torch.Tensor, y: torch.Tensor, kernel: GIPKernel, noise_floor: float,
+                 inducing_points: torch.Tensor | None = None):
         likelihood = gpytorch.likelihoods.GaussianLikelihood(
             noise_constraint=gpytorch.constraints.GreaterThan(noise_floor))
         super().__init__(x, y, likelihood)
         self.mean_module = gpytorch.means.ZeroMean()
+        self.inducing = inducing_points is not None
+        if self.inducing:
+            kernel = _InducingPointKernel(kernel, inducing_points.clone(), likelihood)
+            kernel.inducing_points.requires_grad_(False)
         self.covar_module = kernel
+
+    @property
+    def base_kernel(self) -> gpytorch.kernels.Kernel:
+        """The GIP (or RBF) kernel itself, also under the SGPR wrapper."""
+        return self.covar_module.base_kernel if self.inducing else self.covar_module
+
+    @property
+    def inducing_points(self) -> torch.Tensor | None:
+        """``Z`` (m, n_features), or None for the exact GP."""
+        return self.covar_module.inducing_points.detach() if self.inducing else None
 
     def forward(self, x):
         return gpytorch.distributions.MultivariateNormal(self.mean_module(x), self.covar_module(x))
@@ -316,6 +370,15 @@ class GPSettings(Config):
     jitter : float
         First diagonal jitter gpytorch adds when a Cholesky factorisation fails (then ×10, three tries), as a
         fraction of the scaled torques' variance.
+    approximation : {"auto", "exact", "inducing"}
+        ``"exact"``: the exact GP (O(N³) time, O(N²) memory); ``"inducing"``: the SGPR approximation on
+        ``n_inducing`` inducing points (O(N m²)); ``"auto"``: exact up to :data:`EXACT_LIMIT` samples, inducing
+        above (with a warning).
+    n_inducing : int
+        ``m``, the number of inducing points: a seeded random subset of the training inputs, kept fixed (all
+        of them, in order, when ``m >= N``).
+    seed : int
+        Seed of the inducing-point subset.
     """
 
     prior: bool = False
@@ -324,6 +387,9 @@ class GPSettings(Config):
     learning_rate: float = 0.05
     noise_floor: float = 1e-8
     jitter: float = 1e-8
+    approximation: str = "auto"
+    n_inducing: int = 1000
+    seed: int = 0
 
     def __post_init__(self):
         self.require(isinstance(self.prior, bool), "prior", "true or false")
@@ -332,6 +398,9 @@ class GPSettings(Config):
         for name in ("learning_rate", "noise_floor", "jitter"):
             value = getattr(self, name)
             self.require(is_number(value) and np.isfinite(value) and value > 0, name, "a finite number > 0")
+        self.require(self.approximation in APPROXIMATIONS, "approximation", f"one of {', '.join(APPROXIMATIONS)}")
+        self.require(is_integer(self.n_inducing) and self.n_inducing >= 1, "n_inducing", "an integer >= 1")
+        self.require(is_integer(self.seed), "seed", "an integer")
 
 
 @dataclass(frozen=True)
@@ -342,32 +411,66 @@ class GIPSettings(GPSettings):
     ----------
     friction : bool
         Add the friction kernel of sec. 6.2 to each joint's GP.
+    joint_kinds : tuple of {"revolute", "prismatic"}, optional
+        The joints of a robot-free model (``GIPModel(None, ...)``, data without a URDF such as SARCOS); with a
+        robot it must be None or equal the robot's (:func:`joint_kinds`).
     """
 
     friction: bool = False
+    joint_kinds: tuple[str, ...] | None = None
 
     def __post_init__(self):
         super().__post_init__()
         self.require(isinstance(self.friction, bool), "friction", "true or false")
+        if self.joint_kinds is not None:
+            if isinstance(self.joint_kinds, list):
+                object.__setattr__(self, "joint_kinds", tuple(self.joint_kinds))
+            self.require(isinstance(self.joint_kinds, tuple) and len(self.joint_kinds) > 0
+                         and all(k in JOINT_KINDS for k in self.joint_kinds), "joint_kinds",
+                         f"None or a non-empty list of {' / '.join(JOINT_KINDS)}")
 
 
 @dataclass(frozen=True)
 class RBFGPSettings(GPSettings):
-    """Settings of :class:`RBFGPModel` (those of :class:`GPSettings`; a black box has no friction kernel)."""
+    """Settings of :class:`RBFGPModel`: those of :class:`GPSettings` (a black box has no friction kernel) and
+
+    Attributes
+    ----------
+    n_dof : int, optional
+        The joint count of a robot-free model (``RBFGPModel(None, ...)``); with a robot None or its ``nv``.
+    """
+
+    n_dof: int | None = None
+
+    def __post_init__(self):
+        super().__post_init__()
+        self.require(self.n_dof is None or (is_integer(self.n_dof) and self.n_dof >= 1), "n_dof",
+                     "None or an integer >= 1")
 
 
 class ExactGPModel(InverseDynamicsModel):
-    """Base of the exact-GP families: one gpytorch ``ExactGP`` per joint torque of a fixed-base robot.
+    """Base of the GP families: one gpytorch GP per joint torque, exact or SGPR (``GPSettings.approximation``).
 
-    ``fit`` maximises each joint's exact marginal likelihood over its kernel hyperparameters and noise
-    (gpytorch ``ExactMarginalLogLikelihood``, float64, Cholesky only), then keeps ``α = (K + σ²I)⁻¹ y``.
-    Predictions are the posterior mean ``k(x*, X) α``; :meth:`posterior` adds the variance. A family fills
-    ``_features`` (the GP inputs), ``_new_kernel``, ``_initialize`` and ``_gp_decompose`` / ``_gp_mass_matrix``
-    / ``_gp_friction`` (the GPs' part, N·m; the CAD prior's terms are added here).
+    ``fit`` maximises each joint's marginal likelihood over its kernel hyperparameters and noise (gpytorch
+    ``ExactMarginalLogLikelihood``, float64, Cholesky only; for SGPR the same object adds the inducing-point
+    kernel's trace term, giving Titsias' collapsed bound), then keeps the weights ``α`` of the posterior mean
+    ``k(x*, S) α`` on the support points ``S``:
 
-    Learned state: ``gps_`` (one :class:`JointGP` per joint), ``alpha_`` (n, N), ``x_train_`` (N, n_features),
-    ``y_scale_`` (n,) N·m (the root mean square of each joint's target), ``mll_`` (n,) the final marginal
-    log-likelihood per sample of each joint (of the scaled torques).
+    * exact: ``S = X``, ``α = (K_XX + σ²I)⁻¹ y``;
+    * SGPR (``m`` fixed inducing points ``Z`` shared by every joint): ``S = Z``,
+      ``α_Z = (σ² K_ZZ + K_ZX K_XZ)⁻¹ K_ZX y``, formed as ``L⁻ᵀ B⁻¹ A y`` with ``L Lᵀ = K_ZZ``,
+      ``A = L⁻¹ K_ZX`` and ``B = σ²I + AAᵀ``; the predictive variance is
+      ``k** − |L⁻¹k_Z*|² + σ² |L_B⁻¹ L⁻¹ k_Z*|²``.
+
+    :meth:`posterior` adds the variance. A family fills ``_features`` (the GP inputs), ``_new_kernel``,
+    ``_initialize``, ``_joint_count`` (the joints, from the robot or the settings) and ``_gp_decompose`` /
+    ``_gp_mass_matrix`` / ``_gp_friction`` (the GPs' part, N·m; the CAD prior's terms are added here).
+    Without a robot (``robot=None``, sizes from the settings) the GPs learn the data's ``tau``.
+
+    Learned state: ``gps_`` (one :class:`JointGP` per joint), ``alpha_`` (n, N_s), ``x_train_`` (N_s, n_features)
+    the support points (the training inputs, or the inducing points), ``approximation_`` ("exact" or
+    "inducing"), ``y_scale_`` (n,) N·m (the root mean square of each joint's target), ``mll_`` (n,) the final
+    marginal log-likelihood (SGPR: its lower bound) per sample of each joint (of the scaled torques).
     """
 
     trains = False
@@ -378,13 +481,23 @@ class ExactGPModel(InverseDynamicsModel):
         if training is not None:
             raise ConfigError(f"the {type(self).__name__} does not take a training config: pass training=None "
                               f"and set {self.Settings.__name__}.iterations / optimizer")
-        if robot is None:
-            raise ConfigError(f"the {type(self).__name__} needs a robot")
-        self.kinds = joint_kinds(robot)
+        if robot is None and self.settings.prior:
+            raise ConfigError(f"{self.Settings.__name__}.prior=True needs a robot (its CAD model is the prior); "
+                              "a robot-free GP learns the data's tau")
+        self.kinds, self._n_dof = self._joint_count(robot)
+
+    def _joint_count(self, robot) -> tuple[tuple[str, ...] | None, int]:
+        """``(joint kinds or None, n_dof)`` of the robot or, robot-free, of the settings (ConfigError if neither,
+        or if they contradict)."""
+        raise NotImplementedError
 
     @property
     def n_dof(self) -> int:
-        return len(self.kinds)
+        return self._n_dof
+
+    def joint_name(self, joint: int) -> str:
+        """The robot's name of joint ``joint`` (its index for a robot-free model)."""
+        return self.robot.joint_names[joint] if self.robot is not None else str(joint)
 
     # ------------------------------------------------------------------------------------------ hooks
     def _features(self, q, v, a) -> torch.Tensor:
@@ -416,46 +529,80 @@ class ExactGPModel(InverseDynamicsModel):
         """(N, n) what the GPs learn: the generalised force, less the CAD ``rnea`` with ``prior``."""
         if not hasattr(data, "q"):
             raise DatasetError(f"the {type(self).__name__} fits one robot's TrajectoryDataset")
+        if data.nq != self.n_dof or data.nv != self.n_dof:
+            raise DatasetError(f"data have nq={data.nq}, nv={data.nv}; this {type(self).__name__} has "
+                               f"n_dof={self.n_dof}")
         y = generalized_force_target(data, self.robot).values
         if self.settings.prior:
             self.prior_ = cad_prior(self.robot)
             y = y - self.prior_.predict(data.q, data.v, data.a)
         return y
 
+    def _approximation(self, n_samples: int) -> str:
+        """``"exact"`` or ``"inducing"`` for ``n_samples`` training samples (``"auto"``: above
+        :data:`EXACT_LIMIT`, with a warning)."""
+        s = self.settings
+        if s.approximation != "auto":
+            return s.approximation
+        if n_samples <= EXACT_LIMIT:
+            return "exact"
+        warnings.warn(f"{type(self).__name__}: {n_samples} training samples > {EXACT_LIMIT}: fitting the SGPR "
+                      f"approximation on {min(s.n_inducing, n_samples)} inducing points (approximation='exact' "
+                      "forces the exact GP)", UserWarning, stacklevel=4)
+        return "inducing"
+
+    def _inducing_inputs(self, x: torch.Tensor) -> torch.Tensor:
+        """``Z`` (m, n_features): a seeded random subset of the training inputs (all of them when m >= N)."""
+        N, m = x.shape[0], self.settings.n_inducing
+        if m >= N:
+            return x.clone()
+        idx = np.sort(np.random.default_rng(self.settings.seed).choice(N, m, replace=False))
+        return x[torch.as_tensor(idx)].clone()
+
     def _fit(self, data, val_data) -> None:
         y = self._target(data)
         x = self._features(data.q, data.v, data.a)
+        approximation = self._approximation(x.shape[0])
+        z = self._inducing_inputs(x) if approximation == "inducing" else None
         scale = np.sqrt(np.mean(y ** 2, axis=0))
         scale = np.where(scale > 0, scale, 1.0)
-        previous = None if self._starts_from_scratch() else self.gps_
-        gps, alphas, mll = [], [], []
+        previous = None
+        if not self._starts_from_scratch() and self.approximation_ == approximation:
+            previous = self.gps_
+        gps, alphas, mll, factors = [], [], [], []
         for j in range(self.n_dof):
             yj = torch.as_tensor(y[:, j] / scale[j], dtype=_DTYPE)
-            gp = self._new_gp(x, yj, j)
+            gp = self._new_gp(x, yj, j, z)
             if previous is not None:
-                gp.load_state_dict(previous[j].state_dict(), strict=False)
-                gp.set_train_data(x, yj, strict=False)
+                state = {k: t for k, t in previous[j].state_dict().items() if not k.endswith("inducing_points")}
+                gp.load_state_dict(state, strict=False)
             else:
-                self._initialize(gp.covar_module, x)
+                self._initialize(gp.base_kernel, x)
                 gp.likelihood.noise = max(1e-4, 10 * self.settings.noise_floor)
             mll.append(self._optimise(gp, j))
-            alphas.append(self._alpha(gp, j))
+            alpha, f = self._alpha(gp, j)
+            alphas.append(alpha)
+            factors.append(f)
             gps.append(gp)
-        self.gps_, self.alpha_, self.x_train_ = gps, torch.stack(alphas), x
+        self.gps_, self.alpha_, self.x_train_ = gps, torch.stack(alphas), x if z is None else z
+        self.approximation_, self.sgpr_factors_ = approximation, factors
         self.y_scale_, self.mll_ = scale, np.array(mll)
 
-    def _new_gp(self, x, y, joint: int) -> JointGP:
-        return JointGP(x, y, self._new_kernel(joint), self.settings.noise_floor).to(_DTYPE)
+    def _new_gp(self, x, y, joint: int, inducing_points: torch.Tensor | None = None) -> JointGP:
+        return JointGP(x, y, self._new_kernel(joint), self.settings.noise_floor, inducing_points).to(_DTYPE)
 
     def _not_pd(self, gp: JointGP, joint: int, err: Exception) -> DatasetError:
-        name, n = self.robot.joint_names[joint], gp.train_inputs[0].shape[0]
-        return DatasetError(f"{self.family.upper()} GP of joint {name!r}: the kernel matrix K + σ²I of {n} samples "
+        n = gp.train_inputs[0].shape[0]
+        what = (f"the inducing-point matrix K_ZZ ({gp.inducing_points.shape[0]} points) or σ²K_ZZ + K_ZX K_XZ"
+                if gp.inducing else "the kernel matrix K + σ²I")
+        return DatasetError(f"{self.family.upper()} GP of joint {self.joint_name(joint)!r}: {what} of {n} samples "
                             f"is not positive definite even with jitter (from {self.settings.jitter:g}, 3 tries); "
                             "duplicate samples, a degenerate joint or too small a noise_floor / jitter "
                             f"({err})")
 
     def _optimise(self, gp: JointGP, joint: int) -> float:
-        """Maximise the exact marginal likelihood of joint ``joint``'s GP; its final value per sample."""
+        """Maximise the marginal likelihood (SGPR: Titsias' bound) of joint ``joint``'s GP; its final value per
+        sample."""
         s = self.settings
         gp.train()
         mll = gpytorch.mlls.ExactMarginalLogLikelihood(gp.likelihood, gp)
@@ -466,7 +613,7 @@ class ExactGPModel(InverseDynamicsModel):
             return -mll(gp(x), y)
 
         try:
-            with _exact(s.jitter):
+            with _exact(s.jitter, low_rank=gp.inducing):
                 if s.iterations and s.optimizer == "lbfgs":
                     opt = torch.optim.LBFGS(params, lr=1.0, max_iter=s.iterations, line_search_fn="strong_wolfe",
                                             tolerance_grad=1e-9, tolerance_change=1e-12, history_size=20)
@@ -493,15 +640,39 @@ class ExactGPModel(InverseDynamicsModel):
             raise self._not_pd(gp, joint, ValueError(f"marginal likelihood {value}"))
         return value
 
-    def _alpha(self, gp: JointGP, joint: int) -> torch.Tensor:
-        """``(K + σ²I)⁻¹ y`` (N,), gpytorch's own mean cache of the posterior."""
+    def _alpha(self, gp: JointGP, joint: int) -> tuple[torch.Tensor, tuple | None]:
+        """``α`` (N_s,) of the posterior mean and, for SGPR, the factors ``(L, L_B, σ²)`` of its variance.
+
+        Exact: ``(K + σ²I)⁻¹ y``, gpytorch's own mean cache of the posterior. SGPR: ``L⁻ᵀ B⁻¹ A y`` (class
+        docstring), ``K_ZX`` formed in blocks of samples.
+        """
         gp.eval()
         try:
             with torch.no_grad(), _exact(self.settings.jitter):
-                gp(gp.train_inputs[0][:1])
-                return gp.prediction_strategy.mean_cache.detach().clone()
+                if not gp.inducing:
+                    gp(gp.train_inputs[0][:1])
+                    return gp.prediction_strategy.mean_cache.detach().clone(), None
+                kernel, z = gp.base_kernel, gp.inducing_points
+                x, y = gp.train_inputs[0], gp.train_targets
+                noise = gp.likelihood.noise.detach().reshape(())
+                L = psd_safe_cholesky(to_dense(kernel.forward(z, z)))
+                AAt = torch.zeros(z.shape[0], z.shape[0], dtype=_DTYPE)
+                Ay = torch.zeros(z.shape[0], dtype=_DTYPE)
+                for s in self._blocks(x.shape[0], z.shape[0]):
+                    A = torch.linalg.solve_triangular(L, to_dense(kernel.forward(z, x[s])), upper=False)
+                    AAt += A @ A.T
+                    Ay += A @ y[s]
+                LB = psd_safe_cholesky(AAt + noise * torch.eye(z.shape[0], dtype=_DTYPE))
+                u = torch.cholesky_solve(Ay[:, None], LB)
+                alpha = torch.linalg.solve_triangular(L.T, u, upper=True)[:, 0]
+                return alpha, (L, LB, noise)
         except (NotPSDError, NanError) as err:
             raise self._not_pd(gp, joint, err) from err
+
+    def _blocks(self, n: int, width: int) -> list[slice]:
+        """Slices of ``n`` samples such that a (14, block, width) kernel work array stays near 2·10⁷ numbers."""
+        size = max(1, int(2e7 // (14 * max(width, 1))))
+        return [slice(s, min(s + size, n)) for s in range(0, n, size)]
 
     # ------------------------------------------------------------------------------------- evaluation
     def _sizes(self) -> tuple[int, int]:
@@ -537,14 +708,31 @@ class ExactGPModel(InverseDynamicsModel):
         return qb, vb, ab
 
     def _mean(self, q, v, a) -> np.ndarray:
-        """Posterior mean of the GPs (M, n) N·m at states (M, n), ``k(x*, X) α`` per joint."""
+        """Posterior mean of the GPs (M, n) N·m at states (M, n), ``k(x*, S) α`` per joint."""
         x = self._features(q, v, a)
         with torch.no_grad():
-            out = [gp.covar_module.forward(x, self.x_train_) @ self.alpha_[j] for j, gp in enumerate(self.gps_)]
+            out = [torch.cat([gp.base_kernel.forward(x[s], self.x_train_) @ self.alpha_[j]
+                              for s in self._blocks(x.shape[0], self.x_train_.shape[0])])
+                   for j, gp in enumerate(self.gps_)]
         return torch.stack(out, -1).numpy() * self.y_scale_[None, :]
 
+    def _sgpr_posterior(self, j: int, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """SGPR mean and latent variance of joint ``j``'s scaled torque at inputs x (M, n_features)."""
+        kernel, z = self.gps_[j].base_kernel, self.x_train_
+        L, LB, noise = self.sgpr_factors_[j]
+        means, variances = [], []
+        for s in self._blocks(x.shape[0], z.shape[0]):
+            kzx = to_dense(kernel.forward(z, x[s]))
+            v1 = torch.linalg.solve_triangular(L, kzx, upper=False)
+            v2 = torch.linalg.solve_triangular(LB, v1, upper=False)
+            means.append(kzx.T @ self.alpha_[j])
+            kxx = to_dense(kernel.forward(x[s], x[s], diag=True))
+            variances.append((kxx - v1.pow(2).sum(0) + noise * v2.pow(2).sum(0)).clamp_min(0.0))
+        return torch.cat(means), torch.cat(variances)
+
     def posterior(self, q: np.ndarray, v: np.ndarray, a: np.ndarray) -> GPPosterior:
-        """Posterior mean and variance of the joint torques (gpytorch's exact predictive distribution).
+        """Posterior mean and variance of the joint torques (exact: gpytorch's predictive distribution; SGPR:
+        Titsias' predictive distribution, class docstring).
 
         Parameters
         ----------
@@ -560,11 +748,15 @@ class ExactGPModel(InverseDynamicsModel):
         x = self._features(qb, vb, ab)
         means, variances = [], []
         with torch.no_grad(), _exact(self.settings.jitter):
-            for gp in self.gps_:
-                gp.eval()
-                out = gp(x)
-                means.append(out.mean)
-                variances.append(out.variance)
+            for j, gp in enumerate(self.gps_):
+                if gp.inducing:
+                    mean, var = self._sgpr_posterior(j, x)
+                else:
+                    gp.eval()
+                    out = gp(x)
+                    mean, var = out.mean, out.variance
+                means.append(mean)
+                variances.append(var)
         scale = self.y_scale_[None, :]
         mean = torch.stack(means, -1).numpy() * scale
         var = torch.stack(variances, -1).numpy() * scale ** 2
@@ -575,15 +767,16 @@ class ExactGPModel(InverseDynamicsModel):
 
     # ------------------------------------------------------------------------------------ persistence
     def _json_state(self) -> dict:
-        return {"y_scale": self.y_scale_.tolist(), "mll": self.mll_.tolist()}
+        return {"y_scale": self.y_scale_.tolist(), "mll": self.mll_.tolist(), "approximation": self.approximation_}
 
     def _write_state(self, folder) -> None:
-        """``weights.pt``: every joint GP's state_dict (``joint<j>.``…) and the training inputs and targets."""
+        """``weights.pt``: every joint GP's state_dict (``joint<j>.``…, with the inducing points for SGPR) and
+        the training inputs and targets."""
         from pathlib import Path
 
         from .persistence import save_weights
 
-        state = {"x_train": self.x_train_}
+        state = {"x_train": self.gps_[0].train_inputs[0]}
         for j, gp in enumerate(self.gps_):
             state[f"y_train.{j}"] = gp.train_targets
             state.update({f"joint{j}.{k}": t for k, t in gp.state_dict().items()})
@@ -599,22 +792,28 @@ class ExactGPModel(InverseDynamicsModel):
         state = load_weights(path)
         n = self.n_dof
         try:
+            approximation = meta["state"].get("approximation", "exact")  # saves before SGPR are exact
+            if approximation not in ("exact", "inducing"):
+                raise ValueError(f"approximation {approximation!r} is neither 'exact' nor 'inducing'")
             x = state["x_train"].to(_DTYPE)
             if x.ndim != 2 or x.shape[1] != self.n_features:
                 raise ValueError(f"x_train has shape {tuple(x.shape)}, expected (N, {self.n_features})")
+            z = state["joint0.covar_module.inducing_points"].to(_DTYPE) if approximation == "inducing" else None
             scale = np.asarray(meta["state"]["y_scale"], dtype=float).reshape(n)
             self.mll_ = np.asarray(meta["state"]["mll"], dtype=float).reshape(n)
             gps = []
             for j in range(n):
-                gp = self._new_gp(x, state[f"y_train.{j}"].to(_DTYPE), j)
+                gp = self._new_gp(x, state[f"y_train.{j}"].to(_DTYPE), j, z)
                 prefix = f"joint{j}."
                 gp.load_state_dict({k[len(prefix):]: t for k, t in state.items() if k.startswith(prefix)})
                 gps.append(gp)
         except (KeyError, ValueError, TypeError, RuntimeError) as err:
             raise ConfigError(f"saved {self.family} model {path} does not fit the settings and robot of its "
                               f"model.json: {err}") from err
-        self.gps_, self.x_train_, self.y_scale_ = gps, x, scale
-        self.alpha_ = torch.stack([self._alpha(gp, j) for j, gp in enumerate(gps)])
+        self.gps_, self.y_scale_, self.approximation_ = gps, scale, approximation
+        self.x_train_ = x if z is None else z
+        alphas, self.sgpr_factors_ = zip(*(self._alpha(gp, j) for j, gp in enumerate(gps)))
+        self.alpha_, self.sgpr_factors_ = torch.stack(alphas), list(self.sgpr_factors_)
         if self.settings.prior:
             self.prior_ = cad_prior(self.robot)
 
@@ -626,10 +825,14 @@ class GIPModel(ExactGPModel):
     kernel evaluation gives gravity, inertial and Coriolis terms; ``H_jk = w_jk γ_jk``), so ``predict`` is
     ``decompose(...).total`` exactly; :meth:`export` gives the same in NumPy.
 
+    With the SGPR approximation the same holds with the inducing points as the support points (the mean is
+    ``k(x*, Z) α_Z``), so the decomposition, the mass matrix and the export are those of the exact GP.
+
     Parameters
     ----------
-    robot : RobotModel
-        A fixed-base robot of revolute and prismatic joints (its CAD terms are the prior with ``prior=True``).
+    robot : RobotModel or None
+        A fixed-base robot of revolute and prismatic joints (its CAD terms are the prior with ``prior=True``);
+        None with ``settings.joint_kinds`` set (data without a URDF; ``prior`` must then be False).
     settings : GIPSettings, optional
     training : None
         The GP does not take a TrainingConfig.
@@ -639,10 +842,21 @@ class GIPModel(ExactGPModel):
     Settings = GIPSettings
 
     def __init__(self, robot, settings: GIPSettings | None = None, *, training=None, warm_start: bool = False):
-        if robot is None:
-            raise ConfigError("the GIP model needs a robot (its joint kinds shape the kernel)")
         super().__init__(robot, settings, training=training, warm_start=warm_start)
         self.layout = GIPLayout(self.kinds)
+
+    def _joint_count(self, robot):
+        given = self.settings.joint_kinds
+        if robot is None:
+            if given is None:
+                raise ConfigError("the GIP model needs a robot or GIPSettings.joint_kinds (the joint kinds shape "
+                                  "the kernel)")
+            return given, len(given)
+        kinds = joint_kinds(robot)
+        if given is not None and tuple(given) != kinds:
+            raise ConfigError(f"GIPSettings.joint_kinds={list(given)} contradicts robot {robot.name} (joint kinds "
+                              f"{list(kinds)})")
+        return kinds, len(kinds)
 
     def _features(self, q, v, a) -> torch.Tensor:
         return torch.as_tensor(self.layout.features(q, v, a), dtype=_DTYPE)
@@ -663,16 +877,20 @@ class GIPModel(ExactGPModel):
         X = self.x_train_
         D = X[:, self.layout.dynamic_columns]
         scale = torch.as_tensor(self.y_scale_, dtype=_DTYPE)
+        beta, gamma = [], []
         with torch.no_grad():
-            B = torch.stack([gp.covar_module.position_part(x, X) * (self.alpha_[j] * scale[j])
-                             for j, gp in enumerate(self.gps_)], 1)  # (M, n, N)
-            return B.sum(-1), B @ D
+            for s in self._blocks(x.shape[0], X.shape[0] * self.n_dof):
+                B = torch.stack([gp.base_kernel.position_part(x[s], X) * (self.alpha_[j] * scale[j])
+                                 for j, gp in enumerate(self.gps_)], 1)  # (M, n, N)
+                beta.append(B.sum(-1))
+                gamma.append(B @ D)
+        return torch.cat(beta), torch.cat(gamma)
 
     def _dynamic_hyper(self):
         """``(o (n,), w (n, n_d))`` of the order-1 kernels on ``[q̈, q̇_v]``."""
         with torch.no_grad():
-            o = torch.stack([gp.covar_module.dynamic.offset[0] for gp in self.gps_]).numpy()
-            w = torch.stack([gp.covar_module.dynamic.weights[0] for gp in self.gps_]).numpy()
+            o = torch.stack([gp.base_kernel.dynamic.offset[0] for gp in self.gps_]).numpy()
+            w = torch.stack([gp.base_kernel.dynamic.weights[0] for gp in self.gps_]).numpy()
         return o, w
 
     def _gp_decompose(self, q, v, a) -> TorqueDecomposition:
@@ -696,20 +914,22 @@ class GIPModel(ExactGPModel):
             return np.zeros_like(v)
         x = self._features(np.zeros_like(v), v, np.zeros_like(v))
         with torch.no_grad():
-            out = [gp.covar_module.friction_part(x, self.x_train_) @ self.alpha_[j] for j, gp in enumerate(self.gps_)]
+            out = [gp.base_kernel.friction_part(x, self.x_train_) @ self.alpha_[j] for j, gp in enumerate(self.gps_)]
         return torch.stack(out, -1).numpy() * self.y_scale_[None, :]
 
     def export(self, robot: str | None = None) -> GIPEvaluator:
-        """The torch-free :class:`~hybrid_felan.models.export.GIPEvaluator` of the fitted GPs."""
+        """The torch-free :class:`~hybrid_felan.models.export.GIPEvaluator` of the fitted GPs (SGPR: on the
+        inducing points, with ``α_Z``: the same mean)."""
         self._check_fitted()
-        if robot is not None and robot != self.robot.name:
-            raise ConfigError(f"this GIPModel is of robot {self.robot.name!r}, not {robot!r}")
+        if robot is not None and (self.robot is None or robot != self.robot.name):
+            raise ConfigError(f"this GIPModel is of robot {None if self.robot is None else self.robot.name!r}, "
+                              f"not {robot!r}")
         n, lay = self.n_dof, self.layout
         n_r, n_p = len(lay.revolute), len(lay.prismatic)
 
         def stack(get, shape):
             with torch.no_grad():
-                return np.stack([get(gp.covar_module).detach().numpy() if get(gp.covar_module) is not None
+                return np.stack([get(gp.base_kernel).detach().numpy() if get(gp.base_kernel) is not None
                                  else np.zeros(shape) for gp in self.gps_]).reshape((n, *shape))
 
         group = {}
@@ -735,14 +955,25 @@ class RBFGPModel(ExactGPModel):
 
     Parameters
     ----------
-    robot : RobotModel
-        A fixed-base robot (its CAD terms are the prior with ``prior=True``).
+    robot : RobotModel or None
+        A fixed-base robot (its CAD terms are the prior with ``prior=True``); None with ``settings.n_dof`` set.
     settings : RBFGPSettings, optional
     training : None
     """
 
     family = "rbf_gp"
     Settings = RBFGPSettings
+
+    def _joint_count(self, robot):
+        n = self.settings.n_dof
+        if robot is None:
+            if n is None:
+                raise ConfigError("the RBF-GP model needs a robot or RBFGPSettings.n_dof")
+            return None, int(n)
+        kinds = joint_kinds(robot)
+        if n is not None and n != len(kinds):
+            raise ConfigError(f"RBFGPSettings.n_dof={n} contradicts robot {robot.name} (nv={robot.nv})")
+        return kinds, len(kinds)
 
     def _features(self, q, v, a) -> torch.Tensor:
         return torch.as_tensor(np.concatenate([q, v, a], axis=-1), dtype=_DTYPE)

@@ -243,6 +243,22 @@ class RobotModel:
         return tuple(self._model.names[j] for j in range(first, self._model.njoints))
 
     @property
+    def joint_kinds(self) -> tuple[str, ...]:
+        """``"revolute"`` (one coordinate), ``"prismatic"`` or ``"other"`` (a continuous, spherical, planar ... joint)
+        for each actuated joint, in :attr:`joint_names`' order."""
+        first = 2 if self.floating_base else 1
+        kinds = []
+        for joint in list(self._model.joints)[first:]:
+            kind = joint.shortname()
+            if kind.startswith("JointModelR") and not kind.startswith("JointModelRUB") and joint.nq == 1:
+                kinds.append("revolute")
+            elif kind.startswith("JointModelP") and joint.nq == 1:
+                kinds.append("prismatic")
+            else:
+                kinds.append("other")
+        return tuple(kinds)
+
+    @property
     def body_names(self) -> tuple[str, ...]:
         """Name of each moving body's joint, row order of :meth:`inertial_parameters`."""
         return tuple(self._model.names[j] for j in range(1, self._model.njoints))

@@ -50,6 +50,29 @@ With these the true robot's equation of motion holds to rounding (about 1e-15 re
 
 with ``J_c`` the world-aligned frame Jacobian of contact frame ``c`` (``RobotModel.frame_jacobian``). The
 point-force model ``Σ J_c,linᵀ f_c`` alone misses the moments ``m_c`` (of the order ``r·|f_tangential|``).
+
+Flexible joints
+---------------
+A true robot whose joint effects have ``flexibility`` ``K > 0`` (:mod:`hybrid_felan.sim.joint_effects`) is
+simulated with a rotor of inertia ``B`` behind a spring on those joints (:class:`MjcfOptions` ``flexible_joints``).
+The drive acts on the rotor and, as on a series-elastic or harmonic-drive robot, its PD loop reads the motor
+encoder (collocated: feedback through the spring on the link angle can destabilise the loop), with the reference
+corrected for the spring's deflection under the feed-forward::
+
+    τ_m = τ_ff + kp (θ_ref − θ) + kd (θ̇_ref − θ̇),   θ_ref = q_ref + τ_ff / K,   θ̇_ref = q̇_ref + τ̇_ff / K
+
+with the rigid joint's gains (so ``K → ∞`` is the rigid simulation with armature ``B``). The rotors start at
+the static equilibrium ``θ = q + τ_ff / K`` with zero velocity. The explicit loop needs
+``h²(kp + K)/B + 2h·kd/B ≤ 2`` (``h`` the timestep) on every rotor. What is recorded changes on those joints:
+``tau`` is the motor torque ``τ_m`` (what the drive applies); ``q, v, a`` and the truth terms stay the links';
+extras ``motor_position``, ``motor_velocity``, ``motor_acceleration`` (N, n_actuated), rad, rad/s, rad/s², the
+motors' ``θ, θ̇, θ̈`` (the links' on rigid joints), ``spring_torque`` (N, n_actuated), N·m, ``K (θ − q)``, the
+torque the link receives (``τ_m`` on rigid joints), and ``motor_inertial`` (N, nv) ``B θ̈`` (zero elsewhere), all
+of time ``t`` like the torques (a sensor delay shifts only ``q, v, a``);
+the rotors have no friction, so ``τ_m = B θ̈ + K (θ − q)`` and::
+
+    rnea_true(q, v, a) = Sᵀ spring_torque − friction + push + Σ_c (J_c,linᵀ f_c + J_c,angᵀ m_c)
+                       = tau − motor_inertial − friction + push + Σ_c (…)
 """
 
 from __future__ import annotations
@@ -927,9 +950,10 @@ def _step_and_record(true, mjr: MujocoRobot, d: mujoco.MjData, plan: _ControlPla
     record_every = config.decimation
     r = rec_arrays
     effects = true.effects
+    mq, mv = mjr.motor_qpos, mjr.motor_qvel  # the PD reads the motors: the rotors of flexible joints
     for k in range(plan.n_steps):
         qj, vj = d.qpos[jq], d.qvel[jv]
-        tau = plan.tau_ff[k] + plan.kp * (plan.q_ref[k] - qj) + plan.kd * (plan.dv_ref[k] - vj)
+        tau = plan.tau_ff[k] + plan.kp * (plan.q_ref[k] - d.qpos[mq]) + plan.kd * (plan.dv_ref[k] - d.qvel[mv])
         np.clip(tau, -plan.effort, plan.effort, out=tau)
         fric = friction_torque(vj, true.coulomb, true.viscous)  # = true.friction(v) on the joints
         if effects is not None:  # joint effects oppose like friction; MuJoCo's joint angles are Pinocchio's
@@ -971,6 +995,52 @@ def _step_and_record(true, mjr: MujocoRobot, d: mujoco.MjData, plan: _ControlPla
     if bar is not None:
         bar.close()
     return rec_arrays
+
+
+def _motor_side_plan(robot: RobotModel, effects, plan: _ControlPlan, config: ContactSimConfig) -> _ControlPlan:
+    """The plan with the flexible joints' references on the motor side, ``θ_ref = q_ref + τ_ff / K`` and
+    ``θ̇_ref = q̇_ref + τ̇_ff / K`` (``τ̇_ff`` by central differences over the steps).
+
+    Raises
+    ------
+    ConfigError
+        A timestep too coarse for a rotor's explicit PD loop (``h²(kp + K)/B + 2h·kd/B > 2``), naming the joint
+        and the largest timestep that fits.
+    """
+    flex = effects.flexible
+    stiffness, inertia = effects.flexibility[flex], effects.motor_inertia[flex]
+    kp, kd, h = plan.kp[flex], plan.kd[flex], config.timestep
+    a, b = (kp + stiffness) / inertia, 2.0 * kd / inertia  # the bound is a h² + b h ≤ 2
+    bad = np.flatnonzero(a * h * h + b * h > 2.0)
+    if bad.size:
+        j = int(bad[0])
+        largest = (np.sqrt(b[j] ** 2 + 8.0 * a[j]) - b[j]) / (2.0 * a[j])
+        unit = 10.0 ** (np.floor(np.log10(largest)) - 2)
+        largest = np.floor(largest / unit) * unit  # three digits, rounded down: the value shown fits
+        name = np.asarray(robot.joint_names)[flex][j]
+        raise ConfigError(
+            f"ContactSimConfig.timestep {h} s is too coarse for the rotor of flexible joint {str(name)!r} (K = "
+            f"{stiffness[j]:g} N·m/rad, B = {inertia[j]:g} kg·m², kp = {kp[j]:.4g}, kd = {kd[j]:.4g}): the explicit "
+            f"motor PD needs h²(kp + K)/B + 2h·kd/B <= 2, a timestep <= {largest:.3g} s (or a lower pd_frequency)")
+    compliance = np.divide(1.0, effects.flexibility, out=np.zeros(robot.n_actuated), where=flex)  # rad/(N·m)
+    tau_ff = np.asarray(plan.tau_ff)
+    rate = np.gradient(tau_ff, h, axis=0) if tau_ff.shape[0] > 1 else np.zeros_like(tau_ff)
+    return dataclasses.replace(plan, q_ref=plan.q_ref + tau_ff * compliance, dv_ref=plan.dv_ref + rate * compliance)
+
+
+def _motor_extras(robot: RobotModel, effects, mjr: MujocoRobot, q: np.ndarray, rec: _Recording) -> dict:
+    """Extras ``motor_position``, ``motor_velocity``, ``motor_acceleration``, ``spring_torque`` (N, n_actuated)
+    and ``motor_inertial`` (N, nv) of a simulation with flexible joints (module docstring)."""
+    flex = effects.flexible
+    theta = rec.qpos[:, mjr.motor_qpos]
+    theta_ddot = rec.qacc[:, mjr.motor_qvel]
+    spring = rec.tau_motor.copy()
+    link = q[:, robot.nq - robot.n_actuated:]
+    spring[:, flex] = effects.flexibility[flex] * (theta[:, flex] - link[:, flex])
+    motor_inertial = np.zeros((q.shape[0], robot.nv))
+    motor_inertial[:, robot.actuated_v_slice] = np.where(flex, effects.motor_inertia * theta_ddot, 0.0)
+    return {"motor_position": theta, "motor_velocity": rec.qvel[:, mjr.motor_qvel],
+            "motor_acceleration": theta_ddot, "spring_torque": spring, "motor_inertial": motor_inertial}
 
 
 def _truth_extras(robot: RobotModel, q: np.ndarray, v: np.ndarray, a: np.ndarray, rec: _Recording) -> dict:
@@ -1032,7 +1102,8 @@ def simulate_contact(true_robot, config: ContactSimConfig | None = None, *,
     Parameters
     ----------
     true_robot : TrueRobot or RobotModel
-        A RobotModel is simulated as its own true robot (CAD bodies, no friction).
+        A RobotModel is simulated as its own true robot (CAD bodies, no friction). Joints with joint-effect
+        ``flexibility > 0`` get a rotor behind a spring (module docstring, "Flexible joints").
     config : ContactSimConfig, optional
     progress : bool
         Show a tqdm progress bar.
@@ -1041,7 +1112,8 @@ def simulate_contact(true_robot, config: ContactSimConfig | None = None, *,
     -------
     TrajectoryDataset
         See the module docstring for the recorded fields; ``robot`` is the robot's name, the metadata hold
-        the config, seeds, stance, gains and foot spheres.
+        the config, seeds, stance, gains and foot spheres (with flexible joints also ``flexible_joints``, a
+        description, and ``flexible_joint_names``).
 
     Raises
     ------
@@ -1050,20 +1122,29 @@ def simulate_contact(true_robot, config: ContactSimConfig | None = None, *,
         floating-base robot has no contact frames; a scripted motion asks for an unreachable foot position.
     ConfigError
         A scripted motion on a fixed-base robot, an unknown ``lift_foot`` (the message lists the contact
-        frames) or a ``support_margin`` that does not fit in the support polygon.
+        frames), a ``support_margin`` that does not fit in the support polygon, or a timestep too coarse for a
+        flexible joint's rotor (the message names the joint and the largest timestep that fits).
+    RobotModelError
+        A flexible joint without a positive motor inertia (naming the joint).
     """
     config = config or ContactSimConfig()
     true = as_true_robot(true_robot)
-    if true.effects is not None:
-        true.effects.require_rigid("the MuJoCo contact simulation")
+    effects = true.effects
+    flexible = effects is not None and bool(effects.flexible.any())
     robot = true.robot
     _check_can_stand(robot)
-    mjr: MujocoRobot = build_mujoco_model(robot, MjcfOptions(
+    mjr: MujocoRobot = build_mujoco_model(true, MjcfOptions(
         timestep=config.timestep, floor=robot.floating_base, friction=config.floor_friction,
-        foot_radius=config.foot_radius, solver_tolerance=config.solver_tolerance))
+        foot_radius=config.foot_radius, solver_tolerance=config.solver_tolerance, flexible_joints=flexible))
     plan = _control_plan(robot, true.cad, config, np.random.default_rng(config.seed))
     d = mjr.new_data()
-    mjr.set_state(d, plan.q_stance)
+    if flexible:  # the motor-side references; the rotors at the static equilibrium θ = q + τ_ff / K
+        plan = _motor_side_plan(robot, effects, plan, config)
+        motor = plan.q_stance[robot.nq - robot.n_actuated:] + np.divide(
+            plan.tau_ff[0], effects.flexibility, out=np.zeros(robot.n_actuated), where=effects.flexible)
+        mjr.set_state(d, plan.q_stance, motor_position=motor)
+    else:
+        mjr.set_state(d, plan.q_stance)
     mujoco.mj_forward(mjr.model, d)
     rec = _step_and_record(true, mjr, d, plan, config, progress)
 
@@ -1079,6 +1160,8 @@ def simulate_contact(true_robot, config: ContactSimConfig | None = None, *,
         extras["friction"][:, robot.actuated_v_slice] -= conservative
         extras["joint_effects"] = np.zeros_like(extras["friction"])
         extras["joint_effects"][:, robot.actuated_v_slice] = rec.friction - true.friction(v)
+    if flexible:
+        extras.update(_motor_extras(robot, effects, mjr, q, rec))
     contact_forces, contact_extras = _contact_records(robot, mjr, q, rec)
     extras.update(contact_extras)
     t = np.arange(config.n_record) * config.timestep * config.decimation
@@ -1107,6 +1190,13 @@ def simulate_contact(true_robot, config: ContactSimConfig | None = None, *,
                          "beside the torques and forces of t; extras q_true, v_true, a_true the states of t"
                          if delay else None),
     }
+    if flexible:  # (a rigid robot's metadata stay as they were)
+        metadata["flexible_joints"] = (
+            f"joints {[robot.joint_names[j] for j in np.flatnonzero(effects.flexible)]} flexible (rotor + spring in "
+            "MuJoCo): q, v, a are the links' states, tau the motor torque; the PD reads the motor position theta "
+            "against q_ref + tau_ff / K; extras motor_position, motor_velocity, motor_acceleration, spring_torque "
+            "K (theta - q) (N, n_actuated), motor_inertial (N, nv) B theta_ddot")
+        metadata["flexible_joint_names"] = [robot.joint_names[j] for j in np.flatnonzero(effects.flexible)]
     return TrajectoryDataset(
         t=t, q=q, v=v, a=a, tau=tau_full, robot=robot.name, contact_forces=contact_forces, extras=extras,
         metadata=metadata,

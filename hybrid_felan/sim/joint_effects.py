@@ -42,7 +42,7 @@ import numpy as np
 
 from ..config import Config, is_integer, is_number
 from ..conventions import COULOMB_VELOCITY_SCALE
-from ..errors import ConfigError, SimulationError
+from ..errors import ConfigError
 
 __all__ = ["JointEffects", "BoundJointEffects", "MotorSide", "EFFECT_TERMS", "delayed"]
 
@@ -222,19 +222,6 @@ class BoundJointEffects:
     def flexible(self) -> np.ndarray:
         """(n,) bool, the joints with a spring between motor and link (``flexibility > 0``)."""
         return self.flexibility > 0
-
-    def require_rigid(self, simulator: str) -> None:
-        """Raise for a simulator that cannot model flexible joints.
-
-        Raises
-        ------
-        SimulationError
-            Naming the simulator and the flexible joints (indices among the actuated joints).
-        """
-        if self.flexible.any():
-            raise SimulationError(
-                f"{simulator} does not model flexible joints (joint effect 'flexibility' > 0 on actuated joints "
-                f"{np.flatnonzero(self.flexible).tolist()}): set flexibility to 0 or use the fixed-base excitation")
 
     def motor_side(self, q: np.ndarray, v: np.ndarray, a: np.ndarray, tau: np.ndarray, tau_dot: np.ndarray,
                    tau_ddot: np.ndarray) -> MotorSide:

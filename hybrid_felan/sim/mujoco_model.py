@@ -31,6 +31,11 @@ armature, which like the reduced flexible-joint model neglects the rotor's gyros
 the body itself carries :data:`ROTOR_BODY_MASS` kg on the axis, as MuJoCo needs a positive mass). A fixed tendon
 ``<joint>_spring`` of length ``q − θ``, stiffness ``K`` and rest length 0 couples them (passive torque ``K (θ − q)``
 on the link, its opposite on the rotor), and the joint's motor (named as the joint) drives the rotor.
+MuJoCo scales its soft contacts' regularisation by the bodies' inverse weights at ``qpos0`` (``body_invweight0``,
+from the mass matrix), which count a rigid joint's armature but not a rotor behind a spring: the model built by
+:func:`build_mujoco_model` takes them (and the links' ``dof_invweight0``) from the rigid equivalent, the rotor
+inertia as the joint's armature, so that the floor is as soft as for the rigid robot and ``K → ∞`` is its limit
+(set on the compiled model: ``MujocoRobot.xml`` compiled again has MuJoCo's own).
 """
 
 from __future__ import annotations
@@ -389,6 +394,9 @@ class MujocoRobot:
         The joints modelled as rotor + spring (all False for a rigid model).
     rotor_qpos, rotor_qvel : (n_flexible,) int
         ``qpos`` and ``qvel`` addresses of the flexible joints' rotors, in Pinocchio's order.
+    motor_qpos, motor_qvel : (n_actuated,) int
+        ``qpos`` and ``qvel`` addresses of each actuated joint's motor, in Pinocchio's order: its rotor on a
+        flexible joint, the joint itself on a rigid one (where they equal ``joint_qpos``, ``joint_qvel``).
     """
 
     def __init__(self, robot: RobotModel, model: mujoco.MjModel, xml: str, feet: Sequence[FootGeometry]):
@@ -406,6 +414,8 @@ class MujocoRobot:
         rotors = [self._jid(n + ROTOR_SUFFIX) for n, f in zip(names, self.flexible) if f]
         self.rotor_qpos = np.array([model.jnt_qposadr[j] for j in rotors], dtype=np.int64)
         self.rotor_qvel = np.array([model.jnt_dofadr[j] for j in rotors], dtype=np.int64)
+        self.motor_qpos, self.motor_qvel = self.joint_qpos.copy(), self.joint_qvel.copy()
+        self.motor_qpos[self.flexible], self.motor_qvel[self.flexible] = self.rotor_qpos, self.rotor_qvel
         self.actuator_ids = np.array(
             [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, n) for n in names], dtype=np.int64
         )
@@ -630,10 +640,24 @@ def build_mujoco_model(robot, options: MjcfOptions | None = None) -> MujocoRobot
         raise RobotModelError(f"expected a RobotModel or TrueRobot, got {type(robot).__name__}")
     xml = mjcf_from_robot(robot, options, **({"flexibility": effects.flexibility,
                                                "motor_inertia": effects.motor_inertia} if flexible else {}))
-    try:
-        model = mujoco.MjModel.from_xml_string(xml)
-    except ValueError as err:
-        raise SimulationError(f"MuJoCo rejected the model generated for {robot.name!r}: {err}") from err
+    model = _compile(xml, robot)
     floor = bool(robot.floating_base and robot.contact_frames) if options.floor is None else options.floor
     feet = foot_geometries(robot, foot_radius=options.foot_radius) if floor else ()
-    return MujocoRobot(robot, model, xml, feet)
+    mjr = MujocoRobot(robot, model, xml, feet)
+    if flexible:  # the contacts' inverse weights of the rigid equivalent (module docstring)
+        arm = robot.armature + np.where(effects.flexible, effects.motor_inertia, 0.0)
+        rigid_xml = mjcf_from_robot(robot.with_armature(arm), options)
+        rigid = MujocoRobot(robot, _compile(rigid_xml, robot), rigid_xml, ())  # ids by name: rotors shift them
+        model.body_invweight0[mjr.body_ids] = rigid.model.body_invweight0[rigid.body_ids]
+        model.dof_invweight0[mjr.joint_qvel] = rigid.model.dof_invweight0[rigid.joint_qvel]
+        if mjr._floating:
+            model.dof_invweight0[mjr._free_qvel:mjr._free_qvel + 6] = \
+                rigid.model.dof_invweight0[rigid._free_qvel:rigid._free_qvel + 6]
+    return mjr
+
+
+def _compile(xml: str, robot: RobotModel) -> mujoco.MjModel:
+    try:
+        return mujoco.MjModel.from_xml_string(xml)
+    except ValueError as err:
+        raise SimulationError(f"MuJoCo rejected the model generated for {robot.name!r}: {err}") from err

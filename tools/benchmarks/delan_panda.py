@@ -1,19 +1,25 @@
-"""DeLaN on the 7-DOF Panda: test nMSE of CAD, CAD + friction, DeLaN (the template's settings), DeLaN trained to
-convergence and its input scaling / potential scale / per-joint offset, each alone and combined.
+"""DeLaN on the 7-DOF Panda: test nMSE of CAD, CAD + friction and DeLaN, from the template of the previous
+session to today's (``hybrid-felan train --template delan``: ``DeLaNSettings()`` defaults with friction and
+``TEMPLATE_TRAINING["delan"]``), one change at a time.
 
 (a) The in-class simulated Panda, the second seed's protocol: a true robot ``make_true_robot(panda, seed=s,
 coulomb=0.3, viscous=0.05)`` (CAD bodies perturbed ±10 % mass / 1 cm CoM / ±10 % inertia), one 500-sample training
-trajectory of ``ExcitationConfig(seed=s)`` (50 sinusoids, 0.01 N·m torque noise) and ``TEST_TRAJECTORIES`` noiseless
-test trajectories drawn with another seed. A second protocol, ``full_period``, samples the same 500 points over one
-fundamental period ``2π/ω_f`` (``dt = 2π/(ω_f · 500)``), training and test alike: the coverage check.
+trajectory of ``ExcitationConfig(seed=s, dt=dt)`` (50 sinusoids, 0.01 N·m torque noise) and ``TEST_TRAJECTORIES``
+noiseless test trajectories drawn with another seed. Two sampling periods (the seed gives none):
+``full_period`` samples the 500 points over one fundamental period ``2π/ω_f`` (``dt = 2π/(ω_f · 500)`` = 0.628 s),
+so that every trajectory, training or test, covers its whole periodic excitation; ``dt_0.1`` is
+``ExcitationConfig``'s default 0.1 s, where one trajectory covers 1/6 of the period and the test configurations
+lie outside the training patch (an extrapolation test).
 (b) The real Panda (Gaz et al. 2019, ``load_panda_gaz2019``, every 5th sample, ``split_by_time(0.6)``), as
 ``calibration_panda_real`` does.
 
 nMSE_j = MSE_j / Var(τ_j) on the test set, mean over the 7 joints. CAD + friction is
 ``calibration.identify(panda, train, parse_free(panda, "friction"))`` (friction and offsets only). ``lstsq`` is a
 diagnostic: per joint, least squares on ``[1, q − q̄, tanh(q̇/v_s), q̇]``, the best a locally linear model does.
-The DeLaN rows (:data:`VARIANTS`) all train 600 full-batch Adam steps at 3e-3 and differ only in
-``input_scaling`` (joint limits), ``potential_scale`` (×10) and ``joint_heads`` (``offset``).
+The DeLaN rows (:data:`VARIANTS`): ``template before`` (joint-limit scaling, potential ×10, offsets; 600
+full-batch Adam steps at 3e-3), ``+ converged training`` (the template's training: a cosine schedule from 1e-2),
+``+ trig inputs`` (revolute joints read as ``(cos q, sin q)``: today's template). Every fit from scratch starts the
+offsets at the training torques' mean (``DeLaNNetwork.start_offsets``).
 The cases (protocol × seed, the real Panda) run in ``--workers`` processes (default 2, one torch thread each).
 
 Usage: ``python tools/benchmarks/delan_panda.py [--quick] [--seeds 0 1 2] [--workers 2] [--output PATH] [--folder PATH]``.
@@ -47,30 +53,28 @@ from hybrid_felan.conventions import COULOMB_VELOCITY_SCALE  # noqa: E402
 DEFAULT_FOLDER = Path(__file__).resolve().parents[3] / "shared" / "data" / "panda_gaz2019"
 TRUE_ROBOT = {"coulomb": 0.3, "viscous": 0.05}
 TEST_TRAJECTORIES = 5
-#: the ``hybrid-felan train --template delan`` model with friction (today's defaults)
-BEFORE = {"settings": {"friction": True, "input_scaling": "none", "potential_scale": 1.0, "joint_heads": []},
-          "training": {}}
-#: the same network trained to convergence: 600 full-batch Adam steps at 3e-3 (the template: 100 at 1e-3),
-#: without the input scaling, potential scale and offsets (the settings before them)
-AFTER = {"settings": {"friction": True, "input_scaling": "none", "potential_scale": 1.0, "joint_heads": []},
-         "training": {"epochs": 600, "lr": 3e-3}}
-_SCALING = {"input_scaling": "joint_limits"}
-_POTENTIAL = {"potential_scale": 10.0}
-_OFFSET = {"joint_heads": ["offset"]}
-#: row name -> DeLaN spec; ``delan after`` is the baseline of the others
+#: the previous session's template: joint-limit scaling, potential x10, offsets, 600 full-batch Adam steps at 3e-3
+BEFORE = {"settings": {"friction": True, "input_scaling": "joint_limits", "potential_scale": 10.0,
+                       "joint_heads": ["offset"]},
+          "training": {"epochs": 600, "lr": 3e-3}}
+
+
+def _template() -> dict:
+    """Today's ``hybrid-felan train --template delan`` with friction (read at run time)."""
+    from hybrid_felan.tools.commands.train import TEMPLATE_TRAINING
+
+    settings = {k: v for k, v in DeLaNSettings(friction=True).to_dict().items() if k in BEFORE["settings"]}
+    return {"settings": settings, "training": dict(TEMPLATE_TRAINING["delan"])}
+
+
+#: row name -> DeLaN spec; each row changes one thing of the row before
 VARIANTS = {
-    "delan before": BEFORE,
-    "delan after": AFTER,
-    "+ scaling": {"settings": {**AFTER["settings"], **_SCALING}, "training": AFTER["training"]},
-    "+ potential x10": {"settings": {**AFTER["settings"], **_POTENTIAL}, "training": AFTER["training"]},
-    "+ offset": {"settings": {**AFTER["settings"], **_OFFSET}, "training": AFTER["training"]},
-    "+ scaling + potential x10": {"settings": {**AFTER["settings"], **_SCALING, **_POTENTIAL},
-                                  "training": AFTER["training"]},
-    "+ all three": {"settings": {**AFTER["settings"], **_SCALING, **_POTENTIAL, **_OFFSET},
-                    "training": AFTER["training"]},
+    "template before": BEFORE,
+    "+ converged training": {"settings": BEFORE["settings"], "training": _template()["training"]},
+    "+ trig inputs": _template(),
 }
 #: the rows of ``--quick``
-QUICK_VARIANTS = ("delan before", "delan after", "+ all three")
+QUICK_VARIANTS = ("+ trig inputs",)
 
 
 def nmse(pred: np.ndarray, tau: np.ndarray) -> np.ndarray:
@@ -117,8 +121,12 @@ def score_all(panda, train, test, *, seed: int, epochs_cap: int | None, variants
     return out
 
 
+#: protocol name -> sampling period, s
+PROTOCOLS = {"full_period": 2 * np.pi / (ExcitationConfig().omega_f * 500), "dt_0.1": 0.1}
+
+
 def simulated(panda, seed: int, protocol: str, n_test: int, epochs_cap, variants=tuple(VARIANTS)) -> dict:
-    dt = ExcitationConfig().dt if protocol == "seed" else 2 * np.pi / (ExcitationConfig().omega_f * 500)
+    dt = PROTOCOLS[protocol]
     true = make_true_robot(panda, seed=seed, **TRUE_ROBOT)
     train = simulate_excitation(true, ExcitationConfig(n_samples=500, dt=dt, seed=seed))
     test = simulate_excitation(true, ExcitationConfig(n_samples=500, dt=dt, seed=1000 + seed, noise_std=0.0,
@@ -161,8 +169,8 @@ def _print_table(title: str, models: dict) -> None:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="one seed, 2 test trajectories, "
-                        "no full-period protocol, no real Panda (< 60 s)")
+    parser.add_argument("--quick", action="store_true", help="one seed, 2 test trajectories, the full-period "
+                        "protocol and today's template only, no real Panda")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--workers", type=int, default=2, help="processes running the cases (1: in this one)")
     parser.add_argument("--output", type=Path, default=None)
@@ -173,7 +181,7 @@ def main(argv=None) -> int:
     seeds = args.seeds[:1] if args.quick else args.seeds
     cap = None
     n_test = 2 if args.quick else TEST_TRAJECTORIES
-    protocols = ("seed",) if args.quick else ("seed", "full_period")
+    protocols = ("full_period",) if args.quick else tuple(PROTOCOLS)
     variants = QUICK_VARIANTS if args.quick else tuple(VARIANTS)
     cases = [] if args.quick or not args.folder.is_dir() else [("real", args.folder, variants)]  # longest first
     cases += [("simulated", p, s, n_test, variants) for p in protocols for s in seeds]
@@ -202,8 +210,9 @@ def main(argv=None) -> int:
         f"{p}: " + ", ".join(f"{n} {v:.4f}" for n, v in s.items()) for p, s in summary.items()))
     out = {"quick": args.quick, "commit": commit(),
            "config": {"seeds": seeds, "true_robot": {**TRUE_ROBOT, "bounds": "PerturbationBounds() defaults"},
-                      "train": "ExcitationConfig(n_samples=500, seed=s)", "test_trajectories": n_test,
-                      "test": "ExcitationConfig(n_samples=500, seed=1000+s, noise_std=0, n_trajectories=T)",
+                      "train": "ExcitationConfig(n_samples=500, seed=s, dt=dt)", "test_trajectories": n_test,
+                      "test": "ExcitationConfig(n_samples=500, seed=1000+s, noise_std=0, n_trajectories=T, dt=dt)",
+                      "dt_s": {p: PROTOCOLS[p] for p in protocols},
                       "protocols": list(protocols), "delan_variants": {k: VARIANTS[k] for k in variants},
                       "workers": args.workers,
                       "epochs_cap": cap,

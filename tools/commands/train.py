@@ -139,10 +139,10 @@ def load_config(path: str | Path) -> dict:
             "training": training, "output": _resolve(cfg["output"], base)}
 
 
-TEMPLATE_TRAINING = {"delan": {"epochs": 600, "lr": 3e-3}}
+TEMPLATE_TRAINING = {"delan": {"epochs": 2000, "lr": 1e-2, "lr_schedule": "cosine", "lr_min": 1e-5}}
 """Training settings of a family's template beside ``TrainingConfig``'s defaults, where measured better: DeLaN
-at 100 epochs / lr 1e-3 stops far from convergence (real Panda test nMSE 1.42 -> 0.52 at 600 / 3e-3, and 0.156 with
-the default joint-limit input scaling, potential scale 10 and offsets; ``tools/benchmarks/delan_panda.py``)."""
+at 100 epochs / lr 1e-3, or 600 full-batch steps at 3e-3, stops far from convergence on a 7-DOF arm (training nMSE
+0.24 on the simulated Panda at 600 steps, 0.004 with this cosine schedule from 1e-2; ``tools/benchmarks/delan_panda.py``)."""
 
 
 def template(family: str) -> dict:

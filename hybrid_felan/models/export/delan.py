@@ -4,9 +4,11 @@
 pass of the network (``L̇`` along ``q̇``) and both gradients from one reverse pass of two cotangents
 (``∂(½|Lᵀq̇|²)/∂L = q̇(Lᵀq̇)ᵀ`` on the lower triangle, and ``∂V/∂y``).
 
-The torch network reads ``x = (q − c)/r`` and scales its potential output by ``s_V``; :func:`export_delan` folds
-both into the weights (``W₀ ← W₀ diag(1/r)``, ``b₀ ← b₀ − W₀ (c/r)``, the potential row of the last layer times
-``s_V``), so the chain rule ``∂/∂q = diag(1/r) ∂/∂x`` is the network's own. The per-joint heads
+The torch network reads ``x = (q − c)/r`` (and ``cos q``, ``sin q`` of its trig joints) and scales its potential
+output by ``s_V``; :func:`export_delan` folds both into the weights (``W₀ ← W₀ diag(1/r)``, ``b₀ ← b₀ − W₀ (c/r)``
+on the scaled columns, the potential row of the last layer times ``s_V``), so the evaluator's inputs are
+``q`` of the other joints, then ``cos q``, ``sin q`` of the trig joints: their tangent is ``(q̇, −sin q q̇, cos q q̇)``
+and a cotangent ``x̄`` returns to ``q̄ = x̄_q`` and ``−sin q x̄_cos + cos q x̄_sin``. The per-joint heads
 (:mod:`~hybrid_felan.models.export.heads`) add to the gravity (potential, offset) and friction terms.
 """
 
@@ -40,15 +42,25 @@ class DeLaNEvaluator(NumpyEvaluator):
         Coefficients of the per-joint heads (``JointHeads.coefficients``, NumPy); None: no heads.
     head_harmonics : int
         Harmonics of the potential and position-dependent friction heads.
+    trig : (n_dof,) bool or None
+        The joints the network reads as ``(cos q, sin q)`` (its inputs: ``q`` of the others, then ``cos q``,
+        ``sin q`` of these); None: none (the network reads ``q``).
     """
 
     families = ("delan",)
     family = "delan"
 
     def __init__(self, layers, *, activation: str, diag_eps: float, coulomb=None, viscous=None,
-                 heads: dict | None = None, head_harmonics: int = 3):
+                 heads: dict | None = None, head_harmonics: int = 3, trig=None):
         layers = [(np.array(W, float), np.array(b, float)) for W, b in layers]
-        n = layers[0][0].shape[1]
+        n_in = layers[0][0].shape[1]
+        trig = np.zeros(n_in, dtype=bool) if trig is None else np.asarray(trig, dtype=bool).reshape(-1)
+        n = n_in - int(trig.sum())
+        if trig.size != n:
+            raise ConfigError(f"a DeLaN network with {n_in} inputs and {int(trig.sum())} trig joints has "
+                              f"{n} joints, but the trig mask has {trig.size} entries")
+        self.trig = trig
+        self._lin, self._trig = np.flatnonzero(~trig), np.flatnonzero(trig)
         if layers[-1][0].shape[0] != n * (n + 1) // 2 + 1:
             raise ConfigError(f"a DeLaN network on {n} joints has {n * (n + 1) // 2 + 1} outputs, got "
                               f"{layers[-1][0].shape[0]}")
@@ -58,7 +70,7 @@ class DeLaNEvaluator(NumpyEvaluator):
         self.layers = layers
         self.activation = activation
         self.diag_eps = float(diag_eps)
-        self.net = StackedMLP([(layers, np.arange(n))], n, activation)
+        self.net = StackedMLP([(layers, np.arange(n_in))], n_in, activation)
         self.has_friction = coulomb is not None
         self.coulomb = np.zeros(n) if coulomb is None else np.array(coulomb, float).reshape(n)
         self.viscous = np.zeros(n) if viscous is None else np.array(viscous, float).reshape(n)
@@ -100,12 +112,36 @@ class DeLaNEvaluator(NumpyEvaluator):
             dissipative += t["position_friction"]
         return conservative, dissipative
 
+    def _inputs(self, q, v=None):
+        """The network's inputs at ``q`` and (with ``v``) their tangent along ``q̇`` (``q``, ``q̇`` without trig joints)."""
+        if not self._trig.size:
+            return q, v
+        qt = q[..., self._trig]
+        c, s = np.cos(qt), np.sin(qt)
+        x = np.concatenate([q[..., self._lin], c, s], -1)
+        if v is None:
+            return x, None
+        vt = v[..., self._trig]
+        return x, np.concatenate([v[..., self._lin], -s * vt, c * vt], -1)
+
+    def _reverse(self, ybar, slopes, q):
+        """Cotangents ``ȳ`` (..., k, n_out) pulled back to the joint positions: (..., k, n_dof)."""
+        xbar = self.net.reverse(ybar, slopes)
+        if not self._trig.size:
+            return xbar
+        n_lin, n_t = self._lin.size, self._trig.size
+        qt = q[..., None, self._trig]
+        out = np.empty(xbar.shape[:-1] + (self.n_dof,))
+        out[..., self._lin] = xbar[..., :n_lin]
+        out[..., self._trig] = -np.sin(qt) * xbar[..., n_lin:n_lin + n_t] + np.cos(qt) * xbar[..., n_lin + n_t:]
+        return out
+
     # ------------------------------------------------------------------------------------------ hooks
     def _pass(self, q, v):
         """One tangent pass: ``L``, ``L̇`` (along q̇), ``u = Lᵀq̇``, ``q̇uᵀ`` flattened (the cotangent of ``L``),
         the diagonal's softplus slopes and the network's slopes."""
         n = self.n_dof
-        y, yd, slopes = self.net.forward_tangent(q, v)
+        y, yd, slopes = self.net.forward_tangent(*self._inputs(q, v))
         d, s = softplus_and_slope(y[..., :n])
         L = self._factor("L", y, d)
         Ld = self._factor("Ld", yd, s * yd[..., :n])
@@ -127,7 +163,7 @@ class DeLaNEvaluator(NumpyEvaluator):
             ybar[..., 1, -1] = 1.0
         ybar[..., 0, :n] = G[..., self._diag] * s
         ybar[..., 0, n:self._n_tril] = G[..., self._lower]
-        grads = self.net.reverse(ybar, slopes)
+        grads = self._reverse(ybar, slopes, q)
         gravity, friction = grads[..., 1, :], self._friction(v)
         if self.heads:
             conservative, dissipative = self.head_terms(q, v)
@@ -146,7 +182,7 @@ class DeLaNEvaluator(NumpyEvaluator):
             ybar[..., -1] = 1.0
         ybar[..., 0, :n] = G[..., self._diag] * -s
         ybar[..., 0, n:self._n_tril] = -G[..., self._lower]
-        tau += self.net.reverse(ybar, slopes)[..., 0, :]
+        tau += self._reverse(ybar, slopes, q)[..., 0, :]
         if self.has_friction:
             tau += friction_torque(v, self.coulomb, self.viscous)
         if self.heads:
@@ -155,7 +191,7 @@ class DeLaNEvaluator(NumpyEvaluator):
         return tau
 
     def _mass_matrix(self, q):
-        y = self.net.forward(q)
+        y = self.net.forward(self._inputs(q)[0])
         L = self._factor("L", y, softplus_and_slope(y[..., :self.n_dof])[0])
         return L @ L.mT + self._eye_eps
 
@@ -172,7 +208,7 @@ class DeLaNEvaluator(NumpyEvaluator):
     def _header(self) -> dict:
         return {"n_dof": self.n_dof, "activation": self.activation, "diag_eps": self.diag_eps,
                 "n_layers": len(self.layers), "has_friction": self.has_friction, "heads": sorted(self.heads),
-                "head_harmonics": self.head_harmonics}
+                "head_harmonics": self.head_harmonics, "trig": self.trig.tolist()}
 
     def _arrays(self) -> dict:
         out = {"coulomb": self.coulomb, "viscous": self.viscous}
@@ -190,16 +226,22 @@ class DeLaNEvaluator(NumpyEvaluator):
         return cls(layers, activation=header["activation"], diag_eps=header["diag_eps"],
                    coulomb=arrays["coulomb"] if fr else None, viscous=arrays["viscous"] if fr else None,
                    heads={k: arrays[f"heads/{k}"] for k in header.get("heads", ())},
-                   head_harmonics=header.get("head_harmonics", 3))
+                   head_harmonics=header.get("head_harmonics", 3), trig=header.get("trig"))
 
 
 def export_delan(module) -> DeLaNEvaluator:
     """The :class:`DeLaNEvaluator` of a ``hybrid_felan.models.delan.DeLaNNetwork`` (weights copied, the input
     scaling folded into the first layer and the potential scale into the last one's potential row)."""
     layers = [(as_numpy(layer.weight), as_numpy(layer.bias)) for layer in module.net.layers]
-    inv_r = 1.0 / as_numpy(module.input_half_range)
+    trig = as_numpy(module.trig_mask).astype(bool)
+    lin = ~trig
+    inv_r = 1.0 / as_numpy(module.input_half_range)[lin]
     W0, b0 = layers[0]
-    layers[0] = (W0 * inv_r, b0 - W0 @ (as_numpy(module.input_centre) * inv_r))
+    n_lin = int(lin.sum())
+    W0 = W0.copy()
+    b0 = b0 - W0[:, :n_lin] @ (as_numpy(module.input_centre)[lin] * inv_r)
+    W0[:, :n_lin] *= inv_r
+    layers[0] = (W0, b0)
     W, b = layers[-1]
     s_v = float(module.potential_scale)
     W[-1], b[-1] = s_v * W[-1], s_v * b[-1]
@@ -208,4 +250,4 @@ def export_delan(module) -> DeLaNEvaluator:
                           coulomb=None if f is None else as_numpy(f.coulomb),
                           viscous=None if f is None else as_numpy(f.viscous),
                           heads=None if h is None else {k: as_numpy(c) for k, c in h.coefficients().items()},
-                          head_harmonics=3 if h is None else h.harmonics)
+                          head_harmonics=3 if h is None else h.harmonics, trig=trig)

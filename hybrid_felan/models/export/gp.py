@@ -28,7 +28,8 @@ from ...data.decomposition import TorqueDecomposition
 from ...errors import ConfigError
 from ._base import NumpyEvaluator
 
-__all__ = ["GIPLayout", "GIPEvaluator", "cad_prior", "zeroed_input_decomposition", "zeroed_input_mass_matrix"]
+__all__ = ["GIPLayout", "GIPEvaluator", "JOINT_KINDS", "cad_prior", "zeroed_input_decomposition",
+           "zeroed_input_mass_matrix"]
 
 JOINT_KINDS = ("revolute", "prismatic")
 

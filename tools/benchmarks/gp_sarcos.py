@@ -1,0 +1,233 @@
+"""SARCOS (real 7-DOF arm, no URDF): robot-free GIP-GP, RBF-GP and DNN on a split by time; the SGPR scale study.
+
+Data: ``hybrid_felan.data.load_sarcos`` on ``../shared/data/sarcos`` (the GPML test split, 4449 samples, one
+trajectory), split by time with ``split_by_time(0.6)``: the first 60 % of the samples train, the last 40 % test.
+
+Models, robot-free (SARCOS has no URDF, so no CAD prior):
+
+- ``gip``: ``GIPModel(None, GIPSettings(joint_kinds=("revolute",) * 7, friction=True))`` — with the seed's
+  friction kernel (sec. 6.2, real data), exact GP when the training split has at most ``EXACT_LIMIT`` (5000)
+  samples, SGPR on ``n_inducing`` points above (``approximation="auto"``);
+- ``gip_sgpr_<m>``: the same GIP with the SGPR approximation on m inducing points (the accuracy cost on real data);
+- ``rbf_gp``: ``RBFGPModel(None, RBFGPSettings(n_dof=7))`` (ARD squared-exponential on ``[q, q̇, q̈]``);
+- ``dnn``: the seed's 2 × 512 sigmoid DNN (``hybrid_felan.models.DNN``);
+- ``mean``: the training mean of each joint torque (the floor every model must beat).
+
+Metric: on the test split, nMSE_j = MSE_j / Var(τ_j) (Var the test torques' population variance) per joint, and
+its mean over the 7 joints; fit times in seconds (one thread).
+
+``--scale`` adds the inducing-point study on a simulated Panda (``RobotModel.from_name("panda")``, uniform random
+configurations, standard-normal velocities and accelerations, 0.01 N·m torque noise on the training set, 1000
+noiseless test states): the exact GIP on 1500 samples against SGPR with m = 250 / 500 on the same training set,
+and SGPR (m = 500) at 20 000 samples. Every GP there takes 5 L-BFGS iterations (the exact 7-DOF GIP's time and
+memory grow as N³ and N²: the exact 5000-sample fit does not fit the 2-core budget).
+
+``--quick``: every 10th sample of each split (267 / 178 samples), GIP 6 and RBF 10 L-BFGS iterations, DNN 80
+epochs: < 40 s.
+
+Usage: ``python tools/benchmarks/gp_sarcos.py [--quick] [--scale] [--data FOLDER] [--output PATH]`` (results JSON
+and a Markdown table beside it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+# one BLAS / torch thread: the machine is shared
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from hybrid_felan.tools.benchmarks._common import commit, machine_notes, save_results  # noqa: E402
+
+DEFAULT_DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "sarcos"
+N_DOF = 7
+TRAIN_FRACTION = 0.6
+FULL = {"stride": 1, "gp_iterations": {"gip": 5, "rbf_gp": 15}, "dnn_epochs": 300, "sgpr_m": (500,)}
+QUICK = {"stride": 10, "gp_iterations": {"gip": 6, "rbf_gp": 10}, "dnn_epochs": 80, "sgpr_m": ()}
+SCALE = {"iterations": 5, "n_exact": 1500, "m": (250, 500), "n_large": 20000, "m_large": 500, "n_test": 1000,
+         "noise_std": 0.01, "seed": 0}
+
+
+def nmse(pred: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """(n,) MSE_j / Var(τ_j) over the samples (population variance of the truth)."""
+    return ((pred - truth) ** 2).mean(0) / truth.var(0)
+
+
+def robot_free_dnn(settings, training):
+    """The DNN without a robot. ``DNN`` needs a robot for its size only; until it takes ``DNNSettings.n_dof``
+    (like DeLaN), a stand-in with the fields it reads (name, nq, nv, floating_base) takes the robot's place."""
+    from dataclasses import fields
+    from types import SimpleNamespace
+
+    from hybrid_felan.models import DNN
+
+    if "n_dof" in {f.name for f in fields(settings)}:
+        return DNN(None, settings.replace(n_dof=N_DOF), training=training)
+    return DNN(SimpleNamespace(name="sarcos", nq=N_DOF, nv=N_DOF, floating_base=False), settings, training=training)
+
+
+def _models(cfg: dict):
+    from hybrid_felan.models import DNNSettings
+    from hybrid_felan.models.gp import GIPModel, GIPSettings, RBFGPModel, RBFGPSettings
+    from hybrid_felan.models.training import TrainingConfig
+
+    kinds = ("revolute",) * N_DOF
+    it = cfg["gp_iterations"]
+    gip = GIPSettings(joint_kinds=kinds, friction=True, iterations=it["gip"])
+    out = {"gip": lambda: GIPModel(None, gip)}
+    for m in cfg["sgpr_m"]:
+        out[f"gip_sgpr_{m}"] = lambda m=m: GIPModel(None, gip.replace(approximation="inducing", n_inducing=m))
+    out["rbf_gp"] = lambda: RBFGPModel(None, RBFGPSettings(n_dof=N_DOF, iterations=it["rbf_gp"]))
+    out["dnn"] = lambda: robot_free_dnn(DNNSettings(seed=0), TrainingConfig(epochs=cfg["dnn_epochs"], batch_size=256,
+                                                                            lr=1e-3, seed=0))
+    return out
+
+
+def _score(pred, test) -> dict:
+    e = nmse(pred, test.tau)
+    return {"nmse_per_joint": e.tolist(), "nmse_mean": float(e.mean())}
+
+
+def run_sarcos(data_folder: Path, quick: bool) -> dict:
+    """Fit every model on the time split of SARCOS; test nMSE per joint and fit times."""
+    import warnings
+
+    from hybrid_felan.data import load_sarcos
+
+    cfg = QUICK if quick else FULL
+    data = load_sarcos(data_folder)
+    train, test = data.split_by_time(TRAIN_FRACTION)
+    if cfg["stride"] > 1:
+        train, test = (d.select(np.arange(0, len(d), cfg["stride"])) for d in (train, test))
+    rows = {"mean": _score(np.broadcast_to(train.tau.mean(0), test.tau.shape), test)}
+    for name, make in _models(cfg).items():
+        model = make()
+        t0 = time.perf_counter()
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            model.fit(train)
+        fit_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        pred = model.predict(test.q, test.v, test.a)
+        row = {**_score(pred, test), "fit_s": fit_s, "predict_s": time.perf_counter() - t0,
+               "train_nmse_mean": float(nmse(model.predict(train.q, train.v, train.a), train.tau).mean())}
+        if hasattr(model, "approximation_"):
+            row["approximation"] = model.approximation_
+            row["support_points"] = int(model.x_train_.shape[0])
+        row["warnings"] = sorted({str(w.message).splitlines()[0] for w in caught
+                                  if issubclass(w.category, UserWarning)})
+        rows[name] = row
+        print(f"  {name:<14} test nMSE {row['nmse_mean']:.4f}  (fit {fit_s:.1f} s)", flush=True)
+    return {"train_samples": len(train), "test_samples": len(test), "models": rows}
+
+
+def run_scale() -> dict:
+    """Exact GIP vs SGPR on a simulated Panda (module docstring)."""
+    import resource
+
+    from hybrid_felan.data.dataset import TrajectoryDataset
+    from hybrid_felan.models.gp import GIPModel, GIPSettings
+    from hybrid_felan.robots import RobotModel
+
+    s = SCALE
+    panda = RobotModel.from_name("panda")
+    rng = np.random.default_rng(s["seed"])
+
+    def states(n, noise):
+        q = panda.random_configurations(n, rng)
+        v, a = rng.standard_normal((n, N_DOF)), rng.standard_normal((n, N_DOF))
+        tau = panda.rnea(q, v, a)
+        return TrajectoryDataset(t=np.arange(n) * 0.01, q=q, v=v, a=a,
+                                 tau=tau + noise * rng.standard_normal(tau.shape), robot="panda")
+
+    test = states(s["n_test"], 0.0)
+    large = states(s["n_large"], s["noise_std"])
+    train = large.select(np.arange(s["n_exact"]))
+    cases = [("exact", train, None)] + [(f"sgpr_{m}", train, m) for m in s["m"]]
+    cases.append((f"sgpr_{s['m_large']}_at_{s['n_large']}", large, s["m_large"]))
+    rows = {}
+    for name, data, m in cases:
+        settings = GIPSettings(iterations=s["iterations"], approximation="exact" if m is None else "inducing",
+                               n_inducing=m or 1)
+        t0 = time.perf_counter()
+        model = GIPModel(panda, settings).fit(data)
+        fit_s = time.perf_counter() - t0
+        rows[name] = {**_score(model.predict(test.q, test.v, test.a), test), "fit_s": fit_s,
+                      "train_samples": len(data), "n_inducing": m,
+                      "max_rss_gb_so_far": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6}
+        print(f"  {name:<18} test nMSE {rows[name]['nmse_mean']:.4f}  (fit {fit_s:.1f} s)", flush=True)
+    exact = rows["exact"]["nmse_mean"]
+    for r in rows.values():
+        r["nmse_ratio_to_exact"] = r["nmse_mean"] / exact
+    return {"config": dict(s), "models": rows}
+
+
+def markdown(result: dict) -> str:
+    """The tables of the results JSON."""
+    s = result["sarcos"]
+    head = "| model | " + " | ".join(f"j{k + 1}" for k in range(N_DOF)) + " | mean | fit (s) | notes |"
+    lines = [f"# SARCOS, split by time {TRAIN_FRACTION:g} / {1 - TRAIN_FRACTION:g} "
+             f"({s['train_samples']} train / {s['test_samples']} test samples{', quick' if result['quick'] else ''})",
+             "", f"Commit {result['commit']}. Test nMSE_j = MSE_j / Var(tau_j), mean over the 7 joints.", "",
+             head, "|" + "---|" * (N_DOF + 4)]
+    for name, r in s["models"].items():
+        note = r.get("approximation", "")
+        if "support_points" in r:
+            note += f", {r['support_points']} support points"
+        lines.append(f"| {name} | " + " | ".join(f"{v:.4f}" for v in r["nmse_per_joint"])
+                     + f" | {r['nmse_mean']:.4f} | {r.get('fit_s', 0.0):.1f} | {note} |")
+    if result.get("scale"):
+        c = result["scale"]["config"]
+        lines += ["", f"## Exact GIP vs SGPR, simulated Panda ({c['iterations']} L-BFGS iterations, "
+                  f"{c['n_test']} test states)", "", "| model | train samples | m | test nMSE | ratio to exact | "
+                  "fit (s) |", "|---|---|---|---|---|---|"]
+        for name, r in result["scale"]["models"].items():
+            lines.append(f"| {name} | {r['train_samples']} | {r['n_inducing'] or '-'} | {r['nmse_mean']:.4f} | "
+                         f"{r['nmse_ratio_to_exact']:.2f} | {r['fit_s']:.1f} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="every 10th sample, fewer iterations (< 40 s)")
+    parser.add_argument("--scale", action="store_true", help="add the exact-vs-SGPR study on a simulated Panda")
+    parser.add_argument("--data", type=Path, default=DEFAULT_DATA, help="the sarcos folder (or its .mat file)")
+    parser.add_argument("--output", type=Path, default=None)
+    args = parser.parse_args(argv)
+    import torch
+
+    from hybrid_felan.errors import HybridFelanError
+    from hybrid_felan.io import atomic_write_text
+
+    torch.set_num_threads(1)
+    t0 = time.perf_counter()
+    try:
+        sarcos = run_sarcos(args.data, args.quick)
+    except HybridFelanError as err:
+        print(f"gp_sarcos: error: {err}", file=sys.stderr)
+        return 2
+    cfg = QUICK if args.quick else FULL
+    out = {"quick": args.quick, "commit": commit(),
+           "config": {"data": str(args.data), "split": f"split_by_time({TRAIN_FRACTION})", "stride": cfg["stride"],
+                      "gp_iterations": cfg["gp_iterations"], "gp_optimizer": "lbfgs", "gip_friction": True,
+                      "dnn": {"width": 512, "depth": 2, "activation": "sigmoid", "epochs": cfg["dnn_epochs"],
+                              "batch_size": 256, "lr": 1e-3},
+                      "sgpr_m": list(cfg["sgpr_m"]),
+                      "metric": "nMSE_j = MSE_j / Var(tau_j) on the test split (population variance), mean over "
+                                "the 7 joints"},
+           "sarcos": sarcos, "scale": run_scale() if args.scale else None, "machine": machine_notes(),
+           "wall_time_s": None}
+    out["wall_time_s"] = time.perf_counter() - t0
+    path = save_results("gp_sarcos", out, quick=args.quick, output=args.output)
+    atomic_write_text(path.with_suffix(".md"), markdown(out))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
