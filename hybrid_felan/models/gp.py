@@ -96,17 +96,12 @@ def joint_kinds(robot) -> tuple[str, ...]:
     if robot.floating_base or robot.nq != robot.nv:
         raise ConfigError(f"the GIP kernel needs a fixed-base robot with nq == nv; {robot.name} has "
                           f"floating_base={robot.floating_base}, nq={robot.nq}, nv={robot.nv}")
-    kinds = []
-    for name, joint in zip(robot.joint_names, list(robot.model.joints)[1:]):
-        kind = joint.shortname()
-        if kind.startswith("JointModelR") and not kind.startswith("JointModelRUB") and joint.nq == 1:
-            kinds.append("revolute")
-        elif kind.startswith("JointModelP") and joint.nq == 1:
-            kinds.append("prismatic")
-        else:
-            raise ConfigError(f"joint {name!r} of {robot.name} is a {kind}: the GIP kernel takes revolute "
-                              "(one coordinate) and prismatic joints only")
-    return tuple(kinds)
+    kinds = robot.joint_kinds
+    for name, kind, joint in zip(robot.joint_names, kinds, list(robot.model.joints)[1:]):
+        if kind == "other":
+            raise ConfigError(f"joint {name!r} of {robot.name} is a {joint.shortname()}: the GIP kernel takes "
+                              "revolute (one coordinate) and prismatic joints only")
+    return kinds
 
 
 class MPKernel(gpytorch.kernels.Kernel):

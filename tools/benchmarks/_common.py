@@ -7,9 +7,10 @@ import json
 import os
 import platform
 import subprocess
+import time
 from pathlib import Path
 
-__all__ = ["machine_notes", "commit", "write_results", "save_results", "RESULTS_DIR"]
+__all__ = ["machine_notes", "commit", "write_results", "save_results", "RESULTS_DIR", "time_block"]
 
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
 
@@ -65,3 +66,13 @@ def save_results(name: str, payload: dict, *, quick: bool, output: Path | None =
     write_results(path, payload)
     print(f"wrote {path}")
     return path
+
+
+def time_block(fn, samples, calls: int) -> tuple[float, float]:
+    """Mean wall-clock and process-CPU seconds per call over ``calls`` calls of ``fn(*sample)`` cycling through
+    ``samples`` (the CPU time is less sensitive to the other processes of a shared machine)."""
+    n = len(samples)
+    c0, t0 = time.process_time(), time.perf_counter()
+    for i in range(calls):
+        fn(*samples[i % n])
+    return (time.perf_counter() - t0) / calls, (time.process_time() - c0) / calls

@@ -27,25 +27,17 @@ from __future__ import annotations
 import argparse
 import statistics
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 
-from hybrid_felan.tools.benchmarks._common import machine_notes, save_results
+from hybrid_felan.tools.benchmarks._common import machine_notes, save_results, time_block
 from hybrid_felan.tools.benchmarks.inference import hybrid_pair, hybrid_torch_terms
 
 RESULTS = Path(__file__).resolve().parent / "results" / "hybrid_evaluator.json"
 TARGET_RATIO = 10.0
 
 
-def _time_block(fn, samples, calls: int) -> float:
-    """Mean seconds per call over ``calls`` calls cycling through ``samples``."""
-    n = len(samples)
-    t0 = time.perf_counter()
-    for i in range(calls):
-        fn(*samples[i % n])
-    return (time.perf_counter() - t0) / calls
 
 
 def run(quick: bool, robot_name: str, width: int, depth: int, seed: int) -> dict:
@@ -85,10 +77,10 @@ def run(quick: bool, robot_name: str, width: int, depth: int, seed: int) -> dict
     repeats, calls = (40, 50) if quick else (400, 50)
     times = {k: [] for k in paths}
     for fn in paths.values():
-        _time_block(fn, samples, 50)  # warm up
+        time_block(fn, samples, 50)  # warm up
     for _ in range(repeats):
         for name, fn in paths.items():
-            times[name].append(_time_block(fn, samples, calls))
+            times[name].append(time_block(fn, samples, calls)[0])
     med = {k: statistics.median(t) for k, t in times.items()}
     best = {k: min(t) for k, t in times.items()}
     ratio = med["evaluator"] / med["pinocchio"]

@@ -26,12 +26,11 @@ from __future__ import annotations
 import argparse
 import statistics
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 
-from hybrid_felan.tools.benchmarks._common import commit, machine_notes, save_results
+from hybrid_felan.tools.benchmarks._common import commit, machine_notes, save_results, time_block
 
 RESULTS = Path(__file__).resolve().parent / "results" / "inference.json"
 REFERENCE_DELAN_US = 960.0  # the reference DeLaN, 2-DOF robot, one sample (issue 8)
@@ -39,13 +38,6 @@ TARGET_DELAN_US = 50.0
 TARGET_RATIO = 10.0
 
 
-def _time_block(fn, samples, calls: int) -> tuple[float, float]:
-    """Mean wall-clock and process-CPU seconds per call over ``calls`` calls cycling through ``samples``."""
-    n = len(samples)
-    c0, t0 = time.process_time(), time.perf_counter()
-    for i in range(calls):
-        fn(*samples[i % n])
-    return (time.perf_counter() - t0) / calls, (time.process_time() - c0) / calls
 
 
 def _perturb(module, seed: int, scale: float = 0.3):
@@ -178,12 +170,12 @@ def run(quick: bool, seed: int) -> dict:
     times = {k: [] for k in paths}
     cpu = {k: [] for k in paths}
     for key, (rob, fn) in paths.items():
-        _time_block(fn, samples[rob], 5)  # warm up
+        time_block(fn, samples[rob], 5)  # warm up
     # short blocks interleaved path by path: on a shared machine a long block is often pre-empted
     for r in range(repeats):
         for key, (rob, fn) in paths.items():
             if key in fast or not quick or r < 3:
-                wall, proc = _time_block(fn, samples[rob], calls if key in fast else torch_calls)
+                wall, proc = time_block(fn, samples[rob], calls if key in fast else torch_calls)
                 times[key].append(wall)
                 cpu[key].append(proc)
     med = {k: statistics.median(t) * 1e6 for k, t in times.items()}

@@ -218,16 +218,20 @@ class GIPEvaluator(NumpyEvaluator):
         """Training-side arrays: position features per joint group, ``[1, d_i]``, the friction sums."""
         lay, x = self.layout, self.x_train
         n = self.n_dof
-        # per joint group: (its joints, training features (B, 1+m+m², N), weights (B, n, 2, m), o₀, o₁, o₀o₁)
+        # per joint group: (its joints, revolute?, training features (B, 1+m+m², N), D (B, n, 1+m+m²)) with
+        # c(z*) = D ∘ [1, z*, z*⊗z*] the coefficients of (o₀ + (w₀∘z*)·z)(o₁ + (w₁∘z*)·z) = c(z*)·[1, z, z⊗z]:
+        # D = [o₀o₁, o₀w₁ + o₁w₀, vec(w₀ ⊗ w₁)]
         self._groups = []
         for joints, key in ((lay.revolute, "revolute"), (lay.prismatic, "prismatic")):
             if len(joints):
                 cols = np.array([lay.position_columns(int(b)) for b in joints])
                 phi = np.ascontiguousarray(_quadratic_features(x[:, cols].transpose(1, 0, 2)).transpose(0, 2, 1))
-                w = np.ascontiguousarray(self.hyper[f"{key}_weights"].transpose(1, 0, 2, 3))
+                w = self.hyper[f"{key}_weights"].transpose(1, 0, 2, 3)  # (B, n, 2, m)
                 o = self.hyper[f"{key}_offset"].transpose(1, 0, 2)  # (B, n, 2)
-                o0, o1 = o[..., 0:1].copy(), o[..., 1:2].copy()
-                self._groups.append((joints, key == "revolute", phi, w, o0, o1, o0 * o1))
+                w0, w1, o0, o1 = w[:, :, 0], w[:, :, 1], o[..., 0:1], o[..., 1:2]
+                outer = (w0[..., :, None] * w1[..., None, :]).reshape(w0.shape[:2] + (-1,))
+                D = np.ascontiguousarray(np.concatenate([o0 * o1, o0 * w1 + o1 * w0, outer], -1))
+                self._groups.append((joints, key == "revolute", phi, D))
         # [1, q̈, q̇_v] per training sample: one product gives Σ_i B_ji and γ_j
         self._d_train = np.ascontiguousarray(np.concatenate([np.ones((x.shape[0], 1)), x[:, lay.dynamic_columns]], 1))
         fcols = np.array([lay.friction_columns(j) for j in range(n)])  # (n, 2)
@@ -244,17 +248,11 @@ class GIPEvaluator(NumpyEvaluator):
         dot products with ``[1, q̈*, q̇*_v]`` split into gravity, inertial and Coriolis terms."""
         M, n = q.shape[0], self.n_dof
         P = None
-        for joints, revolute, phi, w, o0, o1, o01 in self._groups:
+        for joints, revolute, phi, D in self._groups:
             qb = q[:, joints].T  # (B, M)
             z = np.stack([np.cos(qb), np.sin(qb)], -1) if revolute else qb[..., None]  # (B, M, m)
-            u = w[:, None] * z[:, :, None, None, :]  # (B, M, n, 2, m)
-            u = u.reshape(u.shape[0], M * n, 2, -1)
-            u0, u1 = u[:, :, 0], u[:, :, 1]
-            B, m = u.shape[0], u.shape[-1]
-            coef = np.empty((B, M * n, 1 + m + m * m))
-            coef[..., :1] = np.tile(o01, (1, M, 1))
-            coef[..., 1:1 + m] = np.tile(o0, (1, M, 1)) * u1 + np.tile(o1, (1, M, 1)) * u0
-            np.multiply(u0[..., :, None], u1[..., None, :], out=coef[..., 1 + m:].reshape(B, M * n, m, m))
+            coef = (_quadratic_features(z)[:, :, None, :] * D[:, None]).reshape(D.shape[0], M * n, -1)
+            B = D.shape[0]
             k = np.matmul(coef, phi)  # (B, M·n, N): each joint's order-2 MPK, for every GP
             k = np.multiply.reduce(k, axis=0) if B > 1 else k[0]
             P = k if P is None else P * k
@@ -297,6 +295,10 @@ class GIPEvaluator(NumpyEvaluator):
         return m, c, g, f
 
     def _inverse_dynamics(self, q, v, a):
+        if q.ndim == 1 and self._prior is None:  # one sample: one weighted sum, no blocks
+            i, j = self._pairs
+            G = self._gamma(q[None])[0]
+            return G @ np.concatenate([[1.0], a, v[i] * v[j]]) + self._friction_part(v)
         m, c, g, f = self._terms(q, v, a)
         return m + c + g + f  # the model's order of summation (TorqueDecomposition.total)
 
