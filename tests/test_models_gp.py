@@ -436,3 +436,27 @@ def test_bad_approximation_settings():
         RBFGPSettings(n_inducing=0)
     with pytest.raises(ConfigError, match="GIPSettings.seed must be an integer, got 0.5"):
         GIPSettings(seed=0.5)
+
+
+def test_a_failed_lbfgs_step_keeps_the_best_hyperparameters(arm, monkeypatch):
+    """An L-BFGS trial step that leaves the positive-definite region (seen on the 4-DOF Panda's RBF GP) ends the
+    optimisation at the best hyperparameters reached, with a warning, instead of failing the fit."""
+    import torch
+
+    data = _states(arm, 60, 11, noise=0.01)
+    start = GIPModel(arm, GIPSettings(iterations=0)).fit(data)  # the data-scaled starting hyperparameters
+
+    def failing_step(self, closure):
+        closure()  # the starting point: the best so far
+        with torch.no_grad():
+            for group in self.param_groups:
+                for p in group["params"]:
+                    p.fill_(float("nan"))
+        return closure()
+
+    monkeypatch.setattr(torch.optim.LBFGS, "step", failing_step)
+    with pytest.warns(UserWarning, match=r"GIP GP of joint 'j1': L-BFGS stopped at a failed step \(NanError\); "
+                                         r"kept the best hyperparameters"):
+        model = GIPModel(arm, GIPSettings(iterations=5)).fit(data)
+    np.testing.assert_allclose(model.predict(data.q, data.v, data.a), start.predict(data.q, data.v, data.a),
+                               rtol=1e-12, atol=1e-12)

@@ -612,14 +612,27 @@ class ExactGPModel(InverseDynamicsModel):
                 if s.iterations and s.optimizer == "lbfgs":
                     opt = torch.optim.LBFGS(params, lr=1.0, max_iter=s.iterations, line_search_fn="strong_wolfe",
                                             tolerance_grad=1e-9, tolerance_change=1e-12, history_size=20)
+                    best = [float("inf"), {k: v.clone() for k, v in gp.state_dict().items()}]
 
                     def closure():
                         opt.zero_grad()
                         loss = loss_value()
+                        value = float(loss.detach())
+                        if not np.isfinite(value):
+                            raise NanError(f"marginal likelihood {value}")
+                        if value < best[0]:
+                            best[:] = [value, {k: v.detach().clone() for k, v in gp.state_dict().items()}]
                         loss.backward()
                         return loss
 
-                    opt.step(closure)
+                    try:
+                        opt.step(closure)
+                    except (NotPSDError, NanError) as err:  # a line-search trial left the positive-definite region
+                        gp.load_state_dict(best[1])
+                        warnings.warn(f"{self.family.upper()} GP of joint {self.joint_name(joint)!r}: L-BFGS stopped "
+                                      f"at a failed step ({type(err).__name__}); kept the best hyperparameters it "
+                                      f"had reached (marginal likelihood per sample {-best[0]:.4g})",
+                                      stacklevel=3)
                 elif s.iterations:
                     opt = torch.optim.Adam(params, lr=s.learning_rate)
                     for _ in range(s.iterations):
