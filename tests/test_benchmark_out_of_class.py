@@ -41,6 +41,10 @@ def test_quick_run_records_config_commit_and_a_table(quick):
     for row in rows.values():
         assert row["robot"] == "panda" and row["data"] == "as recorded" and row["true_delay_s"] == 0.0
         assert row["estimated_delay_s"] < result["config"]["delay_estimate"]["min_delay"], row["delay_estimate"]
+        # the hybrid's own delay term estimates none either, and says so
+        hybrid = row["models"]["hybrid"]
+        assert hybrid["sensor_delay_s"] == 0.0 and not hybrid["selection"]["terms"]["sensor_delay"]["kept"]
+        assert "sensor_delay" not in hybrid["kept_terms"]
 
 
 def test_quick_spring_truth_hybrid_beats_both_baselines_and_keeps_the_potential(quick):
@@ -102,19 +106,19 @@ def _committed():
 
 
 def test_committed_full_results_panda():
-    """The Panda as recorded: the hybrid meets the issue's targets on the in-class, spring + cable, Stribeck, ripple
-    and combined truths, its body masses within 2x of the truth's everywhere. The 5 ms sensor delay as recorded is
-    the miss no model term covers (all three models at 8.7e-4 to 9.1e-4, the noise floor 2.1e-4)."""
+    """The Panda as recorded: the hybrid (its own sensor-delay term on) meets the issue's targets on every truth,
+    the 5 ms sensor delay included (before the delay term: hybrid / identification 0.969), its body masses within
+    2x of the truth's everywhere."""
     result, rows = _committed()
-    assert (BENCHMARKS / "results" / "out_of_class.md").is_file()
     panda = {truth for robot, truth, data in rows if robot == "panda" and data == "as recorded"}
     assert panda == {"in class", "spring + cable", "Stribeck + position friction", "torque ripple",
                      "sensor delay 5 ms", "all combined"}
-    for name in ("in class", "spring + cable", "Stribeck + position friction", "torque ripple", "all combined"):
+    for name in panda:
         r = rows["panda", name, "as recorded"]
         assert r["target_met"], (name, r["ratio_to_identification"], r["ratio_to_residual_off"])
     assert rows["panda", "in class", "as recorded"]["ratio_to_residual_off"] <= 1.1
-    assert not rows["panda", "sensor delay 5 ms", "as recorded"]["target_met"]
+    delay = rows["panda", "sensor delay 5 ms", "as recorded"]
+    assert max(delay["ratio_to_identification"], delay["ratio_to_residual_off"]) <= 0.5
     for key, row in rows.items():
         if key[0] == "panda":
             hybrid = row["models"]["hybrid"]
@@ -123,13 +127,51 @@ def test_committed_full_results_panda():
         assert min(m["nmse_mean"] for m in row["models"].values()) > 0.5 * row["noise_floor_nmse"], key
 
 
+def test_committed_hybrid_delay_term():
+    """The hybrid's own delay term: on the Panda's 5 ms truths (as recorded) kept with the estimate within 0.6 ms
+    (measured 4.967 and 5.006 ms; holdout nMSE of the rigid probes 2.94e-4 -> 2.61e-4 and 6.43e-3 -> 4.11e-3); on
+    every truth without a delay and on the already corrected data not kept (0 used). On b1_z1 all combined the
+    holdout refuses the 5.03 ms estimate (probe nMSE 0.107 without, 0.158 with). The Taylor shift against the
+    interpolated advance on the test data: CAD-torque nMSE 6.2e-5 (Panda), 3.0e-5 (b1_z1); the acceleration, not
+    shifted, carries the error."""
+    result, rows = _committed()
+    for key, row in rows.items():
+        hybrid = row["models"]["hybrid"]
+        kept = hybrid["selection"]["terms"]["sensor_delay"]["kept"]
+        assert kept == ("sensor_delay" in hybrid["kept_terms"]) == (hybrid["sensor_delay_s"] > 0), key
+        if key == ("b1_z1", "all combined", "as recorded"):
+            record = hybrid["selection"]["terms"]["sensor_delay"]
+            assert not kept and record["rule"] == "validation", record
+            assert record["validation_nmse_with"] > record["validation_nmse_without"], record
+            assert abs(record["estimate_s"] - row["true_delay_s"]) < 6e-4, record
+        elif row["true_delay_s"] > 0 and key[2] == "as recorded":
+            assert kept and abs(hybrid["sensor_delay_s"] - row["true_delay_s"]) < 6e-4, (key, hybrid["selection"])
+            e = row["taylor_shift_error"]
+            assert e["q_rms_over_shift_rms"] < 1e-3 and e["v_rms_over_shift_rms"] < 0.05, e
+            assert e["cad_torque_nmse"] < 1e-4, e
+        else:
+            assert hybrid["sensor_delay_s"] < 1e-3, (key, hybrid["selection"]["terms"]["sensor_delay"])
+        if row["true_delay_s"] == 0:
+            assert not kept, key
+
+
+def test_committed_markdown_targets_column_is_computed():
+    """The Markdown's target column says "met" exactly where the JSON's nMSE target and mass check hold."""
+    result, rows = _committed()
+    table = (BENCHMARKS / "results" / "out_of_class.md").read_text().splitlines()
+    for (robot, truth, data), row in rows.items():
+        line = [x for x in table if x.startswith(f"| {robot} | {truth} | {data} |")]
+        assert len(line) == 1, (robot, truth, data)
+        cells = [c.strip() for c in line[0].strip("|").split("|")]
+        assert cells[13] == ("met" if row["target_met"] and row["masses_within_factor"] else "missed"), cells
+
+
 def test_committed_delay_estimates_and_corrected_rows():
     """The sensor delay estimated from each truth's training data: within 0.6 ms of the 5 ms truths (measured 4.967
     and 5.006 ms on the Panda, 5.027 ms on b1_z1 all combined), 0 elsewhere (no corrected row). On the Panda's delay
-    truth every model gains from the corrected data (all three fitted on the same advanced data: hybrid 8.69e-4 ->
-    3.40e-4, residual-off 9.10e-4 -> 3.97e-4, identification 8.97e-4 -> 3.32e-4), so the hybrid's ratio to the
-    identification stays about 1 (1.02): the corrected truth is in class, where the hybrid is 0.86x its
-    residual-off model."""
+    truth both baselines gain from the corrected data (residual-off 9.10e-4 -> 3.97e-4, identification 8.97e-4 ->
+    3.32e-4); the hybrid's own delay term gets most of that on the recorded data (3.89e-4, corrected 3.40e-4, 8.69e-4
+    before the term). The corrected truth is in class, where the hybrid is 0.86x its residual-off model."""
     result, rows = _committed()
     for key, row in rows.items():
         if row["true_delay_s"] > 0:
@@ -140,8 +182,11 @@ def test_committed_delay_estimates_and_corrected_rows():
             assert key[2] == "as recorded"
     recorded, corrected = rows["panda", "sensor delay 5 ms", "as recorded"], rows["panda", "sensor delay 5 ms",
                                                                                   "delay estimated"]
-    for model in ("hybrid", "residual-off", "identification"):
+    for model in ("residual-off", "identification"):
         assert corrected["models"][model]["nmse_mean"] < 0.6 * recorded["models"][model]["nmse_mean"], model
+    # the hybrid's own delay term does on the recorded data what the corrected data do for every model
+    hybrid_recorded, hybrid_corrected = (r["models"]["hybrid"]["nmse_mean"] for r in (recorded, corrected))
+    assert hybrid_recorded < 1.5 * hybrid_corrected, (hybrid_recorded, hybrid_corrected)
     assert corrected["ratio_to_residual_off"] <= 1.1  # the in-class target, met once the delay is undone
     assert set(corrected["hybrid_vs_recorded_baselines"]) == {"identification", "residual-off"}
 
@@ -168,4 +213,16 @@ def test_committed_b1_z1_rows():
     spring = rows["b1_z1", "spring + cable", "as recorded"]["models"]
     assert spring["hybrid"]["nmse_mean"] < 0.1 * min(spring["residual-off"]["nmse_mean"],
                                                      spring["identification"]["nmse_mean"])
-    assert result["wall_time_s"] < 30 * 60
+    assert result["wall_time_s"] < 45 * 60  # 945 s on a quiet machine; 1835 s shared with two other benchmarks
+
+
+def test_rows_in_class_are_the_rigid_truths_and_the_delay_removed():
+    """A delay-only truth whose states were advanced by the estimated delay is in class; any other effect is not."""
+    from hybrid_felan.tools.benchmarks.out_of_class import DELAY, SPRING, row_in_class
+
+    assert row_in_class(None, "as recorded") and row_in_class(dict(DELAY), "delay estimated")
+    assert not row_in_class(dict(DELAY), "as recorded")
+    assert not row_in_class(dict(SPRING, **DELAY, seed=6), "delay estimated")
+    result, rows = _committed()
+    assert result["all_targets_met"], [k for k, r in rows.items() if not (r["target_met"] and r["masses_within_factor"])]
+    assert rows["panda", "sensor delay 5 ms", "delay estimated"]["target"].startswith("hybrid <= 1.1x residual-off")

@@ -26,6 +26,11 @@ Generalised forces (floating or fixed base)::
   their coefficients, which the warm start fits with the rigid part, with a ridge toward zero (``head_prior``).
   The potential and offsets are part of ``gravity`` in :meth:`HybridModel.decompose`, the position-dependent
   friction part of ``friction`` (``friction(v)`` of the ``Dynamics`` protocol, which has no ``q``, leaves it out).
+* The sensor delay (``sensor_delay="estimate"``, off by default): a delay ``d`` estimated on the training data,
+  the model fitted on the states advanced by it, kept only where the validation (or the estimate's residual curve)
+  says it helps (:meth:`HybridModel._choose_sensor_delay`, ``selection_["terms"]["sensor_delay"]``). A kept ``d``
+  (``sensor_delay_``, s) shifts the states the evaluation methods get to ``q + d q̇ + d²/2 q̈``, ``q̇ + d q̈``, ``q̈``
+  (:func:`~hybrid_felan.models.export.hybrid.shift_states`; ``mass_matrix(q)`` and ``friction(v)`` unshifted).
 * Evaluation runs Pinocchio on :meth:`HybridModel.corrected_robot` (``π̂`` and the armature baked in),
   equal to the training expression by linearity in the inertial parameters.
 
@@ -66,12 +71,19 @@ from .lagrangian import (
     tril_from_vector,
 )
 
-__all__ = ["HybridSettings", "HybridNetwork", "HybridModel", "RigidCorrection", "MassGroup", "CorrectedBody",
+__all__ = ["SENSOR_DELAY_MODES", "DELAY_SIGNIFICANCE", "HybridSettings", "HybridNetwork", "HybridModel", "RigidCorrection", "MassGroup", "CorrectedBody",
            "mass_groups", "group_neutral_moments", "residual_layout", "body_parameters",
            "parameters_from_pseudo_inertia"]
 
 
 # ---------------------------------------------------------------------------------------------- settings
+SENSOR_DELAY_MODES = ("none", "estimate")
+"""Values of :attr:`HybridSettings.sensor_delay`."""
+
+DELAY_SIGNIFICANCE = 0.01
+"""Without validation trajectories a sensor delay is kept when the estimate's residual at it is at least this
+fraction below its residual at zero delay (the noise alone lowers it by about one part in the number of equations)."""
+
 def _frozen(value):
     """Lists and arrays as nested tuples of floats (mapping values too), so settings compare equal after JSON."""
     if isinstance(value, Mapping):
@@ -118,6 +130,12 @@ class HybridSettings(Config):
         four trajectories, where one held out would cost a third or half of the data) or with 0
     select_terms : after training, keep the residual networks and each joint head only where they lower the
         validation loss against the same model with that term switched off (:attr:`HybridModel.selection_`)
+    sensor_delay : ``"none"`` or ``"estimate"``: estimate the sensor delay ``d`` from the training data
+        (:func:`~hybrid_felan.data.delay.estimate_sensor_delay` with the heads' harmonics when heads are on), fit
+        on the states advanced by it (:func:`~hybrid_felan.data.delay.advance_states`) and keep it only where it
+        earns its place (see :meth:`HybridModel._choose_sensor_delay`); a kept delay shifts the states given to
+        the evaluation methods (:func:`~hybrid_felan.models.export.hybrid.shift_states`)
+    max_sensor_delay : s, the estimate's grid spans ``[0, max_sensor_delay]`` (step a tenth of it)
     freeze_chains : chains whose networks and body corrections are not trained
     chains_from : folder of a saved hybrid whose networks and body corrections initialise the common chains
     seed : weight initialisation and the warm start's subset
@@ -151,6 +169,8 @@ class HybridSettings(Config):
     residual_prior: float = 0.0
     holdout_fraction: float = 0.25
     select_terms: bool = True
+    sensor_delay: str = "none"
+    max_sensor_delay: float = 0.02
     freeze_chains: tuple[str, ...] = ()
     chains_from: str | None = None
     seed: int = 0
@@ -197,6 +217,10 @@ class HybridSettings(Config):
         need(is_num(self.holdout_fraction) and 0 <= self.holdout_fraction < 1, "holdout_fraction",
              "a number in [0, 1)")
         need(isinstance(self.select_terms, bool), "select_terms", "a bool")
+        if self.sensor_delay not in SENSOR_DELAY_MODES:
+            raise unknown_name_error("sensor_delay", self.sensor_delay, SENSOR_DELAY_MODES, ConfigError)
+        need(is_num(self.max_sensor_delay) and math.isfinite(self.max_sensor_delay) and self.max_sensor_delay > 0,
+             "max_sensor_delay", "a finite number > 0 (s)")
         need(self.total_mass is None or isinstance(self.total_mass, Mapping)
              or (is_num(self.total_mass) and self.total_mass > 0), "total_mass",
              "None, a mass > 0 kg or a mapping robot -> kg")
@@ -781,6 +805,15 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
     # -------------------------------------------------------------------------------------- fit
     def _fit(self, data, val_data) -> None:
         fresh = self._starts_from_scratch()
+        if fresh:
+            self.sensor_delay_, delay_selection = self._choose_sensor_delay(data, val_data)
+        if getattr(self, "sensor_delay_", 0.0):
+            from ..data.delay import advance_states
+
+            floating = self.robots[0].floating_base
+            data = advance_states(data, self.sensor_delay_, floating_base=floating)
+            val_data = None if val_data is None else advance_states(val_data, self.sensor_delay_,
+                                                                    floating_base=floating)
         self.module_ = self._module_for_fit()
         if fresh:
             self.loaded_chains_ = self._reuse_chains()
@@ -803,6 +836,91 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
             dropped = [t for t, r in self.selection_["terms"].items() if not r["kept"]]
             if dropped and self.settings.levenberg_marquardt:
                 self._refit_without(dropped, train_t, val_t)
+            if delay_selection is not None:
+                self.selection_["terms"]["sensor_delay"] = delay_selection
+
+    def _choose_sensor_delay(self, data, val_data) -> tuple[float, dict | None]:
+        """The sensor delay (s) the fit uses and its selection record (None with ``sensor_delay="none"``).
+
+        The delay ``d`` estimated on the training data (:func:`~hybrid_felan.data.delay.estimate_sensor_delay`,
+        the heads' harmonics when heads are on) is refused at an end of its grid (at ``max_sensor_delay`` with a
+        warning: the delay may lie beyond it). Otherwise, with validation trajectories (``val_data``, the
+        training's ``val_fraction`` or the ``holdout_fraction`` split, the same trajectories as the fit's), two
+        rigid probes (residual off, heads on, Levenberg–Marquardt only) are fitted on the other trajectories, one
+        as recorded and one advanced by ``d``; ``d`` is kept when the delayed probe, evaluated on the recorded
+        validation states shifted by :func:`~hybrid_felan.models.export.hybrid.shift_states`, has the lower
+        validation nMSE. Without validation trajectories it is kept when the estimate's residual at ``d`` is at
+        least :data:`DELAY_SIGNIFICANCE` below its residual at zero delay.
+        """
+        if self.settings.sensor_delay == "none":
+            return 0.0, None
+        import warnings
+
+        from ..data.dataset import TrajectoryDataset
+        from ..data.delay import delay_regression_residual, estimate_sensor_delay
+
+        if not isinstance(data, TrajectoryDataset):
+            raise ConfigError(f"hybrid setting sensor_delay='estimate' needs the data of one robot (a "
+                              f"TrajectoryDataset), got {type(data).__name__}")
+        cad = self._cad(data.robot)
+        top = self.settings.max_sensor_delay
+        harmonics = self.settings.head_harmonics if self.settings.joint_heads else 0
+        est = estimate_sensor_delay(data, cad, max_delay=top, step=top / 10, harmonics=harmonics)
+        record = {"kept": False, "estimate_s": est.delay, "harmonics": harmonics,
+                  "residual_at_zero": float(est.residuals[0]), "residual_at_estimate": float(np.min(est.residuals))}
+        if est.at_bound:
+            if est.delay > 0:
+                warnings.warn(f"hybrid: the sensor delay estimate lies at max_sensor_delay = {top!r} s (the delay "
+                              f"may be larger): not kept; raise max_sensor_delay", stacklevel=3)
+            record["reason"] = f"estimate at the end of its grid [0, {top!r}] s"
+            return 0.0, record
+        record["residual_at_estimate"] = delay_regression_residual(data, cad, est.delay, harmonics=harmonics)
+        split = self._validation_split(data, val_data)
+        if split is None:
+            drop = 1.0 - record["residual_at_estimate"] / record["residual_at_zero"]
+            record.update(rule="residual curve", residual_drop=drop, kept=bool(drop >= DELAY_SIGNIFICANCE))
+        else:
+            losses = [self._delay_probe_loss(*split, d) for d in (0.0, est.delay)]
+            record.update(rule="validation", validation_nmse_without=losses[0], validation_nmse_with=losses[1],
+                          kept=bool(losses[1] < losses[0]))
+        return (est.delay if record["kept"] else 0.0), record
+
+    def _validation_split(self, data, val_data):
+        """``(train, validation)`` data sets by the rule of :meth:`_split_validation` (the same trajectories), or
+        None without validation trajectories."""
+        from .training import TrainingConfig
+
+        config = self.training if self.training is not None else TrainingConfig()
+        if val_data is not None:
+            return data, val_data
+        n_traj = len(data.trajectories)
+        if config.val_fraction > 0:
+            return data.split_by_trajectory(config.val_fraction, seed=config.seed)
+        if int(self.settings.holdout_fraction * n_traj) >= 1:
+            return data.split_by_trajectory(self.settings.holdout_fraction, seed=config.seed)
+        return None
+
+    def _delay_probe_loss(self, train, val, delay: float) -> float:
+        """Mean validation nMSE (known generalised-force rows) of a rigid probe (residual off, warm start only)
+        fitted on ``train`` advanced by ``delay`` and evaluated on ``val``'s states shifted by ``delay``."""
+        from ..data import generalized_force_target
+        from ..data.delay import advance_states
+        from .export.hybrid import shift_states
+        from .metrics import nmse_per_joint
+        from .training import TrainingConfig
+
+        cad = self._cad(train.robot)
+        settings = self.settings.replace(sensor_delay="none", residual=False, select_terms=False,
+                                         holdout_fraction=0.0, levenberg_marquardt=True)
+        training = (self.training or TrainingConfig()).replace(epochs=0, val_fraction=0.0, checkpoint_path=None,
+                                                               resume=False, progress=False)
+        probe = HybridModel(self.robots, settings, training=training)
+        probe.fit(advance_states(train, delay, floating_base=cad.floating_base) if delay else train)
+        q, v, a = shift_states(cad, val.q, val.v, val.a, delay)
+        target = generalized_force_target(val, cad)
+        rows = target.known_indices
+        pred = probe.for_robot(cad.name).predict(q, v, a) if len(self.robots) > 1 else probe.predict(q, v, a)
+        return float(np.mean(nmse_per_joint(target.values[:, rows], pred[:, rows])))
 
     def _warm_start(self, train_t: dict):
         """The Levenberg–Marquardt fit of the rigid-body variables (and heads) on ``train_t``."""
@@ -889,10 +1007,11 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
         return tuple(t for t, r in self.selection_["terms"].items() if r["kept"])
 
     def _json_state(self) -> dict:
-        return {"selection": getattr(self, "selection_", None)}
+        return {"selection": getattr(self, "selection_", None), "sensor_delay": getattr(self, "sensor_delay_", 0.0)}
 
     def _read_state(self, folder, meta: dict) -> None:
         super()._read_state(folder, meta)
+        self.sensor_delay_ = float((meta.get("state") or {}).get("sensor_delay") or 0.0)
         self.selection_ = (meta.get("state") or {}).get("selection") or {
             "selected": False, "reason": "saved before term selection", "terms": {t: {"kept": True}
                                                                                 for t in self._selectable_terms()}}
@@ -1041,6 +1160,15 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
         return {g.name: float(m[k]) for k, g in enumerate(p.groups)}
 
     # -------------------------------------------------------------------------------------- hooks
+    def _evaluate(self, q, v, a, robot: str | None = None) -> dict[str, np.ndarray]:
+        """The terms at the states shifted by the kept sensor delay (:func:`~.export.hybrid.shift_states`)."""
+        delay = getattr(self, "sensor_delay_", 0.0)
+        if delay:
+            from .export.hybrid import shift_states
+
+            q, v, a = shift_states(self._cad(robot), q, v, a, delay)
+        return super()._evaluate(q, v, a, robot)
+
     def _eval_batch(self, q, v, a, robot):
         name = self._cad(robot).name
         m = self.module_
@@ -1124,4 +1252,5 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
                 if {"spring": "potential"}.get(k, k) in kept}
         return HybridEvaluator(r, inertial_parameters=corrected.inertial_parameters(), networks=nets,
                                activation=self.settings.activation, base_factor=base_factor, coulomb=coulomb,
-                               viscous=viscous, heads=heads, head_harmonics=self.settings.head_harmonics)
+                               viscous=viscous, heads=heads, head_harmonics=self.settings.head_harmonics,
+                               sensor_delay=getattr(self, "sensor_delay_", 0.0))

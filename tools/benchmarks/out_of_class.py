@@ -92,8 +92,11 @@ B1Z1_TRUTHS = {
 }
 """Joint effects of each b1_z1 truth (base held by the excitation's fixture, its wrench recorded)."""
 
-HYBRID = {"joint_heads": ("potential", "offset", "position_friction"), "head_harmonics": 6, "parameter_prior": 0.1}
-"""Hybrid settings beside the defaults. ``head_harmonics`` 6 reaches the ripple's 6 periods per revolution;
+HYBRID = {"joint_heads": ("potential", "offset", "position_friction"), "head_harmonics": 6, "parameter_prior": 0.1,
+          "sensor_delay": "estimate"}
+"""Hybrid settings beside the defaults (the residual-off model: ``residual`` off, no heads, ``sensor_delay``
+"none"). ``sensor_delay`` "estimate": the hybrid's own delay term, kept where it lowers the holdout's nMSE.
+``head_harmonics`` 6 reaches the ripple's 6 periods per revolution;
 ``parameter_prior`` 0.1 (default 1e-3) keeps the bodies the torques cannot place at CAD: on the spring truth, 1e-3
 (1e-2) left link 3's mass at 0.19× (0.32×) the truth's and the residual-off model's link 2 at 10.8× (6.1×)."""
 
@@ -166,7 +169,7 @@ def fit_models(cad, train, cfg: dict):
     ident = cfg["identification"]
     makers = {
         "hybrid": lambda: HybridModel(cad, hybrid, training=training).fit(train),
-        "residual-off": lambda: HybridModel(cad, hybrid.replace(residual=False, joint_heads=()),
+        "residual-off": lambda: HybridModel(cad, hybrid.replace(residual=False, joint_heads=(), sensor_delay="none"),
                                             training=training).fit(train),
         "identification": lambda: identify(cad, train, parse_free(cad, ident["free"]), weights=ident["weights"],
                                            box_margin=ident["box_margin"],
@@ -205,8 +208,17 @@ def score_models(cad, true, train, test, cfg: dict) -> dict:
         if label != "identification":
             entry["kept_terms"] = list(model.kept_terms())
             entry["selection"] = model.selection_
+            entry["sensor_delay_s"] = model.sensor_delay_
         out[label] = entry
     return out
+
+
+def row_in_class(effects: dict | None, data: str) -> bool:
+    """True where the data lie inside the rigid-body class: no joint effect, or only a sensor delay and the states
+    advanced by its estimate (``data == "delay estimated"``)."""
+    if effects is None:
+        return True
+    return data == "delay estimated" and not set(effects) - {"delay", "seed"}
 
 
 def judge(row: dict, in_class: bool) -> dict:
@@ -265,6 +277,7 @@ def score_truth(name: str, effects, cfg: dict) -> list[dict]:
     if estimate.delay >= settings["min_delay"]:
         variants.append(("delay estimated", *(advance_states(d, estimate.delay, floating_base=cad.floating_base)
                                               for d in (train, test))))
+    shift_error = taylor_shift_error(cad, test, estimate.delay) if estimate.delay >= settings["min_delay"] else None
     rows = []
     for label, tr, te in variants:
         noise = nmse_per_joint_mean(te.tau[:, act], te.extras["tau_noiseless"][:, act])
@@ -275,7 +288,9 @@ def score_truth(name: str, effects, cfg: dict) -> list[dict]:
                "delay_estimate": dict(estimate.to_dict(), seconds=delay_seconds),
                # what no model can beat: the test torques' own noise (the noiseless truth scored like a model)
                "noise_floor_nmse": noise, "models": score_models(cad, true, tr, te, cfg)}
-        rows.append(judge(row, effects is None))
+        if shift_error is not None and label == "as recorded":
+            row["taylor_shift_error"] = shift_error
+        rows.append(judge(row, row_in_class(effects, label)))
         _print_row(row)
     if len(rows) == 2:  # the hybrid on corrected data against the baselines as recorded
         base, corrected = rows[0]["models"], rows[1]
@@ -285,6 +300,31 @@ def score_truth(name: str, effects, cfg: dict) -> list[dict]:
     print(f"       {name}: sensor delay estimated {estimate.delay * 1e3:.3f} ms (truth {true_delay * 1e3:g} ms) in "
           f"{delay_seconds:.0f} s", flush=True)
     return rows
+
+
+def taylor_shift_error(cad, test, delay: float) -> dict:
+    """The hybrid's instantaneous shift (:func:`shift_states`) against the interpolated one
+    (:func:`advance_states`) on the test data: per state the largest error and its RMS over the RMS of the shift
+    itself, and the nMSE between the CAD model's torques at the two (mean over the actuated joints)."""
+    from hybrid_felan.data.delay import advance_states
+    from hybrid_felan.models.export.hybrid import shift_states
+
+    exact = advance_states(test, delay, floating_base=cad.floating_base)
+    keep = np.zeros(len(test), dtype=bool)  # the samples advance_states keeps (t + delay within the trajectory)
+    for k in test.trajectories:
+        idx = np.flatnonzero(test.trajectory == k)
+        keep[idx] = test.t[idx] + delay <= test.t[idx][-1]
+    q, v, a = (x[keep] for x in (test.q, test.v, test.a))
+    taylor = shift_states(cad, q, v, a, delay)
+    out = {"delay_s": delay, "samples": int(keep.sum())}
+    for name, x, xt, xe in zip(("q", "v", "a"), (q, v, a), taylor, (exact.q, exact.v, exact.a)):
+        err, moved = xt - xe, xe - x
+        out[f"{name}_max_abs"] = float(np.max(np.abs(err)))
+        out[f"{name}_rms_over_shift_rms"] = float(np.sqrt(np.mean(err ** 2) / np.mean(moved ** 2)))
+    act = cad.actuated_v_slice
+    out["cad_torque_nmse"] = nmse_per_joint_mean(cad.rnea(exact.q, exact.v, exact.a)[:, act],
+                                                 cad.rnea(*taylor)[:, act])
+    return out
 
 
 def _score_task(task: tuple) -> list[dict]:
@@ -318,19 +358,22 @@ def markdown(rows: list[dict], cfg: dict, quick: bool) -> str:
              "on unseen motions (other periods and amplitudes); `python tools/benchmarks/out_of_class.py`. "
              "Data \"delay estimated\": the three models fitted and scored with the states advanced by the sensor "
              "delay estimated from the training data (`hybrid_felan.data.delay.estimate_sensor_delay`).", "",
-             "| robot | truth | data | delay est. ms (truth) | hybrid | residual-off | identification | noise floor "
+             "Target: met when the nMSE target and the mass check both hold (see below).", "",
+             "| robot | truth | data | delay est. ms (truth) | hybrid delay kept ms | hybrid | residual-off | identification | noise floor "
              "| hybrid / ident. | hybrid / res.-off | kept by the selection | hybrid mass factor | target "
              "| fit s (hybrid / res.-off / ident.) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         m = r["models"]
         lines.append(
             f"| {r['robot']} | {r['truth']} | {r['data']} | {r['estimated_delay_s'] * 1e3:.2f} "
-            f"({r['true_delay_s'] * 1e3:g}) | {m['hybrid']['nmse_mean']:.3g} | {m['residual-off']['nmse_mean']:.3g} | "
+            f"({r['true_delay_s'] * 1e3:g}) | {m['hybrid'].get('sensor_delay_s', 0.0) * 1e3:.2f} | "
+            f"{m['hybrid']['nmse_mean']:.3g} | {m['residual-off']['nmse_mean']:.3g} | "
             f"{m['identification']['nmse_mean']:.3g} | {r['noise_floor_nmse']:.2g} | "
             f"{r['ratio_to_identification']:.3g} | "
             f"{r['ratio_to_residual_off']:.3g} | {', '.join(m['hybrid']['kept_terms']) or '—'} | "
-            f"{m['hybrid']['max_mass_factor']:.2f} | {'met' if r['target_met'] else 'missed'} | "
+            f"{m['hybrid']['max_mass_factor']:.2f} | "
+            f"{'met' if r['target_met'] and r['masses_within_factor'] else 'missed'} | "
             + " / ".join(f"{m[k]['fit_seconds']:.0f}" for k in ("hybrid", "residual-off", "identification")) + " |")
     cross = [r for r in rows if "hybrid_vs_recorded_baselines" in r]
     if cross:
@@ -339,6 +382,16 @@ def markdown(rows: list[dict], cfg: dict, quick: bool) -> str:
                   "|---|---|---|---|"]
         lines += [f"| {r['robot']} | {r['truth']} | {r['hybrid_vs_recorded_baselines']['identification']:.3g} | "
                   f"{r['hybrid_vs_recorded_baselines']['residual-off']:.3g} |" for r in cross]
+    shifts = [r for r in rows if "taylor_shift_error" in r]
+    if shifts:
+        lines += ["", "The hybrid's instantaneous shift (`shift_states`: q + d q̇ + d²/2 q̈, q̇ + d q̈, q̈) against the "
+                  "interpolated one (`advance_states`) on the test data: largest error, its RMS over the shift's own "
+                  "RMS, and the nMSE between the CAD torques at the two:", "",
+                  "| robot | truth | d ms | q max | q rel. | q̇ max | q̇ rel. | q̈ max | q̈ rel. | CAD torque nMSE |",
+                  "|---|---|---|---|---|---|---|---|---|---|"]
+        lines += [f"| {r['robot']} | {r['truth']} | {e['delay_s'] * 1e3:.2f} | " + " | ".join(
+            f"{e[f'{x}_max_abs']:.2g} | {e[f'{x}_rms_over_shift_rms']:.2g}" for x in ("q", "v", "a"))
+            + f" | {e['cad_torque_nmse']:.2g} |" for r in shifts for e in [r["taylor_shift_error"]]]
     lines += ["", f"Targets: out of class, hybrid ≤ {TARGETS['out_of_class_ratio']}× "
               f"both baselines; in class ≤ {TARGETS['in_class_ratio']}× residual-off; hybrid body masses within "
               f"{TARGETS['mass_factor']}× of the truth's (mass factor = max over bodies of max(r, 1/r)).", ""]

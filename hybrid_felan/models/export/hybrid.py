@@ -5,6 +5,10 @@ where ``*_corr`` is Pinocchio on the corrected model (the hybrid's corrected bod
 armature baked in: its rigid-body part, by linearity in the inertial parameters) and ``ΔL`` the residual
 factor of the chain networks. The chain networks are stacked into one block-diagonal network, evaluated with
 one tangent (``ΔL̇``) and one reverse pass of the cotangent ``ȳ_o = (ΔLν)[row_o] ν[col_o]``.
+
+With a sensor delay ``d`` (the hybrid's ``sensor_delay_``) the states given are those the sensor reports, ``d``
+late: every method taking ``ν`` evaluates at :func:`shift_states` (``mass_matrix(q)``, ``gravity(q)`` and
+``friction(v)`` at the states given, which lack the derivatives to shift them).
 """
 
 from __future__ import annotations
@@ -19,7 +23,40 @@ from ...robots.robot_model import ChainInertia, RobotModel
 from ._base import NumpyEvaluator
 from ._network import NUMPY_ACTIVATIONS, StackedMLP, mv
 
-__all__ = ["HybridEvaluator"]
+__all__ = ["HybridEvaluator", "shift_states"]
+
+
+def shift_states(robot: RobotModel, q: np.ndarray, v: np.ndarray, a: np.ndarray | None, delay: float):
+    """The states ``delay`` later, to second order in ``q``, first in ``ν``: ``q ⊕ (d ν + d²/2 ν̇)``,
+    ``ν + d ν̇``, ``ν̇``.
+
+    The instantaneous counterpart of :func:`hybrid_felan.data.delay.advance_states` (which interpolates along a
+    trajectory): the error is ``O(d³ q⃛)`` in ``q`` and ``O(d² q⃛)`` in ``ν``, ``d q⃛`` in ``ν̇`` (a sensor delay
+    of a few ms against excitation periods of seconds). ``⊕`` is ``pinocchio.integrate`` (the base pose's
+    exponential map on a floating base, ``+`` on the joints).
+
+    Parameters
+    ----------
+    robot : RobotModel
+    q : (..., nq)
+    v, a : (..., nv), rad/s, rad/s² (``a`` None: zero, and None is returned)
+    delay : float, s
+
+    Returns
+    -------
+    q, v, a : the shifted states, the input shapes
+    """
+    if not delay:
+        return q, v, a
+    acc = np.zeros_like(v) if a is None else a
+    step = delay * v + 0.5 * delay ** 2 * acc
+    if robot.floating_base:
+        flat_q, flat_step = np.reshape(q, (-1, robot.nq)), np.reshape(step, (-1, robot.nv))
+        shifted = np.array([pin.integrate(robot.model, x, dx) for x, dx in zip(flat_q, flat_step)])
+        q = shifted.reshape(np.shape(q))
+    else:
+        q = q + step
+    return q, v + delay * acc, a
 
 
 class HybridEvaluator(NumpyEvaluator):
@@ -45,6 +82,8 @@ class HybridEvaluator(NumpyEvaluator):
         are part of the gravity term, the position-dependent friction of the friction term of
         :meth:`decompose` (``friction(v)`` has no ``q`` and leaves it out).
     head_harmonics : int
+    sensor_delay : float, s
+        The kept sensor delay (0: none): the states are shifted by :func:`shift_states` (see the module).
     """
 
     families = ("hybrid",)
@@ -52,7 +91,7 @@ class HybridEvaluator(NumpyEvaluator):
 
     def __init__(self, cad: RobotModel, *, inertial_parameters: np.ndarray, networks: dict, activation: str,
                  base_factor: np.ndarray | None = None, coulomb=None, viscous=None, heads: dict | None = None,
-                 head_harmonics: int = 3):
+                 head_harmonics: int = 3, sensor_delay: float = 0.0):
         if activation not in NUMPY_ACTIVATIONS:
             raise unknown_name_error("activation", activation, NUMPY_ACTIVATIONS, ConfigError)
         self.cad = cad
@@ -72,7 +111,14 @@ class HybridEvaluator(NumpyEvaluator):
         self.viscous = np.zeros(n_act) if viscous is None else np.array(viscous, float)
         self.heads = {k: np.array(c, float) for k, c in (heads or {}).items()}
         self.head_harmonics = int(head_harmonics)
+        self.sensor_delay = float(sensor_delay)
+        if not np.isfinite(self.sensor_delay):
+            raise ConfigError(f"sensor_delay must be a finite number (s), got {sensor_delay!r}")
         self._prepare()
+
+    def _qva(self, q, v, a=None):
+        q, v, a = super()._qva(q, v, a)
+        return shift_states(self.cad, q, v, a, self.sensor_delay)
 
     # ------------------------------------------------------------------------------------------ setup
     def _prepare(self):
@@ -279,7 +325,8 @@ class HybridEvaluator(NumpyEvaluator):
                 "locked_joints": list(cad.locked_joints), "contact_frames": list(cad.contact_frames),
                 "end_effector": cad.end_effector, "activation": self.activation,
                 "chains": {k: len(v) for k, v in self.networks.items()}, "has_friction": self.has_friction,
-                "heads": sorted(self.heads), "head_harmonics": self.head_harmonics}
+                "heads": sorted(self.heads), "head_harmonics": self.head_harmonics,
+                "sensor_delay": self.sensor_delay}
 
     def _arrays(self) -> dict:
         arrays = {"inertial_parameters": self.robot.inertial_parameters(), "armature": np.asarray(self.cad.armature),
@@ -307,4 +354,4 @@ class HybridEvaluator(NumpyEvaluator):
                    activation=header["activation"], base_factor=arrays.get("base_factor"),
                    coulomb=arrays["coulomb"] if fr else None, viscous=arrays["viscous"] if fr else None,
                    heads={k: arrays[f"heads/{k}"] for k in header.get("heads", ())},
-                   head_harmonics=header.get("head_harmonics", 3))
+                   head_harmonics=header.get("head_harmonics", 3), sensor_delay=header.get("sensor_delay", 0.0))
