@@ -101,8 +101,9 @@ class DeLaNSettings(Config):
         ``"trig"`` (the default): each revolute joint is read as ``(cos q, sin q)`` (:func:`trig_joints`; every
         joint without a robot), the others as with ``"joint_limits"``. A revolute arm's inertia and gravity are
         2π-periodic polynomials in these features (the GIP kernel's insight, second seed eq. 6): measured on the
-        7-DOF Panda (seed protocol, one 500-sample trajectory, 5 unseen ones) test nMSE 0.021 against 0.079 with
-        ``"joint_limits"`` (``tools/benchmarks/delan_panda.py``). ``"none"``: ``q`` itself.
+        7-DOF Panda (seed protocol over one period, one 500-sample trajectory, 5 unseen ones, 3 seeds) test nMSE
+        0.0258 against 0.0804 with ``"joint_limits"``, on the real Panda 0.0719 against 0.174
+        (``tools/benchmarks/delan_panda.py``). ``"none"``: ``q`` itself.
     potential_scale : float
         ``s_V > 0`` (J) multiplying the network's potential output.
     joint_heads : tuple of str
