@@ -33,6 +33,7 @@ from .lagrangian import (
     ACTIVATIONS,
     MLP,
     JointFriction,
+    SettingsDofs,
     TorchInverseDynamicsModel,
     lagrangian_terms,
     n_tril,
@@ -310,7 +311,7 @@ class DeLaNNetwork(nn.Module):
         return loss, logs
 
 
-class DeLaN(TorchInverseDynamicsModel, InverseDynamicsModel):
+class DeLaN(SettingsDofs, TorchInverseDynamicsModel, InverseDynamicsModel):
     """DeLaN inverse-dynamics model of a fixed-base robot (the contract of ``base``).
 
     Parameters
@@ -342,13 +343,6 @@ class DeLaN(TorchInverseDynamicsModel, InverseDynamicsModel):
                 raise ConfigError(f"DeLaNSettings.n_dof={n_dof} contradicts robot {robot.name} (nv={robot.nv})")
         elif n_dof is None:
             raise ConfigError("DeLaN needs a robot or DeLaNSettings.n_dof")
-
-    @property
-    def n_dof(self) -> int:
-        return self.robot.nv if self.robot is not None else int(self.settings.n_dof)
-
-    def _sizes(self) -> tuple[int, int]:
-        return self.n_dof, self.n_dof
 
     def _build_module(self) -> DeLaNNetwork:
         centre = half = None

@@ -16,7 +16,7 @@ from ..config import Config, is_integer
 from ..errors import ConfigError, DatasetError
 from .base import InverseDynamicsModel, TorqueDecomposition
 from .export.gp import zeroed_input_decomposition, zeroed_input_mass_matrix
-from .lagrangian import ACTIVATIONS, MLP, TorchInverseDynamicsModel, row_scale, seeded_generator
+from .lagrangian import ACTIVATIONS, MLP, SettingsDofs, TorchInverseDynamicsModel, row_scale, seeded_generator
 
 __all__ = ["DNNSettings", "DNNNetwork", "DNN", "DNN_ACTIVATIONS"]
 
@@ -87,7 +87,7 @@ class DNNNetwork(nn.Module):
         return loss, {"torque": float(loss.detach())}
 
 
-class DNN(TorchInverseDynamicsModel, InverseDynamicsModel):
+class DNN(SettingsDofs, TorchInverseDynamicsModel, InverseDynamicsModel):
     """The seed's DNN baseline of a fixed-base robot (the contract of ``base``), trained by
     :func:`hybrid_felan.models.training.train` on the torque MSE.
 
@@ -115,13 +115,6 @@ class DNN(TorchInverseDynamicsModel, InverseDynamicsModel):
             raise ConfigError(f"the DNN baseline needs a fixed-base robot with nq == nv, got {robot.name}")
         elif n_dof is not None and n_dof != robot.nv:
             raise ConfigError(f"DNNSettings.n_dof={n_dof} contradicts robot {robot.name} (nv={robot.nv})")
-
-    @property
-    def n_dof(self) -> int:
-        return self.robot.nv if self.robot is not None else int(self.settings.n_dof)
-
-    def _sizes(self) -> tuple[int, int]:
-        return self.n_dof, self.n_dof
 
     def _build_module(self) -> DNNNetwork:
         return DNNNetwork(self.n_dof, self.settings)

@@ -888,17 +888,23 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
     def _validation_split(self, data, val_data):
         """``(train, validation)`` data sets by the rule of :meth:`_split_validation` (the same trajectories), or
         None without validation trajectories."""
+        if val_data is not None:
+            return data, val_data
+        fraction, seed = self._validation_fraction(len(data.trajectories))
+        return data.split_by_trajectory(fraction, seed=seed) if fraction else None
+
+    def _validation_fraction(self, n_traj: int) -> tuple[float, int]:
+        """``(fraction, seed)`` of the validation split of ``n_traj`` training trajectories when no validation data
+        are given: the training's ``val_fraction`` when > 0, else ``holdout_fraction`` when it holds out at least
+        one trajectory (e.g. a quarter: 4 trajectories or more); fraction 0: no split."""
         from .training import TrainingConfig
 
         config = self.training if self.training is not None else TrainingConfig()
-        if val_data is not None:
-            return data, val_data
-        n_traj = len(data.trajectories)
         if config.val_fraction > 0:
-            return data.split_by_trajectory(config.val_fraction, seed=config.seed)
+            return config.val_fraction, config.seed
         if int(self.settings.holdout_fraction * n_traj) >= 1:
-            return data.split_by_trajectory(self.settings.holdout_fraction, seed=config.seed)
-        return None
+            return self.settings.holdout_fraction, config.seed
+        return 0.0, config.seed
 
     def _delay_probe_loss(self, train, val, delay: float) -> float:
         """Mean validation nMSE (known generalised-force rows) of a rigid probe (residual off, warm start only)
@@ -1060,17 +1066,12 @@ class HybridModel(TorchInverseDynamicsModel, InverseDynamicsModel):
         """The validation split: ``train``'s own (same function, same seed) when ``val_fraction`` > 0, else
         ``holdout_fraction`` of the trajectories when there are at least two; the warm start, the training and
         the term selection then see no validation row."""
-        from .training import TrainingConfig, split_tensors_by_trajectory
+        from .training import split_tensors_by_trajectory
 
-        config = self.training if self.training is not None else TrainingConfig()
         if val_t is not None:
             return train_t, val_t
-        if config.val_fraction > 0:
-            return split_tensors_by_trajectory(train_t, config.val_fraction, seed=config.seed)
-        n_traj = len(torch.unique(train_t["trajectory"]))
-        if int(self.settings.holdout_fraction * n_traj) >= 1:  # e.g. a quarter: 4 trajectories or more
-            return split_tensors_by_trajectory(train_t, self.settings.holdout_fraction, seed=config.seed)
-        return train_t, val_t
+        fraction, seed = self._validation_fraction(len(torch.unique(train_t["trajectory"])))
+        return split_tensors_by_trajectory(train_t, fraction, seed=seed) if fraction else (train_t, val_t)
 
     def tensors(self, data) -> dict:
         """Training tensors, padded to the largest robot: ``q, v, a``, the generalised-force target ``tau``, its

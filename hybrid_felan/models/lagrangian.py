@@ -46,6 +46,7 @@ __all__ = [
     "gravity_in_base",
     "row_scale",
     "TorchInverseDynamicsModel",
+    "SettingsDofs",
 ]
 
 ACTIVATIONS: dict[str, Callable[[], nn.Module]] = {
@@ -339,6 +340,18 @@ def row_scale(target: torch.Tensor, floor: float = 1e-6) -> torch.Tensor:
     """(nv,) per-row standard deviation of a training target, floored (rows without signal get 1)."""
     std = target.std(0) if target.shape[0] > 1 else torch.ones(target.shape[-1], dtype=target.dtype)
     return torch.where(std > floor, std, torch.ones_like(std))
+
+
+class SettingsDofs:
+    """Mixin of the fixed-base families whose settings carry ``n_dof`` (DeLaN, DNN): the robot's ``nv``, or the
+    settings' ``n_dof`` without a robot."""
+
+    @property
+    def n_dof(self) -> int:
+        return self.robot.nv if self.robot is not None else int(self.settings.n_dof)
+
+    def _sizes(self) -> tuple[int, int]:
+        return self.n_dof, self.n_dof
 
 
 class TorchInverseDynamicsModel:
