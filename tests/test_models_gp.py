@@ -305,7 +305,8 @@ def test_rbf_gp_fits_and_decomposes_by_zeroed_inputs(arm):
     assert e_rbf.max() < 0.2 and (e_gip < e_rbf).all(), (e_rbf, e_gip)  # the seed's ranking
     d = model.decompose(test.q, test.v, test.a)
     zero = np.zeros_like(test.v)
-    np.testing.assert_allclose(d.gravity, model.predict(test.q, zero, zero), rtol=0, atol=1e-9)
+    # equal up to the rounding of α (measured 1.1e-9 on 7.6 N·m)
+    np.testing.assert_allclose(d.gravity, model.predict(test.q, zero, zero), rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(d.inertial + d.gravity, model.predict(test.q, zero, test.a), rtol=0, atol=1e-6)
     assert np.abs(d.friction).max() == 0.0
     with pytest.raises(NotImplementedError, match="RBFGPModel has no NumPy evaluator"):

@@ -465,7 +465,12 @@ class ExactGPModel(InverseDynamicsModel):
     Learned state: ``gps_`` (one :class:`JointGP` per joint), ``alpha_`` (n, N_s), ``x_train_`` (N_s, n_features)
     the support points (the training inputs, or the inducing points), ``approximation_`` ("exact" or
     "inducing"), ``y_scale_`` (n,) N·m (the root mean square of each joint's target), ``mll_`` (n,) the final
-    marginal log-likelihood (SGPR: its lower bound) per sample of each joint (of the scaled torques).
+    marginal log-likelihood (SGPR: its lower bound) per sample of each joint (of the scaled torques),
+    ``optimiser_`` one record per joint of the hyperparameter search: ``iterations`` and ``evaluations`` used,
+    ``converged`` (L-BFGS stopped on its gradient / change tolerances before its iteration or evaluation limit;
+    None for Adam's fixed steps and for 0 iterations) and ``stopped`` (``"tolerance"``, ``"iteration_limit"``,
+    ``"failed_step"``, ``"fixed_steps"``, ``"none"``). A fit with a joint at its limit warns: its
+    hyperparameters are not a maximum of the marginal likelihood.
     """
 
     trains = False
@@ -564,7 +569,7 @@ class ExactGPModel(InverseDynamicsModel):
         previous = None
         if not self._starts_from_scratch() and self.approximation_ == approximation:
             previous = self.gps_
-        gps, alphas, mll, factors = [], [], [], []
+        gps, alphas, mll, factors, searches = [], [], [], [], []
         for j in range(self.n_dof):
             yj = torch.as_tensor(y[:, j] / scale[j], dtype=_DTYPE)
             gp = self._new_gp(x, yj, j, z)
@@ -574,14 +579,27 @@ class ExactGPModel(InverseDynamicsModel):
             else:
                 self._initialize(gp.base_kernel, x)
                 gp.likelihood.noise = max(1e-4, 10 * self.settings.noise_floor)
-            mll.append(self._optimise(gp, j))
+            value, search = self._optimise(gp, j)
+            mll.append(value)
+            searches.append(search)
             alpha, f = self._alpha(gp, j)
             alphas.append(alpha)
             factors.append(f)
             gps.append(gp)
         self.gps_, self.alpha_, self.x_train_ = gps, torch.stack(alphas), x if z is None else z
         self.approximation_, self.sgpr_factors_ = approximation, factors
-        self.y_scale_, self.mll_ = scale, np.array(mll)
+        self.y_scale_, self.mll_, self.optimiser_ = scale, np.array(mll), searches
+        self._warn_unconverged()
+
+    def _warn_unconverged(self) -> None:
+        """Warn when a joint's L-BFGS search stopped at its iteration / evaluation limit or at a failed step."""
+        short = [f"{self.joint_name(j)} ({r['stopped']}, {r['iterations']} iterations)"
+                 for j, r in enumerate(self.optimiser_) if r["converged"] is False]
+        if short:
+            warnings.warn(f"{self.family.upper()} GP: the marginal-likelihood search did not converge on "
+                          f"{len(short)} of {self.n_dof} joints: {', '.join(short)}; their hyperparameters are not "
+                          f"a maximum (raise {self.Settings.__name__}.iterations, now {self.settings.iterations})",
+                          UserWarning, stacklevel=4)
 
     def _new_gp(self, x, y, joint: int, inducing_points: torch.Tensor | None = None) -> JointGP:
         return JointGP(x, y, self._new_kernel(joint), self.settings.noise_floor, inducing_points).to(_DTYPE)
@@ -595,14 +613,15 @@ class ExactGPModel(InverseDynamicsModel):
                             "duplicate samples, a degenerate joint or too small a noise_floor / jitter "
                             f"({err})")
 
-    def _optimise(self, gp: JointGP, joint: int) -> float:
+    def _optimise(self, gp: JointGP, joint: int) -> tuple[float, dict]:
         """Maximise the marginal likelihood (SGPR: Titsias' bound) of joint ``joint``'s GP; its final value per
-        sample."""
+        sample and the search's record (class docstring, ``optimiser_``)."""
         s = self.settings
         gp.train()
         mll = gpytorch.mlls.ExactMarginalLogLikelihood(gp.likelihood, gp)
         x, y = gp.train_inputs[0], gp.train_targets
         params = [p for p in gp.parameters() if p.requires_grad]
+        search = {"iterations": 0, "evaluations": 0, "converged": None, "stopped": "none"}
 
         def loss_value():
             return -mll(gp(x), y)
@@ -611,7 +630,7 @@ class ExactGPModel(InverseDynamicsModel):
             with _exact(s.jitter, low_rank=gp.inducing):
                 if s.iterations and s.optimizer == "lbfgs":
                     opt = torch.optim.LBFGS(params, lr=1.0, max_iter=s.iterations, line_search_fn="strong_wolfe",
-                                            tolerance_grad=1e-9, tolerance_change=1e-12, history_size=20)
+                                            tolerance_grad=1e-5, tolerance_change=1e-9, history_size=20)
                     best = [float("inf"), {k: v.clone() for k, v in gp.state_dict().items()}]
 
                     def closure():
@@ -625,15 +644,25 @@ class ExactGPModel(InverseDynamicsModel):
                         loss.backward()
                         return loss
 
+                    failed = None
                     try:
                         opt.step(closure)
                     except (NotPSDError, NanError) as err:  # a line-search trial left the positive-definite region
+                        failed = err
+                    state = opt.state[opt.param_groups[0]["params"][0]]
+                    search["iterations"], search["evaluations"] = state.get("n_iter", 0), state.get("func_evals", 0)
+                    at_limit = (search["iterations"] >= s.iterations
+                                or search["evaluations"] >= opt.param_groups[0]["max_eval"])
+                    search["stopped"] = "failed_step" if failed else "iteration_limit" if at_limit else "tolerance"
+                    search["converged"] = search["stopped"] == "tolerance"
+                    if failed is not None:
                         gp.load_state_dict(best[1])
                         warnings.warn(f"{self.family.upper()} GP of joint {self.joint_name(joint)!r}: L-BFGS stopped "
-                                      f"at a failed step ({type(err).__name__}); kept the best hyperparameters it "
+                                      f"at a failed step ({type(failed).__name__}); kept the best hyperparameters it "
                                       f"had reached (marginal likelihood per sample {-best[0]:.4g})",
                                       stacklevel=3)
                 elif s.iterations:
+                    search.update(iterations=s.iterations, evaluations=s.iterations, stopped="fixed_steps")
                     opt = torch.optim.Adam(params, lr=s.learning_rate)
                     for _ in range(s.iterations):
                         opt.zero_grad()
@@ -646,7 +675,7 @@ class ExactGPModel(InverseDynamicsModel):
             raise self._not_pd(gp, joint, err) from err
         if not np.isfinite(value):
             raise self._not_pd(gp, joint, ValueError(f"marginal likelihood {value}"))
-        return value
+        return value, search
 
     def _alpha(self, gp: JointGP, joint: int) -> tuple[torch.Tensor, tuple | None]:
         """``α`` (N_s,) of the posterior mean and, for SGPR, the factors ``(L, L_B, σ²)`` of its variance.
@@ -775,7 +804,8 @@ class ExactGPModel(InverseDynamicsModel):
 
     # ------------------------------------------------------------------------------------ persistence
     def _json_state(self) -> dict:
-        return {"y_scale": self.y_scale_.tolist(), "mll": self.mll_.tolist(), "approximation": self.approximation_}
+        return {"y_scale": self.y_scale_.tolist(), "mll": self.mll_.tolist(), "approximation": self.approximation_,
+                "optimiser": self.optimiser_}
 
     def _write_state(self, folder) -> None:
         """``weights.pt``: every joint GP's state_dict (``joint<j>.``…, with the inducing points for SGPR) and
@@ -809,6 +839,8 @@ class ExactGPModel(InverseDynamicsModel):
             z = state["joint0.covar_module.inducing_points"].to(_DTYPE) if approximation == "inducing" else None
             scale = np.asarray(meta["state"]["y_scale"], dtype=float).reshape(n)
             self.mll_ = np.asarray(meta["state"]["mll"], dtype=float).reshape(n)
+            unknown = {"iterations": None, "evaluations": None, "converged": None, "stopped": "not_saved"}
+            self.optimiser_ = list(meta["state"].get("optimiser") or [unknown] * n)  # saves before the record
             gps = []
             for j in range(n):
                 gp = self._new_gp(x, state[f"y_train.{j}"].to(_DTYPE), j, z)

@@ -53,6 +53,18 @@ TRAIN_SAMPLES = 500
 TEST_SEED_OFFSET = 10_000
 #: ``--quick``: reduced optimiser budgets (GP marginal-likelihood iterations, epochs of the trained models)
 QUICK = {"gp_iterations": 15, "epochs": 40}
+#: DeLaN's training here: the template's (``TEMPLATE_TRAINING["delan"]``) with 5000 steps in float32. On this
+#: frictionless truth the template's 2000 float64 steps stop short (7 DOF, run 0: training nMSE 0.062, test 0.204
+#: against CAD's 0.203); 5000 float32 steps reach training 0.021, test 0.122 in 63 s, as fast as the 2000 float64
+#: steps (a step: 11.0 ms in float32, 23.5 ms in float64).
+DELAN_OVERRIDES = {"epochs": 5000, "dtype": "float32"}
+
+
+def delan_training() -> dict:
+    """DeLaN's training settings of the study: the template's with :data:`DELAN_OVERRIDES`."""
+    from hybrid_felan.tools.commands.train import TEMPLATE_TRAINING
+
+    return {**TEMPLATE_TRAINING["delan"], **DELAN_OVERRIDES}
 
 
 def panda_dof(k: int):
@@ -75,13 +87,12 @@ def build_model(name: str, robot, seed: int, *, quick: bool = False):
     """An unfitted model of row ``name`` (:data:`MODELS`) for ``robot``, seeded with the run's ``seed``.
 
     DeLaN trains with ``hybrid-felan train``'s template training (``TEMPLATE_TRAINING["delan"]``, read here so
-    its changes flow in); the DNN and the hybrid with their defaults. ``quick`` caps the GP iterations and the
+    its changes flow in) with :data:`DELAN_OVERRIDES`; the DNN and the hybrid with their defaults. ``quick`` caps the GP iterations and the
     epochs at :data:`QUICK`.
     """
     from hybrid_felan.models import DNN, DeLaN, DeLaNSettings, DNNSettings, GIPModel, GIPSettings, HybridModel
     from hybrid_felan.models import HybridSettings, NominalModel, RBFGPModel, RBFGPSettings
     from hybrid_felan.models.training import TrainingConfig
-    from hybrid_felan.tools.commands.train import TEMPLATE_TRAINING
 
     def training(**over):
         if quick:
@@ -98,7 +109,7 @@ def build_model(name: str, robot, seed: int, *, quick: bool = False):
     if name == "rbf_gp":
         return RBFGPModel(robot, RBFGPSettings(**gp))
     if name == "delan":
-        return DeLaN(robot, DeLaNSettings(seed=seed), training=training(**TEMPLATE_TRAINING["delan"]))
+        return DeLaN(robot, DeLaNSettings(seed=seed), training=training(**delan_training()))
     if name == "dnn":
         return DNN(robot, DNNSettings(seed=seed), training=training() if quick else None)
     if name == "hybrid":
@@ -156,6 +167,8 @@ def run_case(case: tuple) -> dict:
         out["models"][name] = {"nmse_per_joint": e.tolist(), "nmse_mean": float(np.mean(e)), "fit_s": fit_s,
                                "predict_s": predict_s,
                                "decomposition_mse": {t: errors[t]["mse"] for t in DECOMPOSITION_TERMS}}
+        if hasattr(model, "optimiser_"):  # the GPs' hyperparameter searches: converged or at their limit
+            out["models"][name]["gp_search"] = model.optimiser_
         print(f"  k={k} run={r} {name:<10} nMSE {np.mean(e):.3e}  fit {fit_s:6.1f} s", flush=True)
     return out
 
@@ -183,6 +196,12 @@ def summarise(cases: list[dict]) -> dict:
                            "fit_s": _spread([c["models"][n]["fit_s"] for c in runs]),
                            "decomposition_mse": {t: _spread([c["models"][n]["decomposition_mse"][t] for c in runs])
                                                  for t in DECOMPOSITION_TERMS}} for n in names}
+        for n in names:
+            searches = [r for c in runs for r in c["models"][n].get("gp_search") or ()]
+            if searches:
+                out[str(k)][n]["gp_search"] = {
+                    "joints": len(searches), "converged": sum(bool(r["converged"]) for r in searches),
+                    "median_iterations": float(np.median([r["iterations"] for r in searches]))}
     return out
 
 
@@ -316,6 +335,17 @@ def markdown(result: dict) -> str:
               "| model | " + " | ".join(f"{k} DOF" for k in ks) + " |", "|---|" + "---|" * len(ks)]
     for n in names:
         lines.append(f"| {LABELS[n]} | " + " | ".join(f"{summary[k][n]['fit_s']['median']:.1f}" for k in ks) + " |")
+    gp_rows = [n for n in names if "gp_search" in summary[ks[0]][n]]
+    if gp_rows:
+        lines += ["", "## GP hyperparameter searches: joints whose L-BFGS converged / all joint fits (median "
+                  "iterations)", "",
+                  "The rest stopped at the iteration limit or at a failed line-search step: their hyperparameters "
+                  "are the best reached, not a maximum of the marginal likelihood.", "",
+                  "| model | " + " | ".join(f"{k} DOF" for k in ks) + " |", "|---|" + "---|" * len(ks)]
+        for n in gp_rows:
+            cells = [summary[k][n].get("gp_search") for k in ks]
+            lines.append(f"| {LABELS[n]} | " + " | ".join(
+                f"{c['converged']} / {c['joints']} ({c['median_iterations']:.0f})" if c else "-" for c in cells) + " |")
     lines += ["", "## Findings (computed from the medians above)", "", "| claim | holds? | figures |", "|---|---|---|"]
     for f in result["findings"]:
         holds = {True: "yes", False: "**no**", None: "not run"}[f["holds"]]
@@ -408,7 +438,6 @@ def main(argv=None) -> int:
     results.sort(key=lambda c: (c["dof"], c["run"]))
     summary = summarise(results)
     defaults = {k: v for k, v in asdict(ExcitationConfig()).items() if k not in ("n_samples", "dt", "seed")}
-    from hybrid_felan.tools.commands.train import TEMPLATE_TRAINING
 
     path = Path(args.output) if args.output is not None else \
         RESULTS_DIR / f"gp_dof_study{'_quick' if args.quick else ''}.json"
@@ -419,7 +448,7 @@ def main(argv=None) -> int:
                    "train_samples": TRAIN_SAMPLES, "test_seed_offset": TEST_SEED_OFFSET,
                    "excitation_defaults": defaults, "true_robot": "make_true_robot(panda_k, seed=r): "
                    "PerturbationBounds() defaults, no friction, no armature",
-                   "delan_training": TEMPLATE_TRAINING["delan"], "quick_budgets": QUICK if args.quick else None,
+                   "delan_training": delan_training(), "quick_budgets": QUICK if args.quick else None,
                    "decomposition_dof": DECOMPOSITION_DOF, "workers": args.workers,
                    "metric": "nMSE_j = MSE_j / Var(tau_j) over the test set, mean over joints, per run; "
                              "decomposition MSE (N m)^2 over test samples and joints"},
