@@ -80,12 +80,18 @@ def test_bad_data_file_exits_2_with_the_file_named_and_leaves_it_intact(tmp_path
 
 @pytest.mark.skipif(not RESULTS.is_file(), reason="no committed full results")
 def test_committed_full_results():
-    """The committed full run: the exact GIP on the 2669-sample split (<= 5000), the SGPR row, the Panda scale study."""
+    """The committed full run: the SGPR GIP and the exact RBF-GP with 50-iteration searches, each search's record, the
+    SGPR RBF-GP beside it, the Panda scale study."""
     r = json.loads(RESULTS.read_text())
     assert r["quick"] is False and r["sarcos"]["train_samples"] == 2669 and r["sarcos"]["test_samples"] == 1780
+    assert r["config"]["gp_iterations"] == {"gip": 50, "rbf_gp": 50}
     m = r["sarcos"]["models"]
-    assert m["gip"]["approximation"] == "exact" and m["gip_sgpr_500"]["support_points"] == 500
-    for name in ("gip", "gip_sgpr_500", "rbf_gp", "dnn"):
+    assert m["gip"]["approximation"] == "inducing" and m["gip"]["support_points"] == 500
+    assert m["rbf_gp"]["approximation"] == "exact" and m["rbf_gp_sgpr_500"]["support_points"] == 500
+    for name in ("gip", "rbf_gp", "rbf_gp_sgpr_500"):
+        assert len(m[name]["gp_search"]) == 7 and 0 <= m[name]["converged_joints"] <= 7
+    for name in ("gip", "rbf_gp", "rbf_gp_sgpr_500", "dnn"):
         assert m[name]["nmse_mean"] < m["mean"]["nmse_mean"], (name, m[name]["nmse_mean"])
     scale = r["scale"]["models"]
     assert scale["exact"]["train_samples"] == 1500 and scale["sgpr_500_at_20000"]["train_samples"] == 20000
+    assert len(r["scale_commit"]) == 40

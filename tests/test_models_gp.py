@@ -461,3 +461,27 @@ def test_a_failed_lbfgs_step_keeps_the_best_hyperparameters(arm, monkeypatch):
         model = GIPModel(arm, GIPSettings(iterations=5)).fit(data)
     np.testing.assert_allclose(model.predict(data.q, data.v, data.a), start.predict(data.q, data.v, data.a),
                                rtol=1e-12, atol=1e-12)
+
+
+def test_the_hyperparameter_search_says_whether_it_converged(arm, tmp_path):
+    """``optimiser_`` records each joint's L-BFGS search; a joint stopped at its iteration limit warns (its
+    hyperparameters are not a maximum) and the record survives a save."""
+    import warnings
+
+    from hybrid_felan.models import load
+
+    data = _states(arm, 60, 11, noise=0.01)
+    with pytest.warns(UserWarning, match=r"GIP GP: the marginal-likelihood search did not converge on 2 of 2 joints: "
+                                         r"j1 \(iteration_limit, \d+ iterations\), j2 \(iteration_limit, .*raise "
+                                         r"GIPSettings.iterations, now 3"):
+        short = GIPModel(arm, GIPSettings(iterations=3)).fit(data)
+    assert [r["stopped"] for r in short.optimiser_] == ["iteration_limit"] * 2
+    assert not any(r["converged"] for r in short.optimiser_)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("error", message=".*did not converge")
+        full = GIPModel(arm, GIPSettings(iterations=300)).fit(data)  # measured: 48 and 64 iterations
+    assert all(r["converged"] and r["stopped"] == "tolerance" and 3 < r["iterations"] < 300 for r in full.optimiser_)
+    assert (full.mll_ > short.mll_).all()  # the converged search reached a higher likelihood
+    assert load(full.save(tmp_path / "gip")).optimiser_ == full.optimiser_
+    adam = GIPModel(arm, GIPSettings(optimizer="adam", iterations=4)).fit(data)
+    assert adam.optimiser_ == [{"iterations": 4, "evaluations": 4, "converged": None, "stopped": "fixed_steps"}] * 2

@@ -6,17 +6,21 @@ trajectory), split by time with ``split_by_time(0.6)``: the first 60 % of the sa
 Models, robot-free (SARCOS has no URDF, so no CAD prior):
 
 - ``gip``: ``GIPModel(None, GIPSettings(joint_kinds=("revolute",) * 7, friction=True))`` — with the seed's
-  friction kernel (sec. 6.2, real data), exact GP when the training split has at most ``EXACT_LIMIT`` (5000)
-  samples, SGPR on ``n_inducing`` points above (``approximation="auto"``);
-- ``gip_sgpr_<m>``: the same GIP with the SGPR approximation on m inducing points (the accuracy cost on real data);
-- ``rbf_gp``: ``RBFGPModel(None, RBFGPSettings(n_dof=7))`` (ARD squared-exponential on ``[q, q̇, q̈]``);
+  friction kernel (sec. 6.2, real data) — on the SGPR approximation with 500 inducing points and
+  ``GIPSettings``' 50 L-BFGS iterations. The exact GIP on the 2669 training samples costs about 27 s per L-BFGS
+  iteration for the 7 joints (measured at commit abb6e7b: 945 s for 5 iterations, test nMSE 0.634 against the
+  SGPR's 0.195 at the same 5 iterations), so its 50-iteration search does not fit the budget;
+- ``rbf_gp``: ``RBFGPModel(None, RBFGPSettings(n_dof=7))`` (ARD squared-exponential on ``[q, q̇, q̈]``), exact,
+  50 iterations; ``rbf_gp_sgpr_<m>``: the same on m inducing points (SGPR beside SGPR);
 - ``dnn``: the seed's 2 × 512 sigmoid DNN (``hybrid_felan.models.DNN``);
 - ``mean``: the training mean of each joint torque (the floor every model must beat).
 
 Metric: on the test split, nMSE_j = MSE_j / Var(τ_j) (Var the test torques' population variance) per joint, and
-its mean over the 7 joints; fit times in seconds (one thread).
+its mean over the 7 joints; fit times in seconds (one thread); for each GP the joints whose L-BFGS search
+converged (``optimiser_``).
 
-``--scale`` adds the inducing-point study on a simulated Panda (``RobotModel.from_name("panda")``, uniform random
+``--scale`` adds the inducing-point study (without it a full run keeps the scale block of the results it replaces,
+with that block's commit) on a simulated Panda (``RobotModel.from_name("panda")``, uniform random
 configurations, standard-normal velocities and accelerations, 0.01 N·m torque noise on the training set, 1000
 noiseless test states): the exact GIP on 1500 samples against SGPR with m = 250 / 500 on the same training set,
 and SGPR (m = 500) at 20 000 samples. Every GP there takes 5 L-BFGS iterations (the exact 7-DOF GIP's time and
@@ -48,8 +52,10 @@ from hybrid_felan.tools.benchmarks._common import commit, machine_notes, save_re
 DEFAULT_DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "sarcos"
 N_DOF = 7
 TRAIN_FRACTION = 0.6
-FULL = {"stride": 1, "gp_iterations": {"gip": 5, "rbf_gp": 15}, "dnn_epochs": 300, "sgpr_m": (500,)}
-QUICK = {"stride": 10, "gp_iterations": {"gip": 6, "rbf_gp": 10}, "dnn_epochs": 80, "sgpr_m": ()}
+FULL = {"stride": 1, "gp_iterations": {"gip": 50, "rbf_gp": 50}, "gip_inducing": 500, "dnn_epochs": 300,
+        "rbf_sgpr_m": (500,)}
+QUICK = {"stride": 10, "gp_iterations": {"gip": 6, "rbf_gp": 10}, "gip_inducing": None, "dnn_epochs": 80,
+         "rbf_sgpr_m": ()}
 SCALE = {"iterations": 5, "n_exact": 1500, "m": (250, 500), "n_large": 20000, "m_large": 500, "n_test": 1000,
          "noise_std": 0.01, "seed": 0}
 
@@ -80,10 +86,12 @@ def _models(cfg: dict):
     kinds = ("revolute",) * N_DOF
     it = cfg["gp_iterations"]
     gip = GIPSettings(joint_kinds=kinds, friction=True, iterations=it["gip"])
-    out = {"gip": lambda: GIPModel(None, gip)}
-    for m in cfg["sgpr_m"]:
-        out[f"gip_sgpr_{m}"] = lambda m=m: GIPModel(None, gip.replace(approximation="inducing", n_inducing=m))
-    out["rbf_gp"] = lambda: RBFGPModel(None, RBFGPSettings(n_dof=N_DOF, iterations=it["rbf_gp"]))
+    if cfg["gip_inducing"]:
+        gip = gip.replace(approximation="inducing", n_inducing=cfg["gip_inducing"])
+    rbf = RBFGPSettings(n_dof=N_DOF, iterations=it["rbf_gp"])
+    out = {"gip": lambda: GIPModel(None, gip), "rbf_gp": lambda: RBFGPModel(None, rbf)}
+    for m in cfg["rbf_sgpr_m"]:
+        out[f"rbf_gp_sgpr_{m}"] = lambda m=m: RBFGPModel(None, rbf.replace(approximation="inducing", n_inducing=m))
     out["dnn"] = lambda: robot_free_dnn(DNNSettings(seed=0), TrainingConfig(epochs=cfg["dnn_epochs"], batch_size=256,
                                                                             lr=1e-3, seed=0))
     return out
@@ -120,6 +128,8 @@ def run_sarcos(data_folder: Path, quick: bool) -> dict:
         if hasattr(model, "approximation_"):
             row["approximation"] = model.approximation_
             row["support_points"] = int(model.x_train_.shape[0])
+            row["gp_search"] = model.optimiser_
+            row["converged_joints"] = sum(bool(r["converged"]) for r in model.optimiser_)
         row["warnings"] = sorted({str(w.message).splitlines()[0] for w in caught
                                   if issubclass(w.category, UserWarning)})
         rows[name] = row
@@ -180,17 +190,41 @@ def markdown(result: dict) -> str:
         note = r.get("approximation", "")
         if "support_points" in r:
             note += f", {r['support_points']} support points"
+        if "converged_joints" in r:
+            note += f", L-BFGS converged on {r['converged_joints']} / {N_DOF} joints"
         lines.append(f"| {name} | " + " | ".join(f"{v:.4f}" for v in r["nmse_per_joint"])
                      + f" | {r['nmse_mean']:.4f} | {r.get('fit_s', 0.0):.1f} | {note} |")
     if result.get("scale"):
         c = result["scale"]["config"]
+        kept = result.get("scale_commit") not in (None, result["commit"])
         lines += ["", f"## Exact GIP vs SGPR, simulated Panda ({c['iterations']} L-BFGS iterations, "
-                  f"{c['n_test']} test states)", "", "| model | train samples | m | test nMSE | ratio to exact | "
+                  f"{c['n_test']} test states)", ""]
+        if kept:
+            lines += [f"From commit {result['scale_commit']} (not re-run here: `--scale` re-runs it, about 15 min).",
+                      ""]
+        lines += [ "| model | train samples | m | test nMSE | ratio to exact | "
                   "fit (s) |", "|---|---|---|---|---|---|"]
         for name, r in result["scale"]["models"].items():
             lines.append(f"| {name} | {r['train_samples']} | {r['n_inducing'] or '-'} | {r['nmse_mean']:.4f} | "
                          f"{r['nmse_ratio_to_exact']:.2f} | {r['fit_s']:.1f} |")
     return "\n".join(lines) + "\n"
+
+
+def previous_scale(output: Path | None) -> tuple[dict | None, str | None]:
+    """The scale block and its commit of the full results a run without ``--scale`` replaces (None, None when
+    there are none)."""
+    import json
+
+    from hybrid_felan.tools.benchmarks._common import RESULTS_DIR
+
+    path = Path(output) if output is not None else RESULTS_DIR / "gp_sarcos.json"
+    try:
+        old = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None, None
+    if not old.get("scale"):
+        return None, None
+    return old["scale"], old.get("scale_commit") or old.get("commit")
 
 
 def main(argv=None) -> int:
@@ -218,11 +252,14 @@ def main(argv=None) -> int:
                       "gp_iterations": cfg["gp_iterations"], "gp_optimizer": "lbfgs", "gip_friction": True,
                       "dnn": {"width": 512, "depth": 2, "activation": "sigmoid", "epochs": cfg["dnn_epochs"],
                               "batch_size": 256, "lr": 1e-3},
-                      "sgpr_m": list(cfg["sgpr_m"]),
+                      "gip_inducing": cfg["gip_inducing"], "rbf_sgpr_m": list(cfg["rbf_sgpr_m"]),
                       "metric": "nMSE_j = MSE_j / Var(tau_j) on the test split (population variance), mean over "
                                 "the 7 joints"},
-           "sarcos": sarcos, "scale": run_scale() if args.scale else None, "machine": machine_notes(),
-           "wall_time_s": None}
+           "sarcos": sarcos, "scale": None, "scale_commit": None, "machine": machine_notes(), "wall_time_s": None}
+    if args.scale:
+        out["scale"], out["scale_commit"] = run_scale(), out["commit"]
+    elif not args.quick:
+        out["scale"], out["scale_commit"] = previous_scale(args.output)
     out["wall_time_s"] = time.perf_counter() - t0
     path = save_results("gp_sarcos", out, quick=args.quick, output=args.output)
     atomic_write_text(path.with_suffix(".md"), markdown(out))

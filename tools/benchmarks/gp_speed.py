@@ -143,7 +143,8 @@ def run(cfg: dict, seed: int) -> dict:
                    "gip": gip.settings.to_dict(), "delan": delan.settings.to_dict(),
                    "n_training_samples_in_gip_export": int(gip_ev.x_train.shape[0])},
         "fit": {**fit, "target_s": TARGET_FIT_S, "met": bool(fit["wall_s"] < TARGET_FIT_S),
-                "mll_per_sample": gip.mll_.tolist()},
+                "mll_per_sample": gip.mll_.tolist(), "gp_search": gip.optimiser_,
+                "converged_joints": sum(bool(r["converged"]) for r in gip.optimiser_)},
         "prediction": timing, "ratios": ratios,
         "targets": {"fit_under_60_s": bool(fit["wall_s"] < TARGET_FIT_S),
                     "gip_export_no_slower_than_delan_export": not slower},
@@ -158,7 +159,9 @@ def markdown(result: dict) -> str:
              f"Commit `{result['commit']}`, one thread, load average {result['machine']['load_average_1_5_15min']}.",
              "", f"**Fit** (7-DOF GIP, {result['config']['n_samples']} samples, hyperparameters included): "
              f"{f['wall_s']:.1f} s wall, {f['cpu_s']:.1f} s CPU (target < {f['target_s']:.0f} s: "
-             f"{'met' if f['met'] else 'NOT met'}).", "",
+             f"{'met' if f['met'] else 'NOT met'}). L-BFGS converged on {f.get('converged_joints', 'n/a')} of 7 "
+             f"joints within {result['config']['gip_iterations']} iterations; the others stopped at the limit "
+             "(their hyperparameters are the best reached, not a maximum).", "",
              "| one-sample path | median µs | best µs | CPU median µs | blocks × calls |", "|---|---|---|---|---|"]
     for k, t in result["prediction"].items():
         lines.append(f"| {k} | {t['median_us']:.1f} | {t['best_us']:.1f} | {t['cpu_median_us']:.1f} | "
