@@ -83,3 +83,24 @@ def test_full_results_are_committed():
     # measured (full run): GIP with the friction kernel 0.173 against the training mean's 1.03
     assert rows["gip (friction)"] < 0.5 * rows["training mean"]
     assert (BENCHMARKS / "results" / "gp_panda_real.md").is_file()
+
+
+def test_a_models_subset_replaces_its_rows_and_keeps_the_others_with_their_commit(tmp_path):
+    from hybrid_felan.tools.benchmarks.gp_panda_real import kept_rows, markdown
+
+    old = {"quick": False, "commit": "a" * 40, "train_samples": 10, "test_samples": 5,
+           "results": {name: {"nmse_per_joint": [1.0] * 7, "nmse_mean": 1.0, "fit_s": 1.0, "train_samples": 10}
+                       for name in MODELS}}
+    path = tmp_path / "gp_panda_real.json"
+    path.write_text(json.dumps(old))
+    new = {"rbf-gp": {"nmse_per_joint": [0.5] * 7, "nmse_mean": 0.5, "fit_s": 2.0, "train_samples": 2,
+                      "commit": "b" * 40, "gp_search": [{"converged": True}] * 7, "converged_joints": 7}}
+    rows = kept_rows(path, new, 10, 5)
+    assert tuple(rows) == MODELS and rows["rbf-gp"] == new["rbf-gp"]
+    assert rows["cad"]["commit"] == "a" * 40 and rows["cad"]["nmse_mean"] == 1.0
+    table = markdown({"quick": False, "commit": "b" * 40, "train_samples": 10, "test_samples": 5, "results": rows,
+                      "config": {"step": 5, "train_fraction": 0.6, "gp_train_step": 5, "gp_iterations": 50}})
+    assert "joints converged rbf-gp 7 / 7" in table and f"hybrid at `{'a' * 40}`" in table
+    # another split (or a quick file) is not merged: the subset's rows alone
+    assert kept_rows(path, new, 11, 5) == new
+    assert json.loads(path.read_text()) == old  # the file is only read

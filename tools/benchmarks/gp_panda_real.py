@@ -23,7 +23,9 @@ three L-BFGS iterations of the 7 GPs 190 s) and are scored on the whole test par
 nMSE_j = MSE_j / Var(τ_j) on the test part, mean over the 7 joints; fit times are wall-clock seconds.
 
 Usage: ``python tools/benchmarks/gp_panda_real.py [--quick] [--folder PATH] [--output PATH] [--models NAME ...]``;
-writes ``results/gp_panda_real[_quick].json`` and a Markdown table beside it (``.md``).
+writes ``results/gp_panda_real[_quick].json`` and a Markdown table beside it (``.md``). A full run of a
+``--models`` subset replaces those rows of the results it finds at the output path and keeps the others, each row
+with the commit of the run that made it.
 """
 
 from __future__ import annotations
@@ -89,7 +91,7 @@ def makers(panda, train, cfg: dict) -> dict:
 
     def model(m, data):
         m.fit(data)
-        return m.predict, len(data)
+        return (m.predict, len(data), m.optimiser_) if hasattr(m, "optimiser_") else (m.predict, len(data))
 
     mean = train.tau.mean(0)
     return {
@@ -120,11 +122,13 @@ def run(panda, train, test, cfg: dict, names=MODELS) -> tuple[dict, dict]:
         t0 = time.perf_counter()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the CAD prior's inconsistency warning: calibration_panda_real reports it
-            predict, used = make[name]()
+            predict, used, *search = make[name]()
         fit_s = time.perf_counter() - t0
         e = nmse_per_joint(test.tau, predict(test.q, test.v, test.a))
         rows[name] = {"nmse_per_joint": e.tolist(), "nmse_mean": float(e.mean()), "fit_s": fit_s,
-                      "train_samples": used}
+                      "train_samples": used, "commit": commit()}
+        if search:  # a GP: each joint's marginal-likelihood search
+            rows[name].update(gp_search=search[0], converged_joints=sum(bool(r["converged"]) for r in search[0]))
         print(f"  {name:<32} " + " ".join(f"{v:>8.4f}" for v in e) + f" {e.mean():>8.4f}  fit {fit_s:7.1f} s",
               flush=True)
     return rows, delan_training
@@ -143,7 +147,35 @@ def markdown(result: dict) -> str:
     for name, r in result["results"].items():
         lines.append(f"| {name} | " + " | ".join(f"{v:.4f}" for v in r["nmse_per_joint"])
                      + f" | **{r['nmse_mean']:.4f}** | {r['fit_s']:.1f} | {r['train_samples']} |")
+    searches = [f"{name} {r['converged_joints']} / 7" for name, r in result["results"].items() if "gp_search" in r]
+    if searches:
+        lines += ["", f"GP marginal-likelihood searches ({cfg['gp_iterations']} L-BFGS iterations): joints converged "
+                  f"{'; '.join(searches)} (the others stopped at the limit: best reached, not a maximum)."]
+    commits = sorted({r.get("commit") or result["commit"] for r in result["results"].values()} - {result["commit"]})
+    if commits:
+        lines += ["", "Rows from earlier runs (kept by a `--models` run): "
+                  + "; ".join(f"{', '.join(n for n, r in result['results'].items() if r.get('commit') == c)} at "
+                              f"`{c}`" for c in commits) + "."]
     return "\n".join(lines) + "\n"
+
+
+def kept_rows(output: Path | None, rows: dict, n_train: int, n_test: int) -> dict:
+    """``rows`` merged into the rows of the full results at ``output`` (default ``results/gp_panda_real.json``) made
+    on the same split, in :data:`MODELS` order; each kept row carries its run's commit."""
+    import json
+
+    from hybrid_felan.tools.benchmarks._common import RESULTS_DIR
+
+    path = Path(output) if output is not None else RESULTS_DIR / "gp_panda_real.json"
+    try:
+        old = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return rows
+    if old.get("quick") or (old.get("train_samples"), old.get("test_samples")) != (n_train, n_test):
+        return rows
+    merged = {name: {"commit": old.get("commit"), **r} for name, r in old.get("results", {}).items()}
+    merged.update(rows)
+    return {name: merged[name] for name in MODELS if name in merged}
 
 
 def main(argv=None) -> int:
@@ -170,6 +202,8 @@ def main(argv=None) -> int:
     print(f"real Panda: train {len(train)} / test {len(test)} samples (every {cfg['step']}th of 1 kHz); test nMSE")
     print(f"  {'model':<32} " + " ".join(f"{'j' + str(k + 1):>8}" for k in range(7)) + f" {'mean':>8}")
     rows, delan_training = run(panda, train, test, cfg, [m for m in MODELS if m in args.models])
+    if not args.quick and set(rows) != set(MODELS):
+        rows = kept_rows(args.output, rows, len(train), len(test))
     result = {"quick": args.quick, "commit": commit(),
               "config": {**cfg, "delan_training": delan_training, "folder": str(args.folder),
                          "metric": "nMSE_j = MSE_j / Var(tau_j) on the test part (split_by_time, later part), "
