@@ -47,6 +47,24 @@ def test_quick_run_scores_every_model_on_one_split(quick):
     assert all(f"| {name} |" in table for name in MODELS)
 
 
+def test_quick_run_checks_each_gp_posterior_against_its_errors(quick):
+    """The posterior check of every GP row: correlations and coverages in range, nothing flagged at a factor beyond
+    every test std (then the row's own nMSE), and the CAD row where everything is flagged."""
+    rows = quick[0]["results"]
+    for name in ("gip (friction)", "gip residual on cad (friction)", "rbf-gp"):
+        c = rows[name]["posterior_check"]
+        assert all(-1 <= x <= 1 for x in c["corr_abs_error_std"]) and all(0 <= x <= 1 for x in c["within_2_std"])
+        assert min(c["median_train_std_nm"]) > 0
+        assert 0.0 in c["flagged"]["50"]["fraction"], c["flagged"]["50"]  # the comparison below is not empty
+        for k, f in c["flagged"].items():
+            done = [x for x, fr in zip(f["nmse_per_joint_cad_where_flagged"], f["fraction"]) if fr == 0.0]
+            mine = [x for x, fr in zip(rows[name]["nmse_per_joint"], f["fraction"]) if fr == 0.0]
+            np.testing.assert_allclose(done, mine, rtol=1e-9)  # nothing flagged: the GP's own score
+            full = [x for x, fr in zip(f["nmse_per_joint_cad_where_flagged"], f["fraction"]) if fr == 1.0]
+            cad = [x for x, fr in zip(rows["cad"]["nmse_per_joint"], f["fraction"]) if fr == 1.0]
+            np.testing.assert_allclose(full, cad, rtol=1e-9)  # all flagged: the CAD score
+
+
 def test_cad_row_matches_an_independent_score_of_the_same_split(quick):
     """The split and the metric recomputed here from the loader and Pinocchio: every 20th sample (quick), the
     first 60 % of the samples (one trajectory) for training, the rest for the test."""

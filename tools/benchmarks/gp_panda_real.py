@@ -91,7 +91,7 @@ def makers(panda, train, cfg: dict) -> dict:
 
     def model(m, data):
         m.fit(data)
-        return (m.predict, len(data), m.optimiser_) if hasattr(m, "optimiser_") else (m.predict, len(data))
+        return (m.predict, len(data), m, data) if hasattr(m, "optimiser_") else (m.predict, len(data))
 
     mean = train.tau.mean(0)
     return {
@@ -112,6 +112,37 @@ def makers(panda, train, cfg: dict) -> dict:
     }, delan_training
 
 
+#: multiples of a joint's median training posterior std above which :func:`posterior_check` flags a test sample
+FLAG_FACTORS = (5, 10, 20, 50)
+
+
+def posterior_check(model, panda, train, test) -> dict:
+    """Does the GP's posterior std say where it is wrong? Per joint on the test part: the correlation of |error|
+    with the posterior std, the fraction of errors within 2 std, and, for each factor k of :data:`FLAG_FACTORS`,
+    the fraction of samples whose std exceeds k × the joint's median std on the GP's training samples and the
+    test nMSE when those samples take the CAD torque instead (the prior alone: for the GP residual on CAD a
+    fallback to its prior; an analysis, no model here does it). ``train``: the GP's training samples."""
+    from hybrid_felan.models.metrics import nmse_per_joint
+
+    post = model.posterior(test.q, test.v, test.a)
+    std = post.std
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # gpytorch: "the input matches the stored training data"
+        train_std = np.median(model.posterior(train.q, train.v, train.a).std, axis=0)
+    err = post.mean - test.tau
+    cad = panda.rnea(test.q, test.v, test.a)
+    out = {"corr_abs_error_std": [float(np.corrcoef(np.abs(err[:, j]), std[:, j])[0, 1]) for j in range(7)],
+           "within_2_std": np.mean(np.abs(err) < 2 * std, axis=0).tolist(),
+           "median_train_std_nm": train_std.tolist(), "median_test_std_nm": np.median(std, axis=0).tolist(),
+           "flagged": {}}
+    for k in FLAG_FACTORS:
+        flag = std > k * train_std
+        e = nmse_per_joint(test.tau, np.where(flag, cad, post.mean))
+        out["flagged"][str(k)] = {"fraction": flag.mean(0).tolist(), "nmse_per_joint_cad_where_flagged": e.tolist(),
+                                  "nmse_mean_cad_where_flagged": float(e.mean())}
+    return out
+
+
 def run(panda, train, test, cfg: dict, names=MODELS) -> tuple[dict, dict]:
     """Fit and score ``names`` on one split: rows ``{name: {nmse_per_joint, nmse_mean, fit_s, train_samples}}``."""
     from hybrid_felan.models.metrics import nmse_per_joint
@@ -122,13 +153,15 @@ def run(panda, train, test, cfg: dict, names=MODELS) -> tuple[dict, dict]:
         t0 = time.perf_counter()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the CAD prior's inconsistency warning: calibration_panda_real reports it
-            predict, used, *search = make[name]()
+            predict, used, *gp = make[name]()
         fit_s = time.perf_counter() - t0
         e = nmse_per_joint(test.tau, predict(test.q, test.v, test.a))
         rows[name] = {"nmse_per_joint": e.tolist(), "nmse_mean": float(e.mean()), "fit_s": fit_s,
                       "train_samples": used, "commit": commit()}
-        if search:  # a GP: each joint's marginal-likelihood search
-            rows[name].update(gp_search=search[0], converged_joints=sum(bool(r["converged"]) for r in search[0]))
+        if gp:  # a GP: each joint's marginal-likelihood search, and what its posterior variance says
+            search = gp[0].optimiser_
+            rows[name].update(gp_search=search, converged_joints=sum(bool(r["converged"]) for r in search),
+                              posterior_check=posterior_check(gp[0], panda, gp[1], test))
         print(f"  {name:<32} " + " ".join(f"{v:>8.4f}" for v in e) + f" {e.mean():>8.4f}  fit {fit_s:7.1f} s",
               flush=True)
     return rows, delan_training
@@ -151,6 +184,25 @@ def markdown(result: dict) -> str:
     if searches:
         lines += ["", f"GP marginal-likelihood searches ({cfg['gp_iterations']} L-BFGS iterations): joints converged "
                   f"{'; '.join(searches)} (the others stopped at the limit: best reached, not a maximum)."]
+    checks = {name: r["posterior_check"] for name, r in result["results"].items() if "posterior_check" in r}
+    if checks:
+        lines += ["", "## Does the GP's posterior std say where it is wrong? (test part, per joint)", "",
+                  "corr = correlation of |error| with the posterior std; in 2σ = fraction of errors within 2 std; "
+                  "std train / test = median posterior std (N·m) on the GP's training samples / on the test part. "
+                  "Flagged at k: samples whose std exceeds k × the training median, scored with the CAD torque "
+                  "there (an analysis of a fallback to the prior, not a model).", "",
+                  "| GP | quantity | " + " | ".join(f"j{j + 1}" for j in range(7)) + " | mean |",
+                  "|" + "---|" * 10]
+        for name, c in checks.items():
+            for label, key in (("corr", "corr_abs_error_std"), ("in 2σ", "within_2_std"),
+                               ("std train", "median_train_std_nm"), ("std test", "median_test_std_nm")):
+                lines.append(f"| {name} | {label} | " + " | ".join(f"{v:.3f}" for v in c[key]) + " | |")
+            for k, f in c["flagged"].items():
+                lines.append(f"| {name} | flagged at {k}: fraction | " + " | ".join(f"{v:.3f}" for v in f["fraction"])
+                             + " | |")
+                lines.append(f"| {name} | flagged at {k}: nMSE, CAD there | " + " | ".join(
+                    f"{v:.4f}" for v in f["nmse_per_joint_cad_where_flagged"])
+                    + f" | **{f['nmse_mean_cad_where_flagged']:.4f}** |")
     commits = sorted({r.get("commit") or result["commit"] for r in result["results"].values()} - {result["commit"]})
     if commits:
         lines += ["", "Rows from earlier runs (kept by a `--models` run): "
