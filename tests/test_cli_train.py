@@ -266,3 +266,24 @@ def test_evaluate_warns_worse_than_mean_and_strict_fails(tmp_path, true_panda, c
     assert m["worse_than_mean"] is True and m["not_computable"] == {}
     assert main(["evaluate", "--model", str(tmp_path / "out"), "--data", str(test_file), "--strict",
                  "--force"]) == 2
+
+
+def test_gip_family_through_the_cli_says_its_search_did_not_converge(tmp_path, true_panda, capsys):
+    """The GIP GP from ``train`` to ``evaluate``: a search cut at 3 L-BFGS iterations warns on stderr and the record
+    is saved with the model; the evaluation equals the reloaded model's own score."""
+    write_data(tmp_path / "train.npz", true_panda, 2, seed=1, n=40)
+    test_file = write_data(tmp_path / "test.npz", true_panda, 1, seed=2, n=40)
+    cfg = {"model": {"family": "gip", "settings": {"friction": True, "iterations": 3}}, "robot": ROBOT,
+           "data": {"train": ["train.npz"], "val": None}, "output": "gip"}
+    with pytest.warns(UserWarning, match=r"GIP GP: the marginal-likelihood search did not converge on \d of 7 joints"):
+        assert main(["train", "--config", str(write_config(tmp_path, cfg)), "--no-progress"]) == 0
+    assert main(["evaluate", "--model", str(tmp_path / "gip"), "--data", str(test_file)]) == 0
+    from hybrid_felan.tools.commands.evaluate import load_model
+
+    model = load_model(tmp_path / "gip")
+    assert len(model.optimiser_) == 7 and any(r["stopped"] == "iteration_limit" for r in model.optimiser_)
+    metrics = json.loads((tmp_path / "gip" / "metrics_test.json").read_text())
+    ds = TrajectoryDataset.load(test_file)
+    pred = model.predict(ds.q, ds.v, ds.a)
+    manual = np.mean((ds.tau - pred) ** 2, axis=0) / np.var(ds.tau, axis=0)
+    np.testing.assert_allclose(metrics["nmse_per_joint"], manual, rtol=1e-10)
