@@ -166,3 +166,21 @@ def test_bad_flag_exits_2_with_the_message_and_writes_nothing(tmp_path, capsys):
         main(["--dt", "-0.1", "--output", str(out)])
     assert exc.value.code == 2 and "--dt must be finite and > 0 (s), got -0.1" in capsys.readouterr().err
     assert list(tmp_path.iterdir()) == []
+
+
+def test_the_committed_study_has_ten_runs_per_dof_and_what_they_measured():
+    """The issue asks for at least 10 Monte-Carlo runs in the committed benchmark; every model scored in every run,
+    each GP's searches recorded, the table and the box plot beside the JSON."""
+    results = SCRIPT.parent / "results" / "gp_dof_study.json"
+    r = json.loads(results.read_text())
+    assert r["quick"] is False and r["config"]["runs"] >= 10 and r["config"]["dofs"] == [3, 4, 5, 6, 7]
+    assert r["config"]["delan_training"]["epochs"] == 5000 and r["config"]["delan_training"]["dtype"] == "float32"
+    for k, rows in r["summary"].items():
+        for name, row in rows.items():
+            assert row["nmse_mean"]["n"] == r["config"]["runs"] and row["nmse_mean"]["failed"] == 0, (k, name)
+        for name in ("gip", "rbf_gp", "gip_prior"):
+            assert rows[name]["gp_search"]["joints"] == int(k) * r["config"]["runs"], (k, name)
+    # measured: DeLaN below CAD at 4-7 DOF (median 0.072-0.131 against 0.13-0.25); at 3 DOF joint 1 is noise
+    for k in ("4", "5", "6", "7"):
+        assert r["summary"][k]["delan"]["nmse_mean"]["median"] < r["summary"][k]["cad"]["nmse_mean"]["median"], k
+    assert results.with_suffix(".md").is_file() and results.with_suffix(".png").stat().st_size > 10_000
