@@ -250,3 +250,24 @@ def test_exported_delan_equals_torch_on_the_benchmark_panda(robots):
     ref = model.predict(train.q, train.v, train.a)
     np.testing.assert_allclose(ev.inverse_dynamics(train.q, train.v, train.a), ref, atol=1e-12, rtol=0)
     np.testing.assert_allclose(ev.inverse_dynamics(train.q[7], train.v[7], train.a[7]), ref[7], atol=1e-12, rtol=0)
+
+
+def test_loss_scale_floor_lifts_a_noise_only_joint_to_a_fraction_of_the_largest(rng):
+    """``loss_scale_floor``: joint 1 carries only noise (std 0.01), joint 2 a large torque: its loss scale is floored
+    at the fraction of joint 2's std; 0 keeps each joint's own std; the setting is checked."""
+    from hybrid_felan.data import TrajectoryDataset
+
+    n = 64
+    q, v, a = (rng.standard_normal((n, 2)) for _ in range(3))
+    tau = np.column_stack([0.01 * rng.standard_normal(n), 20.0 * np.sin(q[:, 1])])
+    data = TrajectoryDataset(t=0.01 * np.arange(n), q=q, v=v, a=a, tau=tau, robot="two_link",
+                             trajectory=np.zeros(n, dtype=int))
+    std = torch.as_tensor(tau).std(0).numpy()
+    for floor, expected in ((0.0, std), (0.05, [0.05 * std[1], std[1]])):
+        model = DeLaN(None, DeLaNSettings(n_dof=2, width=8, loss_scale_floor=floor),
+                      training=TrainingConfig(epochs=1, batch_size=32)).fit(data)
+        np.testing.assert_allclose(model.module_.tau_scale.numpy(), expected, rtol=1e-12)
+    for bad in (-0.1, 1.5, True):
+        with pytest.raises(ConfigError, match=rf"DeLaNSettings.loss_scale_floor must be a number in \[0, 1\], "
+                                              rf"got {bad!r}"):
+            DeLaNSettings(loss_scale_floor=bad)

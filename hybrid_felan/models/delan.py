@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from ..config import Config, is_integer
+from ..config import Config, is_integer, is_number
 from ..errors import ConfigError, DatasetError
 from .base import InverseDynamicsModel, TorqueDecomposition
 from .joint_heads import HEAD_NAMES, JointHeads
@@ -113,6 +113,13 @@ class DeLaNSettings(Config):
         offsets at the training torques' mean, :meth:`DeLaNNetwork.start_offsets`).
     head_harmonics : int
         Harmonics of the potential and position-dependent friction heads (>= 1).
+    loss_scale_floor : float
+        In [0, 1]: each joint's torque error is divided by ``max(std_j, f · max_k std_k)`` of the training torques
+        (0: by its own ``std_j``). A joint whose training torques are mostly noise otherwise weighs as much as the
+        others and its noise drives the shared network: on the 3-DOF Panda of the DOF study (joint 1: std
+        0.011 N·m with 0.01 N·m noise, joint 2: 8.9 N·m; run 0, 5000 float32 steps) the training nMSE of joints
+        2 and 3 stayed at 0.88 / 0.17 with 0 and reached 0.0000 / 0.0018 with 0.05 (test 0.0006 / 0.0027 against
+        0.875 / 0.373).
 
     A ``model.json`` written before ``input_scaling``, ``potential_scale`` and ``joint_heads`` existed is read
     with the values of that format (``"none"``, 1, none): the model it saved predicts as it did.
@@ -130,8 +137,11 @@ class DeLaNSettings(Config):
     potential_scale: float = 10.0
     joint_heads: tuple[str, ...] = ("offset",)
     head_harmonics: int = 3
+    loss_scale_floor: float = 0.0
 
     def __post_init__(self):
+        self.require(is_number(self.loss_scale_floor) and 0 <= self.loss_scale_floor <= 1, "loss_scale_floor",
+                     "a number in [0, 1]")
         if self.n_dof is not None and not (is_integer(self.n_dof) and self.n_dof >= 1):
             raise ConfigError(f"DeLaNSettings.n_dof must be None or a positive integer, got {self.n_dof!r}")
         if not (is_integer(self.width) and self.width >= 1 and is_integer(self.depth) and self.depth >= 0):
@@ -372,7 +382,8 @@ class DeLaN(SettingsDofs, TorchInverseDynamicsModel, InverseDynamicsModel):
         val = None if val_data is None else self.tensors(val_data)
         fresh = self._starts_from_scratch()
         module = self._module_for_fit()
-        module.tau_scale.copy_(row_scale(train_data["tau"]))
+        scale = row_scale(train_data["tau"])
+        module.tau_scale.copy_(torch.maximum(scale, self.settings.loss_scale_floor * scale.max()))
         if fresh:
             module.start_offsets(train_data["tau"])
         self.module_ = module
