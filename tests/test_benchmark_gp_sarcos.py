@@ -74,6 +74,9 @@ def test_bad_data_file_exits_2_with_the_file_named_and_leaves_it_intact(tmp_path
     assert proc.returncode == 2, proc.stderr[-2000:]
     assert proc.stderr.startswith("gp_sarcos: error: ") and str(bad) in proc.stderr, proc.stderr
     assert bad.read_bytes() == before and not out.exists()
+    unknown = _run("--quick", "--data", str(tmp_path), "--output", str(out), "--models", "gip", "gpr")
+    assert unknown.returncode == 2 and "gp_sarcos: error: unknown model(s) gpr; rows: mean, gip" in unknown.stderr
+    assert bad.read_bytes() == before and not out.exists()
     missing = _run("--quick", "--data", str(tmp_path / "absent"), "--output", str(out))
     assert missing.returncode == 2 and "gp_sarcos: error: " in missing.stderr and "absent" in missing.stderr
 

@@ -485,3 +485,26 @@ def test_the_hyperparameter_search_says_whether_it_converged(arm, tmp_path):
     assert load(full.save(tmp_path / "gip")).optimiser_ == full.optimiser_
     adam = GIPModel(arm, GIPSettings(optimizer="adam", iterations=4)).fit(data)
     assert adam.optimiser_ == [{"iterations": 4, "evaluations": 4, "converged": None, "stopped": "fixed_steps"}] * 2
+
+
+def test_a_likelihood_above_its_noise_floor_ceiling_is_a_failed_step_not_a_best(arm, monkeypatch):
+    """A marginal likelihood per sample above -log(2πσ²_min)/2 is impossible for noise >= σ²_min (SGPR's bound reached
+    5e8 on SARCOS): the step counts as failed and the best valid hyperparameters are kept."""
+    import gpytorch
+
+    data = _states(arm, 60, 11, noise=0.01)
+    start = GIPModel(arm, GIPSettings(iterations=0)).fit(data)
+    real = gpytorch.mlls.ExactMarginalLogLikelihood.forward
+    calls = []
+
+    def breaking(self, *args, **kwargs):
+        calls.append(1)
+        value = real(self, *args, **kwargs)
+        return value + 1e9 if len(calls) == 2 else value  # the first trial step "finds" an impossible value
+
+    monkeypatch.setattr(gpytorch.mlls.ExactMarginalLogLikelihood, "forward", breaking)
+    with pytest.warns(UserWarning, match=r"GIP GP of joint 'j1': L-BFGS stopped at a failed step \(NanError\)"):
+        model = GIPModel(arm, GIPSettings(iterations=5)).fit(data)
+    assert model.optimiser_[0]["stopped"] == "failed_step" and model.mll_[0] < 10  # ceiling 8.3 at floor 1e-8
+    np.testing.assert_allclose(model.predict(data.q[:5], data.v[:5], data.a[:5])[:, 0],
+                               start.predict(data.q[:5], data.v[:5], data.a[:5])[:, 0], rtol=1e-12)

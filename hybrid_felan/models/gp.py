@@ -632,6 +632,9 @@ class ExactGPModel(InverseDynamicsModel):
                     opt = torch.optim.LBFGS(params, lr=1.0, max_iter=s.iterations, line_search_fn="strong_wolfe",
                                             tolerance_grad=1e-5, tolerance_change=1e-9, history_size=20)
                     best = [float("inf"), {k: v.clone() for k, v in gp.state_dict().items()}]
+                    # a Gaussian density with noise variance >= σ²_min is at most (2πσ²_min)^(-1/2) per sample:
+                    # a value above it (seen: SGPR's bound at 5e8 on SARCOS) is a numerical breakdown, not a fit
+                    ceiling = -0.5 * np.log(2 * np.pi * s.noise_floor)
 
                     def closure():
                         opt.zero_grad()
@@ -639,6 +642,9 @@ class ExactGPModel(InverseDynamicsModel):
                         value = float(loss.detach())
                         if not np.isfinite(value):
                             raise NanError(f"marginal likelihood {value}")
+                        if -value > ceiling + 1e-9 * abs(ceiling):
+                            raise NanError(f"marginal likelihood per sample {-value:.4g} above its ceiling "
+                                           f"{ceiling:.4g} for the noise floor {s.noise_floor:g}")
                         if value < best[0]:
                             best[:] = [value, {k: v.detach().clone() for k, v in gp.state_dict().items()}]
                         loss.backward()

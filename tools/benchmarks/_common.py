@@ -10,7 +10,7 @@ import subprocess
 import time
 from pathlib import Path
 
-__all__ = ["machine_notes", "commit", "write_results", "save_results", "RESULTS_DIR", "time_block"]
+__all__ = ["machine_notes", "commit", "write_results", "save_results", "RESULTS_DIR", "time_block", "merge_rows"]
 
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
 
@@ -66,6 +66,22 @@ def save_results(name: str, payload: dict, *, quick: bool, output: Path | None =
     write_results(path, payload)
     print(f"wrote {path}")
     return path
+
+
+def merge_rows(path: Path, rows: dict, order, rows_of, matches) -> dict:
+    """``rows`` (one run of a subset of a benchmark's rows) merged into the rows of the full results at ``path``, in
+    ``order``; each kept row carries the commit of the run that made it. ``rows_of(results)``: the rows of a results
+    dict; ``matches(results)``: the old results were made on the same data (else ``rows`` alone). The file is only
+    read."""
+    try:
+        old = json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return rows
+    if old.get("quick") or not matches(old):
+        return rows
+    merged = {name: {"commit": old.get("commit"), **r} for name, r in rows_of(old).items()}
+    merged.update(rows)
+    return {name: merged[name] for name in order if name in merged}
 
 
 def time_block(fn, samples, calls: int) -> tuple[float, float]:

@@ -214,20 +214,11 @@ def markdown(result: dict) -> str:
 def kept_rows(output: Path | None, rows: dict, n_train: int, n_test: int) -> dict:
     """``rows`` merged into the rows of the full results at ``output`` (default ``results/gp_panda_real.json``) made
     on the same split, in :data:`MODELS` order; each kept row carries its run's commit."""
-    import json
-
-    from hybrid_felan.tools.benchmarks._common import RESULTS_DIR
+    from hybrid_felan.tools.benchmarks._common import RESULTS_DIR, merge_rows
 
     path = Path(output) if output is not None else RESULTS_DIR / "gp_panda_real.json"
-    try:
-        old = json.loads(path.read_text())
-    except (OSError, ValueError):
-        return rows
-    if old.get("quick") or (old.get("train_samples"), old.get("test_samples")) != (n_train, n_test):
-        return rows
-    merged = {name: {"commit": old.get("commit"), **r} for name, r in old.get("results", {}).items()}
-    merged.update(rows)
-    return {name: merged[name] for name in MODELS if name in merged}
+    return merge_rows(path, rows, MODELS, lambda old: old.get("results", {}),
+                      lambda old: (old.get("train_samples"), old.get("test_samples")) == (n_train, n_test))
 
 
 def main(argv=None) -> int:

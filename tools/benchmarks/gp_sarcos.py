@@ -102,8 +102,8 @@ def _score(pred, test) -> dict:
     return {"nmse_per_joint": e.tolist(), "nmse_mean": float(e.mean())}
 
 
-def run_sarcos(data_folder: Path, quick: bool) -> dict:
-    """Fit every model on the time split of SARCOS; test nMSE per joint and fit times."""
+def run_sarcos(data_folder: Path, quick: bool, names=None) -> dict:
+    """Fit every model (or those in ``names``) on the time split of SARCOS; test nMSE per joint and fit times."""
     import warnings
 
     from hybrid_felan.data import load_sarcos
@@ -115,6 +115,8 @@ def run_sarcos(data_folder: Path, quick: bool) -> dict:
         train, test = (d.select(np.arange(0, len(d), cfg["stride"])) for d in (train, test))
     rows = {"mean": _score(np.broadcast_to(train.tau.mean(0), test.tau.shape), test)}
     for name, make in _models(cfg).items():
+        if names is not None and name not in names:
+            continue
         model = make()
         t0 = time.perf_counter()
         with warnings.catch_warnings(record=True) as caught:
@@ -132,6 +134,7 @@ def run_sarcos(data_folder: Path, quick: bool) -> dict:
             row["converged_joints"] = sum(bool(r["converged"]) for r in model.optimiser_)
         row["warnings"] = sorted({str(w.message).splitlines()[0] for w in caught
                                   if issubclass(w.category, UserWarning)})
+        row["commit"] = commit()
         rows[name] = row
         print(f"  {name:<14} test nMSE {row['nmse_mean']:.4f}  (fit {fit_s:.1f} s)", flush=True)
     return {"train_samples": len(train), "test_samples": len(test), "models": rows}
@@ -194,6 +197,10 @@ def markdown(result: dict) -> str:
             note += f", L-BFGS converged on {r['converged_joints']} / {N_DOF} joints"
         lines.append(f"| {name} | " + " | ".join(f"{v:.4f}" for v in r["nmse_per_joint"])
                      + f" | {r['nmse_mean']:.4f} | {r.get('fit_s', 0.0):.1f} | {note} |")
+    older = {r.get("commit") for r in s["models"].values()} - {None, result["commit"]}
+    for c in sorted(older):
+        lines += ["", f"Rows kept from commit {c} (a `--models` run): "
+                  + ", ".join(n for n, r in s["models"].items() if r.get("commit") == c) + "."]
     if result.get("scale"):
         c = result["scale"]["config"]
         kept = result.get("scale_commit") not in (None, result["commit"])
@@ -233,6 +240,9 @@ def main(argv=None) -> int:
     parser.add_argument("--scale", action="store_true", help="add the exact-vs-SGPR study on a simulated Panda")
     parser.add_argument("--data", type=Path, default=DEFAULT_DATA, help="the sarcos folder (or its .mat file)")
     parser.add_argument("--output", type=Path, default=None)
+    parser.add_argument("--models", nargs="+", default=None, metavar="NAME",
+                        help="fit only these rows (of a full run: the others are kept from the results at --output, "
+                             "each with its commit)")
     args = parser.parse_args(argv)
     import torch
 
@@ -241,12 +251,24 @@ def main(argv=None) -> int:
 
     torch.set_num_threads(1)
     t0 = time.perf_counter()
+    cfg = QUICK if args.quick else FULL
+    rows = ["mean", *_models(cfg)]
+    unknown = sorted(set(args.models or ()) - set(rows))
+    if unknown:
+        print(f"gp_sarcos: error: unknown model(s) {', '.join(unknown)}; rows: {', '.join(rows)}", file=sys.stderr)
+        return 2
     try:
-        sarcos = run_sarcos(args.data, args.quick)
+        sarcos = run_sarcos(args.data, args.quick, args.models)
     except HybridFelanError as err:
         print(f"gp_sarcos: error: {err}", file=sys.stderr)
         return 2
-    cfg = QUICK if args.quick else FULL
+    if args.models is not None and not args.quick:
+        from hybrid_felan.tools.benchmarks._common import RESULTS_DIR, merge_rows
+
+        path = args.output if args.output is not None else RESULTS_DIR / "gp_sarcos.json"
+        sarcos["models"] = merge_rows(path, sarcos["models"], rows, lambda old: old["sarcos"]["models"],
+                                      lambda old: (old["sarcos"]["train_samples"], old["sarcos"]["test_samples"])
+                                      == (sarcos["train_samples"], sarcos["test_samples"]))
     out = {"quick": args.quick, "commit": commit(),
            "config": {"data": str(args.data), "split": f"split_by_time({TRAIN_FRACTION})", "stride": cfg["stride"],
                       "gp_iterations": cfg["gp_iterations"], "gp_optimizer": "lbfgs", "gip_friction": True,
