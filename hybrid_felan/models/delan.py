@@ -119,7 +119,9 @@ class DeLaNSettings(Config):
         others and its noise drives the shared network: on the 3-DOF Panda of the DOF study (joint 1: std
         0.011 N·m with 0.01 N·m noise, joint 2: 8.9 N·m; run 0, 5000 float32 steps) the training nMSE of joints
         2 and 3 stayed at 0.88 / 0.17 with 0 and reached 0.0000 / 0.0018 with 0.05 (test 0.0006 / 0.0027 against
-        0.875 / 0.373).
+        0.875 / 0.373). It trades the small joints for the large ones: on the 7-DOF Panda of the same study (run
+        0) 0.05 gave a mean test nMSE of 0.135 against 0.122, joints 1 and 7 (test std 0.04 N·m) worse, joints 2-6
+        better; hence off by default.
 
     A ``model.json`` written before ``input_scaling``, ``potential_scale`` and ``joint_heads`` existed is read
     with the values of that format (``"none"``, 1, none): the model it saved predicts as it did.
