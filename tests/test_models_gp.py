@@ -508,3 +508,20 @@ def test_a_likelihood_above_its_noise_floor_ceiling_is_a_failed_step_not_a_best(
     assert model.optimiser_[0]["stopped"] == "failed_step" and model.mll_[0] < 10  # ceiling 8.3 at floor 1e-8
     np.testing.assert_allclose(model.predict(data.q[:5], data.v[:5], data.a[:5])[:, 0],
                                start.predict(data.q[:5], data.v[:5], data.a[:5])[:, 0], rtol=1e-12)
+
+
+def test_a_warm_start_carries_the_hyperparameters_across_approximations(arm):
+    """``warm_start=True``: a refit starts from the fitted hyperparameters, also from the exact GP to SGPR. With
+    0 iterations and Z = X the SGPR refit is the exact GP of the searched hyperparameters (not of the start)."""
+    train, test = _states(arm, 120, 18, noise=0.01), _states(arm, 50, 19)
+    exact = GIPModel(arm, GIPSettings(iterations=15, approximation="exact"), warm_start=True).fit(train)
+    start = GIPModel(arm, GIPSettings(iterations=0, approximation="exact")).fit(train)
+    pe = exact.posterior(test.q, test.v, test.a)
+    assert np.abs(start.predict(test.q, test.v, test.a) - pe.mean).max() > 1e-3 * np.abs(pe.mean).max()
+    # refits of the same model; SGPR with Z = X is exact up to rounding through K_ZZ (measured 4.9e-6 of the largest)
+    for approximation, m, tol in (("exact", 1000, 1e-8), ("inducing", 10**6, 1e-5), ("exact", 1000, 1e-8)):
+        exact.settings = exact.settings.replace(iterations=0, approximation=approximation, n_inducing=m)
+        exact.fit(train)
+        assert exact.approximation_ == approximation
+        np.testing.assert_allclose(exact.posterior(test.q, test.v, test.a).mean, pe.mean, rtol=0,
+                                   atol=tol * np.abs(pe.mean).max())

@@ -566,16 +566,14 @@ class ExactGPModel(InverseDynamicsModel):
         z = self._inducing_inputs(x) if approximation == "inducing" else None
         scale = np.sqrt(np.mean(y ** 2, axis=0))
         scale = np.where(scale > 0, scale, 1.0)
-        previous = None
-        if not self._starts_from_scratch() and self.approximation_ == approximation:
-            previous = self.gps_
+        previous = None if self._starts_from_scratch() else self.gps_
         gps, alphas, mll, factors, searches = [], [], [], [], []
         for j in range(self.n_dof):
             yj = torch.as_tensor(y[:, j] / scale[j], dtype=_DTYPE)
             gp = self._new_gp(x, yj, j, z)
-            if previous is not None:
-                state = {k: t for k, t in previous[j].state_dict().items() if not k.endswith("inducing_points")}
-                gp.load_state_dict(state, strict=False)
+            if previous is not None:  # the hyperparameters, also across approximations (exact <-> SGPR)
+                gp.base_kernel.load_state_dict(previous[j].base_kernel.state_dict())
+                gp.likelihood.load_state_dict(previous[j].likelihood.state_dict())
             else:
                 self._initialize(gp.base_kernel, x)
                 gp.likelihood.noise = max(1e-4, 10 * self.settings.noise_floor)
