@@ -98,3 +98,10 @@ def test_committed_full_results():
     scale = r["scale"]["models"]
     assert scale["exact"]["train_samples"] == 1500 and scale["sgpr_500_at_20000"]["train_samples"] == 20000
     assert len(r["scale_commit"]) == 40
+    # the approximation's cost at the exact limit with the hyperparameters fixed: every row on the same 5000 samples
+    post = r["posterior_scale"]
+    assert post["config"]["n"] == 5000 and list(post["models"]) == ["exact", "sgpr_250", "sgpr_500", "sgpr_1000"]
+    assert all(row["train_samples"] == 5000 for row in post["models"].values())
+    assert post["models"]["exact"]["mean_gap_to_exact"] == 0.0 and post["models"]["exact"]["nmse_ratio_to_exact"] == 1
+    assert all(row["mean_gap_to_exact"] > 0 for name, row in post["models"].items() if name != "exact")
+    assert len(post["search"]["gp_search"]) == 7 and 0 < post["search"]["nmse_mean"] < 1

@@ -26,11 +26,17 @@ noiseless test states): the exact GIP on 1500 samples against SGPR with m = 250 
 and SGPR (m = 500) at 20 000 samples. Every GP there takes 5 L-BFGS iterations (the exact 7-DOF GIP's time and
 memory grow as N³ and N²: the exact 5000-sample fit does not fit the 2-core budget).
 
+``--posterior-scale`` adds the approximation's cost at the exact GP's limit, free of the hyperparameter search: the
+hyperparameters of a 50-iteration exact search on 500 samples of that simulated Panda (seed 1), then, with those
+hyperparameters fixed, the exact posterior on 5000 samples against SGPR with m = 250 / 500 / 1000 on the same
+5000 (a warm-started refit with 0 iterations), 1000 noiseless test states; without the flag a full run keeps the
+block of the results it replaces.
+
 ``--quick``: every 10th sample of each split (267 / 178 samples), GIP 6 and RBF 10 L-BFGS iterations, DNN 80
 epochs: < 40 s.
 
-Usage: ``python tools/benchmarks/gp_sarcos.py [--quick] [--scale] [--data FOLDER] [--output PATH]`` (results JSON
-and a Markdown table beside it).
+Usage: ``python tools/benchmarks/gp_sarcos.py [--quick] [--scale] [--posterior-scale] [--models NAME ...]
+[--data FOLDER] [--output PATH]`` (results JSON and a Markdown table beside it).
 """
 
 from __future__ import annotations
@@ -56,6 +62,8 @@ FULL = {"stride": 1, "gp_iterations": {"gip": 50, "rbf_gp": 50}, "gip_inducing":
         "rbf_sgpr_m": (500,)}
 QUICK = {"stride": 10, "gp_iterations": {"gip": 6, "rbf_gp": 10}, "gip_inducing": None, "dnn_epochs": 80,
          "rbf_sgpr_m": ()}
+POSTERIOR_SCALE = {"n_search": 500, "search_iterations": 50, "n": 5000, "m": (250, 500, 1000), "n_test": 1000,
+                   "noise_std": 0.01, "seed": 1}
 SCALE = {"iterations": 5, "n_exact": 1500, "m": (250, 500), "n_large": 20000, "m_large": 500, "n_test": 1000,
          "noise_std": 0.01, "seed": 0}
 
@@ -140,17 +148,14 @@ def run_sarcos(data_folder: Path, quick: bool, names=None) -> dict:
     return {"train_samples": len(train), "test_samples": len(test), "models": rows}
 
 
-def run_scale() -> dict:
-    """Exact GIP vs SGPR on a simulated Panda (module docstring)."""
-    import resource
-
+def simulated_panda(seed: int):
+    """The catalogue Panda and ``states(n, noise)``: n uniform random configurations, standard-normal velocities
+    and accelerations, the Panda's torques plus ``noise`` N·m Gaussian noise (one seeded stream, in call order)."""
     from hybrid_felan.data.dataset import TrajectoryDataset
-    from hybrid_felan.models.gp import GIPModel, GIPSettings
     from hybrid_felan.robots import RobotModel
 
-    s = SCALE
     panda = RobotModel.from_name("panda")
-    rng = np.random.default_rng(s["seed"])
+    rng = np.random.default_rng(seed)
 
     def states(n, noise):
         q = panda.random_configurations(n, rng)
@@ -159,6 +164,17 @@ def run_scale() -> dict:
         return TrajectoryDataset(t=np.arange(n) * 0.01, q=q, v=v, a=a,
                                  tau=tau + noise * rng.standard_normal(tau.shape), robot="panda")
 
+    return panda, states
+
+
+def run_scale() -> dict:
+    """Exact GIP vs SGPR on a simulated Panda (module docstring)."""
+    import resource
+
+    from hybrid_felan.models.gp import GIPModel, GIPSettings
+
+    s = SCALE
+    panda, states = simulated_panda(s["seed"])
     test = states(s["n_test"], 0.0)
     large = states(s["n_large"], s["noise_std"])
     train = large.select(np.arange(s["n_exact"]))
@@ -179,6 +195,42 @@ def run_scale() -> dict:
     for r in rows.values():
         r["nmse_ratio_to_exact"] = r["nmse_mean"] / exact
     return {"config": dict(s), "models": rows}
+
+
+def run_posterior_scale() -> dict:
+    """The exact GIP against SGPR at ``n`` samples with the same hyperparameters (module docstring)."""
+    import resource
+
+    from hybrid_felan.models.gp import GIPModel, GIPSettings
+
+    s = POSTERIOR_SCALE
+    panda, states = simulated_panda(s["seed"])
+    test, data = states(s["n_test"], 0.0), states(s["n"], s["noise_std"])
+    model = GIPModel(panda, GIPSettings(iterations=s["search_iterations"], approximation="exact"), warm_start=True)
+    t0 = time.perf_counter()
+    model.fit(data.select(np.arange(s["n_search"])))
+    search = {"samples": s["n_search"], "fit_s": time.perf_counter() - t0, "gp_search": model.optimiser_,
+              **_score(model.predict(test.q, test.v, test.a), test)}  # the exact GP on the search's samples
+    print(f"  hyperparameters from {s['n_search']} samples in {search['fit_s']:.1f} s", flush=True)
+    rows, exact = {}, None
+    for name, m in [("exact", None)] + [(f"sgpr_{m}", m) for m in s["m"]]:
+        # a warm-started refit with 0 iterations: the searched hyperparameters on all n samples
+        model.settings = model.settings.replace(iterations=0, approximation="exact" if m is None else "inducing",
+                                                n_inducing=m or 1)
+        t0 = time.perf_counter()
+        model.fit(data)
+        fit_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        pred = model.predict(test.q, test.v, test.a)
+        exact = pred if exact is None else exact
+        rows[name] = {**_score(pred, test), "fit_s": fit_s, "predict_s": time.perf_counter() - t0,
+                      "train_samples": s["n"], "n_inducing": m,
+                      "mean_gap_to_exact": float(np.abs(pred - exact).max() / np.abs(exact).max()),
+                      "max_rss_gb_so_far": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6}
+        print(f"  {name:<10} test nMSE {rows[name]['nmse_mean']:.5f}  (fit {fit_s:.1f} s)", flush=True)
+    for r in rows.values():
+        r["nmse_ratio_to_exact"] = r["nmse_mean"] / rows["exact"]["nmse_mean"]
+    return {"config": dict(s), "search": search, "models": rows}
 
 
 def markdown(result: dict) -> str:
@@ -214,11 +266,27 @@ def markdown(result: dict) -> str:
         for name, r in result["scale"]["models"].items():
             lines.append(f"| {name} | {r['train_samples']} | {r['n_inducing'] or '-'} | {r['nmse_mean']:.4f} | "
                          f"{r['nmse_ratio_to_exact']:.2f} | {r['fit_s']:.1f} |")
+    p = result.get("posterior_scale")
+    if p:
+        c = p["config"]
+        lines += ["", f"## Exact GIP vs SGPR at {c['n']} samples, the same hyperparameters", "",
+                  f"Simulated Panda (as above, seed {c['seed']}); hyperparameters of a {c['search_iterations']}-iteration "
+                  f"exact search on the first {c['n_search']} samples ({p['search']['fit_s']:.0f} s), then each "
+                  f"approximation's posterior on all {c['n']} (a warm-started refit with 0 iterations); "
+                  f"{c['n_test']} noiseless test states"
+                  + (f"; from commit {result['posterior_scale_commit']}" if result.get("posterior_scale_commit")
+                     not in (None, result["commit"]) else "") + ".", "",
+                  f"The exact GP on the {c['n_search']} search samples alone: test nMSE {p['search']['nmse_mean']:.5f}.",
+                  "", "| model | m | test nMSE | ratio to exact | max abs(mean − exact mean) / max abs(exact mean) | "
+                  "fit (s) | peak RSS (GB) |", "|---|---|---|---|---|---|---|"]
+        for name, r in p["models"].items():
+            lines.append(f"| {name} | {r['n_inducing'] or '-'} | {r['nmse_mean']:.5f} | {r['nmse_ratio_to_exact']:.2f} "
+                         f"| {r['mean_gap_to_exact']:.2e} | {r['fit_s']:.1f} | {r['max_rss_gb_so_far']:.2f} |")
     return "\n".join(lines) + "\n"
 
 
-def previous_scale(output: Path | None) -> tuple[dict | None, str | None]:
-    """The scale block and its commit of the full results a run without ``--scale`` replaces (None, None when
+def previous_block(output: Path | None, key: str = "scale") -> tuple[dict | None, str | None]:
+    """The ``key`` block and its commit of the full results a run without its flag replaces (None, None when
     there are none)."""
     import json
 
@@ -229,9 +297,9 @@ def previous_scale(output: Path | None) -> tuple[dict | None, str | None]:
         old = json.loads(path.read_text())
     except (OSError, ValueError):
         return None, None
-    if not old.get("scale"):
+    if not old.get(key):
         return None, None
-    return old["scale"], old.get("scale_commit") or old.get("commit")
+    return old[key], old.get(f"{key}_commit") or old.get("commit")
 
 
 def main(argv=None) -> int:
@@ -239,6 +307,8 @@ def main(argv=None) -> int:
     parser.add_argument("--quick", action="store_true", help="every 10th sample, fewer iterations (< 40 s)")
     parser.add_argument("--scale", action="store_true", help="add the exact-vs-SGPR study on a simulated Panda")
     parser.add_argument("--data", type=Path, default=DEFAULT_DATA, help="the sarcos folder (or its .mat file)")
+    parser.add_argument("--posterior-scale", action="store_true",
+                        help="add the exact-vs-SGPR posterior study at 5000 samples (same hyperparameters)")
     parser.add_argument("--output", type=Path, default=None)
     parser.add_argument("--models", nargs="+", default=None, metavar="NAME",
                         help="fit only these rows (of a full run: the others are kept from the results at --output, "
@@ -277,11 +347,14 @@ def main(argv=None) -> int:
                       "gip_inducing": cfg["gip_inducing"], "rbf_sgpr_m": list(cfg["rbf_sgpr_m"]),
                       "metric": "nMSE_j = MSE_j / Var(tau_j) on the test split (population variance), mean over "
                                 "the 7 joints"},
-           "sarcos": sarcos, "scale": None, "scale_commit": None, "machine": machine_notes(), "wall_time_s": None}
-    if args.scale:
-        out["scale"], out["scale_commit"] = run_scale(), out["commit"]
-    elif not args.quick:
-        out["scale"], out["scale_commit"] = previous_scale(args.output)
+           "sarcos": sarcos, "scale": None, "scale_commit": None, "posterior_scale": None,
+           "posterior_scale_commit": None, "machine": machine_notes(), "wall_time_s": None}
+    for key, flag, run in (("scale", args.scale, run_scale), ("posterior_scale", args.posterior_scale,
+                                                               run_posterior_scale)):
+        if flag:
+            out[key], out[f"{key}_commit"] = run(), out["commit"]
+        elif not args.quick:
+            out[key], out[f"{key}_commit"] = previous_block(args.output, key)
     out["wall_time_s"] = time.perf_counter() - t0
     path = save_results("gp_sarcos", out, quick=args.quick, output=args.output)
     atomic_write_text(path.with_suffix(".md"), markdown(out))
