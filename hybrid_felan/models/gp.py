@@ -62,7 +62,9 @@ __all__ = ["GPSettings", "GIPSettings", "RBFGPSettings", "ExactGPModel", "GIPMod
 OPTIMIZERS = ("lbfgs", "adam")
 #: ``GPSettings.approximation`` values
 APPROXIMATIONS = ("auto", "exact", "inducing")
-#: training samples up to which ``approximation="auto"`` fits the exact GP (about 5k on 2 cores)
+#: training samples up to which ``approximation="auto"`` fits the exact GP: a memory and time limit (one posterior
+#: refit of the 7-DOF GIP at 5000 samples: 249 s, 5.2 GB peak; a 50-iteration hyperparameter search there takes
+#: hours on 2 cores: ``tools/benchmarks/gp_sarcos.py --posterior-scale``)
 EXACT_LIMIT = 5000
 
 _DTYPE = torch.float64
