@@ -488,8 +488,8 @@ def test_the_hyperparameter_search_says_whether_it_converged(arm, tmp_path):
 
 
 def test_a_likelihood_above_its_noise_floor_ceiling_is_a_failed_step_not_a_best(arm, monkeypatch):
-    """A marginal likelihood per sample above -log(2πσ²_min)/2 is impossible for noise >= σ²_min (SGPR's bound reached
-    5e8 on SARCOS): the step counts as failed and the best valid hyperparameters are kept."""
+    """A marginal likelihood per sample above -log(2πσ²_min)/2 is impossible for noise >= σ²_min (SGPR's bound
+    reached 5e8 on SARCOS): the step counts as failed and the best valid hyperparameters are kept."""
     import gpytorch
 
     data = _states(arm, 60, 11, noise=0.01)

@@ -63,8 +63,8 @@ OPTIMIZERS = ("lbfgs", "adam")
 #: ``GPSettings.approximation`` values
 APPROXIMATIONS = ("auto", "exact", "inducing")
 #: training samples up to which ``approximation="auto"`` fits the exact GP: a memory and time limit (one posterior
-#: refit of the 7-DOF GIP at 5000 samples: 249 s, 5.2 GB peak; a 50-iteration hyperparameter search there takes
-#: hours on 2 cores: ``tools/benchmarks/gp_sarcos.py --posterior-scale``)
+#: refit of the 7-DOF GIP at 5000 samples: 249 s, 5.2 GB peak; a 50-iteration hyperparameter search there would take
+#: hours on 2 cores, estimated from that refit: ``tools/benchmarks/gp_sarcos.py --posterior-scale``)
 EXACT_LIMIT = 5000
 
 _DTYPE = torch.float64

@@ -87,8 +87,8 @@ def build_model(name: str, robot, seed: int, *, quick: bool = False):
     """An unfitted model of row ``name`` (:data:`MODELS`) for ``robot``, seeded with the run's ``seed``.
 
     DeLaN trains with ``hybrid-felan train``'s template training (``TEMPLATE_TRAINING["delan"]``, read here so
-    its changes flow in) with :data:`DELAN_OVERRIDES`; the DNN and the hybrid with their defaults. ``quick`` caps the GP iterations and the
-    epochs at :data:`QUICK`.
+    its changes flow in) with :data:`DELAN_OVERRIDES`; the DNN and the hybrid with their defaults. ``quick`` caps
+    the GP iterations and the epochs at :data:`QUICK`.
     """
     from hybrid_felan.models import DNN, DeLaN, DeLaNSettings, DNNSettings, GIPModel, GIPSettings, HybridModel
     from hybrid_felan.models import HybridSettings, NominalModel, RBFGPModel, RBFGPSettings

@@ -270,13 +270,14 @@ def markdown(result: dict) -> str:
     if p:
         c = p["config"]
         lines += ["", f"## Exact GIP vs SGPR at {c['n']} samples, the same hyperparameters", "",
-                  f"Simulated Panda (as above, seed {c['seed']}); hyperparameters of a {c['search_iterations']}-iteration "
-                  f"exact search on the first {c['n_search']} samples ({p['search']['fit_s']:.0f} s), then each "
+                  f"Simulated Panda (as above, seed {c['seed']}); hyperparameters of a "
+                  f"{c['search_iterations']}-iteration exact search on the first {c['n_search']} samples ({p['search']['fit_s']:.0f} s), then each "
                   f"approximation's posterior on all {c['n']} (a warm-started refit with 0 iterations); "
                   f"{c['n_test']} noiseless test states"
                   + (f"; from commit {result['posterior_scale_commit']}" if result.get("posterior_scale_commit")
                      not in (None, result["commit"]) else "") + ".", "",
-                  f"The exact GP on the {c['n_search']} search samples alone: test nMSE {p['search']['nmse_mean']:.5f}.",
+                  f"The exact GP on the {c['n_search']} search samples alone: test nMSE "
+                  f"{p['search']['nmse_mean']:.5f}.",
                   "", "| model | m | test nMSE | ratio to exact | max abs(mean − exact mean) / max abs(exact mean) | "
                   "fit (s) | peak RSS (GB) |", "|---|---|---|---|---|---|---|"]
         for name, r in p["models"].items():
