@@ -300,7 +300,8 @@ def markdown(result: dict) -> str:
         + (f" Measured here: median training / test position range per joint "
            f"{q_cov['train_median_rad']:.2f} / {q_cov['test_median_rad']:.2f} rad." if q_cov else ""),
         "",
-        f"**Training.** DeLaN: {cfg['delan_training']} (the template's training with `DELAN_OVERRIDES`); "
+        f"**Training.** DeLaN: {cfg.get('delan_training', 'n/a')} (the template's training with "
+        "`DELAN_OVERRIDES`); "
         "the GPs: `GPSettings`' 50 L-BFGS iterations per joint; DNN and hybrid: their defaults.",
         "",
         "**Metric** (the seed's convention): per joint nMSE_j = MSE_j / Var(τ_j) over the test set, averaged over "
