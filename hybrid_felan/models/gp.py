@@ -574,8 +574,8 @@ class ExactGPModel(InverseDynamicsModel):
             yj = torch.as_tensor(y[:, j] / scale[j], dtype=_DTYPE)
             gp = self._new_gp(x, yj, j, z)
             if previous is not None:  # the hyperparameters, also across approximations (exact <-> SGPR)
-                gp.base_kernel.load_state_dict(previous[j].base_kernel.state_dict())
-                gp.likelihood.load_state_dict(previous[j].likelihood.state_dict())
+                gp.base_kernel.load_state_dict(previous[j].base_kernel.state_dict(), strict=False)
+                gp.likelihood.load_state_dict(previous[j].likelihood.state_dict(), strict=False)
             else:
                 self._initialize(gp.base_kernel, x)
                 gp.likelihood.noise = max(1e-4, 10 * self.settings.noise_floor)
