@@ -71,8 +71,8 @@ from .lagrangian import (
     tril_from_vector,
 )
 
-__all__ = ["SENSOR_DELAY_MODES", "DELAY_SIGNIFICANCE", "HybridSettings", "HybridNetwork", "HybridModel", "RigidCorrection", "MassGroup", "CorrectedBody",
-           "mass_groups", "group_neutral_moments", "residual_layout", "body_parameters",
+__all__ = ["SENSOR_DELAY_MODES", "DELAY_SIGNIFICANCE", "HybridSettings", "HybridNetwork", "HybridModel",
+           "RigidCorrection", "MassGroup", "CorrectedBody", "mass_groups", "group_neutral_moments", "residual_layout", "body_parameters",
            "parameters_from_pseudo_inertia"]
 
 
@@ -83,6 +83,7 @@ SENSOR_DELAY_MODES = ("none", "estimate")
 DELAY_SIGNIFICANCE = 0.01
 """Without validation trajectories a sensor delay is kept when the estimate's residual at it is at least this
 fraction below its residual at zero delay (the noise alone lowers it by about one part in the number of equations)."""
+
 
 def _frozen(value):
     """Lists and arrays as nested tuples of floats (mapping values too), so settings compare equal after JSON."""

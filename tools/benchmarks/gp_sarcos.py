@@ -73,21 +73,8 @@ def nmse(pred: np.ndarray, truth: np.ndarray) -> np.ndarray:
     return ((pred - truth) ** 2).mean(0) / truth.var(0)
 
 
-def robot_free_dnn(settings, training):
-    """The DNN without a robot. ``DNN`` needs a robot for its size only; until it takes ``DNNSettings.n_dof``
-    (like DeLaN), a stand-in with the fields it reads (name, nq, nv, floating_base) takes the robot's place."""
-    from dataclasses import fields
-    from types import SimpleNamespace
-
-    from hybrid_felan.models import DNN
-
-    if "n_dof" in {f.name for f in fields(settings)}:
-        return DNN(None, settings.replace(n_dof=N_DOF), training=training)
-    return DNN(SimpleNamespace(name="sarcos", nq=N_DOF, nv=N_DOF, floating_base=False), settings, training=training)
-
-
 def _models(cfg: dict):
-    from hybrid_felan.models import DNNSettings
+    from hybrid_felan.models import DNN, DNNSettings
     from hybrid_felan.models.gp import GIPModel, GIPSettings, RBFGPModel, RBFGPSettings
     from hybrid_felan.models.training import TrainingConfig
 
@@ -100,8 +87,8 @@ def _models(cfg: dict):
     out = {"gip": lambda: GIPModel(None, gip), "rbf_gp": lambda: RBFGPModel(None, rbf)}
     for m in cfg["rbf_sgpr_m"]:
         out[f"rbf_gp_sgpr_{m}"] = lambda m=m: RBFGPModel(None, rbf.replace(approximation="inducing", n_inducing=m))
-    out["dnn"] = lambda: robot_free_dnn(DNNSettings(seed=0), TrainingConfig(epochs=cfg["dnn_epochs"], batch_size=256,
-                                                                            lr=1e-3, seed=0))
+    out["dnn"] = lambda: DNN(None, DNNSettings(n_dof=N_DOF, seed=0),
+                             training=TrainingConfig(epochs=cfg["dnn_epochs"], batch_size=256, lr=1e-3, seed=0))
     return out
 
 
